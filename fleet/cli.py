@@ -1,0 +1,172 @@
+"""The ``vgm`` command. Each subcommand imports its package only when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from fleet import __version__
+from fleet.config import ConfigError, load_config, preset_names
+
+log = logging.getLogger("vgm")
+
+
+def _config(args: argparse.Namespace, **overrides):
+    return load_config(args.config, **{k: v for k, v in overrides.items() if v})
+
+
+def _storey(value: str | None) -> str | float | None:
+    """``--storey 3.1`` means an elevation, ``--storey "Level 1"`` a name."""
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def cmd_map_build(args: argparse.Namespace) -> int:
+    import map_builder
+
+    config = _config(args, map={"grid_m": args.grid} if args.grid else None)
+    path = map_builder.main(
+        config,
+        model_path=args.model,
+        storey=_storey(args.storey),
+        out=args.out,
+        device=args.device,
+        seed=args.seed,
+        force=args.force,
+        progress=not args.no_progress,
+    )
+    print(f"map database: {path}")
+    return 0
+
+
+def cmd_map_info(args: argparse.Namespace) -> int:
+    from fleet.mapdb import open_map
+
+    db = open_map(args.map, verify=args.verify)
+    info = db.summary()
+    if args.json:
+        print(json.dumps(info, indent=2, sort_keys=True))
+        return 0
+    build = info["build"]
+    print(f"map {info['map_id']} at {info['path']} (format {info['format_version']})")
+    print(f"  model      {info['model']['source']} storey {info['model']['storey'] or '-'}")
+    print(f"  templates  {info['templates']} at {info['grid_m']:g} m over {info['free_area_m2']:.1f} m2 drivable")
+    print(f"  panorama   {info['panorama_height']} x {info['panorama_width']} px, R = {info['cylinder_radius_px']:.2f} px")
+    print(f"  size       {info['bytes'] / 1e6:.1f} MB of templates ({info['bytes_per_template'] / 1e3:.1f} kB each), "
+          f"{info['bytes_on_disk'] / 1e6:.1f} MB on disk")
+    print(f"  built      {build['created_utc']} on {build['device']} ({build['device_name']}), "
+          f"{build['templates_per_s']} templates/s")
+    if args.verify:
+        print("  verified   templates checksum matches")
+    return 0
+
+
+def cmd_map_show(args: argparse.Namespace) -> int:
+    from fleet.mapdb import open_map
+    from map_builder import show_map
+
+    out = show_map(open_map(args.map), args.out, template=args.template)
+    print(f"picture: {out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import map_builder
+    from fleet.mapdb import open_map
+
+    started = time.perf_counter()
+    out = Path(args.out)
+    config = _config(args, map={"grid_m": args.grid})
+    path = map_builder.main(config, out=out / "maps" / "builtin-floor", device=args.device, force=True)
+    db = open_map(path)
+    picture = map_builder.show_map(db, out / "builtin-floor.png")
+    info = db.summary()
+    print()
+    print(f"demo finished in {time.perf_counter() - started:.0f} s")
+    print(f"  map database  {path}  ({info['templates']} templates at {info['grid_m']:g} m, "
+          f"{info['bytes'] / 1e6:.0f} MB, built on {info['build']['device']})")
+    print(f"  picture       {picture}  (occupancy, template positions, one panorama)")
+    print(f"  model         {path / 'model.glb'}  (the generated floor as a mesh)")
+    print(f"  inspect       vgm map info {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vgm", description="Panorama-VGM fleet localization: maps, matching, fleets."
+    )
+    parser.add_argument("--version", action="version", version=f"vgm {__version__}")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="logging level (default INFO)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    parser.add_argument("-c", "--config", default=None,
+                        help=f"config preset name ({', '.join(preset_names()) or 'none found'}) or TOML path")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    map_parser = commands.add_parser("map", help="build and inspect template databases")
+    map_commands = map_parser.add_subparsers(dest="map_command", required=True, metavar="SUBCOMMAND")
+
+    build = map_commands.add_parser("build", help="render a model's templates into a database",
+                                    description="Render a building model's edge panoramas into maps/<map_id>/.")
+    build.add_argument("--model", type=Path, default=None,
+                       help="IFC, OBJ, PLY, GLB or STL file (default: the built-in generated floor)")
+    build.add_argument("--storey", default=None, help="IFC storey name or elevation in metres (default: ground)")
+    build.add_argument("--grid", type=float, default=None, help="template spacing in metres (default 0.2)")
+    build.add_argument("--out", type=Path, default=None, help="map folder (default maps/<map_id>)")
+    build.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    build.add_argument("--seed", type=int, default=0, help="seed of the built-in floor (default 0)")
+    build.add_argument("--force", action="store_true", help="replace an existing map folder")
+    build.add_argument("--no-progress", action="store_true", help="no progress bar")
+    build.set_defaults(func=cmd_map_build)
+
+    info = map_commands.add_parser("info", help="print a database's facts", description="Check and describe a map.")
+    info.add_argument("map", type=Path, help="map folder")
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.add_argument("--verify", action="store_true", help="also check the templates' checksum")
+    info.set_defaults(func=cmd_map_info)
+
+    show = map_commands.add_parser("show", help="draw occupancy, template positions and a panorama",
+                                   description="Draw a map to a PNG.")
+    show.add_argument("map", type=Path, help="map folder")
+    show.add_argument("--out", type=Path, required=True, help="PNG to write")
+    show.add_argument("--template", type=int, default=None, help="index of the panorama to draw")
+    show.set_defaults(func=cmd_map_show)
+
+    demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
+                               description="Build the built-in floor's database and picture.")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="results folder (default out/demo)")
+    demo.add_argument("--grid", type=float, default=0.4, help="template spacing in metres (default 0.4)")
+    demo.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING if args.quiet else getattr(logging, args.log_level),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    logging.getLogger("trimesh").setLevel(logging.WARNING)
+    try:
+        return args.func(args)
+    except (ConfigError, FileExistsError, FileNotFoundError, ValueError) as error:
+        # ModelError and MapFormatError are ValueErrors: a clear message, no traceback.
+        log.error("%s", error)
+        return 2
+    except KeyboardInterrupt:
+        log.error("interrupted; nothing partial was left behind")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,220 @@
+"""Typed configuration read from TOML presets in ``configs/``.
+
+A preset is a TOML file whose tables match the dataclasses below. Presets are
+layered: ``configs/default.toml`` (the paper's values) first, then the named
+preset or file, then explicit overrides; each layer may set any subset of keys.
+An unknown key, a missing key or a value of the wrong type is a
+:class:`ConfigError` that names the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that does not fit the schema."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The reference camera (paper Table I; a Logitech c922 class webcam)."""
+
+    width: int  # px, query image width after resizing
+    height: int  # px
+    hfov_deg: float  # horizontal field of view
+    mount_height_m: float  # optical centre above the floor
+    yaw_offset_deg: float  # optical axis relative to the robot's +x, counter-clockwise
+    pitch_deg: float  # positive tilts the optical axis up
+
+    def __post_init__(self) -> None:
+        _require(self.width >= 8 and self.height >= 8, "camera.width/height", "must be at least 8 px")
+        _require(0.0 < self.hfov_deg < 180.0, "camera.hfov_deg", "must be in (0, 180)")
+        _require(self.mount_height_m > 0.0, "camera.mount_height_m", "must be positive")
+        _require(abs(self.pitch_deg) < 45.0, "camera.pitch_deg", "must be within +-45 degrees")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    radius_m: float  # footprint radius used to erode free space
+    height_m: float  # top of the slice that makes the occupancy grid
+
+    def __post_init__(self) -> None:
+        _require(self.radius_m >= 0.0, "robot.radius_m", "must not be negative")
+        _require(self.height_m > 0.0, "robot.height_m", "must be positive")
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Robot-side edge extraction (paper Tables I and IV)."""
+
+    canny_low: float
+    canny_high: float
+    min_edge_fraction: float  # fewer edge pixels than this fraction: reject as too_few_edges
+
+    def __post_init__(self) -> None:
+        _require(0 <= self.canny_low <= self.canny_high, "query.canny_low", "must be in [0, canny_high]")
+        _require(0.0 <= self.min_edge_fraction < 1.0, "query.min_edge_fraction", "must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Template rendering and the template grid."""
+
+    grid_m: float  # template spacing d_x = d_y
+    dilation_px: int  # gradient dilation width (Table I)
+    dilation_floor: int  # value at dilation_px from an edge (Table I); 0 beyond
+    edge_normal_angle_deg: float  # neighbours whose surfaces bend more than this form an edge
+    edge_plane_gap_m: float  # parallel surfaces farther apart than this form an edge
+    max_range_m: float  # rays that hit nothing within this range count as a miss
+    batch_size_cpu: int  # templates per launch on the CPU
+    batch_size_gpu: int  # templates per launch on a GPU
+
+    def __post_init__(self) -> None:
+        _require(self.grid_m > 0.0, "map.grid_m", "must be positive")
+        _require(1 <= self.dilation_px <= 32, "map.dilation_px", "must be in [1, 32]")
+        _require(0 <= self.dilation_floor <= 255, "map.dilation_floor", "must be in [0, 255]")
+        _require(0.0 < self.edge_normal_angle_deg < 90.0, "map.edge_normal_angle_deg", "must be in (0, 90)")
+        _require(self.edge_plane_gap_m > 0.0, "map.edge_plane_gap_m", "must be positive")
+        _require(self.max_range_m > 0.0, "map.max_range_m", "must be positive")
+        _require(self.batch_size_cpu >= 1 and self.batch_size_gpu >= 1, "map.batch_size_*", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    resolution_m: float  # cell size of the occupancy grid
+    obstacle_min_height_m: float  # geometry below this height above the floor is floor, not obstacle
+    floor_tolerance_m: float  # a walkable floor surface lies within this of the storey's floor
+
+    def __post_init__(self) -> None:
+        _require(self.resolution_m > 0.0, "occupancy.resolution_m", "must be positive")
+        _require(self.obstacle_min_height_m >= 0.0, "occupancy.obstacle_min_height_m", "must not be negative")
+        _require(self.floor_tolerance_m > 0.0, "occupancy.floor_tolerance_m", "must be positive")
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: CameraConfig
+    robot: RobotConfig
+    query: QueryConfig
+    map: MapConfig
+    occupancy: OccupancyConfig
+
+    def replace(self, **sections: dict[str, Any]) -> "Config":
+        """A copy with some keys changed, e.g. ``config.replace(map={"grid_m": 0.4})``."""
+        return _build(Config, _merge(dataclasses.asdict(self), sections, ""), "")
+
+
+def config_dir() -> Path:
+    """Folder with the TOML presets: ``$VGM_CONFIG_DIR`` or the checkout's ``configs/``."""
+    env = os.environ.get("VGM_CONFIG_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "configs"
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in config_dir().glob("*.toml"))
+
+
+def load_config(preset: str | os.PathLike | None = None, **overrides: dict[str, Any]) -> Config:
+    """Loads ``default.toml``, then ``preset`` (a name in ``configs/`` or a path), then overrides.
+
+    Args:
+        preset: preset name (``"default"``, ``"test-small"``, ...) or a TOML path.
+        **overrides: per section, keys to set, e.g. ``map={"grid_m": 0.4}``.
+
+    Raises:
+        ConfigError: unknown preset, unreadable TOML, unknown or missing key, wrong type.
+    """
+    merged = _read_toml(config_dir() / "default.toml")
+    if preset is not None and str(preset) != "default":
+        merged = _merge(merged, _read_toml(_preset_path(preset)), "")
+    merged = _merge(merged, overrides, "")
+    return _build(Config, merged, "")
+
+
+def _preset_path(preset: str | os.PathLike) -> Path:
+    path = Path(preset)
+    if path.suffix == ".toml" or path.exists():
+        return path
+    candidate = config_dir() / f"{preset}.toml"
+    if not candidate.exists():
+        raise ConfigError(f"unknown config preset {str(preset)!r}; known: {', '.join(preset_names())}")
+    return candidate
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as stream:
+            return tomllib.load(stream)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any], prefix: str) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value, f"{prefix}{key}.")
+        else:
+            merged[key] = value
+    return merged
+
+
+def _build(cls: type, values: Any, prefix: str) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ConfigError(f"unknown key {prefix}{unknown[0]} (known in this table: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name in sorted(fields):
+        key = f"{prefix}{name}"
+        if name not in values:
+            raise ConfigError(f"missing key {key}")
+        kwargs[name] = _convert(hints[name], values[name], key)
+    return cls(**kwargs)
+
+
+def _convert(hint: Any, value: Any, key: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, key + ".")
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if hint is str or hint is bool:
+        if not isinstance(value, hint):
+            raise ConfigError(f"{key}: expected {hint.__name__}, got {value!r}")
+        return value
+    origin = typing.get_origin(hint)
+    if origin in (list, tuple):
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        (item,) = set(typing.get_args(hint)) - {Ellipsis}
+        return tuple(_convert(item, v, f"{key}[{i}]") for i, v in enumerate(value))
+    if isinstance(hint, types.UnionType):
+        raise ConfigError(f"{key}: union types are not supported in the schema")
+    raise ConfigError(f"{key}: unsupported schema type {hint!r}")
+
+
+def _require(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(f"{key}: {message}")

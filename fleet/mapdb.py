@@ -1,0 +1,345 @@
+"""The map database on disk: one folder per map, written atomically, checked on load.
+
+Layout of ``maps/<map_id>/`` (format version :data:`FORMAT_VERSION`)::
+
+    meta.json       everything below described: version, model hash, camera,
+                    cylinder, grid, counts, build time and device, file sizes
+    templates.npy   (N, H, W) uint8 gradient-dilated edge panoramas, memory-mappable
+    positions.npy   (N, 2) float64 template positions (x, y) in metres
+    occupancy.npy   (rows, cols) uint8 occupancy codes (:class:`Occupancy`)
+    model.glb       the rendered triangles, one node per building element
+
+Template ``i`` is the panorama seen at ``positions[i]`` by a level camera at
+the map's camera height with yaw 0 (column 0 looks along +x). A folder is
+only ever complete: :class:`MapWriter` fills a hidden temporary folder beside
+the target and renames it into place, so an interrupted build leaves nothing
+that :func:`open_map` accepts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleet.panorama import Cylinder
+
+FORMAT_VERSION = 1
+META_FILE = "meta.json"
+TEMPLATES_FILE = "templates.npy"
+POSITIONS_FILE = "positions.npy"
+OCCUPANCY_FILE = "occupancy.npy"
+MODEL_FILE = "model.glb"
+
+
+class MapFormatError(ValueError):
+    """A map folder that is missing, incomplete, truncated or of another format."""
+
+
+@dataclass(frozen=True)
+class Occupancy:
+    """A floor grid: ``codes[row, col]`` covers ``x in [x0 + col*res, x0 + (col+1)*res)``, same for y."""
+
+    OUTSIDE = 0  # not inside the building (no floor, or nothing overhead)
+    BLOCKED = 1  # an obstacle, or free space a robot cannot reach
+    CLEARANCE = 2  # reachable by the robot's body, too near obstacles for its centre
+    DRIVABLE = 3  # the robot's centre can be here
+
+    codes: np.ndarray
+    origin_xy: tuple[float, float]
+    resolution_m: float
+
+    def world2cell(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) world x, y -> (N, 2) int (row, col); may lie outside the grid."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        col = np.floor((xy[:, 0] - self.origin_xy[0]) / self.resolution_m)
+        row = np.floor((xy[:, 1] - self.origin_xy[1]) / self.resolution_m)
+        return np.stack([row, col], axis=1).astype(np.int64)
+
+    def cell2world(self, cells: np.ndarray) -> np.ndarray:
+        """(N, 2) (row, col) -> (N, 2) world x, y of the cell centres."""
+        cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+        x = self.origin_xy[0] + (cells[:, 1] + 0.5) * self.resolution_m
+        y = self.origin_xy[1] + (cells[:, 0] + 0.5) * self.resolution_m
+        return np.stack([x, y], axis=1)
+
+    def code_at(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) the code at world points; OUTSIDE beyond the grid."""
+        cells = self.world2cell(xy)
+        rows, cols = self.codes.shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < rows) & (cells[:, 1] >= 0) & (cells[:, 1] < cols)
+        out = np.full(len(cells), self.OUTSIDE, np.uint8)
+        out[inside] = self.codes[cells[inside, 0], cells[inside, 1]]
+        return out
+
+    def drivable_at(self, xy: np.ndarray) -> np.ndarray:
+        return self.code_at(xy) == self.DRIVABLE
+
+    @property
+    def drivable_area_m2(self) -> float:
+        return float((self.codes == self.DRIVABLE).sum()) * self.resolution_m**2
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid, for plotting."""
+        rows, cols = self.codes.shape
+        x0, y0 = self.origin_xy
+        return (x0, x0 + cols * self.resolution_m, y0, y0 + rows * self.resolution_m)
+
+
+@dataclass
+class MapDatabase:
+    """An opened map. ``templates`` is memory-mapped unless opened with ``mmap=False``."""
+
+    path: Path
+    meta: dict[str, Any]
+    positions: np.ndarray
+    templates: np.ndarray
+    occupancy: Occupancy
+
+    @property
+    def map_id(self) -> str:
+        return self.meta["map_id"]
+
+    @property
+    def cylinder(self) -> Cylinder:
+        return Cylinder(**self.meta["cylinder"])
+
+    @property
+    def grid_m(self) -> float:
+        return float(self.meta["grid_m"])
+
+    @property
+    def template_count(self) -> int:
+        return int(self.positions.shape[0])
+
+    def summary(self) -> dict[str, Any]:
+        """The facts ``vgm map info`` prints."""
+        cyl = self.cylinder
+        return {
+            "map_id": self.map_id,
+            "path": str(self.path),
+            "format_version": self.meta["format_version"],
+            "templates": self.template_count,
+            "grid_m": self.grid_m,
+            "panorama_width": cyl.width,
+            "panorama_height": cyl.height,
+            "cylinder_radius_px": cyl.radius,
+            "bytes": int(self.templates.nbytes),
+            "bytes_per_template": int(cyl.width * cyl.height),
+            "bytes_on_disk": sum(f["bytes"] for f in self.meta["files"].values()),
+            "free_area_m2": round(self.occupancy.drivable_area_m2, 3),
+            "camera": self.meta["camera"],
+            "model": self.meta["model"],
+            "build": self.meta["build"],
+        }
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _npy_payload_bytes(path: Path) -> tuple[tuple[int, ...], np.dtype, int]:
+    """Shape, dtype and header length of an .npy file, read from its header alone."""
+    with open(path, "rb") as stream:
+        try:
+            version = np.lib.format.read_magic(stream)
+            shape, fortran, dtype = np.lib.format._read_array_header(stream, version)  # noqa: SLF001
+        except (ValueError, OSError, SyntaxError) as error:
+            raise MapFormatError(f"{path.name}: not a valid .npy file ({error})") from None
+        if fortran:
+            raise MapFormatError(f"{path.name}: Fortran-ordered arrays are not supported")
+        return tuple(shape), dtype, stream.tell()
+
+
+def _check_array(path: Path, expected_shape: tuple[int, ...], dtype: np.dtype, meta_bytes: int) -> None:
+    if not path.is_file():
+        raise MapFormatError(f"map {path.parent} is missing {path.name}")
+    shape, found_dtype, header = _npy_payload_bytes(path)
+    if shape != tuple(expected_shape) or found_dtype != dtype:
+        raise MapFormatError(
+            f"{path}: holds {found_dtype}{list(shape)}, meta.json says {np.dtype(dtype)}{list(expected_shape)}"
+        )
+    size = path.stat().st_size
+    expected = header + int(np.prod(expected_shape)) * np.dtype(dtype).itemsize
+    if size != expected or size != meta_bytes:
+        raise MapFormatError(f"{path}: {size} bytes, expected {expected} (truncated or overwritten?)")
+
+
+def open_map(path: str | os.PathLike, *, mmap: bool = True, verify: bool = False) -> MapDatabase:
+    """Opens and checks a map folder.
+
+    Args:
+        path: the map folder (``maps/<map_id>``).
+        mmap: memory-map the templates instead of reading them into memory.
+        verify: also check the templates' SHA-256 (reads every byte).
+
+    Raises:
+        MapFormatError: missing files, another format version, shapes or sizes
+            that disagree with ``meta.json``, a failed checksum.
+    """
+    root = Path(path)
+    meta_path = root / META_FILE
+    if not root.is_dir():
+        raise MapFormatError(f"no map at {root}: not a folder")
+    if not meta_path.is_file():
+        raise MapFormatError(f"no map at {root}: {META_FILE} is missing (an interrupted build?)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise MapFormatError(f"{meta_path}: unreadable ({error})") from None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        found = meta.get("format_version") if isinstance(meta, dict) else None
+        raise MapFormatError(f"{root}: map format version {found!r}, this software reads {FORMAT_VERSION}")
+    try:
+        count = int(meta["counts"]["templates"])
+        cylinder = Cylinder(**meta["cylinder"])
+        occ_meta = meta["occupancy"]
+        occ_shape = tuple(occ_meta["shape"])
+        files = meta["files"]
+        checks = [
+            (TEMPLATES_FILE, (count, cylinder.height, cylinder.width), np.dtype(np.uint8)),
+            (POSITIONS_FILE, (count, 2), np.dtype("<f8")),
+            (OCCUPANCY_FILE, occ_shape, np.dtype(np.uint8)),
+        ]
+        for name, shape, dtype in checks:
+            _check_array(root / name, shape, dtype, int(files[name]["bytes"]))
+    except (KeyError, TypeError) as error:
+        raise MapFormatError(f"{meta_path}: incomplete ({error!r} missing or malformed)") from None
+    for name in (POSITIONS_FILE, OCCUPANCY_FILE):
+        if _sha256(root / name) != files[name]["sha256"]:
+            raise MapFormatError(f"{root / name}: checksum differs from meta.json (corrupted)")
+    templates = np.load(root / TEMPLATES_FILE, mmap_mode="r" if mmap else None)
+    if verify and _payload_sha256(templates) != files[TEMPLATES_FILE]["sha256"]:
+        raise MapFormatError(f"{root / TEMPLATES_FILE}: checksum differs from meta.json (corrupted)")
+    occupancy = Occupancy(
+        codes=np.load(root / OCCUPANCY_FILE),
+        origin_xy=tuple(occ_meta["origin_xy"]),
+        resolution_m=float(occ_meta["resolution_m"]),
+    )
+    return MapDatabase(root, meta, np.load(root / POSITIONS_FILE), templates, occupancy)
+
+
+@dataclass
+class MapWriter:
+    """Writes a map folder atomically.
+
+    Usage::
+
+        with MapWriter(target, cylinder, count, force=False) as writer:
+            writer.append(batch)               # (B, H, W) uint8, in order, until count
+            writer.commit(meta, positions, occupancy)
+
+    Leaving the block without :meth:`commit` (an error, Ctrl-C) deletes the
+    temporary folder; an existing map at ``target`` is replaced only by a
+    committed one, and only with ``force``.
+    """
+
+    target: Path
+    cylinder: Cylinder
+    count: int
+    force: bool = False
+    tmp: Path = field(init=False)
+    templates: np.ndarray = field(init=False)
+    written: int = field(default=0, init=False)
+    extra_files: dict[str, Path] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        self.target = Path(self.target)
+        if self.target.exists() and not self.force:
+            raise FileExistsError(f"{self.target} exists; pass --force to replace it")
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}-{time.monotonic_ns()}"
+        self.tmp.mkdir()
+        self._digest = hashlib.sha256()
+
+    def __enter__(self) -> "MapWriter":
+        shape = (self.count, self.cylinder.height, self.cylinder.width)
+        self.templates = np.lib.format.open_memmap(self.tmp / TEMPLATES_FILE, mode="w+", dtype=np.uint8, shape=shape)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def append(self, batch: np.ndarray) -> None:
+        """Writes the next (B, H, W) uint8 templates."""
+        batch = np.ascontiguousarray(batch, dtype=np.uint8)
+        if batch.shape[1:] != self.templates.shape[1:] or self.written + len(batch) > self.count:
+            raise ValueError(f"batch {batch.shape} does not fit at {self.written} of {self.templates.shape}")
+        self.templates[self.written : self.written + len(batch)] = batch
+        self._digest.update(batch)
+        self.written += len(batch)
+
+    def path_for(self, name: str) -> Path:
+        """A path inside the temporary folder for an extra file (the model copy)."""
+        return self.tmp / name
+
+    def commit(self, meta: dict[str, Any], positions: np.ndarray, occupancy: Occupancy) -> Path:
+        """Writes the small files and ``meta.json`` (last), then renames the folder into place."""
+        positions = np.ascontiguousarray(positions, dtype="<f8")
+        if self.written != self.count:
+            raise ValueError(f"only {self.written} of {self.count} templates written")
+        if positions.shape != (self.count, 2):
+            raise ValueError(f"positions must be ({self.count}, 2), got {positions.shape}")
+        self.templates.flush()
+        del self.templates
+        np.save(self.tmp / POSITIONS_FILE, positions)
+        np.save(self.tmp / OCCUPANCY_FILE, np.ascontiguousarray(occupancy.codes, dtype=np.uint8))
+        files = {}
+        for item in sorted(self.tmp.iterdir()):
+            files[item.name] = {"bytes": item.stat().st_size, "sha256": _sha256(item)}
+        # The templates' hash covers their bytes, hashed while they were written (not the .npy header).
+        files[TEMPLATES_FILE]["sha256"] = self._digest.hexdigest()
+        meta = dict(meta)
+        meta.update(
+            format_version=FORMAT_VERSION,
+            counts={**meta.get("counts", {}), "templates": self.count},
+            cylinder={
+                "reference_radius": self.cylinder.reference_radius,
+                "width": self.cylinder.width,
+                "radius": self.cylinder.radius,
+                "height": self.cylinder.height,
+            },
+            occupancy={
+                "shape": list(occupancy.codes.shape),
+                "origin_xy": list(occupancy.origin_xy),
+                "resolution_m": occupancy.resolution_m,
+                "codes": {"outside": Occupancy.OUTSIDE, "blocked": Occupancy.BLOCKED,
+                          "clearance": Occupancy.CLEARANCE, "drivable": Occupancy.DRIVABLE},
+                "drivable_area_m2": occupancy.drivable_area_m2,
+            },
+            files=files,
+        )
+        meta_tmp = self.tmp / (META_FILE + ".part")
+        meta_tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        for item in self.tmp.iterdir():
+            with open(item, "rb") as stream:
+                os.fsync(stream.fileno())
+        os.replace(meta_tmp, self.tmp / META_FILE)
+        previous = None
+        if self.target.exists():
+            previous = self.target.parent / f".{self.target.name}.old-{os.getpid()}-{time.monotonic_ns()}"
+            os.replace(self.target, previous)
+        os.replace(self.tmp, self.target)
+        if previous is not None:
+            shutil.rmtree(previous, ignore_errors=True)
+        return self.target
+
+
+def _payload_sha256(templates: np.ndarray, block: int = 256) -> str:
+    digest = hashlib.sha256()
+    for start in range(0, len(templates), block):
+        digest.update(np.ascontiguousarray(templates[start : start + block]))
+    return digest.hexdigest()

@@ -1,0 +1,133 @@
+"""The building model every map build starts from: triangles that remember their element."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class ModelError(ValueError):
+    """A building model that cannot be used: missing, unreadable, corrupt or empty."""
+
+
+@dataclass(frozen=True)
+class Element:
+    """One building element (an IFC product, or a named part of a mesh).
+
+    ``kind`` is the IFC class (``IfcWall``, ``IfcDoor``, ...) for IFC models and a
+    plain word (``wall``, ``door``, ``pillar``, ...) for meshes.
+    """
+
+    name: str
+    kind: str
+    guid: str = ""
+
+
+@dataclass(frozen=True)
+class BuildingModel:
+    """Triangle soup of one storey's surroundings, in metres, z up.
+
+    Attributes:
+        vertices: (V, 3) float64 world coordinates in metres. The floor of the
+            chosen storey is at ``z = floor_z``.
+        faces: (F, 3) int32 vertex indices.
+        face_element: (F,) int32 index into ``elements`` for every triangle.
+        elements: the elements, indexed by ``face_element``.
+        floor_z: elevation of the chosen storey's floor, metres.
+        source: where the model came from (a path or ``builtin:...``).
+        source_sha256: hash of the source file (or of the generator's parameters).
+        storey: name of the chosen storey ("" for meshes).
+        passable_kinds: element kinds a robot passes through (doors), which the
+            occupancy grid leaves out while the renderer still draws them.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_element: np.ndarray
+    elements: tuple[Element, ...]
+    floor_z: float = 0.0
+    source: str = ""
+    source_sha256: str = ""
+    storey: str = ""
+    passable_kinds: tuple[str, ...] = field(default=("IfcDoor", "door"))
+
+    def __post_init__(self) -> None:
+        v, f, e = self.vertices, self.faces, self.face_element
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ModelError(f"vertices must be (V, 3), got {v.shape}")
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ModelError(f"faces must be (F, 3), got {f.shape}")
+        if len(f) == 0:
+            raise ModelError(f"model {self.source or '?'} has no triangles")
+        if e.shape != (len(f),):
+            raise ModelError(f"face_element must be ({len(f)},), got {e.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ModelError(f"model {self.source or '?'} has non-finite vertex coordinates")
+        if f.min() < 0 or f.max() >= len(v):
+            raise ModelError("faces index vertices that do not exist")
+        if e.min() < 0 or e.max() >= len(self.elements):
+            raise ModelError("face_element indexes elements that do not exist")
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """(2, 3) min and max corner of the vertices."""
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    def element_kinds(self) -> np.ndarray:
+        """(F,) the kind of every triangle's element."""
+        kinds = np.array([el.kind for el in self.elements], dtype=object)
+        return kinds[self.face_element]
+
+    def passable_faces(self) -> np.ndarray:
+        """(F,) bool, True where the triangle belongs to a passable element (a door)."""
+        passable = np.array([el.kind in self.passable_kinds for el in self.elements], dtype=bool)
+        return passable[self.face_element]
+
+    def summary(self) -> str:
+        lo, hi = self.bounds
+        return (
+            f"{len(self.faces)} triangles, {len(self.elements)} elements, "
+            f"x {lo[0]:.2f}..{hi[0]:.2f} m, y {lo[1]:.2f}..{hi[1]:.2f} m, "
+            f"z {lo[2]:.2f}..{hi[2]:.2f} m, floor at z={self.floor_z:.2f} m"
+        )
+
+
+def merge_parts(
+    parts: list[tuple[Element, np.ndarray, np.ndarray]],
+    **model_fields,
+) -> BuildingModel:
+    """Concatenates per-element meshes into one :class:`BuildingModel`.
+
+    Args:
+        parts: (element, vertices (Vi, 3), faces (Fi, 3)) for every element;
+            elements with no triangles are dropped.
+        **model_fields: the remaining :class:`BuildingModel` fields.
+    """
+    parts = [(el, np.asarray(v, np.float64), np.asarray(f, np.int64)) for el, v, f in parts if len(f)]
+    if not parts:
+        raise ModelError(f"model {model_fields.get('source', '?')} has no triangles")
+    offsets = np.cumsum([0] + [len(v) for _, v, _ in parts[:-1]])
+    vertices = np.concatenate([v for _, v, _ in parts])
+    faces = np.concatenate([f + o for (_, _, f), o in zip(parts, offsets)]).astype(np.int32)
+    face_element = np.concatenate(
+        [np.full(len(f), i, np.int32) for i, (_, _, f) in enumerate(parts)]
+    )
+    return BuildingModel(
+        vertices=vertices,
+        faces=faces,
+        face_element=face_element,
+        elements=tuple(el for el, _, _ in parts),
+        **model_fields,
+    )
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

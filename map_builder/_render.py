@@ -1,0 +1,455 @@
+"""Warp ray casting of a building model: surfaces, edges and gradient-dilated templates.
+
+One set of kernels serves the panorama templates and pinhole views alike: a
+view is an origin, a rotation and a fixed image of local ray directions
+(the cylinder's for templates, a pinhole camera's for views), so every kernel
+launches once over (views x rows x columns). On the CPU, Warp runs a launch on
+one thread, so the batch is split over one thread per core.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import warp as wp
+
+from fleet import panorama
+from fleet.config import MapConfig
+
+from ._model import BuildingModel
+
+log = logging.getLogger(__name__)
+
+MISS = -1  # face id of a ray that hit nothing
+
+
+@wp.kernel
+def cast_rays(
+    mesh: wp.uint64,
+    origins: wp.array(dtype=wp.vec3),
+    rotations: wp.array(dtype=wp.mat33),
+    local_rays: wp.array2d(dtype=wp.vec3),
+    max_range: float,
+    face: wp.array3d(dtype=wp.int32),
+    depth: wp.array3d(dtype=wp.float32),
+):
+    b, r, c = wp.tid()
+    direction = rotations[b] * local_rays[r, c]
+    hit = wp.mesh_query_ray(mesh, origins[b], direction, max_range)
+    if hit.result:
+        face[b, r, c] = hit.face
+        depth[b, r, c] = hit.t
+    else:
+        face[b, r, c] = MISS
+        depth[b, r, c] = max_range
+
+
+@wp.func
+def hit_point(
+    origins: wp.array(dtype=wp.vec3),
+    rotations: wp.array(dtype=wp.mat33),
+    local_rays: wp.array2d(dtype=wp.vec3),
+    depth: wp.array3d(dtype=wp.float32),
+    b: int,
+    r: int,
+    c: int,
+):
+    return origins[b] + depth[b, r, c] * (rotations[b] * local_rays[r, c])
+
+
+@wp.func
+def near_plane(face_normal: wp.vec3, face_offset: float, point: wp.vec3, gap: float):
+    return wp.abs(wp.dot(face_normal, point) - face_offset) <= gap
+
+
+@wp.func
+def crease_fraction(
+    origin: wp.vec3,
+    dir_a: wp.vec3,
+    dir_b: wp.vec3,
+    normal_a: wp.vec3,
+    offset_a: float,
+    normal_b: wp.vec3,
+    offset_b: float,
+):
+    """Where between ray a (0) and ray b (1) the planes of a and b meet; -1 if parallel.
+
+    Solves t_a(s) = t_b(s) for the ray (1 - s) dir_a + s dir_b, which is linear in s.
+    """
+    a = offset_a - wp.dot(normal_a, origin)
+    b = offset_b - wp.dot(normal_b, origin)
+    step = dir_b - dir_a
+    den = a * wp.dot(normal_b, step) - b * wp.dot(normal_a, step)
+    if wp.abs(den) < 1.0e-12:
+        return -1.0
+    return (b * wp.dot(normal_a, dir_a) - a * wp.dot(normal_b, dir_a)) / den
+
+
+@wp.kernel
+def detect_edges(
+    face: wp.array3d(dtype=wp.int32),
+    depth: wp.array3d(dtype=wp.float32),
+    origins: wp.array(dtype=wp.vec3),
+    rotations: wp.array(dtype=wp.mat33),
+    local_rays: wp.array2d(dtype=wp.vec3),
+    face_normal: wp.array(dtype=wp.vec3),
+    face_offset: wp.array(dtype=wp.float32),
+    face_element: wp.array(dtype=wp.int32),
+    min_normal_cos: float,
+    plane_gap: float,
+    wrap_columns: int,
+    edges: wp.array3d(dtype=wp.uint8),
+):
+    """An edge pixel sees another surface than a 4-neighbour and lies in front of it.
+
+    Different surfaces: hit against miss, another element, a bend of more than
+    the normal angle, or a step off the plane (a depth discontinuity). Of each
+    differing pair exactly one pixel is marked, so edges are one pixel wide:
+    where the two planes meet between the rays (a crease) the pixel nearer to
+    that line, so the edge lies within half a pixel of it on any pixel grid;
+    otherwise (an occlusion) the nearer surface, as a camera's silhouette.
+    """
+    b, r, c = wp.tid()
+    rows = face.shape[1]
+    cols = face.shape[2]
+    fa = face[b, r, c]
+    edge = wp.uint8(0)
+    if fa != MISS:
+        pa = hit_point(origins, rotations, local_rays, depth, b, r, c)
+        da = depth[b, r, c]
+        for k in range(4):
+            rr = r
+            cc = c
+            if k == 0:
+                rr = r - 1
+            elif k == 1:
+                rr = r + 1
+            elif k == 2:
+                cc = c - 1
+            else:
+                cc = c + 1
+            if rr < 0 or rr >= rows:
+                continue
+            if cc < 0 or cc >= cols:
+                if wrap_columns == 0:
+                    continue
+                cc = (cc + cols) % cols
+            fb = face[b, rr, cc]
+            if fb == fa:
+                continue
+            differ = bool(False)
+            if fb == MISS:
+                differ = True
+            elif face_element[fa] != face_element[fb]:
+                differ = True
+            else:
+                na = face_normal[fa]
+                nb = face_normal[fb]
+                if wp.abs(wp.dot(na, nb)) < min_normal_cos:
+                    differ = True
+                else:
+                    pb = hit_point(origins, rotations, local_rays, depth, b, rr, cc)
+                    if not near_plane(na, face_offset[fa], pb, plane_gap):
+                        differ = True
+                    elif not near_plane(nb, face_offset[fb], pa, plane_gap):
+                        differ = True
+            if differ:
+                if fb == MISS:
+                    edge = wp.uint8(1)
+                else:
+                    s = crease_fraction(
+                        origins[b],
+                        rotations[b] * local_rays[r, c],
+                        rotations[b] * local_rays[rr, cc],
+                        face_normal[fa],
+                        face_offset[fa],
+                        face_normal[fb],
+                        face_offset[fb],
+                    )
+                    first = (r * cols + c) < (rr * cols + cc)
+                    if s >= 0.0 and s <= 1.0:
+                        if s < 0.5 or (s == 0.5 and first):
+                            edge = wp.uint8(1)
+                    else:
+                        db = depth[b, rr, cc]
+                        if da < db or (da == db and first):
+                            edge = wp.uint8(1)
+    edges[b, r, c] = edge
+
+
+@wp.kernel
+def dilate_edges(
+    edges: wp.array3d(dtype=wp.uint8),
+    offsets: wp.array(dtype=wp.vec2i),
+    values: wp.array(dtype=wp.int32),
+    wrap_columns: int,
+    out: wp.array3d(dtype=wp.uint8),
+):
+    """Gradient dilation: the value of the nearest edge offset (offsets sorted by distance)."""
+    b, r, c = wp.tid()
+    rows = edges.shape[1]
+    cols = edges.shape[2]
+    value = int(0)
+    for k in range(offsets.shape[0]):
+        rr = r + offsets[k][0]
+        cc = c + offsets[k][1]
+        if rr < 0 or rr >= rows:
+            continue
+        if cc < 0 or cc >= cols:
+            if wrap_columns == 0:
+                continue
+            cc = (cc + cols) % cols
+        if edges[b, rr, cc] != wp.uint8(0):
+            value = values[k]
+            break
+    out[b, r, c] = wp.uint8(value)
+
+
+def dilation_table(radius_px: int, floor_value: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets within ``radius_px`` sorted by distance, and their template values.
+
+    Table I: 255 on the edge, falling linearly to ``floor_value`` at
+    ``radius_px``; nothing beyond.
+
+    Returns:
+        (K, 2) int32 (row, column) offsets and (K,) int32 values.
+    """
+    span = np.arange(-radius_px, radius_px + 1)
+    dr, dc = np.meshgrid(span, span, indexing="ij")
+    dist = np.hypot(dr, dc).ravel()
+    keep = dist <= radius_px + 1e-9
+    order = np.lexsort((dc.ravel()[keep], dr.ravel()[keep], dist[keep]))
+    offsets = np.stack([dr.ravel()[keep], dc.ravel()[keep]], axis=1)[order].astype(np.int32)
+    d = dist[keep][order]
+    values = np.rint(255.0 - (255.0 - floor_value) * d / radius_px).astype(np.int32)
+    return offsets, values
+
+
+def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 3) unit normals and (F,) plane offsets ``n . v0`` of the triangles."""
+    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
+    normal = np.cross(v1 - v0, v2 - v0)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    return normal, np.einsum("ij,ij->i", normal, v0)
+
+
+def view_rays(camera_matrix: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height, width, 3) unit camera-frame rays through every pixel centre of a pinhole view."""
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    rays = panorama.pixels2rays(np.stack([u.ravel(), v.ravel()], axis=1), camera_matrix)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return rays.reshape(height, width, 3)
+
+
+class RayCaster:
+    """A model uploaded to one Warp device, with the kernels above as methods.
+
+    The model is shifted to a local origin on upload so that float32 keeps
+    millimetres in georeferenced coordinates; positions stay in model
+    coordinates at the interface.
+    """
+
+    def __init__(self, model: BuildingModel, *, device: str = "cpu", max_range_m: float = 100.0):
+        wp.config.quiet = not log.isEnabledFor(logging.DEBUG)
+        wp.init()
+        self.device = wp.get_device(device)
+        self.model = model
+        self.max_range = float(max_range_m)
+        self.origin = np.floor(model.vertices.min(axis=0))
+        local = model.vertices - self.origin
+        normal, offset = face_planes(local, model.faces.astype(np.int64))
+        with wp.ScopedDevice(self.device):
+            self.mesh = wp.Mesh(
+                points=wp.array(local.astype(np.float32), dtype=wp.vec3),
+                indices=wp.array(model.faces.astype(np.int32).ravel(), dtype=wp.int32),
+            )
+            self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3)
+            self.face_offset = wp.array(offset.astype(np.float32), dtype=wp.float32)
+            self.face_element = wp.array(model.face_element.astype(np.int32), dtype=wp.int32)
+        self.threads = (os.cpu_count() or 1) if self.device.is_cpu else 1
+
+    def cast(self, origins: wp.array, rotations: wp.array, local_rays: wp.array) -> tuple[wp.array, wp.array]:
+        """Face id (-1: miss) and distance of every ray, each (B, h, w)."""
+        shape = (origins.shape[0],) + tuple(local_rays.shape)
+        face = wp.empty(shape, dtype=wp.int32, device=self.device)
+        depth = wp.empty(shape, dtype=wp.float32, device=self.device)
+        wp.launch(
+            cast_rays,
+            dim=shape,
+            inputs=[self.mesh.id, origins, rotations, local_rays, self.max_range],
+            outputs=[face, depth],
+            device=self.device,
+        )
+        return face, depth
+
+    def edges(
+        self,
+        face: wp.array,
+        depth: wp.array,
+        origins: wp.array,
+        rotations: wp.array,
+        local_rays: wp.array,
+        *,
+        config: MapConfig,
+        wrap_columns: bool,
+    ) -> wp.array:
+        """(B, h, w) uint8 edge mask (1 on an edge) from :meth:`cast` output."""
+        edges = wp.empty(face.shape, dtype=wp.uint8, device=self.device)
+        wp.launch(
+            detect_edges,
+            dim=face.shape,
+            inputs=[
+                face,
+                depth,
+                origins,
+                rotations,
+                local_rays,
+                self.face_normal,
+                self.face_offset,
+                self.face_element,
+                math.cos(math.radians(config.edge_normal_angle_deg)),
+                config.edge_plane_gap_m,
+                int(wrap_columns),
+            ],
+            outputs=[edges],
+            device=self.device,
+        )
+        return edges
+
+    def dilate(self, edges: wp.array, *, config: MapConfig, wrap_columns: bool) -> wp.array:
+        """(B, h, w) uint8 gradient-dilated edges (Table I)."""
+        offsets, values = dilation_table(config.dilation_px, config.dilation_floor)
+        out = wp.empty(edges.shape, dtype=wp.uint8, device=self.device)
+        wp.launch(
+            dilate_edges,
+            dim=edges.shape,
+            inputs=[
+                edges,
+                wp.array(offsets, dtype=wp.vec2i, device=self.device),
+                wp.array(values, dtype=wp.int32, device=self.device),
+                int(wrap_columns),
+            ],
+            outputs=[out],
+            device=self.device,
+        )
+        return out
+
+    def split(self, count: int) -> list[slice]:
+        """Slices of a batch of ``count``, one per CPU thread (one on a GPU)."""
+        parts = min(self.threads, count) or 1
+        bounds = np.linspace(0, count, parts + 1).astype(int)
+        return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def map_batch(self, fn, count: int) -> list:
+        """Runs ``fn(slice)`` over the batch split; on the CPU in parallel threads."""
+        parts = self.split(count)
+        if len(parts) == 1:
+            return [fn(parts[0])]
+        # Warp releases the GIL inside a CPU launch, so threads run launches on all cores.
+        with ThreadPoolExecutor(max_workers=len(parts)) as pool:
+            return list(pool.map(fn, parts))
+
+
+class PanoramaRenderer:
+    """Edge panoramas and dilated templates of a model at floor positions.
+
+    Args:
+        model: the building.
+        cylinder: the map's panorama cylinder.
+        camera_height_m: optical centre above the storey floor.
+        config: edge and dilation parameters.
+        device: a Warp device, ``"cpu"`` or ``"cuda:N"``.
+    """
+
+    def __init__(
+        self,
+        model: BuildingModel,
+        cylinder: panorama.Cylinder,
+        *,
+        camera_height_m: float,
+        config: MapConfig,
+        device: str = "cpu",
+    ):
+        self.caster = RayCaster(model, device=device, max_range_m=config.max_range_m)
+        self.cylinder = cylinder
+        self.config = config
+        self.eye_z = model.floor_z + camera_height_m
+        dev = self.caster.device
+        self.local_rays = wp.array(
+            panorama.cylinder_directions(cylinder).astype(np.float32), dtype=wp.vec3, device=dev
+        )
+
+    @property
+    def device(self) -> str:
+        return str(self.caster.device)
+
+    def _views(self, positions: np.ndarray) -> tuple[wp.array, wp.array]:
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        eyes = np.column_stack([positions, np.full(len(positions), self.eye_z)]) - self.caster.origin
+        identity = np.broadcast_to(np.eye(3, dtype=np.float32), (len(positions), 3, 3))
+        dev = self.caster.device
+        return (
+            wp.array(eyes.astype(np.float32), dtype=wp.vec3, device=dev),
+            wp.array(np.ascontiguousarray(identity), dtype=wp.mat33, device=dev),
+        )
+
+    def _render(self, positions: np.ndarray, *, dilate: bool) -> np.ndarray:
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+
+        def render_part(part: slice) -> np.ndarray:
+            origins, rotations = self._views(positions[part])
+            face, depth = self.caster.cast(origins, rotations, self.local_rays)
+            edges = self.caster.edges(
+                face, depth, origins, rotations, self.local_rays, config=self.config, wrap_columns=True
+            )
+            if dilate:
+                edges = self.caster.dilate(edges, config=self.config, wrap_columns=True)
+            return edges.numpy()
+
+        if len(positions) == 0:
+            return np.zeros((0,) + self.cylinder.shape, np.uint8)
+        return np.concatenate(self.caster.map_batch(render_part, len(positions)))
+
+    def edges(self, positions: np.ndarray) -> np.ndarray:
+        """(B, 2) floor positions -> (B, H, W) uint8 edge masks (1 on an edge)."""
+        return self._render(positions, dilate=False)
+
+    def templates(self, positions: np.ndarray) -> np.ndarray:
+        """(B, 2) floor positions -> (B, H, W) uint8 gradient-dilated templates."""
+        return self._render(positions, dilate=True)
+
+    def surfaces(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 2) positions -> face ids (-1 miss) and ray distances, each (B, H, W)."""
+        origins, rotations = self._views(positions)
+        face, depth = self.caster.cast(origins, rotations, self.local_rays)
+        return face.numpy(), depth.numpy()
+
+
+def render_view_edges(
+    caster: RayCaster,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    camera_matrix: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    config: MapConfig,
+) -> np.ndarray:
+    """Edge mask (height, width) of a pinhole view through the same kernels.
+
+    Args:
+        position: (3,) optical centre in model coordinates.
+        rotation: (3, 3) camera -> world (see :func:`fleet.panorama.camera_rotation`).
+        camera_matrix: (3, 3) intrinsics.
+    """
+    dev = caster.device
+    origins = wp.array((np.asarray(position, np.float64) - caster.origin)[None].astype(np.float32), dtype=wp.vec3, device=dev)
+    rotations = wp.array(np.asarray(rotation, np.float32)[None], dtype=wp.mat33, device=dev)
+    local = wp.array(view_rays(camera_matrix, width, height).astype(np.float32), dtype=wp.vec3, device=dev)
+    face, depth = caster.cast(origins, rotations, local)
+    return caster.edges(face, depth, origins, rotations, local, config=config, wrap_columns=False).numpy()[0]

@@ -1,0 +1,135 @@
+"""Warp rendering: edges where surfaces change, gradient dilation, the two template paths."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fleet import panorama as pano
+from fleet.config import load_config
+from map_builder import PanoramaRenderer, RayCaster, render_view_edges
+from map_builder._render import dilation_table
+
+
+def _within(a: np.ndarray, b: np.ndarray, *, wrap: bool) -> float:
+    """Fraction of a's set pixels with a set pixel of b within 1 px (8-neighbourhood)."""
+    near = np.zeros_like(b, dtype=bool)
+    padded = np.pad(b.astype(bool), ((1, 1), (0, 0)))
+    for dr in (-1, 0, 1):
+        rows = padded[1 + dr : 1 + dr + b.shape[0]]
+        for dc in (-1, 0, 1):
+            shifted = np.roll(rows, dc, axis=1)
+            if not wrap and dc:
+                shifted[:, 0 if dc > 0 else -1] = False
+            near |= shifted
+    return float(near[a.astype(bool)].mean())
+
+
+def _paths(model, xy, config, device):
+    cylinder = pano.Cylinder.from_camera(config.camera.width, config.camera.height, math.radians(config.camera.hfov_deg))
+    renderer = PanoramaRenderer(model, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map, device=device)
+    direct = renderer.edges(np.array([xy]))[0]
+    width, height, k = pano.basic_view_camera(cylinder)
+    eye = np.array([xy[0], xy[1], model.floor_z + config.camera.mount_height_m])
+    views = np.stack([
+        render_view_edges(renderer.caster, eye, pano.camera_rotation(yaw), k, width, height, config=config.map)
+        for yaw in pano.basic_view_yaws()
+    ])
+    return direct, pano.basic_views2panorama(views, cylinder)
+
+
+@pytest.mark.parametrize("xy", [(5.0, 3.0), (1.3, 4.7), (12.0, 1.5)])
+def test_four_basic_views_agree_with_the_direct_cylinder_render(box_room, device, xy):
+    config = load_config()
+    direct, from_views = _paths(box_room, xy, config, device)
+    assert direct.sum() > 2000 and from_views.sum() > 2000
+    assert _within(from_views, direct, wrap=True) >= 0.95
+    assert _within(direct, from_views, wrap=True) >= 0.95
+
+
+def test_floor_wall_edge_lies_at_the_predicted_row(box_room, device):
+    """Standing at (5, 3), the wall at y = -0 straight to the right (azimuth -90 degrees)
+    meets the floor 3 m away: the edge row follows from the elevation atan(-h / 3)."""
+    config = load_config()
+    cylinder = pano.Cylinder.from_camera(320, 240, math.radians(70))
+    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map, device=device)
+    edges = renderer.edges(np.array([[5.0, 3.0]]))[0]
+    column = int(round(pano.azimuth2column(-math.pi / 2, cylinder.width)))
+    expected_row = pano.height2row(cylinder.radius * 0.75 / 3.0, cylinder.height)
+    lower = np.flatnonzero(edges[120:, column]) + 120
+    assert len(lower) >= 1
+    assert np.min(np.abs(lower - expected_row)) <= 1.0
+    # From (1.5, 1.0), column 0 looks along +x at the partition face 8.44 m away: there the
+    # panorama sees both the floor junction (0.75 m below the eye) and the ceiling (2.25 m above).
+    edges = renderer.edges(np.array([[1.5, 1.0]]))[0]
+    rows = np.flatnonzero(edges[:, 0])
+    for drop in (0.75, -2.25):
+        expected = pano.height2row(cylinder.radius * drop / 8.44, cylinder.height)
+        assert np.min(np.abs(rows - expected)) <= 1.0
+
+
+def test_no_seam_at_column_zero(box_room, device):
+    """Column 0 looks at the east wall: no vertical edge may appear at the seam."""
+    config = load_config()
+    cylinder = pano.Cylinder.from_camera(320, 240, math.radians(70))
+    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map, device=device)
+    edges = renderer.edges(np.array([[5.0, 3.0]]))[0]  # +x looks through the doorway? no: at y=3 it does
+    edges_b = renderer.edges(np.array([[5.0, 1.0]]))[0]  # +x looks at the partition wall, plain
+    for e in (edges, edges_b):
+        seam = e[:, [-2, -1, 0, 1]].sum(axis=0)
+        away = e[:, 100:104].sum(axis=0)
+        assert seam.max() <= max(away.max(), 4)
+
+
+def test_dilation_table_is_table_one():
+    offsets, values = dilation_table(5, 30)
+    assert values[0] == 255 and tuple(offsets[0]) == (0, 0)
+    assert values.min() == 30
+    d = np.hypot(offsets[:, 0], offsets[:, 1])
+    assert np.all(np.diff(d) >= 0) and d.max() <= 5
+    np.testing.assert_array_equal(values, np.rint(255 - 225 * d / 5).astype(int))
+
+
+def _reference_dilation(edges: np.ndarray, radius: int, floor: int) -> np.ndarray:
+    """Brute force: 255 - (255 - floor) * d / radius at the Euclidean distance d to the nearest edge."""
+    h, w = edges.shape
+    out = np.zeros((h, w), np.int32)
+    er, ec = np.nonzero(edges)
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    best = np.full((h, w), np.inf)
+    for r, c in zip(er, ec):
+        dc = np.abs(cols - c)
+        dc = np.minimum(dc, w - dc)  # the seam wraps
+        best = np.minimum(best, np.hypot(rows - r, dc))
+    inside = best <= radius
+    out[inside] = np.rint(255 - (255 - floor) * best[inside] / radius)
+    return out.astype(np.uint8)
+
+
+def test_dilation_matches_reference(box_room, device):
+    config = load_config()
+    caster = RayCaster(box_room, device=device)
+    import warp as wp
+
+    rng = np.random.default_rng(3)
+    edges = (rng.random((2, 40, 90)) < 0.01).astype(np.uint8)
+    edges[0, 20, 0] = 1  # on the seam
+    edges[1, :, :] = 0
+    edges[1, 0, 89] = 1
+    got = caster.dilate(wp.array(edges, dtype=wp.uint8, device=caster.device), config=config.map, wrap_columns=True).numpy()
+    for b in range(2):
+        np.testing.assert_array_equal(got[b], _reference_dilation(edges[b], 5, 30))
+    assert got[1, 0, 0] == 210 and got[1, 0, 84] == 30 and got[1, 0, 83] == 0
+
+
+def test_templates_on_cpu_threads_equal_single_batch(box_room):
+    """Splitting a batch over CPU threads gives the same bytes as one template at a time."""
+    config = load_config("test-small")
+    cylinder = pano.Cylinder.from_camera(64, 48, math.radians(70))
+    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map, device="cpu")
+    xy = np.array([[2.0, 2.0], [5.0, 3.0], [8.0, 1.0], [12.0, 4.0], [1.0, 5.0]])
+    batch = renderer.templates(xy)
+    single = np.stack([renderer.templates(p[None])[0] for p in xy])
+    np.testing.assert_array_equal(batch, single)
+    assert batch.dtype == np.uint8 and batch.shape == (5, 48, 350)
+    assert len(np.unique(batch)) > 3  # the gradient, not a binary mask
