@@ -48,9 +48,10 @@ class Occupancy:
     """A floor grid: ``codes[row, col]`` covers ``x in [x0 + col*res, x0 + (col+1)*res)``, same for y."""
 
     OUTSIDE = 0  # not inside the building (no floor, or nothing overhead)
-    BLOCKED = 1  # an obstacle, or free space a robot cannot reach
-    CLEARANCE = 2  # reachable by the robot's body, too near obstacles for its centre
-    DRIVABLE = 3  # the robot's centre can be here
+    OBSTACLE = 1  # geometry between the floor and the robot's height, or a gap too narrow for the robot
+    UNREACHABLE = 2  # free floor the robot cannot reach from the drivable region
+    CLEARANCE = 3  # reachable by the robot's body, too near obstacles for its centre
+    DRIVABLE = 4  # the robot's centre can be here
 
     codes: np.ndarray
     origin_xy: tuple[float, float]
@@ -155,7 +156,10 @@ def _npy_payload_bytes(path: Path) -> tuple[tuple[int, ...], np.dtype, int]:
     with open(path, "rb") as stream:
         try:
             version = np.lib.format.read_magic(stream)
-            shape, fortran, dtype = np.lib.format._read_array_header(stream, version)  # noqa: SLF001
+            read_header = (
+                np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            )
+            shape, fortran, dtype = read_header(stream)
         except (ValueError, OSError, SyntaxError) as error:
             raise MapFormatError(f"{path.name}: not a valid .npy file ({error})") from None
         if fortran:
@@ -260,6 +264,7 @@ class MapWriter:
         if self.target.exists() and not self.force:
             raise FileExistsError(f"{self.target} exists; pass --force to replace it")
         self.target.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temporaries(self.target)
         self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}-{time.monotonic_ns()}"
         self.tmp.mkdir()
         self._digest = hashlib.sha256()
@@ -316,8 +321,9 @@ class MapWriter:
                 "shape": list(occupancy.codes.shape),
                 "origin_xy": list(occupancy.origin_xy),
                 "resolution_m": occupancy.resolution_m,
-                "codes": {"outside": Occupancy.OUTSIDE, "blocked": Occupancy.BLOCKED,
-                          "clearance": Occupancy.CLEARANCE, "drivable": Occupancy.DRIVABLE},
+                "codes": {"outside": Occupancy.OUTSIDE, "obstacle": Occupancy.OBSTACLE,
+                          "unreachable": Occupancy.UNREACHABLE, "clearance": Occupancy.CLEARANCE,
+                          "drivable": Occupancy.DRIVABLE},
                 "drivable_area_m2": occupancy.drivable_area_m2,
             },
             files=files,
@@ -336,6 +342,18 @@ class MapWriter:
         if previous is not None:
             shutil.rmtree(previous, ignore_errors=True)
         return self.target
+
+
+def _remove_stale_temporaries(target: Path) -> None:
+    """Deletes temporary folders for ``target`` left by builds that were killed."""
+    for leftover in target.parent.glob(f".{target.name}.tmp-*"):
+        try:
+            pid = int(leftover.name.rsplit(".tmp-", 1)[1].split("-")[0])
+            os.kill(pid, 0)  # still building: leave it alone
+        except ProcessLookupError:
+            shutil.rmtree(leftover, ignore_errors=True)
+        except (ValueError, IndexError, PermissionError):
+            continue
 
 
 def _payload_sha256(templates: np.ndarray, block: int = 256) -> str:

@@ -21,9 +21,9 @@ World frame: metres, z up, floor surface at z = 0. The footprint is 40 m x 20 m
   walls, a table in big rooms and a ceiling light, all kept out of the door's approach.
 
 With a 0.3 m robot radius, the hall, both corridors and every room with an open door
-are one connected drivable region. Doors have kind ``"door"``, which the occupancy grid
-treats as passable, so the rooms behind closed doors are reachable *for occupancy
-purposes* while the renderer still draws the closed leaf.
+are one connected drivable region. The doors stand as modelled (open or closed), so
+unlike an IFC model, whose doors are drawn shut, the model has no passable kinds: the
+occupancy grid keeps the rooms behind closed doors out of the drivable region.
 """
 
 from __future__ import annotations
@@ -493,6 +493,7 @@ def generate_floor(*, seed: int = 0) -> BuildingModel:
         source=f"builtin:university-floor?seed={seed}",
         source_sha256=_source_sha256(seed),
         storey="builtin",
+        passable_kinds=(),
     )
 
 

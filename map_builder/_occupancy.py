@@ -50,7 +50,8 @@ def build_occupancy(model: BuildingModel, robot: RobotConfig, config: OccupancyC
     roof) covers it. Obstacles are all geometry between
     ``obstacle_min_height_m`` and the robot's height, doors left out. Free
     space is eroded by the robot's radius and only its largest connected
-    region is kept as drivable.
+    region is kept as drivable; free pockets too narrow for the robot anywhere
+    count as obstacle.
 
     Returns:
         The grid with codes :data:`fleet.mapdb.Occupancy` defines.
@@ -100,8 +101,15 @@ def build_occupancy(model: BuildingModel, robot: RobotConfig, config: OccupancyC
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_cells + 1, 2 * radius_cells + 1))
     swept = (cv2.dilate(drivable.astype(np.uint8), disc) > 0) & free
 
+    # Free pockets no robot fits in (the inside of a wall, a gap behind a cabinet) are not floor.
+    _, pockets = cv2.connectedComponents(free.astype(np.uint8), connectivity=8)
+    roomy = np.zeros(pockets.max() + 1, bool)
+    roomy[pockets[centres_ok]] = True
+    roomy[0] = False
+
     codes = np.full((rows, cols), Occupancy.OUTSIDE, np.uint8)
-    codes[inside] = Occupancy.BLOCKED
+    codes[inside] = Occupancy.OBSTACLE
+    codes[roomy[pockets]] = Occupancy.UNREACHABLE
     codes[swept] = Occupancy.CLEARANCE
     codes[drivable] = Occupancy.DRIVABLE
     grid = Occupancy(codes=codes, origin_xy=(float(origin[0]), float(origin[1])), resolution_m=res)
@@ -127,6 +135,5 @@ def template_positions(occupancy: Occupancy, grid_m: float) -> np.ndarray:
     xs = np.arange(math.ceil(x0 / grid_m), math.floor((x0 + cols * res) / grid_m) + 1) * grid_m
     ys = np.arange(math.ceil(y0 / grid_m), math.floor((y0 + rows * res) / grid_m) + 1) * grid_m
     gx, gy = np.meshgrid(xs, ys)
-    xy = np.column_stack([gx.ravel(), gy.ravel()])
-    keep = occupancy.drivable_at(xy)
-    return np.round(xy[keep], 9)
+    xy = np.round(np.column_stack([gx.ravel(), gy.ravel()]), 9)  # 0.30000000000000004 -> 0.3
+    return xy[occupancy.drivable_at(xy)]

@@ -26,6 +26,9 @@ log = logging.getLogger(__name__)
 
 MISS = -1  # face id of a ray that hit nothing
 
+# Warp prints its start-up and module-load lines to stdout; keep them for --log-level DEBUG.
+wp.config.quiet = not logging.getLogger().isEnabledFor(logging.DEBUG)
+
 
 @wp.kernel
 def cast_rays(
@@ -182,51 +185,68 @@ def detect_edges(
 
 
 @wp.kernel
-def dilate_edges(
+def nearest_edge_in_row(
     edges: wp.array3d(dtype=wp.uint8),
-    offsets: wp.array(dtype=wp.vec2i),
-    values: wp.array(dtype=wp.int32),
+    radius: int,
     wrap_columns: int,
+    distance: wp.array3d(dtype=wp.int32),
+):
+    """Columns to the nearest edge pixel in the same row, or radius + 1 if none within radius."""
+    b, r, c = wp.tid()
+    cols = edges.shape[2]
+    best = radius + 1
+    for step in range(radius + 1):
+        for side in range(2):
+            cc = c + step
+            if side == 1:
+                cc = c - step
+            if cc < 0 or cc >= cols:
+                if wrap_columns == 0:
+                    continue
+                cc = (cc + cols) % cols
+            if best > radius and edges[b, r, cc] != wp.uint8(0):
+                best = step
+        if best <= radius:
+            break
+    distance[b, r, c] = best
+
+
+@wp.kernel
+def dilate_from_rows(
+    row_distance: wp.array3d(dtype=wp.int32),
+    radius: int,
+    value_of_squared_distance: wp.array(dtype=wp.int32),
     out: wp.array3d(dtype=wp.uint8),
 ):
-    """Gradient dilation: the value of the nearest edge offset (offsets sorted by distance)."""
+    """Gradient dilation: the value at the Euclidean distance to the nearest edge pixel.
+
+    The nearest edge over rows r - radius .. r + radius is min(dr^2 + h^2) with h
+    the in-row distance of :func:`nearest_edge_in_row`: two passes of 2 radius + 1
+    reads each instead of a (2 radius + 1)^2 window.
+    """
     b, r, c = wp.tid()
-    rows = edges.shape[1]
-    cols = edges.shape[2]
+    rows = row_distance.shape[1]
+    best = radius * radius + 1
+    for k in range(2 * radius + 1):
+        rr = r + k - radius
+        if rr >= 0 and rr < rows:
+            h = row_distance[b, rr, c]
+            if h <= radius:
+                best = wp.min(best, (k - radius) * (k - radius) + h * h)
     value = int(0)
-    for k in range(offsets.shape[0]):
-        rr = r + offsets[k][0]
-        cc = c + offsets[k][1]
-        if rr < 0 or rr >= rows:
-            continue
-        if cc < 0 or cc >= cols:
-            if wrap_columns == 0:
-                continue
-            cc = (cc + cols) % cols
-        if edges[b, rr, cc] != wp.uint8(0):
-            value = values[k]
-            break
+    if best <= radius * radius:
+        value = value_of_squared_distance[best]
     out[b, r, c] = wp.uint8(value)
 
 
-def dilation_table(radius_px: int, floor_value: int) -> tuple[np.ndarray, np.ndarray]:
-    """Offsets within ``radius_px`` sorted by distance, and their template values.
+def dilation_values(radius_px: int, floor_value: int) -> np.ndarray:
+    """Template value by squared pixel distance to the nearest edge, ``(radius^2 + 1,)`` int32.
 
     Table I: 255 on the edge, falling linearly to ``floor_value`` at
-    ``radius_px``; nothing beyond.
-
-    Returns:
-        (K, 2) int32 (row, column) offsets and (K,) int32 values.
+    ``radius_px``; 0 beyond.
     """
-    span = np.arange(-radius_px, radius_px + 1)
-    dr, dc = np.meshgrid(span, span, indexing="ij")
-    dist = np.hypot(dr, dc).ravel()
-    keep = dist <= radius_px + 1e-9
-    order = np.lexsort((dc.ravel()[keep], dr.ravel()[keep], dist[keep]))
-    offsets = np.stack([dr.ravel()[keep], dc.ravel()[keep]], axis=1)[order].astype(np.int32)
-    d = dist[keep][order]
-    values = np.rint(255.0 - (255.0 - floor_value) * d / radius_px).astype(np.int32)
-    return offsets, values
+    d = np.sqrt(np.arange(radius_px * radius_px + 1))
+    return np.rint(255.0 - (255.0 - floor_value) * d / radius_px).astype(np.int32)
 
 
 def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +275,6 @@ class RayCaster:
     """
 
     def __init__(self, model: BuildingModel, *, device: str = "cpu", max_range_m: float = 100.0):
-        wp.config.quiet = not log.isEnabledFor(logging.DEBUG)
         wp.init()
         self.device = wp.get_device(device)
         self.model = model
@@ -323,17 +342,21 @@ class RayCaster:
 
     def dilate(self, edges: wp.array, *, config: MapConfig, wrap_columns: bool) -> wp.array:
         """(B, h, w) uint8 gradient-dilated edges (Table I)."""
-        offsets, values = dilation_table(config.dilation_px, config.dilation_floor)
+        radius = config.dilation_px
+        row_distance = wp.empty(edges.shape, dtype=wp.int32, device=self.device)
+        wp.launch(
+            nearest_edge_in_row,
+            dim=edges.shape,
+            inputs=[edges, radius, int(wrap_columns)],
+            outputs=[row_distance],
+            device=self.device,
+        )
+        values = wp.array(dilation_values(radius, config.dilation_floor), dtype=wp.int32, device=self.device)
         out = wp.empty(edges.shape, dtype=wp.uint8, device=self.device)
         wp.launch(
-            dilate_edges,
+            dilate_from_rows,
             dim=edges.shape,
-            inputs=[
-                edges,
-                wp.array(offsets, dtype=wp.vec2i, device=self.device),
-                wp.array(values, dtype=wp.int32, device=self.device),
-                int(wrap_columns),
-            ],
+            inputs=[row_distance, radius, values],
             outputs=[out],
             device=self.device,
         )

@@ -9,12 +9,30 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
-from fleet.mapdb import MapDatabase, Occupancy  # noqa: E402
+from fleet.mapdb import MODEL_FILE, MapDatabase, Occupancy  # noqa: E402
 
-# outside, blocked, clearance, drivable
-OCCUPANCY_COLOURS = ListedColormap(["#ffffff", "#303030", "#c8d7e6", "#eef4fa"])
+from ._loaders import load_mesh  # noqa: E402
+
+# outside, obstacle, unreachable, clearance, drivable
+OCCUPANCY_COLOURS = ListedColormap(["#ffffff", "#303030", "#b0b0b0", "#c8d7e6", "#eef4fa"])
+OPENING_COLOURS = {"door": "#ff7f0e", "window": "#17becf"}  # kinds drawn over the plan
+
+
+def _openings(db: MapDatabase) -> dict[str, np.ndarray]:
+    """xy outlines (T, 3, 2) of the doors' and windows' triangles, from the map's model copy."""
+    path = db.path / MODEL_FILE
+    if not path.is_file():
+        return {}
+    model = load_mesh(path, floor_z=float(db.meta["model"]["floor_z_m"]))
+    kinds = np.array([el.kind.lower().removeprefix("ifc") for el in model.elements])[model.face_element]
+    tris = model.vertices[model.faces]
+    low = model.floor_z + 0.05
+    high = model.floor_z + float(db.meta["robot"]["height_m"]) + 1.2
+    in_storey = (tris[..., 2].max(axis=1) > low) & (tris[..., 2].min(axis=1) < high)
+    return {kind: tris[(kinds == kind) & in_storey][..., :2] for kind in OPENING_COLOURS}
 
 
 def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -> Path:
@@ -33,7 +51,10 @@ def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -
         template = int(np.argmin(np.linalg.norm(positions - centre, axis=1)))
     if not 0 <= template < db.template_count:
         raise ValueError(f"template {template} out of range 0..{db.template_count - 1}")
-    x0, x1, y0, y1 = occ.extent
+    rows, cols = np.nonzero(occ.codes != Occupancy.OUTSIDE)
+    lo = occ.cell2world([[rows.min(), cols.min()]])[0] - 1.0
+    hi = occ.cell2world([[rows.max(), cols.max()]])[0] + 1.0
+    x0, x1, y0, y1 = lo[0], hi[0], lo[1], hi[1]
     aspect = (y1 - y0) / max(x1 - x0, 1e-9)
     cyl = db.cylinder
     fig_w = 12.0
@@ -42,8 +63,15 @@ def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -
     fig, (ax_plan, ax_pano) = plt.subplots(
         2, 1, figsize=(fig_w, plan_h + pano_h + 1.6), gridspec_kw={"height_ratios": [plan_h, pano_h]}
     )
-    ax_plan.imshow(occ.codes, origin="lower", extent=occ.extent, cmap=OCCUPANCY_COLOURS, vmin=0, vmax=3,
+    ax_plan.imshow(occ.codes, origin="lower", extent=occ.extent, cmap=OCCUPANCY_COLOURS, vmin=0, vmax=4,
                    interpolation="nearest")
+    for kind, tris in _openings(db).items():
+        if len(tris):
+            ax_plan.add_collection(PolyCollection(tris, facecolors="none", edgecolors=OPENING_COLOURS[kind],
+                                                  linewidths=0.6))
+            ax_plan.plot([], [], color=OPENING_COLOURS[kind], label=kind + "s")
+    ax_plan.set_xlim(x0, x1)
+    ax_plan.set_ylim(y0, y1)
     dot = max(0.5, 40.0 / np.sqrt(max(len(positions), 1)))
     ax_plan.scatter(positions[:, 0], positions[:, 1], s=dot, c="#1f77b4", linewidths=0, label="template")
     px, py = positions[template]
@@ -55,7 +83,8 @@ def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -
     ax_plan.legend(loc="upper right", fontsize=8, framealpha=0.9)
     ax_plan.set_title(
         f"{db.map_id}: {db.template_count} templates at {db.grid_m:g} m, "
-        f"{occ.drivable_area_m2:.0f} m² drivable (dark: walls and obstacles)"
+        f"{occ.drivable_area_m2:.0f} m² drivable\n(dark: obstacles, grey: unreachable floor, "
+        f"light blue: within the robot's radius of obstacles)"
     )
     ax_pano.imshow(db.templates[template], cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
     ticks = np.linspace(0, cyl.width, 9)

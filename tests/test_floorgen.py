@@ -227,13 +227,16 @@ def test_open_doorways_are_clear(floor0):
             assert patch.any(), room.name
 
 
-def test_doors_are_passable_for_occupancy(floor0):
-    """Kind "door" is passable: leaving door elements out opens the closed rooms too."""
+def test_doors_stand_as_modelled_and_closed_rooms_stay_out_of_occupancy(floor0):
+    """The generated doors are open or closed as drawn, so none is passable, and the
+    project's occupancy grid keeps every closed room out of the drivable region."""
+    from fleet.config import load_config
+    from map_builder import build_occupancy
+
+    assert floor0.passable_faces().sum() == 0
+    config = load_config()
+    occupancy = build_occupancy(floor0, config.robot, config.occupancy)
     layout = describe_floor(0)
-    labels = drivable_labels(obstacle_raster(floor0, include_doors=False))
-    main = label_at(labels, layout.corridor_centre)
+    assert occupancy.drivable_at(np.array([layout.corridor_centre]))[0]
     for room in layout.rooms:
-        assert label_at(labels, room.centre) == main, room.name
-    assert floor0.passable_faces().sum() == sum(
-        len(element_faces(floor0, el.name)) for el in floor0.elements if el.kind == "door"
-    )
+        assert occupancy.drivable_at(np.array([room.centre]))[0] == room.door_open, room.name

@@ -8,7 +8,7 @@ import pytest
 from fleet import panorama as pano
 from fleet.config import load_config
 from map_builder import PanoramaRenderer, RayCaster, render_view_edges
-from map_builder._render import dilation_table
+from map_builder._render import dilation_values
 
 
 def _within(a: np.ndarray, b: np.ndarray, *, wrap: bool) -> float:
@@ -81,13 +81,11 @@ def test_no_seam_at_column_zero(box_room, device):
         assert seam.max() <= max(away.max(), 4)
 
 
-def test_dilation_table_is_table_one():
-    offsets, values = dilation_table(5, 30)
-    assert values[0] == 255 and tuple(offsets[0]) == (0, 0)
-    assert values.min() == 30
-    d = np.hypot(offsets[:, 0], offsets[:, 1])
-    assert np.all(np.diff(d) >= 0) and d.max() <= 5
-    np.testing.assert_array_equal(values, np.rint(255 - 225 * d / 5).astype(int))
+def test_dilation_values_are_table_one():
+    values = dilation_values(5, 30)
+    assert values[0] == 255 and values[25] == 30 and len(values) == 26  # 5 px away: 30
+    assert values[1] == 210 and values[4] == 165  # linear in the distance
+    assert np.all(np.diff(values) <= 0)
 
 
 def _reference_dilation(edges: np.ndarray, radius: int, floor: int) -> np.ndarray:
