@@ -15,31 +15,40 @@ Public API::
     main(config, model_path="duplex.ifc", storey="Level 1")  # all of it, to disk
 """
 
-from ._build import cylinder_of, default_map_id, main
-from ._floorgen import generate_floor
-from ._loaders import list_storeys, load_ifc, load_mesh, load_model, save_model_glb
-from ._model import BuildingModel, Element, ModelError
-from ._occupancy import build_occupancy, template_positions
-from ._render import PanoramaRenderer, RayCaster, render_view_edges
-from ._show import show_map
+import importlib
 
-__all__ = [
-    "BuildingModel",
-    "Element",
-    "ModelError",
-    "PanoramaRenderer",
-    "RayCaster",
-    "build_occupancy",
-    "cylinder_of",
-    "default_map_id",
-    "generate_floor",
-    "list_storeys",
-    "load_ifc",
-    "load_mesh",
-    "load_model",
-    "main",
-    "render_view_edges",
-    "save_model_glb",
-    "show_map",
-    "template_positions",
-]
+# Public name -> private module. Imported on first use, so that `import map_builder._render`
+# on a bare GPU machine (numpy, warp, trimesh) does not pull in OpenCV, matplotlib or tqdm.
+_EXPORTS = {
+    "BuildingModel": "_model",
+    "Element": "_model",
+    "ModelError": "_model",
+    "PanoramaRenderer": "_render",
+    "RayCaster": "_render",
+    "render_view_edges": "_render",
+    "build_occupancy": "_occupancy",
+    "template_positions": "_occupancy",
+    "generate_floor": "_floorgen",
+    "list_storeys": "_loaders",
+    "load_ifc": "_loaders",
+    "load_mesh": "_loaders",
+    "load_model": "_loaders",
+    "save_model_glb": "_loaders",
+    "cylinder_of": "_build",
+    "default_map_id": "_build",
+    "main": "_build",
+    "show_map": "_show",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -27,7 +27,9 @@ log = logging.getLogger(__name__)
 MISS = -1  # face id of a ray that hit nothing
 
 # Warp prints its start-up and module-load lines to stdout; keep them for --log-level DEBUG.
-wp.config.quiet = not logging.getLogger().isEnabledFor(logging.DEBUG)
+if not logging.getLogger().isEnabledFor(logging.DEBUG):
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
 
 
 @wp.kernel

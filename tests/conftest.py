@@ -11,12 +11,14 @@ BIM = SHARED / "data" / "bim"
 
 
 def warp_devices() -> list[str]:
-    """Every Warp device here: the CPU always, each CUDA GPU when there is one."""
+    """Every Warp device here: the CPU, and each CUDA GPU when there is one."""
     import warp as wp
 
     wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    return ["cpu"] + [str(d) for d in wp.get_cuda_devices()]
+    # A GPU machine's Warp may ship without its CPU compiler: then only the GPUs.
+    return (["cpu"] if wp.is_cpu_available() else []) + [str(d) for d in wp.get_cuda_devices()]
 
 
 def pytest_generate_tests(metafunc):

@@ -10,6 +10,8 @@ from fleet.config import load_config
 from map_builder import PanoramaRenderer, RayCaster, render_view_edges
 from map_builder._render import dilation_values
 
+from conftest import warp_devices
+
 
 def _within(a: np.ndarray, b: np.ndarray, *, wrap: bool) -> float:
     """Fraction of a's set pixels with a set pixel of b within 1 px (8-neighbourhood)."""
@@ -120,6 +122,7 @@ def test_dilation_matches_reference(box_room, device):
     assert got[1, 0, 0] == 210 and got[1, 0, 84] == 30 and got[1, 0, 83] == 0
 
 
+@pytest.mark.skipif("cpu" not in warp_devices(), reason="this Warp has no CPU compiler")
 def test_templates_on_cpu_threads_equal_single_batch(box_room):
     """Splitting a batch over CPU threads gives the same bytes as one template at a time."""
     config = load_config("test-small")
