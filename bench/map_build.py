@@ -10,8 +10,10 @@ Measures on the built-in floor (and any GLB given with --model):
   3. the paper's 5,109-template database (Table III, d = 0.1 m) rendered in one go,
   4. optionally (--full-build) the whole `vgm map build` path with its disk writes.
 
-Needs only numpy, warp and trimesh (plus OpenCV and tqdm for --full-build), so it runs on a
-bare GPU machine. Prints a table last; --json writes the numbers.
+Needs numpy, warp, trimesh, shapely and OpenCV (plus tqdm for --full-build): the GPU machine's
+image has OpenCV; bring the rest as the bundle and wheels. Its Warp has no CPU compiler, so the
+CPU reference comes along as a file (--write-reference here, --reference there). Prints a
+table last; --json writes the numbers.
 """
 
 from __future__ import annotations
@@ -35,20 +37,25 @@ import warp as wp  # noqa: E402
 from fleet import panorama  # noqa: E402
 from fleet.config import load_config  # noqa: E402
 from map_builder._floorgen import generate_floor  # noqa: E402
+from map_builder._occupancy import build_occupancy, template_positions  # noqa: E402
 from map_builder._render import PanoramaRenderer  # noqa: E402
 
 PAPER_TEMPLATES = 5109  # Table III, d = 0.1 m
 
 
 def floor_positions(model, count: int, seed: int = 0) -> np.ndarray:
-    """``count`` positions spread over the model's floor, away from its outer walls.
-
-    The benchmark avoids the occupancy grid (OpenCV) so it runs on a bare GPU
-    machine; rendering cost barely depends on whether a position is free.
-    """
-    lo, hi = model.bounds
+    """``count`` template positions drawn from the model's drivable space (0.1 m lattice)."""
+    key = id(model)
+    if key not in _LATTICES:
+        config = load_config()
+        occupancy = build_occupancy(model, config.robot, config.occupancy)
+        _LATTICES[key] = template_positions(occupancy, 0.1)
+    lattice = _LATTICES[key]
     rng = np.random.default_rng(seed)
-    return rng.uniform(lo[:2] + 1.0, hi[:2] - 1.0, size=(count, 2))
+    return lattice[rng.choice(len(lattice), size=count, replace=count > len(lattice))]
+
+
+_LATTICES: dict[int, np.ndarray] = {}
 
 
 def timed(fn, repeat: int) -> float:
@@ -130,15 +137,15 @@ def main() -> int:
         entry = {"triangles": int(len(model.faces))}
         # 1. Against the CPU reference: rendered here on the CPU, or brought as a file to a GPU
         #    machine, whose Warp has no CPU compiler.
-        check_xy = floor_positions(model, 4, seed=1)
+        check_xy = floor_positions(model, 8, seed=1)
         mismatch = None
         key = f"{len(model.faces)}"
         if wp.is_cpu_available() and (on_gpu or args.write_reference):
             reference = PanoramaRenderer(model, cylinder, camera_height_m=cam.mount_height_m, config=config.map,
                                          device="cpu").templates(check_xy)
-            references[key] = reference
+            references[key], references[key + "-xy"] = reference, check_xy
         elif key in references:
-            reference = references[key]
+            reference, check_xy = references[key], references[key + "-xy"]
         else:
             reference = None
             print(f"{name}: no CPU reference here (pass --reference made with --write-reference on a CPU)")
