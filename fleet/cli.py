@@ -143,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="results folder (default out/demo)")
-    demo.add_argument("--grid", type=float, default=0.4, help="template spacing in metres (default 0.4)")
+    demo.add_argument("--grid", type=float, default=0.8,
+                      help="template spacing in metres (default 0.8, a few minutes on a CPU; 0.2 on a GPU)")
     demo.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     demo.set_defaults(func=cmd_demo)
     return parser

@@ -62,15 +62,24 @@ def render_templates(
     batch_size: int,
     progress: bool = True,
 ) -> float:
-    """Renders every position's template into ``writer``; returns rendering seconds."""
+    """Renders every position's template into ``writer``; returns rendering seconds.
+
+    Progress is a bar on a terminal, and a log line every 10 % otherwise (CI logs, pipes).
+    """
     started = time.perf_counter()
-    with tqdm(
-        total=len(positions), unit="tpl", desc="rendering", disable=not progress, mininterval=1.0, file=sys.stderr
-    ) as bar:
+    interactive = progress and sys.stderr.isatty()
+    next_report = 0.1
+    with tqdm(total=len(positions), unit="tpl", desc="rendering", disable=not interactive, file=sys.stderr) as bar:
         for start in range(0, len(positions), batch_size):
             batch = positions[start : start + batch_size]
             writer.append(renderer.templates(batch))
             bar.update(len(batch))
+            done = (start + len(batch)) / len(positions)
+            if progress and not interactive and done >= next_report:
+                elapsed = time.perf_counter() - started
+                log.info("rendered %d of %d templates (%.0f %%, %.1f templates/s)",
+                         start + len(batch), len(positions), 100 * done, (start + len(batch)) / elapsed)
+                next_report = math.floor(done * 10 + 1e-9) / 10 + 0.1
     return time.perf_counter() - started
 
 
