@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -103,7 +104,7 @@ def detect_edges(
     local_rays: wp.array2d(dtype=wp.vec3),
     face_normal: wp.array(dtype=wp.vec3),
     face_offset: wp.array(dtype=wp.float32),
-    face_element: wp.array(dtype=wp.int32),
+    face_kind: wp.array(dtype=wp.int32),
     min_normal_cos: float,
     plane_gap: float,
     wrap_columns: int,
@@ -111,8 +112,11 @@ def detect_edges(
 ):
     """An edge pixel sees another surface than a 4-neighbour and lies in front of it.
 
-    Different surfaces: hit against miss, another element, a bend of more than
-    the normal angle, or a step off the plane (a depth discontinuity). Of each
+    Different surfaces: hit against miss, an element of another kind (a door
+    in a wall), a bend of more than the normal angle, or a step off the plane
+    (a depth discontinuity). Coplanar elements of one kind (a wall split into
+    segments, two walls overlapping at a junction) read as one surface, as a
+    camera sees them, which also keeps coincident faces from z-fighting. Of each
     differing pair exactly one pixel is marked, so edges are one pixel wide:
     where the two planes meet between the rays (a crease) the pixel nearer to
     that line, so the edge lies within half a pixel of it on any pixel grid;
@@ -149,7 +153,7 @@ def detect_edges(
             differ = bool(False)
             if fb == MISS:
                 differ = True
-            elif face_element[fa] != face_element[fb]:
+            elif face_kind[fa] != face_kind[fb]:
                 differ = True
             else:
                 na = face_normal[fa]
@@ -260,6 +264,16 @@ def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
     return normal, np.einsum("ij,ij->i", normal, v0)
 
 
+_IFC_CASE_SUFFIX = re.compile(r"(StandardCase|ElementedCase)$")
+
+
+def face_kinds(model: BuildingModel) -> np.ndarray:
+    """(F,) int32 kind index of every triangle; IfcWallStandardCase counts as IfcWall."""
+    names = [_IFC_CASE_SUFFIX.sub("", el.kind) for el in model.elements]
+    _, index = np.unique(np.array(names, dtype=object), return_inverse=True)
+    return index.astype(np.int32)[model.face_element]
+
+
 def view_rays(camera_matrix: np.ndarray, width: int, height: int) -> np.ndarray:
     """(height, width, 3) unit camera-frame rays through every pixel centre of a pinhole view."""
     u, v = np.meshgrid(np.arange(width), np.arange(height))
@@ -291,7 +305,7 @@ class RayCaster:
             )
             self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3)
             self.face_offset = wp.array(offset.astype(np.float32), dtype=wp.float32)
-            self.face_element = wp.array(model.face_element.astype(np.int32), dtype=wp.int32)
+            self.face_kind = wp.array(face_kinds(model), dtype=wp.int32)
         self.threads = (os.cpu_count() or 1) if self.device.is_cpu else 1
 
     def cast(self, origins: wp.array, rotations: wp.array, local_rays: wp.array) -> tuple[wp.array, wp.array]:
@@ -332,7 +346,7 @@ class RayCaster:
                 local_rays,
                 self.face_normal,
                 self.face_offset,
-                self.face_element,
+                self.face_kind,
                 math.cos(math.radians(config.edge_normal_angle_deg)),
                 config.edge_plane_gap_m,
                 int(wrap_columns),
