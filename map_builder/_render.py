@@ -255,6 +255,18 @@ def dilation_values(radius_px: int, floor_value: int) -> np.ndarray:
     return np.rint(255.0 - (255.0 - floor_value) * d / radius_px).astype(np.int32)
 
 
+def warp_device(name: str) -> wp.context.Device:
+    """The Warp device called ``name`` ("cpu", "cuda:0"), or a ValueError listing those present."""
+    wp.init()
+    present = [str(d) for d in wp.get_devices()]
+    if name not in present and not (name == "cuda" and wp.get_cuda_device_count()):
+        raise ValueError(f"Warp device {name!r} is not available here; devices: {', '.join(present)}")
+    device = wp.get_device(name)
+    if device.is_cpu and not wp.is_cpu_available():
+        raise ValueError("this Warp build has no CPU compiler; use a cuda device")
+    return device
+
+
 def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F, 3) unit normals and (F,) plane offsets ``n . v0`` of the triangles."""
     v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
@@ -291,8 +303,7 @@ class RayCaster:
     """
 
     def __init__(self, model: BuildingModel, *, device: str = "cpu", max_range_m: float = 100.0):
-        wp.init()
-        self.device = wp.get_device(device)
+        self.device = warp_device(device)
         self.model = model
         self.max_range = float(max_range_m)
         self.origin = np.floor(model.vertices.min(axis=0))

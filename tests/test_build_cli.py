@@ -83,6 +83,9 @@ def test_bad_inputs_get_clear_errors(tmp_path, bim_dir):
     assert result.returncode == 2 and "no map" in result.stderr
     result = vgm("-c", "no-such-preset", "map", "build", "--out", str(tmp_path / "p"), check=False)
     assert result.returncode == 2 and "no-such-preset" in result.stderr
+    result = vgm("-c", "test-small", "map", "build", "--device", "cuda:77", "--out", str(tmp_path / "d"), check=False)
+    assert result.returncode == 2 and "cuda:77" in result.stderr and "not available" in result.stderr
+    assert not (tmp_path / "d").exists()
     for sub in (["map", "build"], ["map", "info"], ["map", "show"], ["demo"]):
         assert "usage: vgm" in vgm(*sub, "--help").stdout
 
