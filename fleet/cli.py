@@ -29,6 +29,14 @@ def _storey(value: str | None) -> str | float | None:
         return value
 
 
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    return (x, y)
+
+
 def cmd_map_build(args: argparse.Namespace) -> int:
     import map_builder
 
@@ -40,6 +48,7 @@ def cmd_map_build(args: argparse.Namespace) -> int:
         out=args.out,
         device=args.device,
         seed=args.seed,
+        start_xy=args.start,
         force=args.force,
         progress=not args.no_progress,
     )
@@ -123,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--out", type=Path, default=None, help="map folder (default maps/<map_id>)")
     build.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     build.add_argument("--seed", type=int, default=0, help="seed of the built-in floor (default 0)")
+    build.add_argument("--start", type=_point, default=None, metavar="X,Y",
+                       help="a point of the free region to map, in metres (default: the largest region)")
     build.add_argument("--force", action="store_true", help="replace an existing map folder")
     build.add_argument("--no-progress", action="store_true", help="no progress bar")
     build.set_defaults(func=cmd_map_build)

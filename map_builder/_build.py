@@ -91,6 +91,7 @@ def main(
     out: str | Path | None = None,
     device: str = "cpu",
     seed: int = 0,
+    start_xy: tuple[float, float] | None = None,
     force: bool = False,
     progress: bool = True,
 ) -> Path:
@@ -103,6 +104,7 @@ def main(
         out: the map folder; default ``maps/<map_id>``.
         device: Warp device for rendering, ``cpu`` or ``cuda:N``.
         seed: seed of the built-in floor.
+        start_xy: a point of the free region to map (default: the largest region).
         force: replace an existing map at ``out``.
     """
     started = time.perf_counter()
@@ -112,7 +114,7 @@ def main(
     grid_m = config.map.grid_m
     target = Path(out) if out else DEFAULT_MAPS_ROOT / default_map_id(model, grid_m, seed)
 
-    occupancy = build_occupancy(model, config.robot, config.occupancy)
+    occupancy = build_occupancy(model, config.robot, config.occupancy, start_xy=start_xy)
     positions = template_positions(occupancy, grid_m)
     if len(positions) == 0:
         raise ValueError(f"no template positions at grid {grid_m} m: the drivable area is too small")
@@ -146,6 +148,7 @@ def main(
                 "mount_height_m": config.camera.mount_height_m,
             },
             "grid_m": grid_m,
+            "start_xy": list(start_xy) if start_xy is not None else None,
             "robot": {"radius_m": config.robot.radius_m, "height_m": config.robot.height_m},
             "render": {
                 "dilation_px": config.map.dilation_px,

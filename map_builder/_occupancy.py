@@ -42,16 +42,25 @@ def _band(model: BuildingModel, faces: np.ndarray, z_low: float, z_high: float) 
     return mesh.vertices[mesh.faces] if len(mesh.faces) else np.zeros((0, 3, 3))
 
 
-def build_occupancy(model: BuildingModel, robot: RobotConfig, config: OccupancyConfig) -> Occupancy:
+def build_occupancy(
+    model: BuildingModel,
+    robot: RobotConfig,
+    config: OccupancyConfig,
+    *,
+    start_xy: tuple[float, float] | None = None,
+) -> Occupancy:
     """Slices the model between the floor and robot height into an occupancy grid.
 
     Inside the building is where a floor surface lies within
     ``floor_tolerance_m`` of the storey's floor and something (a ceiling or a
     roof) covers it. Obstacles are all geometry between
     ``obstacle_min_height_m`` and the robot's height, doors left out. Free
-    space is eroded by the robot's radius and only its largest connected
-    region is kept as drivable; free pockets too narrow for the robot anywhere
-    count as obstacle.
+    space is eroded by the robot's radius and only one connected region is
+    kept as drivable: the one holding ``start_xy``, or else the largest. Free
+    pockets too narrow for the robot anywhere count as obstacle.
+
+    Raises:
+        ModelError: no free space at all, or none at ``start_xy``.
 
     Returns:
         The grid with codes :data:`fleet.mapdb.Occupancy` defines.
@@ -95,8 +104,17 @@ def build_occupancy(model: BuildingModel, robot: RobotConfig, config: OccupancyC
             f"no free space for a robot of radius {robot.radius_m} m on this storey "
             f"(floor cells {int((floor > 0).sum())}, covered {int(inside.sum())}, free {int(free.sum())})"
         )
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    drivable = labels == largest
+    if start_xy is None:
+        keep = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    else:
+        row, col = np.floor((np.asarray(start_xy, float)[::-1] - origin[::-1]) / res).astype(int)
+        inside_grid = 0 <= row < rows and 0 <= col < cols
+        keep = int(labels[row, col]) if inside_grid else 0
+        if keep == 0:
+            raise ModelError(
+                f"start {tuple(start_xy)} is not free space for a robot of radius {robot.radius_m} m on this storey"
+            )
+    drivable = labels == keep
     radius_cells = int(math.ceil(robot.radius_m / res))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_cells + 1, 2 * radius_cells + 1))
     swept = (cv2.dilate(drivable.astype(np.uint8), disc) > 0) & free

@@ -68,3 +68,19 @@ def test_cells_and_world_round_trip(occupancy):
     rng = np.random.default_rng(0)
     cells = np.column_stack([rng.integers(0, occupancy.codes.shape[0], 50), rng.integers(0, occupancy.codes.shape[1], 50)])
     np.testing.assert_array_equal(occupancy.world2cell(occupancy.cell2world(cells)), cells)
+
+
+def test_start_point_picks_the_region(box_room):
+    from dataclasses import replace
+
+    from map_builder import ModelError
+
+    config = load_config()
+    solid = replace(box_room, passable_kinds=())
+    side = build_occupancy(solid, config.robot, config.occupancy, start_xy=(12.0, 3.0))
+    assert side.code_at([[12.0, 3.0]])[0] == Occupancy.DRIVABLE
+    assert side.code_at([[5.0, 3.0]])[0] == Occupancy.UNREACHABLE
+    assert side.drivable_area_m2 == pytest.approx((14.0 - 10.06 - 0.6) * (6.0 - 0.6), rel=0.05)
+    for bad in [(3.0, 2.0), (-20.0, 0.0)]:  # in the pillar; off the grid
+        with pytest.raises(ModelError, match="not free space"):
+            build_occupancy(solid, config.robot, config.occupancy, start_xy=bad)
