@@ -148,6 +148,7 @@ def main() -> int:
             reference, check_xy = references[key], references[key + "-xy"]
         else:
             reference = None
+        if on_gpu and reference is None:
             print(f"{name}: no CPU reference here (pass --reference made with --write-reference on a CPU)")
         if on_gpu and reference is not None:
             mismatch = float(np.mean(renderer.templates(check_xy) != reference))
