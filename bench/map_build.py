@@ -96,6 +96,16 @@ def device_description(device: str) -> str:
     return f"CPU {platform.processor() or platform.machine()} x{os.cpu_count()} ({device}, Warp {wp.config.version})"
 
 
+def print_table(device: str, rows: list) -> None:
+    print()
+    print(f"Map build on {device}")
+    print("| model | run | templates/s | ms per template | pixels differing from CPU |")
+    print("|---|---|---:|---:|---:|")
+    for name, run, rate, ms, mismatch in rows:
+        diff = "-" if mismatch is None else f"{mismatch * 100:.4f} %"
+        print(f"| {name} | {run} | {rate:,.1f} | {ms:.3f} | {diff} |")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -182,6 +192,12 @@ def main() -> int:
         print(f"{name}: stages per template on one thread/launch: "
               + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in stages.items()))
 
+    if args.write_reference:
+        np.savez_compressed(args.write_reference, **references)
+    # The table first, so a failure in the full build below loses none of it.
+    print_table(device_description(args.device), rows)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
     if args.full_build:
         from map_builder._build import main as build
 
@@ -194,24 +210,12 @@ def main() -> int:
         count = meta["counts"]["templates"]
         results["full_build"] = {"grid_m": grid, "templates": count, "total_s": total,
                                  "render_s": meta["build"]["render_s"], "bytes": count * bytes_per_template}
-        rows.append(("builtin floor (seed 0)", f"vgm map build, {grid} m grid, {count} tpl",
-                     count / meta["build"]["render_s"], total / count * 1e3, None))
-
-    if args.write_reference:
-        np.savez_compressed(args.write_reference, **references)
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
-    print()
-    print(f"Map build on {device_description(args.device)}")
-    print(f"| model | run | templates/s | ms per template | pixels differing from CPU |")
-    print(f"|---|---|---:|---:|---:|")
-    for name, run, rate, ms, mismatch in rows:
-        diff = "-" if mismatch is None else f"{mismatch * 100:.4f} %"
-        print(f"| {name} | {run} | {rate:,.1f} | {ms:.3f} | {diff} |")
-    if "full_build" in results:
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=2))
         fb = results["full_build"]
-        print(f"\nfull build: {fb['templates']} templates, {fb['bytes'] / 1e9:.2f} GB, render {fb['render_s']:.2f} s, "
-              f"total {fb['total_s']:.2f} s (occupancy, rendering, writing)")
+        print(f"\nfull build ({fb['grid_m']} m grid): {fb['templates']} templates, {fb['bytes'] / 1e9:.2f} GB, "
+              f"render {fb['render_s']:.2f} s ({fb['templates'] / fb['render_s']:,.0f} templates/s), "
+              f"total {fb['total_s']:.2f} s with occupancy and disk writes")
     return 0
 
 
