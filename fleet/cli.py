@@ -172,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (ConfigError, FileExistsError, FileNotFoundError, ValueError) as error:
-        # ModelError and MapFormatError are ValueErrors: a clear message, no traceback.
-        log.error("%s", error)
+        # ModelError and MapFormatError are ValueErrors: a clear message; the traceback with DEBUG.
+        log.error("%s", error, exc_info=log.isEnabledFor(logging.DEBUG))
         return 2
     except KeyboardInterrupt:
         log.error("interrupted; nothing partial was left behind")
