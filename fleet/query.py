@@ -1,0 +1,75 @@
+"""What a robot asks the matcher: its camera's edge pixels on the map's cylinder, and a window.
+
+Producers (``robot_agent``) and consumers (``matcher_worker``) share these types; the wire
+protocol carries them as arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleet.panorama import TWO_PI
+
+
+@dataclass(frozen=True)
+class EdgeQuery:
+    """Edge pixels of one camera frame on the map's cylinder.
+
+    Attributes:
+        rows: (N,) int16 panorama rows in ``[0, H)``.
+        offsets: (N,) int16 column offsets from the camera's optical axis
+            (right positive); the pair ``(rows[i], offsets[i])`` is unique.
+        edge_fraction: edge pixels over image pixels, before projection.
+        yaw_offset_rad: camera yaw relative to the robot's +x (the mount).
+    """
+
+    rows: np.ndarray
+    offsets: np.ndarray
+    edge_fraction: float
+    yaw_offset_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.rows.shape != self.offsets.shape or self.rows.ndim != 1:
+            raise ValueError(f"rows and offsets must be equal 1-D arrays, got {self.rows.shape} and {self.offsets.shape}")
+
+    @property
+    def size(self) -> int:
+        return int(self.rows.shape[0])
+
+
+@dataclass(frozen=True)
+class SearchWindow:
+    """The narrowed search of Eq. 18: templates within ``m_d`` of (x, y), yaw within ``m_theta``."""
+
+    x: float
+    y: float
+    yaw: float
+    m_d: float
+    m_theta: float
+
+    def __post_init__(self) -> None:
+        values = (self.x, self.y, self.yaw, self.m_d, self.m_theta)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"search window values must be finite, got {values}")
+        if self.m_d < 0 or self.m_theta < 0:
+            raise ValueError(f"m_d and m_theta must not be negative, got {self.m_d}, {self.m_theta}")
+
+    def template_mask(self, positions: np.ndarray) -> np.ndarray:
+        """(N,) bool: templates at ``positions`` (N, 2) inside the window (Eq. 18)."""
+        return (np.abs(positions[:, 0] - self.x) <= self.m_d) & (np.abs(positions[:, 1] - self.y) <= self.m_d)
+
+    def shift_range(self, width: int) -> tuple[int, int]:
+        """``(first column, count)`` of the optical-axis columns with |wrap(yaw - yaw_c)| <= m_theta.
+
+        Columns run clockwise: yaw ``theta`` is column ``-theta W / (2 pi)``.
+        """
+        half = self.m_theta * width / TWO_PI
+        if 2 * half + 1 >= width:
+            return 0, width
+        centre = -self.yaw * width / TWO_PI
+        first = math.ceil(centre - half - 1e-9)
+        last = math.floor(centre + half + 1e-9)
+        return first % width, last - first + 1

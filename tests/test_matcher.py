@@ -1,0 +1,136 @@
+"""Scoring kernels against the numpy reference, and the Matcher on rendered templates."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from fleet.config import load_config
+from fleet.mapdb import MapWriter, Occupancy, open_map
+from fleet.panorama import Cylinder, column2yaw
+from fleet.query import EdgeQuery, SearchWindow
+from matcher_worker import Matcher, score_reference
+from matcher_worker._kernels import best_shift, score_pairs
+
+
+def _random_db(tmp_path, rng, count=9, height=12, width=66):
+    cylinder = Cylinder(reference_radius=width / (2 * np.pi), width=width, radius=width / (2 * np.pi), height=height)
+    templates = rng.integers(0, 256, (count, height, width), dtype=np.uint8)
+    positions = np.column_stack([np.arange(count) % 3 * 0.2, np.arange(count) // 3 * 0.2])
+    with MapWriter(tmp_path / "random", cylinder, count) as writer:
+        writer.append(templates)
+        writer.commit({"map_id": "random", "grid_m": 0.2}, positions,
+                      Occupancy(np.zeros((4, 4), np.uint8), (0.0, 0.0), 0.05))
+    return open_map(tmp_path / "random")
+
+
+def _random_query(rng, height, width, n):
+    rows = rng.integers(0, height, n)
+    offsets = rng.integers(-width // 2, width // 2, n)
+    pairs = np.unique(np.column_stack([rows, offsets]), axis=0)
+    return EdgeQuery(pairs[:, 0].astype(np.int16), pairs[:, 1].astype(np.int16), edge_fraction=0.05)
+
+
+def test_kernel_scores_equal_numpy_reference(tmp_path, device):
+    rng = np.random.default_rng(11)
+    db = _random_db(tmp_path, rng)
+    h, w = db.cylinder.height, db.cylinder.width
+    queries = [_random_query(rng, h, w, n) for n in (1, 40, 300)]
+    firsts, counts = np.array([0, 60, 5], np.int32), np.array([w, 13, 1], np.int32)  # 60 + 13 wraps the seam
+    pair_query = np.repeat(np.arange(3), db.template_count).astype(np.int32)
+    pair_template = np.tile(np.arange(db.template_count), 3).astype(np.int32)
+    edge_start = np.cumsum([0] + [q.size for q in queries]).astype(np.int32)
+    scores = wp.empty((len(pair_query), w), dtype=wp.int32, device=device)
+    arr = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
+    wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
+        wp.array(np.asarray(db.templates), dtype=wp.uint8, device=device),
+        arr(np.concatenate([q.rows for q in queries])), arr(np.concatenate([q.offsets for q in queries])),
+        arr(edge_start), arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
+    got = scores.numpy()
+    for p, (q, t) in enumerate(zip(pair_query, pair_template)):
+        columns = (firsts[q] + np.arange(counts[q])) % w
+        expected = score_reference(db.templates[t], queries[q].rows, queries[q].offsets, columns)
+        np.testing.assert_array_equal(got[p, : counts[q]], expected)
+        assert np.all(got[p, counts[q]:] == -1)
+    best = wp.empty(len(pair_query), dtype=wp.int32, device=device)
+    where = wp.empty(len(pair_query), dtype=wp.int32, device=device)
+    wp.launch(best_shift, dim=len(pair_query), inputs=[scores], outputs=[best, where], device=device)
+    np.testing.assert_array_equal(best.numpy(), got.max(axis=1))
+    np.testing.assert_array_equal(where.numpy(), got.argmax(axis=1))
+
+
+def test_search_window_shift_range():
+    w = 1752
+    assert SearchWindow(0, 0, 0.0, 0.3, 4.0).shift_range(w) == (0, w)
+    first, count = SearchWindow(0, 0, 0.0, 0.3, 0.15).shift_range(w)
+    half = 0.15 * w / (2 * math.pi)
+    assert count == 2 * math.floor(half) + 1 and first == (-math.floor(half)) % w
+    first, count = SearchWindow(0, 0, math.pi / 2, 0.3, 0.15).shift_range(w)
+    centre = (first + count // 2) % w
+    assert centre == 3 * w // 4  # counter-clockwise 90 degrees: column 3W/4
+    with pytest.raises(ValueError):
+        SearchWindow(0, 0, float("nan"), 0.3, 0.1)
+    with pytest.raises(ValueError):
+        SearchWindow(0, 0, 0.0, -1.0, 0.1)
+
+
+@pytest.fixture(scope="module")
+def box_map(tmp_path_factory, box_room):
+    """Templates of the test room on a 0.4 m grid, at the small camera's resolution."""
+    from map_builder import PanoramaRenderer, build_occupancy, template_positions
+    from map_builder._build import cylinder_of
+
+    config = load_config("test-small")
+    occupancy = build_occupancy(box_room, config.robot, config.occupancy)
+    positions = template_positions(occupancy, 0.4)
+    cylinder = cylinder_of(config)
+    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map)
+    path = tmp_path_factory.mktemp("box") / "map"
+    with MapWriter(path, cylinder, len(positions)) as writer:
+        writer.append(renderer.templates(positions))
+        writer.commit({"map_id": "box", "grid_m": 0.4}, positions, occupancy)
+    return open_map(path), renderer.edges(positions)
+
+
+def _view_query(edges, column, half_width):
+    """The edges a 2 * half_width column camera with its axis at ``column`` would see."""
+    w = edges.shape[1]
+    offsets = np.arange(-half_width, half_width + 1)
+    rows, idx = np.nonzero(edges[:, (column + offsets) % w])
+    return EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), edge_fraction=0.05)
+
+
+@pytest.mark.parametrize("template", [10, 57, 101])
+def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, template):
+    db, edges = box_map
+    template = min(template, db.template_count - 1)
+    # Look where this template has the most structure: a bare wall matches anywhere.
+    per_column = np.convolve(np.tile(edges[template].sum(axis=0), 3), np.ones(71), mode="same")[350:700]
+    column = int(np.argmax(per_column))
+    query = _view_query(edges[template], column, 35)
+    assert query.size >= 100
+    matcher = Matcher(db, device=device)
+    x, y = db.positions[template]
+    yaw = float(column2yaw(column, db.cylinder.width))
+    window = SearchWindow(x + 0.1, y - 0.1, yaw + 0.05, 0.5, 0.15)
+    full, narrowed = matcher.match([query, query], [None, window])
+    for result in (full, narrowed):
+        assert result.status == "ok"
+        assert result.best.template == template and result.best.column == column
+        assert result.best.score == pytest.approx(1.0)  # every query edge lies on a template edge
+        assert math.isclose(result.best.yaw, (yaw + math.pi) % (2 * math.pi) - math.pi, abs_tol=1e-9)
+    assert full.templates_scored == db.template_count and full.shifts_scored == db.cylinder.width
+    assert narrowed.templates_scored < 40 and narrowed.shifts_scored < 30
+    xy = np.array([[h.x, h.y] for h in full.hypotheses])
+    assert len(xy) >= 2 and np.min(np.linalg.norm(xy[1:] - xy[0], axis=1)) >= 0.5  # distinct
+
+
+def test_empty_window_and_bad_device(box_map):
+    db, edges = box_map
+    matcher = Matcher(db)
+    query = _view_query(edges[0], 0, 35)
+    (far,) = matcher.match([query], [SearchWindow(500.0, 500.0, 0.0, 0.3, 0.1)])
+    assert far.status == "empty_window" and far.best is None
+    with pytest.raises(ValueError, match="not available"):
+        Matcher(db, device="cuda:99")
