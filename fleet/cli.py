@@ -87,6 +87,15 @@ def cmd_map_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sim_fleet import evaluate
+
+    window = tuple(args.window) if args.window else None
+    out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window)
+    print(f"report: {out / 'report.json'}, tables: {out / 'tables.md'}, plot: {out / 'error_cdf.png'}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     import map_builder
     from fleet.mapdb import open_map
@@ -150,6 +159,17 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--out", type=Path, required=True, help="PNG to write")
     show.add_argument("--template", type=int, default=None, help="index of the panorama to draw")
     show.set_defaults(func=cmd_map_show)
+
+    ev = commands.add_parser("eval", help="the paper's accuracy evaluation on rendered queries",
+                             description="Random poses -> rendered camera frames -> matching -> Tables II, III.")
+    ev.add_argument("--map", type=Path, action="append", required=True, help="map folder (repeat for several)")
+    ev.add_argument("--queries", type=int, default=50, help="queries per map (default 50, like the paper)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the query poses (default 0)")
+    ev.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    ev.add_argument("--out", type=Path, default=Path("out/eval"), help="results folder (default out/eval)")
+    ev.add_argument("--window", type=float, nargs=2, metavar=("M_D", "M_THETA"), default=None,
+                    help="narrowed search around the true pose instead of global (metres, radians)")
+    ev.set_defaults(func=cmd_eval)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")

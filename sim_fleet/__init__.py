@@ -1,7 +1,13 @@
 """Simulated fleets and the evaluations that run on them.
 
-Robots with odometry noise and rendered camera images, routes and ground
-truth; load tests, accuracy and durability runs (``vgm eval``,
-``vgm loadtest``, ``vgm soak``). May import every other package.
-(Filled by the matcher and simulator issues.)
+Today: a simulated camera (:class:`SimCamera`, shaded frames of a model ray-cast
+with Warp) and ``vgm eval`` (:func:`evaluate`, the paper's Section IV on
+rendered queries). Next: robots with odometry noise, routes and ground truth,
+load tests and durability runs (``vgm loadtest``, ``vgm soak``). May import
+every other package.
 """
+
+from ._camera import SimCamera, reference_camera_matrix
+from ._eval import main as evaluate
+
+__all__ = ["SimCamera", "evaluate", "reference_camera_matrix"]

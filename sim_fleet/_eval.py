@@ -1,0 +1,192 @@
+"""``vgm eval``: the paper's single-performance evaluation (Section IV) on rendered queries.
+
+Random drivable poses (seeded) -> shaded camera frames of the map's own model ->
+the robot's edge path -> global matching -> errors against ground truth, as
+Table II (pose error), Table III (database size, time per query), recall at
+three thresholds and Fig. 7's cumulative error plot.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fleet.mapdb import MODEL_FILE, MapDatabase, Occupancy, open_map
+from fleet.query import SearchWindow
+from matcher_worker import Matcher, wrap_angle
+from robot_agent import Camera, TooFewEdges, edge_query
+
+from ._camera import SimCamera, reference_camera_matrix
+
+log = logging.getLogger(__name__)
+
+RECALL_THRESHOLDS = ((0.1, 2.0), (0.25, 5.0), (1.0, 10.0))  # metres, degrees
+
+
+def sample_poses(occupancy: Occupancy, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) robot poses ``(x, y, yaw)`` uniform over the drivable cells and all yaws."""
+    cells = np.argwhere(occupancy.codes == Occupancy.DRIVABLE)
+    if len(cells) == 0:
+        raise ValueError("the map has no drivable cells to place queries on")
+    chosen = cells[rng.integers(0, len(cells), count)]
+    xy = occupancy.cell2world(chosen) + rng.uniform(-0.5, 0.5, (count, 2)) * occupancy.resolution_m
+    return np.column_stack([xy, rng.uniform(-math.pi, math.pi, count)])
+
+
+def evaluate_map(
+    db: MapDatabase,
+    *,
+    queries: int,
+    seed: int,
+    device: str,
+    window: tuple[float, float] | None = None,
+) -> dict:
+    """Runs the evaluation on one map; returns its numbers and the per-query rows."""
+    from map_builder import load_mesh
+
+    cam_meta = db.meta["camera"]
+    width, height = int(cam_meta["width"]), int(cam_meta["height"])
+    matrix = reference_camera_matrix(width, height, float(cam_meta["hfov_deg"]))
+    camera = Camera(width, height, matrix, np.zeros(5))
+    model = load_mesh(db.path / MODEL_FILE, floor_z=float(db.meta["model"]["floor_z_m"]))
+    sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
+                    mount_height_m=float(cam_meta["mount_height_m"]), device=device)
+    rng = np.random.default_rng(seed)
+    truth = sample_poses(db.occupancy, queries, rng)
+    frames = sim.render(truth, seed=seed)
+    matcher = Matcher(db, device=device)
+    rows = []
+    for i, (pose, frame) in enumerate(zip(truth, frames)):
+        row = {"x": float(pose[0]), "y": float(pose[1]), "yaw": float(pose[2])}
+        try:
+            query = edge_query(frame, camera, db.cylinder)
+        except TooFewEdges as error:
+            row.update(status="too_few_edges", edge_fraction=error.fraction)
+            rows.append(row)
+            continue
+        search = None if window is None else SearchWindow(pose[0], pose[1], pose[2], *window)
+        started = time.perf_counter()
+        (result,) = matcher.match([query], [search])
+        elapsed = time.perf_counter() - started
+        best = result.best
+        row.update(status=result.status, edges=query.size, ms=elapsed * 1e3)
+        if best is not None:
+            row.update(est_x=best.x, est_y=best.y, est_yaw=best.yaw, score=best.score,
+                       xy_error_m=math.hypot(best.x - pose[0], best.y - pose[1]),
+                       yaw_error_rad=abs(wrap_angle(best.yaw - pose[2])))
+        rows.append(row)
+        if (i + 1) % max(1, queries // 10) == 0:
+            log.info("%s: %d of %d queries", db.map_id, i + 1, queries)
+    return summarize(db, rows, device=device)
+
+
+def summarize(db: MapDatabase, rows: list[dict], *, device: str) -> dict:
+    matched = [r for r in rows if "xy_error_m" in r]
+    xy = np.array([r["xy_error_m"] for r in matched])
+    yaw = np.array([r["yaw_error_rad"] for r in matched])
+    ms = np.array([r["ms"] for r in rows if "ms" in r])
+    n = len(rows)
+
+    def stat(values, fn):
+        return float(fn(values)) if len(values) else None
+
+    report = {
+        "map_id": db.map_id,
+        "grid_m": db.grid_m,
+        "templates": db.template_count,
+        "db_mb": db.templates.nbytes / 1e6,
+        "device": device,
+        "queries": n,
+        "matched": len(matched),
+        "too_few_edges": sum(r["status"] == "too_few_edges" for r in rows),
+        "max_xy_m": stat(xy, np.max), "mean_xy_m": stat(xy, np.mean), "median_xy_m": stat(xy, np.median),
+        "max_yaw_rad": stat(yaw, np.max), "mean_yaw_rad": stat(yaw, np.mean), "median_yaw_rad": stat(yaw, np.median),
+        "ms_per_query": stat(ms, np.median),
+        "rows": rows,
+    }
+    for metres, degrees in RECALL_THRESHOLDS:
+        hits = np.sum((xy <= metres) & (yaw <= math.radians(degrees)))
+        report[f"recall_{metres:g}m_{degrees:g}deg"] = float(hits / n) if n else None
+    return report
+
+
+def tables(reports: list[dict]) -> str:
+    """Tables II and III and the recalls, as Markdown."""
+    def f(value, digits=3):
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    lines = ["Table II: pose error", "",
+             "| map | d [m] | queries | matched | max x,y [m] | max yaw [rad] | mean x,y [m] | mean yaw [rad] "
+             "| median x,y [m] | median yaw [rad] |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in reports:
+        lines.append(f"| {r['map_id']} | {r['grid_m']:g} | {r['queries']} | {r['matched']} | {f(r['max_xy_m'])} | "
+                     f"{f(r['max_yaw_rad'])} | {f(r['mean_xy_m'])} | {f(r['mean_yaw_rad'])} | {f(r['median_xy_m'])} | "
+                     f"{f(r['median_yaw_rad'])} |")
+    lines += ["", "Table III: database and time per query", "",
+              "| map | d [m] | templates | database [MB] | ms per query | device |", "|---|---:|---:|---:|---:|---|"]
+    for r in reports:
+        lines.append(f"| {r['map_id']} | {r['grid_m']:g} | {r['templates']} | {r['db_mb']:.0f} | "
+                     f"{f(r['ms_per_query'], 1)} | {r['device']} |")
+    lines += ["", "Recall (x,y and yaw both within)", "",
+              "| map | " + " | ".join(f"{m:g} m, {d:g} deg" for m, d in RECALL_THRESHOLDS) + " |",
+              "|---|" + "---:|" * len(RECALL_THRESHOLDS)]
+    for r in reports:
+        cells = [f(r[f"recall_{m:g}m_{d:g}deg"], 2) for m, d in RECALL_THRESHOLDS]
+        lines.append(f"| {r['map_id']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_cdf(reports: list[dict], path: Path) -> Path:
+    """Fig. 7: cumulative share of queries against the x-y error, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in reports:
+        errors = np.sort([row["xy_error_m"] for row in r["rows"] if "xy_error_m" in row])
+        if len(errors):
+            share = np.arange(1, len(errors) + 1) / r["queries"]
+            ax.step(np.maximum(errors, 1e-3), share, where="post", label=f"{r['map_id']} (d = {r['grid_m']:g} m)")
+    ax.set_xscale("log")
+    ax.set_xlabel("x-y error [m]")
+    ax.set_ylabel("cumulative share of queries")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Cumulative error (paper Fig. 7)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(
+    map_dirs: list[Path],
+    *,
+    queries: int = 50,
+    seed: int = 0,
+    device: str = "cpu",
+    out: Path = Path("out/eval"),
+    window: tuple[float, float] | None = None,
+) -> Path:
+    """Evaluates each map and writes ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``."""
+    if queries < 1:
+        raise ValueError(f"--queries must be at least 1, got {queries}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reports = [evaluate_map(open_map(d), queries=queries, seed=seed, device=device, window=window)
+               for d in map_dirs]
+    (out / "report.json").write_text(json.dumps({"seed": seed, "maps": {r["map_id"]: r for r in reports}},
+                                                indent=2) + "\n")
+    text = tables(reports)
+    (out / "tables.md").write_text(text)
+    plot_cdf(reports, out / "error_cdf.png")
+    print(text)
+    return out
