@@ -91,9 +91,36 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from sim_fleet import evaluate
 
     window = tuple(args.window) if args.window else None
-    out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window)
+    out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window,
+                   dataset=args.dataset)
     print(f"report: {out / 'report.json'}, tables: {out / 'tables.md'}, plot: {out / 'error_cdf.png'}")
     return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from sim_fleet import localize
+
+    answer = localize(args.map, args.image, args.camera, window=args.window, device=args.device, top_k=args.top_k)
+    if args.json:
+        print(json.dumps(answer, indent=2))
+    elif answer["status"] != "ok":
+        print(f"{answer['status']}: {answer.get('reason', 'no pose')}")
+    else:
+        print(f"pose x = {answer['x']:.3f} m, y = {answer['y']:.3f} m, yaw = {answer['yaw']:.4f} rad "
+              f"(score {answer['score']:.3f}, {answer['edges']} edges, {answer['match_ms']:.1f} ms)")
+        for i, h in enumerate(answer["hypotheses"]):
+            print(f"  {i + 1}. x = {h['x']:.2f}, y = {h['y']:.2f}, yaw = {h['yaw']:.3f}, score {h['score']:.3f}")
+    return 0 if answer["status"] == "ok" else 1
+
+
+def _window(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 5:
+        raise argparse.ArgumentTypeError(f"expected x,y,yaw,m_d,m_theta, got {text!r}")
+    return values
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -169,7 +196,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, default=Path("out/eval"), help="results folder (default out/eval)")
     ev.add_argument("--window", type=float, nargs=2, metavar=("M_D", "M_THETA"), default=None,
                     help="narrowed search around the true pose instead of global (metres, radians)")
+    ev.add_argument("--dataset", type=Path, default=None,
+                    help="a recorded dataset folder (camera.toml, poses.csv, images) instead of rendered queries")
     ev.set_defaults(func=cmd_eval)
+
+    loc = commands.add_parser("localize", help="one photo -> pose on a map",
+                              description="Localize one camera image on a map.")
+    loc.add_argument("--map", type=Path, required=True, help="map folder")
+    loc.add_argument("--image", type=Path, required=True, help="camera image")
+    loc.add_argument("--camera", type=Path, required=True, help="camera.toml calibration")
+    loc.add_argument("--window", type=_window, default=None, metavar="X,Y,YAW,M_D,M_THETA",
+                     help="narrowed search (Eq. 18); default global")
+    loc.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    loc.add_argument("--top-k", type=int, default=5, help="hypotheses to list (default 5)")
+    loc.add_argument("--json", action="store_true", help="machine-readable output")
+    loc.set_defaults(func=cmd_localize)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")

@@ -5,6 +5,6 @@ loop, an EKF with delay compensation (casadi models), A* + DWA navigation and
 MCAP logging.
 """
 
-from ._query import Camera, TooFewEdges, edge_image, edge_query, pixels2query
+from ._query import Camera, TooFewEdges, edge_image, edge_query, load_camera, pixels2query
 
-__all__ = ["Camera", "TooFewEdges", "edge_image", "edge_query", "pixels2query"]
+__all__ = ["Camera", "TooFewEdges", "edge_image", "edge_query", "load_camera", "pixels2query"]

@@ -85,3 +85,52 @@ def pixels2query(pixels: np.ndarray, camera: Camera, cylinder: Cylinder, *, edge
         edge_fraction=float(edge_fraction),
         yaw_offset_rad=camera.yaw_offset_rad,
     )
+
+
+CAMERA_KEYS = {
+    "width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float,
+    "k1": float, "k2": float, "p1": float, "p2": float, "k3": float, "mount_height_m": float,
+}
+CAMERA_OPTIONAL = {"pitch_deg": float, "yaw_offset_deg": float}
+
+
+def load_camera(path) -> tuple[Camera, float]:
+    """Reads a ``camera.toml`` calibration: ``(camera, mount height in metres)``.
+
+    Keys: width, height, fx, fy, cx, cy, k1, k2, p1, p2, k3, mount_height_m;
+    optional pitch_deg, yaw_offset_deg. A missing, unknown or mistyped key is a
+    ValueError that names it.
+    """
+    import math
+    import tomllib
+
+    try:
+        with open(path, "rb") as stream:
+            values = tomllib.load(stream)
+    except FileNotFoundError:
+        raise ValueError(f"camera file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"camera file {path} is not valid TOML: {error}") from None
+    known = CAMERA_KEYS | CAMERA_OPTIONAL
+    for key in values:
+        if key not in known:
+            raise ValueError(f"{path}: unknown key {key!r} (known: {', '.join(sorted(known))})")
+    parsed = {}
+    for key, kind in known.items():
+        if key not in values:
+            if key in CAMERA_KEYS:
+                raise ValueError(f"{path}: missing key {key!r}")
+            parsed[key] = 0.0
+            continue
+        value = values[key]
+        ok = isinstance(value, int) if kind is int else isinstance(value, (int, float))
+        if isinstance(value, bool) or not ok or not math.isfinite(value):
+            raise ValueError(f"{path}: {key} must be {'an integer' if kind is int else 'a finite number'}, got {value!r}")
+        parsed[key] = kind(value)
+    if parsed["width"] < 8 or parsed["height"] < 8 or parsed["fx"] <= 0 or parsed["fy"] <= 0:
+        raise ValueError(f"{path}: width/height must be >= 8 px and fx, fy positive")
+    matrix = np.array([[parsed["fx"], 0.0, parsed["cx"]], [0.0, parsed["fy"], parsed["cy"]], [0.0, 0.0, 1.0]])
+    distortion = np.array([parsed[k] for k in ("k1", "k2", "p1", "p2", "k3")])
+    camera = Camera(parsed["width"], parsed["height"], matrix, distortion,
+                    pitch_rad=math.radians(parsed["pitch_deg"]), yaw_offset_rad=math.radians(parsed["yaw_offset_deg"]))
+    return camera, parsed["mount_height_m"]

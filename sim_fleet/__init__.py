@@ -8,6 +8,8 @@ every other package.
 """
 
 from ._camera import SimCamera, reference_camera_matrix
+from ._dataset import write_dataset
+from ._eval import localize
 from ._eval import main as evaluate
 
-__all__ = ["SimCamera", "evaluate", "reference_camera_matrix"]
+__all__ = ["SimCamera", "evaluate", "localize", "reference_camera_matrix", "write_dataset"]

@@ -62,27 +62,55 @@ def evaluate_map(
     matcher = Matcher(db, device=device)
     rows = []
     for i, (pose, frame) in enumerate(zip(truth, frames)):
-        row = {"x": float(pose[0]), "y": float(pose[1]), "yaw": float(pose[2])}
-        try:
-            query = edge_query(frame, camera, db.cylinder)
-        except TooFewEdges as error:
-            row.update(status="too_few_edges", edge_fraction=error.fraction)
-            rows.append(row)
-            continue
-        search = None if window is None else SearchWindow(pose[0], pose[1], pose[2], *window)
-        started = time.perf_counter()
-        (result,) = matcher.match([query], [search])
-        elapsed = time.perf_counter() - started
-        best = result.best
-        row.update(status=result.status, edges=query.size, ms=elapsed * 1e3)
-        if best is not None:
-            row.update(est_x=best.x, est_y=best.y, est_yaw=best.yaw, score=best.score,
-                       xy_error_m=math.hypot(best.x - pose[0], best.y - pose[1]),
-                       yaw_error_rad=abs(wrap_angle(best.yaw - pose[2])))
-        rows.append(row)
+        rows.append(match_frame(matcher, frame, camera, pose, window))
         if (i + 1) % max(1, queries // 10) == 0:
             log.info("%s: %d of %d queries", db.map_id, i + 1, queries)
     return summarize(db, rows, device=device)
+
+
+def evaluate_dataset(
+    db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None
+) -> dict:
+    """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`)."""
+    import cv2
+
+    from robot_agent import load_camera
+
+    from ._dataset import read_poses
+
+    dataset = Path(dataset)
+    camera, _ = load_camera(dataset / "camera.toml")
+    matcher = Matcher(db, device=device)
+    rows = []
+    for name, x, y, yaw in read_poses(dataset / "poses.csv"):
+        frame = cv2.imread(str(dataset / name), cv2.IMREAD_GRAYSCALE)
+        if frame is None:
+            rows.append({"image": name, "x": x, "y": y, "yaw": yaw, "status": "unreadable_image"})
+            continue
+        rows.append({"image": name, **match_frame(matcher, frame, camera, np.array([x, y, yaw]), window)})
+    return summarize(db, rows, device=device)
+
+
+def match_frame(
+    matcher: Matcher, frame: np.ndarray, camera: Camera, pose: np.ndarray, window: tuple[float, float] | None
+) -> dict:
+    """One frame through the robot's edge path and the matcher; its errors against ``pose``."""
+    row = {"x": float(pose[0]), "y": float(pose[1]), "yaw": float(pose[2])}
+    try:
+        query = edge_query(frame, camera, matcher.db.cylinder)
+    except TooFewEdges as error:
+        row.update(status="too_few_edges", edge_fraction=error.fraction)
+        return row
+    search = None if window is None else SearchWindow(pose[0], pose[1], pose[2], *window)
+    started = time.perf_counter()
+    (result,) = matcher.match([query], [search])
+    row.update(status=result.status, edges=query.size, ms=(time.perf_counter() - started) * 1e3)
+    best = result.best
+    if best is not None:
+        row.update(est_x=best.x, est_y=best.y, est_yaw=best.yaw, score=best.score,
+                   xy_error_m=math.hypot(best.x - pose[0], best.y - pose[1]),
+                   yaw_error_rad=abs(wrap_angle(best.yaw - pose[2])))
+    return row
 
 
 def summarize(db: MapDatabase, rows: list[dict], *, device: str) -> dict:
@@ -167,6 +195,41 @@ def plot_cdf(reports: list[dict], path: Path) -> Path:
     return path
 
 
+def localize(
+    map_dir: Path,
+    image_path: Path,
+    camera_path: Path,
+    *,
+    window: tuple[float, float, float, float, float] | None = None,
+    device: str = "cpu",
+    top_k: int = 5,
+) -> dict:
+    """``vgm localize``: one photo -> pose, score and top-K hypotheses on a map."""
+    import cv2
+
+    from robot_agent import load_camera
+
+    camera, _ = load_camera(camera_path)
+    frame = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
+    if frame is None:
+        raise ValueError(f"cannot read image {image_path}")
+    db = open_map(map_dir)
+    try:
+        query = edge_query(frame, camera, db.cylinder)
+    except TooFewEdges as error:
+        return {"status": "too_few_edges", "reason": str(error), "edge_fraction": error.fraction}
+    search = SearchWindow(*window) if window is not None else None
+    started = time.perf_counter()
+    (result,) = Matcher(db, device=device).match([query], [search], top_k=top_k)
+    elapsed = time.perf_counter() - started
+    answer = {"status": result.status, "map_id": db.map_id, "edges": query.size, "match_ms": elapsed * 1e3,
+              "templates_scored": int(result.templates_scored), "shifts_scored": int(result.shifts_scored)}
+    if result.best is not None:
+        answer.update(x=result.best.x, y=result.best.y, yaw=result.best.yaw, score=result.best.score,
+                      hypotheses=[{"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score} for h in result.hypotheses])
+    return answer
+
+
 def main(
     map_dirs: list[Path],
     *,
@@ -175,14 +238,19 @@ def main(
     device: str = "cpu",
     out: Path = Path("out/eval"),
     window: tuple[float, float] | None = None,
+    dataset: Path | None = None,
 ) -> Path:
-    """Evaluates each map and writes ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``."""
+    """Evaluates each map (on rendered queries, or on a recorded ``dataset``) and writes
+    ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``."""
     if queries < 1:
         raise ValueError(f"--queries must be at least 1, got {queries}")
+    dbs = [open_map(d) for d in map_dirs]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    reports = [evaluate_map(open_map(d), queries=queries, seed=seed, device=device, window=window)
-               for d in map_dirs]
+    if dataset is not None:
+        reports = [evaluate_dataset(db, dataset, device=device, window=window) for db in dbs]
+    else:
+        reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window) for db in dbs]
     (out / "report.json").write_text(json.dumps({"seed": seed, "maps": {r["map_id"]: r for r in reports}},
                                                 indent=2) + "\n")
     text = tables(reports)

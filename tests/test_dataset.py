@@ -1,0 +1,79 @@
+"""Recorded datasets and single photos: `vgm eval --dataset` and `vgm localize`, with lens distortion."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fleet import panorama as pano
+from fleet.mapdb import open_map
+from robot_agent import Camera, load_camera
+from test_build_cli import vgm
+from test_eval import small_map  # noqa: F401 (fixture)
+
+
+@pytest.fixture(scope="module")
+def dataset(small_map, tmp_path_factory):  # noqa: F811
+    from sim_fleet import write_dataset
+
+    db = open_map(small_map)
+    # A distorted 80 x 60 camera (a little wider than the map's 64 x 48 reference).
+    k = pano.intrinsics(80, 60, math.radians(75))
+    camera = Camera(80, 60, k, np.array([-0.25, 0.07, 0.0008, -0.0004, -0.008]), yaw_offset_rad=0.1)
+    positions = db.positions[np.linspace(0, db.template_count - 1, 5).astype(int)]
+    poses = np.column_stack([positions, np.linspace(-3.0, 3.0, 5)])
+    return write_dataset(db, tmp_path_factory.mktemp("dataset"), poses, camera, mount_height_m=0.75), poses
+
+
+def test_dataset_round_trip(dataset):
+    folder, poses = dataset
+    camera, mount = load_camera(folder / "camera.toml")
+    assert (camera.width, camera.height, mount) == (80, 60, 0.75)
+    assert camera.distortion[0] == pytest.approx(-0.25) and camera.yaw_offset_rad == pytest.approx(0.1)
+    assert len(list(folder.glob("frame_*.png"))) == len(poses)
+
+
+def test_eval_on_a_dataset(small_map, dataset, tmp_path):  # noqa: F811
+    folder, poses = dataset
+    out = tmp_path / "ds"
+    vgm("-q", "eval", "--map", str(small_map), "--dataset", str(folder), "--window", "0.8", "0.3", "--out", str(out))
+    (entry,) = json.loads((out / "report.json").read_text())["maps"].values()
+    assert entry["queries"] == len(poses)
+    matched = [r for r in entry["rows"] if "xy_error_m" in r]
+    assert matched, entry["rows"]
+    for row in matched:  # narrowed around the truth: the answer stays in the window
+        assert row["yaw_error_rad"] <= 0.3 + 2 * math.pi / 350
+        assert row["image"].startswith("frame_")
+
+
+def test_localize_a_photo(small_map, dataset):  # noqa: F811
+    folder, poses = dataset
+    x, y, yaw = poses[2]
+    window = f"{x},{y},{yaw},0.8,0.3"
+    result = vgm("localize", "--map", str(small_map), "--image", str(folder / "frame_0002.png"),
+                 "--camera", str(folder / "camera.toml"), "--window", window, "--json", check=False)
+    answer = json.loads(result.stdout)
+    assert answer["status"] == "ok" and result.returncode == 0
+    assert abs(answer["x"] - x) <= 0.8 + 1e-9 and abs(answer["y"] - y) <= 0.8 + 1e-9
+    assert len(answer["hypotheses"]) >= 1 and 0 < answer["score"] <= 1
+    plain = vgm("localize", "--map", str(small_map), "--image", str(folder / "frame_0002.png"),
+                "--camera", str(folder / "camera.toml")).stdout
+    assert plain.startswith("pose x =")
+
+
+def test_bad_dataset_inputs(small_map, dataset, tmp_path):  # noqa: F811
+    folder, _ = dataset
+    bad = tmp_path / "camera.toml"
+    bad.write_text("width = 80\nheight = 60\n")
+    result = vgm("localize", "--map", str(small_map), "--image", str(folder / "frame_0000.png"), "--camera", str(bad),
+                 check=False)
+    assert result.returncode == 2 and "missing key" in result.stderr
+    garbage = tmp_path / "broken.png"
+    garbage.write_bytes(b"not an image")
+    result = vgm("localize", "--map", str(small_map), "--image", str(garbage), "--camera",
+                 str(folder / "camera.toml"), check=False)
+    assert result.returncode == 2 and "cannot read image" in result.stderr
+    result = vgm("localize", "--map", str(small_map), "--image", str(garbage), "--camera",
+                 str(folder / "camera.toml"), "--window", "1,2,3", check=False)
+    assert result.returncode == 2 and "x,y,yaw,m_d,m_theta" in result.stderr
