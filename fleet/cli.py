@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -106,8 +107,11 @@ def cmd_localize(args: argparse.Namespace) -> int:
     elif answer["status"] != "ok":
         print(f"{answer['status']}: {answer.get('reason', 'no pose')}")
     else:
+        sd = [math.sqrt(answer["covariance"][i][i]) for i in range(3)]
         print(f"pose x = {answer['x']:.3f} m, y = {answer['y']:.3f} m, yaw = {answer['yaw']:.4f} rad "
               f"(score {answer['score']:.3f}, {answer['edges']} edges, {answer['match_ms']:.1f} ms)")
+        print(f"  std dev x {sd[0]:.3f} m, y {sd[1]:.3f} m, yaw {sd[2]:.4f} rad; "
+              f"ambiguity {answer['ambiguity']:.3f} (second best / best)")
         for i, h in enumerate(answer["hypotheses"]):
             print(f"  {i + 1}. x = {h['x']:.2f}, y = {h['y']:.2f}, yaw = {h['yaw']:.3f}, score {h['score']:.3f}")
     return 0 if answer["status"] == "ok" else 1

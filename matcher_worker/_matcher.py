@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import warp as wp
@@ -37,12 +37,23 @@ class Hypothesis:
 @dataclass(frozen=True)
 class MatchResult:
     """The answer to one query: ``status`` ``ok`` with the best pose and top-K distinct hypotheses,
-    or ``empty_window`` / ``empty_query`` and no pose."""
+    or ``empty_window`` / ``empty_query`` and no pose.
+
+    ``pose`` refines the best hypothesis between shifts (a parabola through the
+    neighbouring shifts) and, if asked, between grid points (a quadratic through
+    the 3 x 3 neighbouring templates' scores); ``covariance`` (3 x 3, x y yaw) is the spread of a
+    softmax over that score surface plus the lattice's own quantization;
+    ``ambiguity`` is the second hypothesis's score over the best's (near 1:
+    another place looks the same).
+    """
 
     status: str
     hypotheses: tuple[Hypothesis, ...] = field(default=())
     templates_scored: int = 0
     shifts_scored: int = 0
+    pose: tuple[float, float, float] | None = None
+    covariance: np.ndarray | None = None
+    ambiguity: float | None = None
 
     @property
     def best(self) -> Hypothesis | None:
@@ -92,6 +103,7 @@ class Matcher:
         *,
         top_k: int = 5,
         min_separation_m: float = 0.5,
+        refine_xy: bool = False,
     ) -> list[MatchResult]:
         """Best pose and up to ``top_k`` distinct hypotheses for each query, in one launch.
 
@@ -101,6 +113,9 @@ class Matcher:
                 templates and all W shifts.
             top_k: hypotheses kept per query.
             min_separation_m: hypotheses closer than this to a better one are dropped.
+            refine_xy: move the pose between grid points by a quadratic through the
+                3 x 3 neighbours' scores. Off by default: on the 64 x 48 test maps it
+                did not beat the grid pose (see the matcher issue's notes).
         """
         windows = list(windows) if windows is not None else [None] * len(queries)
         if len(windows) != len(queries):
@@ -132,29 +147,7 @@ class Matcher:
         if len(pair_query) == 0:
             return results
 
-        dev = self.device
-        max_count = max(shift_count)
-        scores = wp.empty((len(pair_query), max_count), dtype=wp.int32, device=dev)
-        wp.launch(
-            score_pairs,
-            dim=scores.shape,
-            inputs=[
-                self.templates,
-                wp.array(np.concatenate(rows), dtype=wp.int32, device=dev),
-                wp.array(np.concatenate(offsets), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(edge_start, np.int32), dtype=wp.int32, device=dev),
-                wp.array(pair_query, dtype=wp.int32, device=dev),
-                wp.array(pair_template, dtype=wp.int32, device=dev),
-                wp.array(np.asarray(shift_first, np.int32), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(shift_count, np.int32), dtype=wp.int32, device=dev),
-            ],
-            outputs=[scores],
-            device=dev,
-        )
-        best = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
-        where = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
-        wp.launch(best_shift, dim=len(pair_query), inputs=[scores], outputs=[best, where], device=dev)
-        best, where = best.numpy(), where.numpy()
+        best, where = self._score(rows, offsets, edge_start, pair_query, pair_template, shift_first, shift_count)
 
         bounds = np.searchsorted(pair_query, np.arange(len(queries) + 1))
         for q, query in enumerate(queries):
@@ -175,4 +168,88 @@ class Matcher:
                 if len(kept) == top_k:
                     break
             results[q] = MatchResult("ok", tuple(kept), templates_scored=hi - lo, shifts_scored=shift_count[q])
+        return self._refine(results, queries, rows, offsets, edge_start, refine_xy=refine_xy)
+
+    def _score(self, rows, offsets, edge_start, pair_query, pair_template, shift_first, shift_count, *, full=False):
+        """One launch of the scoring kernel; per pair the best score and shift (or all scores)."""
+        dev = self.device
+        scores = wp.empty((len(pair_query), max(shift_count)), dtype=wp.int32, device=dev)
+        wp.launch(
+            score_pairs,
+            dim=scores.shape,
+            inputs=[
+                self.templates,
+                wp.array(np.concatenate(rows), dtype=wp.int32, device=dev),
+                wp.array(np.concatenate(offsets), dtype=wp.int32, device=dev),
+                wp.array(np.asarray(edge_start, np.int32), dtype=wp.int32, device=dev),
+                wp.array(np.asarray(pair_query, np.int32), dtype=wp.int32, device=dev),
+                wp.array(np.asarray(pair_template, np.int32), dtype=wp.int32, device=dev),
+                wp.array(np.asarray(shift_first, np.int32), dtype=wp.int32, device=dev),
+                wp.array(np.asarray(shift_count, np.int32), dtype=wp.int32, device=dev),
+            ],
+            outputs=[scores],
+            device=dev,
+        )
+        if full:
+            return scores.numpy()
+        best = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
+        where = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
+        wp.launch(best_shift, dim=len(pair_query), inputs=[scores], outputs=[best, where], device=dev)
+        return best.numpy(), where.numpy()
+
+    def _refine(self, results, queries, rows, offsets, edge_start, *, refine_xy, span=2, temperature=0.01):
+        """Sub-grid, sub-shift pose, covariance and ambiguity for every ``ok`` result (one launch)."""
+        grid = self.db.grid_m
+        jobs = []
+        for q, result in enumerate(results):
+            if result.status != "ok":
+                continue
+            centre = self.positions[result.best.template]
+            near = np.flatnonzero(np.all(np.abs(self.positions - centre) <= 1.01 * grid, axis=1))
+            jobs.append((q, near))
+        if not jobs:
+            return results
+        pair_query = np.concatenate([np.full(len(near), q, np.int32) for q, near in jobs])
+        pair_template = np.concatenate([near for _, near in jobs]).astype(np.int32)
+        first = [(results[q].best.column - span) % self.width if results[q].status == "ok" else 0
+                 for q in range(len(results))]
+        count = [2 * span + 1] * len(results)
+        scores = self._score(rows, offsets, edge_start, pair_query, pair_template, first, count, full=True)
+        step = 2 * math.pi / self.width
+        offset = 0
+        for q, near in jobs:
+            surface = scores[offset : offset + len(near)].astype(np.float64) / (255.0 * queries[q].size)
+            offset += len(near)
+            best = results[q].best
+            dxy = self.positions[near] - self.positions[best.template]
+            centre_row = surface[int(np.flatnonzero(near == best.template)[0])]
+            # Sub-shift: the parabola through the best shift and its two neighbours.
+            left, mid, right = centre_row[span - 1 : span + 2]
+            curvature = left - 2.0 * mid + right
+            delta = float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+            # Sub-grid: a quadratic through the neighbours' best scores, when it has a maximum nearby.
+            peak = surface.max(axis=1)
+            shift_xy = np.zeros(2)
+            if refine_xy and len(near) >= 6:
+                u, v = dxy[:, 0] / grid, dxy[:, 1] / grid
+                design = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+                a = np.linalg.lstsq(design, peak, rcond=None)[0]
+                hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
+                if np.all(np.linalg.eigvalsh(hessian) < 0):
+                    shift_xy = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
+            x, y = self.positions[best.template] + shift_xy
+            yaw = wrap_angle(best.yaw - delta * step)  # columns grow clockwise
+            # Covariance: a softmax over the surface, plus the lattice's and the shifts' quantization.
+            weight = np.exp((surface - surface.max()) / temperature)
+            weight /= weight.sum()
+            shifts = (np.arange(2 * span + 1) - span) * -step
+            samples = np.column_stack([np.repeat(dxy, 2 * span + 1, axis=0), np.tile(shifts, len(near))])
+            w = weight.ravel()
+            mean = w @ samples
+            covariance = (samples - mean).T @ ((samples - mean) * w[:, None])
+            covariance += np.diag([grid**2 / 12, grid**2 / 12, step**2 / 12])
+            others = results[q].hypotheses[1:]
+            ambiguity = others[0].score / best.score if others and best.score > 0 else 0.0
+            results[q] = replace(results[q], pose=(float(x), float(y), yaw), covariance=covariance,
+                                 ambiguity=float(ambiguity))
         return results

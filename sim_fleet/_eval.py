@@ -105,11 +105,11 @@ def match_frame(
     started = time.perf_counter()
     (result,) = matcher.match([query], [search])
     row.update(status=result.status, edges=query.size, ms=(time.perf_counter() - started) * 1e3)
-    best = result.best
-    if best is not None:
-        row.update(est_x=best.x, est_y=best.y, est_yaw=best.yaw, score=best.score,
-                   xy_error_m=math.hypot(best.x - pose[0], best.y - pose[1]),
-                   yaw_error_rad=abs(wrap_angle(best.yaw - pose[2])))
+    if result.pose is not None:
+        x, y, yaw = result.pose
+        row.update(est_x=x, est_y=y, est_yaw=yaw, score=result.best.score, ambiguity=result.ambiguity,
+                   grid_xy_error_m=math.hypot(result.best.x - pose[0], result.best.y - pose[1]),
+                   xy_error_m=math.hypot(x - pose[0], y - pose[1]), yaw_error_rad=abs(wrap_angle(yaw - pose[2])))
     return row
 
 
@@ -224,8 +224,10 @@ def localize(
     elapsed = time.perf_counter() - started
     answer = {"status": result.status, "map_id": db.map_id, "edges": query.size, "match_ms": elapsed * 1e3,
               "templates_scored": int(result.templates_scored), "shifts_scored": int(result.shifts_scored)}
-    if result.best is not None:
-        answer.update(x=result.best.x, y=result.best.y, yaw=result.best.yaw, score=result.best.score,
+    if result.pose is not None:
+        x, y, yaw = result.pose
+        answer.update(x=x, y=y, yaw=yaw, score=result.best.score, ambiguity=result.ambiguity,
+                      covariance=np.asarray(result.covariance).tolist(),
                       hypotheses=[{"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score} for h in result.hypotheses])
     return answer
 

@@ -134,3 +134,39 @@ def test_empty_window_and_bad_device(box_map):
     assert far.status == "empty_window" and far.best is None
     with pytest.raises(ValueError, match="not available"):
         Matcher(db, device="cuda:99")
+
+
+def test_refinement_stays_local_with_a_proper_covariance(box_map, box_room):
+    """Queries seen between grid points: refinement moves at most half a shift and half a grid
+    step, the covariance is a proper 3 x 3 covariance, the ambiguity a ratio."""
+    from map_builder import PanoramaRenderer
+    from map_builder._build import cylinder_of
+
+    db, _ = box_map
+    config = load_config("test-small")
+    renderer = PanoramaRenderer(box_room, cylinder_of(config), camera_height_m=0.75, config=config.map)
+    matcher = Matcher(db)
+    rng = np.random.default_rng(2)
+    checked = 0
+    for template in rng.choice(db.template_count, 12, replace=False):
+        truth = db.positions[template] + rng.uniform(-0.15, 0.15, 2)
+        if not db.occupancy.drivable_at(truth[None])[0]:
+            continue
+        edges = renderer.edges(truth[None])[0]
+        per_column = np.convolve(np.tile(edges.sum(axis=0), 3), np.ones(71), mode="same")[350:700]
+        column = int(np.argmax(per_column))
+        yaw = float(column2yaw(column, db.cylinder.width))
+        query = _view_query(edges, column, 35)
+        (plain,) = matcher.match([query], [SearchWindow(*truth, yaw, 0.5, 0.2)])
+        (refined,) = matcher.match([query], [SearchWindow(*truth, yaw, 0.5, 0.2)], refine_xy=True)
+        assert plain.pose[:2] == (plain.best.x, plain.best.y)  # no sub-grid move unless asked
+        offset = np.array(refined.pose[:2]) - [refined.best.x, refined.best.y]
+        assert np.all(np.abs(offset) <= 0.5 * db.grid_m + 1e-9)
+        result = refined
+        checked += 1
+        cov = result.covariance
+        assert cov.shape == (3, 3) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+        assert 0.0 <= result.ambiguity <= 1.0
+        # Sub-shift: at most half a column from the best shift.
+        assert abs((result.pose[2] - result.best.yaw + np.pi) % (2 * np.pi) - np.pi) <= np.pi / db.cylinder.width + 1e-12
+    assert checked >= 6
