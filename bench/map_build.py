@@ -23,7 +23,6 @@ import json
 import math
 import os
 import platform
-import statistics
 import sys
 import tempfile
 import time
@@ -32,6 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+from _timing import timed  # noqa: E402
 import warp as wp  # noqa: E402
 
 from fleet import panorama  # noqa: E402
@@ -56,19 +56,6 @@ def floor_positions(model, count: int, seed: int = 0) -> np.ndarray:
 
 
 _LATTICES: dict[int, np.ndarray] = {}
-
-
-def timed(fn, repeat: int) -> float:
-    """Median seconds of ``fn()`` over ``repeat`` runs, after one warm-up run."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        wp.synchronize()
-        start = time.perf_counter()
-        fn()
-        wp.synchronize()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def stage_times(renderer: PanoramaRenderer, positions: np.ndarray, repeat: int) -> dict[str, float]:

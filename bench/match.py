@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+from _timing import timed  # noqa: E402
 import warp as wp  # noqa: E402
 
 from fleet.mapdb import MapDatabase, Occupancy  # noqa: E402
@@ -44,18 +43,6 @@ def random_query(cylinder: Cylinder, edges: int, rng: np.random.Generator) -> Ed
     offsets = rng.integers(-170, 171, edges)  # a 70 degree camera spans about 340 columns
     pairs = np.unique(np.column_stack([rows, offsets]), axis=0)
     return EdgeQuery(pairs[:, 0].astype(np.int16), pairs[:, 1].astype(np.int16), edge_fraction=0.05)
-
-
-def timed(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        wp.synchronize()
-        start = time.perf_counter()
-        fn()
-        wp.synchronize()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> int:

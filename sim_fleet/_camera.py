@@ -17,7 +17,7 @@ import warp as wp
 
 from fleet import panorama
 from map_builder import BuildingModel, RayCaster
-from map_builder._render import view_rays
+from map_builder._render import face_planes, view_rays
 
 # Base albedo by element kind (lower case, without the Ifc prefix); others get DEFAULT_ALBEDO.
 ALBEDO = {
@@ -96,8 +96,6 @@ class SimCamera:
         self.eye_z = model.floor_z + mount_height_m
         self.noise_std = float(noise_std)
         dev = self.caster.device
-        from map_builder._render import face_planes
-
         normal, _ = face_planes(model.vertices, model.faces.astype(np.int64))
         self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3, device=dev)
         self.face_albedo = wp.array(element_albedo(model), dtype=wp.float32, device=dev)
