@@ -3,7 +3,8 @@
 Good enough for Canny to find the same structure a real camera's frame shows:
 every element has its own albedo (by kind, varied per element), a sun-like
 directional light and a headlight shade the surfaces, distance dims them a
-little, and Gaussian noise is added. Queries made from these images go
+little, floor tile joints add the clutter edges a real floor has, and Gaussian
+noise is added. Queries made from these images go
 through the same edge path (:func:`robot_agent.edge_query`) as real frames.
 """
 
@@ -29,15 +30,26 @@ DEFAULT_ALBEDO = 0.6
 MISS_VALUE = 0.95  # what a ray that hits nothing sees (sky through a window, a bright outside)
 
 
+@wp.func
+def on_joint(coordinate: float, spacing: float, width: float):
+    """True within ``width`` of a multiple of ``spacing``."""
+    phase = coordinate / spacing - wp.floor(coordinate / spacing)
+    return phase * spacing < width or (1.0 - phase) * spacing < width
+
+
 @wp.kernel
 def shade_views(
     face: wp.array3d(dtype=wp.int32),
     depth: wp.array3d(dtype=wp.float32),
+    origins: wp.array(dtype=wp.vec3),
     rotations: wp.array(dtype=wp.mat33),
     local_rays: wp.array2d(dtype=wp.vec3),
     face_normal: wp.array(dtype=wp.vec3),
     face_albedo: wp.array(dtype=wp.float32),
     light: wp.vec3,
+    floor_z: float,
+    tile_m: float,
+    joint_m: float,
     noise_std: float,
     seed: int,
     image: wp.array3d(dtype=wp.uint8),
@@ -53,7 +65,14 @@ def shade_views(
         sun = wp.max(wp.dot(normal, -light), 0.0)
         head = wp.abs(wp.dot(normal, direction))
         fade = 1.0 / (1.0 + 0.02 * depth[b, r, c])
-        value = face_albedo[f] * (0.25 + 0.45 * sun + 0.3 * head) * (0.6 + 0.4 * fade)
+        albedo = face_albedo[f]
+        if tile_m > 0.0 and wp.abs(normal[2]) > 0.9:
+            # Floor tiles: their joints are edges a real camera sees and the templates do not have.
+            hit = origins[b] + depth[b, r, c] * direction
+            if wp.abs(hit[2] - floor_z) < 0.02:
+                if on_joint(hit[0], tile_m, joint_m) or on_joint(hit[1], tile_m, joint_m):
+                    albedo = albedo * 0.7
+        value = albedo * (0.25 + 0.45 * sun + 0.3 * head) * (0.6 + 0.4 * fade)
     state = wp.rand_init(seed, (b * image.shape[1] + r) * image.shape[2] + c)
     value = value * 255.0 + noise_std * wp.randn(state)
     image[b, r, c] = wp.uint8(wp.clamp(value, 0.0, 255.0))
@@ -77,6 +96,7 @@ class SimCamera:
         width, height, camera_matrix: the camera (undistorted pinhole).
         mount_height_m: optical centre above the storey floor.
         noise_std: Gaussian noise in grey levels.
+        tile_m: floor tile size (0: a plain floor); joints are ``joint_m`` wide.
         device: Warp device.
     """
 
@@ -89,11 +109,15 @@ class SimCamera:
         camera_matrix: np.ndarray,
         mount_height_m: float,
         noise_std: float = 2.0,
+        tile_m: float = 0.6,
+        joint_m: float = 0.01,
         device: str = "cpu",
     ):
         self.caster = RayCaster(model, device=device)
         self.width, self.height = width, height
         self.eye_z = model.floor_z + mount_height_m
+        self.floor_z = float(model.floor_z)
+        self.tile_m, self.joint_m = float(tile_m), float(joint_m)
         self.noise_std = float(noise_std)
         dev = self.caster.device
         normal, _ = face_planes(model.vertices, model.faces.astype(np.int64))
@@ -117,8 +141,8 @@ class SimCamera:
         wp.launch(
             shade_views,
             dim=face.shape,
-            inputs=[face, depth, rotations, self.local_rays, self.face_normal, self.face_albedo, self.light,
-                    self.noise_std, int(seed)],
+            inputs=[face, depth, origins, rotations, self.local_rays, self.face_normal, self.face_albedo, self.light,
+                    self.floor_z - float(self.caster.origin[2]), self.tile_m, self.joint_m, self.noise_std, int(seed)],
             outputs=[image],
             device=dev,
         )
