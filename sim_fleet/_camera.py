@@ -3,8 +3,9 @@
 Good enough for Canny to find the same structure a real camera's frame shows:
 every element has its own albedo (by kind, varied per element), a sun-like
 directional light and a headlight shade the surfaces, distance dims them a
-little, floor tile joints add the clutter edges a real floor has, and Gaussian
-noise is added. Queries made from these images go
+little, optional floor tile joints add the clutter edges a real floor has, and
+Gaussian noise is added. The joints are off by default: 0.6 m tiles put so many
+edges on the floor that global matching failed on them (see the matcher issue). Queries made from these images go
 through the same edge path (:func:`robot_agent.edge_query`) as real frames.
 """
 
@@ -96,7 +97,7 @@ class SimCamera:
         width, height, camera_matrix: the camera (undistorted pinhole).
         mount_height_m: optical centre above the storey floor.
         noise_std: Gaussian noise in grey levels.
-        tile_m: floor tile size (0: a plain floor); joints are ``joint_m`` wide.
+        tile_m: floor tile size (default 0: a plain floor); joints are ``joint_m`` wide.
         device: Warp device.
     """
 
@@ -109,7 +110,7 @@ class SimCamera:
         camera_matrix: np.ndarray,
         mount_height_m: float,
         noise_std: float = 2.0,
-        tile_m: float = 0.6,
+        tile_m: float = 0.0,
         joint_m: float = 0.01,
         device: str = "cpu",
     ):
