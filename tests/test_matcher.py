@@ -93,6 +93,13 @@ def box_map(tmp_path_factory, box_room):
     return open_map(path), renderer.edges(positions)
 
 
+def _richest_column(edges, half_width=35):
+    """The optical axis column whose view holds the most edges: a bare wall matches anywhere."""
+    w = edges.shape[1]
+    window = np.ones(2 * half_width + 1)
+    return int(np.argmax(np.convolve(np.tile(edges.sum(axis=0), 3), window, mode="same")[w : 2 * w]))
+
+
 def _view_query(edges, column, half_width):
     """The edges a 2 * half_width column camera with its axis at ``column`` would see."""
     w = edges.shape[1]
@@ -105,9 +112,7 @@ def _view_query(edges, column, half_width):
 def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, template):
     db, edges = box_map
     template = min(template, db.template_count - 1)
-    # Look where this template has the most structure: a bare wall matches anywhere.
-    per_column = np.convolve(np.tile(edges[template].sum(axis=0), 3), np.ones(71), mode="same")[350:700]
-    column = int(np.argmax(per_column))
+    column = _richest_column(edges[template])
     query = _view_query(edges[template], column, 35)
     assert query.size >= 100
     matcher = Matcher(db, device=device)
@@ -153,8 +158,7 @@ def test_refinement_stays_local_with_a_proper_covariance(box_map, box_room):
         if not db.occupancy.drivable_at(truth[None])[0]:
             continue
         edges = renderer.edges(truth[None])[0]
-        per_column = np.convolve(np.tile(edges.sum(axis=0), 3), np.ones(71), mode="same")[350:700]
-        column = int(np.argmax(per_column))
+        column = _richest_column(edges)
         yaw = float(column2yaw(column, db.cylinder.width))
         query = _view_query(edges, column, 35)
         (plain,) = matcher.match([query], [SearchWindow(*truth, yaw, 0.5, 0.2)])
