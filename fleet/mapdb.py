@@ -257,7 +257,6 @@ class MapWriter:
     tmp: Path = field(init=False)
     templates: np.ndarray = field(init=False)
     written: int = field(default=0, init=False)
-    extra_files: dict[str, Path] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         self.target = Path(self.target)

@@ -76,11 +76,6 @@ class BuildingModel:
         """(2, 3) min and max corner of the vertices."""
         return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
 
-    def element_kinds(self) -> np.ndarray:
-        """(F,) the kind of every triangle's element."""
-        kinds = np.array([el.kind for el in self.elements], dtype=object)
-        return kinds[self.face_element]
-
     def passable_faces(self) -> np.ndarray:
         """(F,) bool, True where the triangle belongs to a passable element (a door)."""
         passable = np.array([el.kind in self.passable_kinds for el in self.elements], dtype=bool)
@@ -122,6 +117,15 @@ def merge_parts(
         elements=tuple(el for el, _, _ in parts),
         **model_fields,
     )
+
+
+def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 3) unit normals and (F,) plane offsets ``n . v0`` of the triangles."""
+    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
+    normal = np.cross(v1 - v0, v2 - v0)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    return normal, np.einsum("ij,ij->i", normal, v0)
 
 
 def file_sha256(path: str | Path) -> str:

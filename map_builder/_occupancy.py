@@ -12,7 +12,7 @@ import trimesh
 from fleet.config import OccupancyConfig, RobotConfig
 from fleet.mapdb import Occupancy
 
-from ._model import BuildingModel, ModelError
+from ._model import BuildingModel, ModelError, face_planes
 
 log = logging.getLogger(__name__)
 
@@ -73,9 +73,7 @@ def build_occupancy(
         raise ModelError(f"model spans {hi[0]-lo[0]:.0f} x {hi[1]-lo[1]:.0f} m; is it in metres?")
     z0 = model.floor_z
     tris = model.vertices[model.faces]
-    normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    area2 = np.linalg.norm(normal, axis=1)
-    nz = np.divide(np.abs(normal[:, 2]), area2, out=np.zeros(len(tris)), where=area2 > 0)
+    nz = np.abs(face_planes(model.vertices, model.faces)[0][:, 2])  # 0 for degenerate triangles
     zmin, zmax = tris[..., 2].min(axis=1), tris[..., 2].max(axis=1)
 
     floor = np.zeros((rows, cols), np.uint8)

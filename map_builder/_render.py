@@ -21,7 +21,7 @@ import warp as wp
 from fleet import panorama
 from fleet.config import MapConfig
 
-from ._model import BuildingModel
+from ._model import BuildingModel, face_planes
 
 log = logging.getLogger(__name__)
 
@@ -265,15 +265,6 @@ def warp_device(name: str) -> wp.context.Device:
     if device.is_cpu and not wp.is_cpu_available():
         raise ValueError("this Warp build has no CPU compiler; use a cuda device")
     return device
-
-
-def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(F, 3) unit normals and (F,) plane offsets ``n . v0`` of the triangles."""
-    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
-    normal = np.cross(v1 - v0, v2 - v0)
-    length = np.linalg.norm(normal, axis=1, keepdims=True)
-    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
-    return normal, np.einsum("ij,ij->i", normal, v0)
 
 
 _IFC_CASE_SUFFIX = re.compile(r"(StandardCase|ElementedCase)$")

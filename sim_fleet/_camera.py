@@ -19,7 +19,7 @@ import warp as wp
 
 from fleet import panorama
 from map_builder import BuildingModel, RayCaster
-from map_builder._render import face_planes, view_rays
+from map_builder._render import view_rays
 
 # Base albedo by element kind (lower case, without the Ifc prefix); others get DEFAULT_ALBEDO.
 ALBEDO = {
@@ -121,8 +121,6 @@ class SimCamera:
         self.tile_m, self.joint_m = float(tile_m), float(joint_m)
         self.noise_std = float(noise_std)
         dev = self.caster.device
-        normal, _ = face_planes(model.vertices, model.faces.astype(np.int64))
-        self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3, device=dev)
         self.face_albedo = wp.array(element_albedo(model), dtype=wp.float32, device=dev)
         self.local_rays = wp.array(view_rays(camera_matrix, width, height).astype(np.float32), dtype=wp.vec3,
                                    device=dev)
@@ -142,8 +140,9 @@ class SimCamera:
         wp.launch(
             shade_views,
             dim=face.shape,
-            inputs=[face, depth, origins, rotations, self.local_rays, self.face_normal, self.face_albedo, self.light,
-                    self.floor_z - float(self.caster.origin[2]), self.tile_m, self.joint_m, self.noise_std, int(seed)],
+            inputs=[face, depth, origins, rotations, self.local_rays, self.caster.face_normal, self.face_albedo,
+                    self.light, self.floor_z - float(self.caster.origin[2]), self.tile_m, self.joint_m,
+                    self.noise_std, int(seed)],
             outputs=[image],
             device=dev,
         )
