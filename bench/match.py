@@ -1,20 +1,30 @@
-"""Matching benchmark: time per query for global and narrowed search, per template count and batch.
+"""Matching benchmark: time per query for global and narrowed search, per template count, batch and storage.
 
     python bench/match.py                          # this machine's CPU, small sizes
     python bench/match.py --device cuda:0          # a GPU: 396, 1,379, 5,109 and 20,000 templates
 
-Templates are random bytes of the reference panorama size (240 x 1752); the
-brute-force kernel's cost does not depend on their content. Queries carry
-``--edges`` edge pixels. Narrowed search uses the paper's robot setting
-(m_d = 0.3 m, m_theta = 0.15 rad) on a 0.1 m lattice. Needs numpy and warp
-only. Prints a table last.
+Templates are rendered from the built-in floor on a 0.1 m lattice (the paper's
+Table III spacing): the ``count`` lattice points nearest the floor's middle, a
+compact building part of that many templates. Branch and bound prunes on the
+templates' content, so random bytes would not do. Queries are the edges a 70°
+camera sees at random off-lattice poses inside that part (geometric edges,
+no OpenCV needed); narrowed search uses the paper's robot setting
+(m_d = 0.3 m, m_theta = 0.15 rad) around the true pose.
+
+For each count and storage (uint8, 2-bit) it measures, in the same run: global
+search by branch and bound and by brute force (ms per query, agreement of their
+best scores, x-y error of the best template), narrowed search, and the device
+memory. Needs numpy, warp, trimesh, shapely and OpenCV (occupancy). Prints a
+table last; --json writes the numbers.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -23,69 +33,115 @@ import numpy as np  # noqa: E402
 from _timing import timed  # noqa: E402
 import warp as wp  # noqa: E402
 
+from fleet.config import load_config  # noqa: E402
 from fleet.mapdb import MapDatabase, Occupancy  # noqa: E402
-from fleet.panorama import Cylinder  # noqa: E402
+from fleet.panorama import yaw2column  # noqa: E402
 from fleet.query import EdgeQuery, SearchWindow  # noqa: E402
+from map_builder._build import cylinder_of  # noqa: E402
+from map_builder._floorgen import generate_floor  # noqa: E402
+from map_builder._occupancy import build_occupancy, template_positions  # noqa: E402
+from map_builder._render import PanoramaRenderer  # noqa: E402
 from matcher_worker import Matcher  # noqa: E402
 
 
-def synthetic_map(count: int, cylinder: Cylinder, grid_m: float, rng: np.random.Generator) -> MapDatabase:
-    side = math.ceil(math.sqrt(count))
-    xy = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:count] * grid_m
-    templates = rng.integers(0, 256, (count, cylinder.height, cylinder.width), dtype=np.uint8)
-    meta = {"map_id": f"synthetic-{count}", "grid_m": grid_m, "cylinder": vars(cylinder)}
-    occupancy = Occupancy(np.zeros((1, 1), np.uint8), (0.0, 0.0), 0.05)
-    return MapDatabase(Path("."), meta, xy.astype(np.float64), templates, occupancy)
+def building_part(lattice: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` lattice points nearest the lattice's middle, (count, 2)."""
+    middle = np.median(lattice, axis=0)
+    order = np.argsort(np.linalg.norm(lattice - middle, axis=1), kind="stable")
+    return lattice[order[:count]]
 
 
-def random_query(cylinder: Cylinder, edges: int, rng: np.random.Generator) -> EdgeQuery:
-    rows = rng.integers(0, cylinder.height, edges)
-    offsets = rng.integers(-170, 171, edges)  # a 70 degree camera spans about 340 columns
-    pairs = np.unique(np.column_stack([rows, offsets]), axis=0)
-    return EdgeQuery(pairs[:, 0].astype(np.int16), pairs[:, 1].astype(np.int16), edge_fraction=0.05)
+def view_query(edges: np.ndarray, column: int, half_width: int) -> EdgeQuery:
+    """The edges of a (H, W) edge panorama that a camera with its axis at ``column`` sees."""
+    width = edges.shape[1]
+    offsets = np.arange(-half_width, half_width + 1)
+    rows, idx = np.nonzero(edges[:, (column + offsets) % width])
+    return EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), edge_fraction=0.05)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--counts", default=None, help="template counts (default GPU 396,1379,5109,20000; CPU 64)")
+    parser.add_argument("--counts", default=None, help="template counts (default GPU 396,1379,5109,20000; CPU 96,396)")
     parser.add_argument("--batches", default=None, help="batch sizes (default GPU 1,16,256; CPU 1,4)")
-    parser.add_argument("--edges", type=int, default=3000)
+    parser.add_argument("--queries", type=int, default=None, help="queries for agreement and error (default GPU 64, CPU 8)")
+    parser.add_argument("--bits", default="8,2", help="template storage forms to measure")
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--no-global", action="store_true", help="narrowed search only")
+    parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    gpu = wp.get_device(args.device).is_cuda
-    counts = [int(c) for c in (args.counts or ("396,1379,5109,20000" if gpu else "64")).split(",")]
+    device = wp.get_device(args.device)
+    gpu = device.is_cuda
+    counts = [int(c) for c in (args.counts or ("396,1379,5109,20000" if gpu else "96,396")).split(",")]
     batches = [int(b) for b in (args.batches or ("1,16,256" if gpu else "1,4")).split(",")]
-    cylinder = Cylinder.from_camera(320, 240, math.radians(70))
+    n_queries = args.queries or (64 if gpu else 8)
+    config = load_config()
+    cylinder = cylinder_of(config)
+    print(f"device: {device.name} ({args.device}, Warp {wp.config.version}); panorama {cylinder.height} x "
+          f"{cylinder.width}; built-in floor, 0.1 m lattice")
+
+    started = time.perf_counter()
+    model = generate_floor(seed=0)
+    occupancy = build_occupancy(model, config.robot, config.occupancy)
+    part = building_part(template_positions(occupancy, 0.1), max(counts))
+    renderer = PanoramaRenderer(model, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map,
+                                device=args.device)
+    batch = config.map.batch_size_gpu if gpu else config.map.batch_size_cpu
+    templates = np.concatenate([renderer.templates(part[i : i + batch]) for i in range(0, len(part), batch)])
+    print(f"rendered {len(part)} templates in {time.perf_counter() - started:.1f} s")
+
     rng = np.random.default_rng(0)
-    name = wp.get_device(args.device).name
-    print(f"device: {name} ({args.device}, Warp {wp.config.version}), {args.edges} edges per query")
+    half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
     rows = []
     for count in counts:
-        db = synthetic_map(count, cylinder, 0.1, rng)
-        matcher = Matcher(db, device=args.device)
-        for batch in batches:
-            queries = [random_query(cylinder, args.edges, rng) for _ in range(batch)]
-            centres = db.positions[rng.integers(0, count, batch)]
-            windows = [SearchWindow(x, y, rng.uniform(-3, 3), 0.3, 0.15) for x, y in centres]
-            narrowed = timed(lambda: matcher.match(queries, windows), args.repeat)
-            rows.append((count, batch, "narrowed (m_d 0.3 m, m_theta 0.15 rad)", narrowed / batch * 1e3,
-                         batch / narrowed, matcher.device_bytes))
-            if not args.no_global and batch <= 16:
-                brute = timed(lambda: matcher.match(queries, None), max(1, args.repeat // 2))
-                rows.append((count, batch, "global, brute force", brute / batch * 1e3, batch / brute,
-                             matcher.device_bytes))
-        del matcher
+        positions = part[:count]
+        truth_xy = positions[rng.integers(0, count, n_queries)] + rng.uniform(-0.05, 0.05, (n_queries, 2))
+        truth_yaw = rng.uniform(-math.pi, math.pi, n_queries)
+        edges = renderer.edges(truth_xy)
+        queries = [view_query(e, int(round(yaw2column(yaw, cylinder.width))) % cylinder.width, half_width)
+                   for e, yaw in zip(edges, truth_yaw)]
+        keep = [i for i, q in enumerate(queries) if q.size >= 100]
+        queries = [queries[i] for i in keep]
+        truth_xy, truth_yaw = truth_xy[keep], truth_yaw[keep]
+        windows = [SearchWindow(x, y, yaw, 0.3, 0.15) for (x, y), yaw in zip(truth_xy, truth_yaw)]
+        n_edges = int(np.median([q.size for q in queries]))
+        meta = {"map_id": f"floor-part-{count}", "grid_m": 0.1, "cylinder": vars(cylinder)}
+        db = MapDatabase(Path("."), meta, positions.astype(np.float64), templates[:count], occupancy)
+        for bits in [int(b) for b in args.bits.split(",")]:
+            matcher = Matcher(db, device=args.device, bits=bits)
+            brute = Matcher(db, device=args.device, bits=bits, global_search="brute")
+            # Same run, same queries: does branch and bound find brute force's best, and how close is it?
+            fast = matcher.match(queries)
+            slow = brute.match(queries)
+            agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
+            xy_error = float(np.median([math.hypot(f.best.x - x, f.best.y - y) for f, (x, y) in zip(fast, truth_xy)]))
+            common = dict(templates=count, bits=bits, edges=n_edges, device_mb=matcher.device_bytes / 1e6,
+                          template_mb=matcher.store.template_bytes / 1e6, agree=agree, xy_error_m=xy_error)
+            for b in batches:
+                qs, ws = (queries * (b // len(queries) + 1))[:b], (windows * (b // len(windows) + 1))[:b]
+                t = timed(lambda: matcher.match(qs, ws), args.repeat)
+                rows.append(dict(common, batch=b, search="narrowed", ms=t / b * 1e3))
+                if b <= 16:
+                    t = timed(lambda: matcher.match(qs), args.repeat)
+                    rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / b * 1e3))
+                    t = timed(lambda: brute.match(qs), max(1, args.repeat // 2))
+                    rows.append(dict(common, batch=b, search="global, brute force", ms=t / b * 1e3))
+            print(f"{count} templates, {bits}-bit: bound = brute on {agree:.0%} of {len(queries)} queries, "
+                  f"median x-y error {xy_error:.3f} m", flush=True)
+            del matcher, brute
+    if args.json:
+        args.json.write_text(json.dumps({"device": device.name, "rows": rows}, indent=2) + "\n")
     print()
-    print(f"Matching on {name} ({args.device})")
-    print("| templates | batch | search | ms per query | queries/s | template MB on device |")
-    print("|---:|---:|---|---:|---:|---:|")
-    for count, batch, search, ms, qps, nbytes in rows:
-        print(f"| {count:,} | {batch} | {search} | {ms:.3f} | {qps:,.1f} | {nbytes / 1e6:,.0f} |")
+    print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges")
+    print("| templates | storage | batch | search | ms per query | queries/s | bound = brute | x-y error [m] "
+          "| device MB (templates) |")
+    print("|---:|---|---:|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['batch']} | {r['search']} | "
+              f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {r['agree']:.0%} | {r['xy_error_m']:.3f} | "
+              f"{r['device_mb']:,.0f} ({r['template_mb']:,.0f}) |")
     return 0
 
 

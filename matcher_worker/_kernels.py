@@ -5,8 +5,14 @@ Score of template ``t`` at optical-axis column ``k`` (DESIGN.md, Matching)::
     S(t, k) = sum over query edges (i, o) of T_t[i, (k + o) mod W]
 
 as an exact integer; divided by ``255 n`` it is the paper's similarity in [0, 1].
-A batch is flattened into (query, template) pairs, each scored at its query's
-shift range, so one launch serves queries with different windows.
+A batch is flattened into (query, template) pairs, each with its own range of
+shifts, so one launch serves queries with different windows, and the global
+search's bound levels (:mod:`._pyramid`) run through the same kernel: their
+"templates" are max-pooled arrays and their "edges" weighted cells.
+
+Templates are stored either as one uint8 value per pixel or as 2-bit codes,
+four pixels per byte (the low bits hold the leftmost pixel), that a small
+table turns back into values.
 """
 
 from __future__ import annotations
@@ -15,32 +21,49 @@ import numpy as np
 import warp as wp
 
 
+@wp.func
+def template_value(
+    templates: wp.array3d(dtype=wp.uint8), bits: int, levels: wp.array(dtype=wp.int32), t: int, row: int, column: int
+) -> int:
+    if bits == 8:
+        return int(templates[t, row, column])
+    packed = int(templates[t, row, column >> 2])
+    return levels[(packed >> ((column & 3) * 2)) & 3]
+
+
 @wp.kernel
 def score_pairs(
     templates: wp.array3d(dtype=wp.uint8),
+    bits: int,
+    levels: wp.array(dtype=wp.int32),
+    width: int,
     edge_rows: wp.array(dtype=wp.int32),
     edge_offsets: wp.array(dtype=wp.int32),
+    edge_weights: wp.array(dtype=wp.int32),
     edge_start: wp.array(dtype=wp.int32),
     pair_query: wp.array(dtype=wp.int32),
     pair_template: wp.array(dtype=wp.int32),
-    shift_first: wp.array(dtype=wp.int32),
-    shift_count: wp.array(dtype=wp.int32),
+    pair_first: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
     scores: wp.array2d(dtype=wp.int32),
 ):
-    """scores[p, s]: pair p's template at its query's s-th shift; -1 past the query's range."""
+    """scores[p, s]: pair p's template at shift ``pair_first[p] + s``; -1 past the pair's count.
+
+    ``width`` is the number of columns (pixels, not bytes) of a template row; edge
+    offsets lie in (-width, width).
+    """
     p, s = wp.tid()
-    q = pair_query[p]
-    if s >= shift_count[q]:
+    if s >= pair_count[p]:
         scores[p, s] = -1
         return
-    width = templates.shape[2]
-    k = (shift_first[q] + s) % width
+    k = (pair_first[p] + s) % width
+    q = pair_query[p]
     t = pair_template[p]
     total = int(0)
     for e in range(edge_start[q], edge_start[q + 1]):
         # offsets lie in (-W, W): one added W keeps the index non-negative.
         column = (k + edge_offsets[e] + width) % width
-        total += int(templates[t, edge_rows[e], column])
+        total += edge_weights[e] * template_value(templates, bits, levels, t, edge_rows[e], column)
     scores[p, s] = total
 
 
@@ -63,8 +86,67 @@ def best_shift(
     best_index[p] = where
 
 
-def score_reference(template: np.ndarray, rows: np.ndarray, offsets: np.ndarray, columns: np.ndarray) -> np.ndarray:
+@wp.kernel
+def pack_codes(
+    values: wp.array3d(dtype=wp.uint8),
+    code_of_value: wp.array(dtype=wp.int32),
+    first: int,
+    packed: wp.array3d(dtype=wp.uint8),
+):
+    """packed[first + b, r, j]: the 2-bit codes of values[b, r, 4j .. 4j + 3] (past the row's end: 0)."""
+    b, r, j = wp.tid()
+    width = values.shape[2]
+    byte = int(0)
+    for i in range(4):
+        c = 4 * j + i
+        if c < width:
+            byte = byte | (code_of_value[int(values[b, r, c])] << (2 * i))
+    packed[first + b, r, j] = wp.uint8(byte)
+
+
+@wp.kernel
+def pool_shifts(
+    values: wp.array3d(dtype=wp.uint8),
+    value_of: wp.array(dtype=wp.int32),
+    block: int,
+    first: int,
+    pooled: wp.array3d(dtype=wp.uint8),
+):
+    """pooled[first + b, r, m] = max of value_of[values[b, r, c]] over c in [m block, m block + 2 block - 1) mod W.
+
+    ``value_of`` maps a stored value to the one the exact kernel scores (the
+    identity, or a 2-bit code's level), so the pooled maximum bounds that score.
+    """
+    b, r, m = wp.tid()
+    width = values.shape[2]
+    top = int(0)
+    for i in range(2 * block - 1):
+        top = wp.max(top, value_of[int(values[b, r, (m * block + i) % width])])
+    pooled[first + b, r, m] = wp.uint8(top)
+
+
+@wp.kernel
+def group_max(
+    pooled: wp.array3d(dtype=wp.uint8),
+    member_start: wp.array(dtype=wp.int32),
+    members: wp.array(dtype=wp.int32),
+    grouped: wp.array3d(dtype=wp.uint8),
+):
+    """grouped[g, r, m] = max over the group's member templates of pooled[t, r, m]."""
+    g, r, m = wp.tid()
+    top = wp.uint8(0)
+    for i in range(member_start[g], member_start[g + 1]):
+        top = wp.max(top, pooled[members[i], r, m])
+    grouped[g, r, m] = top
+
+
+def score_reference(
+    template: np.ndarray, rows: np.ndarray, offsets: np.ndarray, columns: np.ndarray, weights: np.ndarray | None = None
+) -> np.ndarray:
     """numpy reference: (len(columns),) int64 scores of one (H, W) template at optical-axis ``columns``."""
     width = template.shape[1]
     cols = (np.asarray(columns)[:, None] + np.asarray(offsets, np.int64)[None, :]) % width
-    return template[np.asarray(rows, np.int64)[None, :], cols].astype(np.int64).sum(axis=1)
+    values = template[np.asarray(rows, np.int64)[None, :], cols].astype(np.int64)
+    if weights is not None:
+        values = values * np.asarray(weights, np.int64)[None, :]
+    return values.sum(axis=1)

@@ -13,7 +13,8 @@ from fleet.mapdb import MapDatabase
 from fleet.panorama import column2yaw
 from fleet.query import EdgeQuery, SearchWindow
 
-from ._kernels import best_shift, score_pairs
+from ._search import EdgeSet, global_search, score
+from ._store import template_store_bytes, upload
 
 log = logging.getLogger(__name__)
 
@@ -66,35 +67,43 @@ def wrap_angle(angle: float) -> float:
 
 
 class Matcher:
-    """Scores queries against a map's templates, brute force over each query's window.
+    """Scores queries against a map's templates: narrowed windows by brute force, global by branch and bound.
 
     Args:
         db: an opened map database.
         device: Warp device, ``cpu`` or ``cuda:N``.
+        bits: 8 keeps the templates' uint8 values; 2 stores 2-bit codes (a quarter
+            of the bytes; see :func:`two_bit_levels`).
+        global_search: ``"bound"`` (branch and bound, same best pose) or ``"brute"``.
 
     Raises:
-        ValueError: the device does not exist, or the templates do not fit in its memory.
+        ValueError: the device does not exist, the templates do not fit in its
+            memory, or an option is unknown.
     """
 
-    def __init__(self, db: MapDatabase, *, device: str = "cpu"):
+    def __init__(self, db: MapDatabase, *, device: str = "cpu", bits: int = 8, global_search: str = "bound"):
         wp.init()
         present = [str(d) for d in wp.get_devices()]
         if device not in present:
             raise ValueError(f"Warp device {device!r} is not available here; devices: {', '.join(present)}")
+        if global_search not in ("bound", "brute"):
+            raise ValueError(f"global_search must be 'bound' or 'brute', got {global_search!r}")
         self.device = wp.get_device(device)
         self.db = db
         self.width = db.cylinder.width
         self.positions = np.asarray(db.positions)
-        need = int(db.templates.nbytes)
+        self.global_search = global_search
+        count, height, width = db.templates.shape
+        need = template_store_bytes(count, height, width, bits=bits)
         if self.device.is_cuda and need > 0.9 * self.device.free_memory:
             raise ValueError(
-                f"map {db.map_id} needs {need / 2**30:.2f} GiB for its templates; {device} has "
+                f"map {db.map_id} needs {need / 2**30:.2f} GiB on the device; {device} has "
                 f"{self.device.free_memory / 2**30:.2f} GiB free"
             )
-        # On the CPU the memory-mapped file itself backs the array; on a GPU it is copied once.
-        self.templates = wp.array(np.ascontiguousarray(db.templates), dtype=wp.uint8, device=self.device)
-        self.device_bytes = need
-        log.info("map %s on %s: %d templates, %.1f MB", db.map_id, self.device, db.template_count, need / 1e6)
+        self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits)
+        self.device_bytes = self.store.device_bytes
+        log.info("map %s on %s: %d templates at %d bits, %.1f MB with bound levels", db.map_id, self.device,
+                 count, bits, self.device_bytes / 1e6)
 
     def match(
         self,
@@ -104,8 +113,9 @@ class Matcher:
         top_k: int = 5,
         min_separation_m: float = 0.5,
         refine_xy: bool = False,
+        keep_ratio: float = 0.9,
     ) -> list[MatchResult]:
-        """Best pose and up to ``top_k`` distinct hypotheses for each query, in one launch.
+        """Best pose and up to ``top_k`` distinct hypotheses for each query.
 
         Args:
             queries: edge queries on this map's cylinder.
@@ -116,88 +126,87 @@ class Matcher:
             refine_xy: move the pose between grid points by a quadratic through the
                 3 x 3 neighbours' scores. Off by default: on the 64 x 48 test maps it
                 did not beat the grid pose (see the matcher issue's notes).
+            keep_ratio: global search scores exactly every hypothesis above this
+                share of the best; those below may be missing from ``hypotheses``.
         """
         windows = list(windows) if windows is not None else [None] * len(queries)
         if len(windows) != len(queries):
             raise ValueError(f"{len(queries)} queries but {len(windows)} windows")
-        pair_query, pair_template, shift_first, shift_count, edge_start = [], [], [], [], [0]
-        rows, offsets, status = [], [], []
+        status, narrowed, wide = [], [], []
         for q, (query, window) in enumerate(zip(queries, windows)):
-            if window is None:
-                chosen = np.arange(len(self.positions))
-                first, count = 0, self.width
-            else:
+            chosen = None
+            if window is not None:
                 chosen = np.flatnonzero(window.template_mask(self.positions))
-                camera_window = SearchWindow(window.x, window.y, window.yaw + query.yaw_offset_rad,
-                                             window.m_d, window.m_theta)
-                first, count = camera_window.shift_range(self.width)
-            status.append("ok" if len(chosen) and query.size else ("empty_query" if len(chosen) else "empty_window"))
-            if status[-1] != "ok":
-                chosen = chosen[:0]
-            pair_query.append(np.full(len(chosen), q, np.int32))
-            pair_template.append(chosen.astype(np.int32))
-            shift_first.append(first)
-            shift_count.append(count)
-            rows.append(query.rows.astype(np.int32))
-            offsets.append(query.offsets.astype(np.int32))
-            edge_start.append(edge_start[-1] + query.size)
-        pair_query = np.concatenate(pair_query) if pair_query else np.zeros(0, np.int32)
-        pair_template = np.concatenate(pair_template) if pair_template else np.zeros(0, np.int32)
+            if chosen is not None and len(chosen) == 0:
+                status.append("empty_window")
+            elif query.size == 0:
+                status.append("empty_query")
+            else:
+                status.append("ok")
+                if window is None and self.global_search == "bound":
+                    wide.append(q)
+                else:
+                    narrowed.append((q, chosen, window))
         results = [MatchResult(status=s) for s in status]
-        if len(pair_query) == 0:
+        exact_edges = EdgeSet.build([(q.rows, q.offsets, np.ones(q.size)) for q in queries], self.device)
+        parts = []
+        if narrowed:
+            parts.append(self._narrowed(queries, narrowed, exact_edges))
+        if wide:
+            found = global_search(self.store, [(queries[q].rows, queries[q].offsets) for q in wide],
+                                  keep_ratio=keep_ratio)
+            parts.append((np.asarray(wide)[found.query], found.template, found.score, found.column))
+        if not parts:
             return results
-
-        best, where = self._score(rows, offsets, edge_start, pair_query, pair_template, shift_first, shift_count)
-
+        pair_query, pair_template, best, column = (np.concatenate(a) for a in zip(*parts))
+        order = np.lexsort((-best, pair_query))
+        pair_query, pair_template, best, column = pair_query[order], pair_template[order], best[order], column[order]
         bounds = np.searchsorted(pair_query, np.arange(len(queries) + 1))
         for q, query in enumerate(queries):
             lo, hi = bounds[q], bounds[q + 1]
             if lo == hi:
                 continue
-            order = lo + np.argsort(-best[lo:hi], kind="stable")
             kept: list[Hypothesis] = []
-            for p in order:
+            for p in range(lo, hi):
                 t = int(pair_template[p])
                 xy = self.positions[t]
                 if any(math.hypot(xy[0] - h.x, xy[1] - h.y) < min_separation_m for h in kept):
                     continue
-                column = (shift_first[q] + int(where[p])) % self.width
-                yaw = wrap_angle(float(column2yaw(column, self.width)) - query.yaw_offset_rad)
+                yaw = wrap_angle(float(column2yaw(int(column[p]), self.width)) - query.yaw_offset_rad)
                 kept.append(Hypothesis(float(xy[0]), float(xy[1]), yaw, float(best[p]) / (255.0 * query.size),
-                                       t, column))
+                                       t, int(column[p])))
                 if len(kept) == top_k:
                     break
-            results[q] = MatchResult("ok", tuple(kept), templates_scored=hi - lo, shifts_scored=shift_count[q])
-        return self._refine(results, queries, rows, offsets, edge_start, refine_xy=refine_xy)
+            scored = len(self.positions) if windows[q] is None else hi - lo
+            results[q] = MatchResult("ok", tuple(kept), templates_scored=scored,
+                                     shifts_scored=self.width if windows[q] is None else self._shifts(query, windows[q])[1])
+        return self._refine(results, queries, exact_edges, refine_xy=refine_xy)
 
-    def _score(self, rows, offsets, edge_start, pair_query, pair_template, shift_first, shift_count, *, full=False):
-        """One launch of the scoring kernel; per pair the best score and shift (or all scores)."""
-        dev = self.device
-        scores = wp.empty((len(pair_query), max(shift_count)), dtype=wp.int32, device=dev)
-        wp.launch(
-            score_pairs,
-            dim=scores.shape,
-            inputs=[
-                self.templates,
-                wp.array(np.concatenate(rows), dtype=wp.int32, device=dev),
-                wp.array(np.concatenate(offsets), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(edge_start, np.int32), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(pair_query, np.int32), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(pair_template, np.int32), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(shift_first, np.int32), dtype=wp.int32, device=dev),
-                wp.array(np.asarray(shift_count, np.int32), dtype=wp.int32, device=dev),
-            ],
-            outputs=[scores],
-            device=dev,
-        )
-        if full:
-            return scores.numpy()
-        best = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
-        where = wp.empty(len(pair_query), dtype=wp.int32, device=dev)
-        wp.launch(best_shift, dim=len(pair_query), inputs=[scores], outputs=[best, where], device=dev)
-        return best.numpy(), where.numpy()
+    def _shifts(self, query: EdgeQuery, window: SearchWindow | None) -> tuple[int, int]:
+        if window is None:
+            return 0, self.width
+        camera_window = SearchWindow(window.x, window.y, window.yaw + query.yaw_offset_rad, window.m_d, window.m_theta)
+        return camera_window.shift_range(self.width)
 
-    def _refine(self, results, queries, rows, offsets, edge_start, *, refine_xy, span=2, temperature=0.01):
+    def _narrowed(self, queries, jobs, edges):
+        """Brute force over each job's templates (all, without a window) and shift range."""
+        pair_query, pair_template, first, count = [], [], [], []
+        for q, chosen, window in jobs:
+            chosen = np.arange(len(self.positions)) if chosen is None else chosen
+            f, c = self._shifts(queries[q], window)
+            pair_query.append(np.full(len(chosen), q))
+            pair_template.append(chosen)
+            first.append(np.full(len(chosen), f))
+            count.append(np.full(len(chosen), c))
+        pair_query, pair_template, first, count = (np.concatenate(a) for a in (pair_query, pair_template, first, count))
+        best, where = self._exact(edges, pair_query, pair_template, first, count)
+        return pair_query, pair_template, best, (first + where) % self.width
+
+    def _exact(self, edges, pair_query, pair_template, first, count, *, full=False):
+        return score(self.store.values, bits=self.store.bits, levels=self.store.levels, width=self.width, edges=edges,
+                     pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full)
+
+    def _refine(self, results, queries, edges, *, refine_xy, span=2, temperature=0.01):
         """Sub-grid, sub-shift pose, covariance and ambiguity for every ``ok`` result (one launch)."""
         grid = self.db.grid_m
         jobs = []
@@ -211,10 +220,8 @@ class Matcher:
             return results
         pair_query = np.concatenate([np.full(len(near), q, np.int32) for q, near in jobs])
         pair_template = np.concatenate([near for _, near in jobs]).astype(np.int32)
-        first = [(results[q].best.column - span) % self.width if results[q].status == "ok" else 0
-                 for q in range(len(results))]
-        count = [2 * span + 1] * len(results)
-        scores = self._score(rows, offsets, edge_start, pair_query, pair_template, first, count, full=True)
+        first = np.array([(results[q].best.column - span) % self.width for q in pair_query])
+        scores = self._exact(edges, pair_query, pair_template, first, np.full(len(first), 2 * span + 1), full=True)
         step = 2 * math.pi / self.width
         offset = 0
         for q, near in jobs:

@@ -12,6 +12,8 @@ from fleet.panorama import Cylinder, column2yaw
 from fleet.query import EdgeQuery, SearchWindow
 from matcher_worker import Matcher, score_reference
 from matcher_worker._kernels import best_shift, score_pairs
+from matcher_worker._search import global_search
+from matcher_worker._store import two_bit_levels
 
 
 def _random_db(tmp_path, rng, count=9, height=12, width=66):
@@ -32,32 +34,67 @@ def _random_query(rng, height, width, n):
     return EdgeQuery(pairs[:, 0].astype(np.int16), pairs[:, 1].astype(np.int16), edge_fraction=0.05)
 
 
+def _launch_scores(device, templates, queries, pair_query, pair_template, firsts, counts, *, bits=8, levels=(0, 1, 2, 3),
+                   width=None, weights=None):
+    arr = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
+    width = width or templates.shape[2]
+    weights = weights if weights is not None else [np.ones(q.size) for q in queries]
+    edge_start = np.cumsum([0] + [q.size for q in queries])
+    scores = wp.empty((len(pair_query), int(max(counts))), dtype=wp.int32, device=device)
+    wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
+        wp.array(np.ascontiguousarray(templates), dtype=wp.uint8, device=device), bits, arr(levels), width,
+        arr(np.concatenate([q.rows for q in queries])), arr(np.concatenate([q.offsets for q in queries])),
+        arr(np.concatenate(weights)), arr(edge_start), arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
+    return scores
+
+
 def test_kernel_scores_equal_numpy_reference(tmp_path, device):
     rng = np.random.default_rng(11)
     db = _random_db(tmp_path, rng)
     h, w = db.cylinder.height, db.cylinder.width
     queries = [_random_query(rng, h, w, n) for n in (1, 40, 300)]
-    firsts, counts = np.array([0, 60, 5], np.int32), np.array([w, 13, 1], np.int32)  # 60 + 13 wraps the seam
+    weights = [rng.integers(1, 5, q.size) for q in queries]
     pair_query = np.repeat(np.arange(3), db.template_count).astype(np.int32)
     pair_template = np.tile(np.arange(db.template_count), 3).astype(np.int32)
-    edge_start = np.cumsum([0] + [q.size for q in queries]).astype(np.int32)
-    scores = wp.empty((len(pair_query), w), dtype=wp.int32, device=device)
-    arr = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
-    wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
-        wp.array(np.asarray(db.templates), dtype=wp.uint8, device=device),
-        arr(np.concatenate([q.rows for q in queries])), arr(np.concatenate([q.offsets for q in queries])),
-        arr(edge_start), arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
+    # Each pair its own range: all W, 13 across the seam, a single shift.
+    firsts = rng.choice([0, 60, 5], len(pair_query))
+    counts = np.select([firsts == 0, firsts == 60], [w, 13], 1)
+    scores = _launch_scores(device, db.templates, queries, pair_query, pair_template, firsts, counts, weights=weights)
     got = scores.numpy()
     for p, (q, t) in enumerate(zip(pair_query, pair_template)):
-        columns = (firsts[q] + np.arange(counts[q])) % w
-        expected = score_reference(db.templates[t], queries[q].rows, queries[q].offsets, columns)
-        np.testing.assert_array_equal(got[p, : counts[q]], expected)
-        assert np.all(got[p, counts[q]:] == -1)
+        columns = (firsts[p] + np.arange(counts[p])) % w
+        expected = score_reference(db.templates[t], queries[q].rows, queries[q].offsets, columns, weights[q])
+        np.testing.assert_array_equal(got[p, : counts[p]], expected)
+        assert np.all(got[p, counts[p]:] == -1)
     best = wp.empty(len(pair_query), dtype=wp.int32, device=device)
     where = wp.empty(len(pair_query), dtype=wp.int32, device=device)
     wp.launch(best_shift, dim=len(pair_query), inputs=[scores], outputs=[best, where], device=device)
     np.testing.assert_array_equal(best.numpy(), got.max(axis=1))
     np.testing.assert_array_equal(where.numpy(), got.argmax(axis=1))
+
+
+def test_two_bit_codes_score_as_their_levels(tmp_path, device):
+    """Packed 2-bit templates score exactly like the uint8 templates of their levels."""
+    from matcher_worker._kernels import pack_codes
+
+    rng = np.random.default_rng(5)
+    db = _random_db(tmp_path, rng, width=67)  # not a multiple of 4: the last byte is partly padding
+    h, w = db.cylinder.height, db.cylinder.width
+    levels, code_of_value = two_bit_levels(np.bincount(db.templates.ravel(), minlength=256))
+    assert levels[0] == 0 and np.all(np.diff(levels) > 0) and code_of_value[0] == 0 and np.all(code_of_value[1:] > 0)
+    packed = wp.zeros((db.template_count, h, -(-w // 4)), dtype=wp.uint8, device=device)
+    wp.launch(pack_codes, dim=packed.shape, device=device, outputs=[packed], inputs=[
+        wp.array(np.asarray(db.templates), dtype=wp.uint8, device=device),
+        wp.array(code_of_value, dtype=wp.int32, device=device), 0])
+    dequantized = levels[code_of_value[db.templates]]
+    queries = [_random_query(rng, h, w, 200)]
+    pair_template = np.arange(db.template_count)
+    firsts, counts = np.zeros(db.template_count), np.full(db.template_count, w)
+    got = _launch_scores(device, packed.numpy(), queries, np.zeros(db.template_count), pair_template, firsts, counts,
+                         bits=2, levels=levels, width=w).numpy()
+    for t in pair_template:
+        expected = score_reference(dequantized[t], queries[0].rows, queries[0].offsets, np.arange(w))
+        np.testing.assert_array_equal(got[t], expected)
 
 
 def test_search_window_shift_range():
@@ -127,8 +164,12 @@ def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, t
         assert math.isclose(result.best.yaw, (yaw + math.pi) % (2 * math.pi) - math.pi, abs_tol=1e-9)
     assert full.templates_scored == db.template_count and full.shifts_scored == db.cylinder.width
     assert narrowed.templates_scored < 40 and narrowed.shifts_scored < 30
-    xy = np.array([[h.x, h.y] for h in full.hypotheses])
-    assert len(xy) >= 2 and np.min(np.linalg.norm(xy[1:] - xy[0], axis=1)) >= 0.5  # distinct
+    # Brute force ranks every template; the bound search only those within keep_ratio of the best.
+    (ranked,) = Matcher(db, device=device, global_search="brute").match([query])
+    xy = np.array([[h.x, h.y] for h in ranked.hypotheses])
+    assert len(xy) == 5 and np.min(np.linalg.norm(xy[1:] - xy[0], axis=1)) >= 0.5  # distinct
+    assert ranked.best == full.best
+    assert all(h.score >= 0.9 * full.best.score for h in full.hypotheses)
 
 
 def test_empty_window_and_bad_device(box_map):
@@ -174,3 +215,30 @@ def test_refinement_stays_local_with_a_proper_covariance(box_map, box_room):
         # Sub-shift: at most half a column from the best shift.
         assert abs((result.pose[2] - result.best.yaw + np.pi) % (2 * np.pi) - np.pi) <= np.pi / db.cylinder.width + 1e-12
     assert checked >= 6
+
+
+@pytest.mark.parametrize("bits", [8, 2])
+def test_bound_search_finds_the_brute_force_maximum(box_map, device, bits):
+    """Branch and bound returns brute force's best score, reading far fewer template values."""
+    db, edges = box_map
+    rng = np.random.default_rng(3)
+    bound = Matcher(db, device=device, bits=bits)
+    brute = Matcher(db, device=device, bits=bits, global_search="brute")
+    queries = []
+    for template in rng.choice(db.template_count, 6, replace=False):
+        neighbour = edges[min(template + 1, db.template_count - 1)]  # seen a grid step away
+        queries.append(_view_query(neighbour, int(rng.integers(db.cylinder.width)), 35))
+    queries = [q for q in queries if q.size]
+    values = np.asarray(db.templates)
+    if bits == 2:
+        levels, code_of_value = two_bit_levels(np.bincount(values[:64].ravel(), minlength=256))
+        values = levels[code_of_value[values]]
+    for query, fast, slow in zip(queries, bound.match(queries, keep_ratio=1.0), brute.match(queries)):
+        assert fast.best.score == slow.best.score  # a tie may pick another template or shift of that score
+        at_fast = score_reference(values[fast.best.template], query.rows, query.offsets, [fast.best.column])[0]
+        assert at_fast == round(slow.best.score * 255 * query.size)
+    found = global_search(bound.store, [(q.rows, q.offsets) for q in queries], keep_ratio=1.0)
+    brute_reads = db.template_count * db.cylinder.width * sum(q.size for q in queries)
+    assert found.exact_reads + found.bound_reads < brute_reads / 4  # the bounds did prune
+    h, w = db.cylinder.height, db.cylinder.width
+    assert bound.store.template_bytes == db.template_count * h * (w if bits == 8 else -(-w // 4))

@@ -1,0 +1,217 @@
+"""Exact scoring of (query, template, shift range) pairs, and the branch-and-bound global search.
+
+Global search must find, for each query, the template and shift of the highest
+exact score over all N templates and W shifts. Brute force costs N W n edge
+reads. Branch and bound gets the same maximum from far fewer:
+
+1. **coarse bounds** for every (template group, shift block) of the coarsest
+   level of :mod:`._store`: the query's edges merged into (row, B-column cell)
+   counts, scored on the level's pooled maxima. Cost about
+   N / group * W / B * cells, a fraction of a percent of brute force.
+2. **a lower bound**: the few highest-bounded blocks of each level, followed down
+   to exact scores.
+3. **finer bounds**, level by level, for the children of each block whose bound
+   reaches ``keep_ratio`` times the lower bound, and at last **exact scores**
+   of the finest surviving blocks.
+
+A block whose upper bound is below the best exact score found cannot hold the
+maximum, so the best pose equals brute force's (ties aside); every hypothesis
+scoring at least ``keep_ratio`` times the best is scored exactly, too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ._kernels import best_shift, score_pairs
+from ._store import TemplateStore
+
+
+@dataclass
+class EdgeSet:
+    """Several queries' (row, offset, weight) edges, concatenated, on a device."""
+
+    rows: wp.array
+    offsets: wp.array
+    weights: wp.array
+    start: wp.array
+
+    @classmethod
+    def build(cls, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], device) -> "EdgeSet":
+        def cat(i):
+            return np.concatenate([np.asarray(p[i], np.int32) for p in parts]) if parts else np.zeros(0, np.int32)
+
+        start = np.cumsum([0] + [len(p[0]) for p in parts]).astype(np.int32)
+        return cls(*(wp.array(a, dtype=wp.int32, device=device) for a in (cat(0), cat(1), cat(2), start)))
+
+
+def query_cells(rows: np.ndarray, offsets: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edges merged per (row, ``block``-column cell of their offset): ``(rows, cells, counts)``."""
+    cells = np.floor_divide(np.asarray(offsets, np.int64), block)
+    keys, counts = np.unique(np.asarray(rows, np.int64) * 1_000_000 + (cells + 500_000), return_counts=True)
+    return keys // 1_000_000, keys % 1_000_000 - 500_000, counts
+
+
+def score(
+    source: wp.array,
+    *,
+    bits: int,
+    levels: wp.array,
+    width: int,
+    edges: EdgeSet,
+    pair_query: np.ndarray,
+    pair_template: np.ndarray,
+    pair_first: np.ndarray,
+    pair_count: np.ndarray,
+    full: bool = False,
+):
+    """One launch over all pairs: per pair its best score and shift index, or (``full``) all its scores."""
+    device = source.device
+    pairs = len(pair_query)
+    span = int(np.max(pair_count)) if pairs else 1
+    scores = wp.empty((pairs, span), dtype=wp.int32, device=device)
+    if pairs:
+        wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
+            source, bits, levels, width, edges.rows, edges.offsets, edges.weights, edges.start,
+            *(wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)
+              for a in (pair_query, pair_template, pair_first, pair_count))])
+    if full:
+        return scores.numpy()
+    best = wp.empty(pairs, dtype=wp.int32, device=device)
+    where = wp.empty(pairs, dtype=wp.int32, device=device)
+    if pairs:
+        wp.launch(best_shift, dim=pairs, inputs=[scores], outputs=[best, where], device=device)
+    return best.numpy(), where.numpy()
+
+
+@dataclass
+class Candidates:
+    """Exactly scored (query, template) pairs: each template's best score and optical-axis column."""
+
+    query: np.ndarray
+    template: np.ndarray
+    score: np.ndarray
+    column: np.ndarray
+    bound_reads: int = 0  # edge reads spent on bounds, for the benchmark
+    exact_reads: int = 0  # edge reads spent on exact scores
+
+
+def _best_per_template(query, template, best, column) -> tuple[np.ndarray, ...]:
+    """Keeps, per (query, template), the highest score (and its column)."""
+    order = np.lexsort((-best, template, query))
+    query, template, best, column = query[order], template[order], best[order], column[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (query[1:] != query[:-1]) | (template[1:] != template[:-1])
+    return query[first], template[first], best[first], column[first]
+
+
+def _top_per_query(query: np.ndarray, value: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` highest ``value`` of each query."""
+    order = np.lexsort((-value, query))
+    starts = np.searchsorted(query[order], query[order], side="left")
+    return order[np.arange(len(order)) - starts < k]
+
+
+def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For rows with ``counts`` children each: (parent row, child rank) of every child."""
+    parent = np.repeat(np.arange(len(counts)), counts)
+    return parent, np.arange(len(parent)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+class _Search:
+    """The levels of one batch's branch and bound; candidates are (query, group, block) rows."""
+
+    def __init__(self, store: TemplateStore, queries):
+        self.store = store
+        device = store.values.device
+        self.edges = [EdgeSet.build([query_cells(r, o, level.block) for r, o in queries], device)
+                      for level in store.bounds]
+        self.cell_counts = [np.diff(e.start.numpy()) for e in self.edges]
+        self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r))) for r, o in queries], device)
+        self.edge_counts = np.array([len(r) for r, _ in queries])
+        self.bound_reads = self.exact_reads = 0
+        # Children of each group in the next level's groups (the last level's in templates).
+        self.children = []
+        for level, finer in zip(store.bounds, store.bounds[1:] + [None]):
+            group_of_finer = finer.group_of if finer is not None else np.arange(len(level.group_of))
+            pairs = np.unique(np.column_stack([level.group_of, group_of_finer]), axis=0)
+            start = np.searchsorted(pairs[:, 0], np.arange(len(level.member_start)))
+            self.children.append((start, pairs[:, 1]))
+
+    def bounds(self, l: int, query, group, first, count):
+        """Level ``l`` bounds of each row's blocks ``first .. first + count``, flattened to rows."""
+        level = self.store.bounds[l]
+        scores = score(level.pooled, bits=8, levels=self.store.levels, width=self.store.width // level.block,
+                       edges=self.edges[l], pair_query=query, pair_template=group, pair_first=first,
+                       pair_count=count, full=True)
+        self.bound_reads += int(np.sum(self.cell_counts[l][query] * count))
+        row, rank = _expand(count)
+        return query[row], group[row], first[row] + rank, scores[row, rank].astype(np.int64)
+
+    def refine(self, l: int, query, group, block):
+        """Rows of level ``l`` -> their children's rows at level ``l + 1`` (bounds, or exact scores past the last)."""
+        start, children = self.children[l]
+        counts = start[group + 1] - start[group]
+        row, rank = _expand(counts)
+        child = children[start[group[row]] + rank]
+        ratio = self.store.bounds[l].block // (self.store.bounds[l + 1].block if l + 1 < len(self.store.bounds) else 1)
+        first, count = block[row] * ratio, np.full(len(row), ratio)
+        if l + 1 < len(self.store.bounds):
+            return self.bounds(l + 1, query[row], child, first, count)
+        return self.exact(query[row], child, first, count)
+
+    def exact(self, query, template, first, count):
+        store = self.store
+        best, where = score(store.values, bits=store.bits, levels=store.levels, width=store.width,
+                            edges=self.exact_edges, pair_query=query, pair_template=template, pair_first=first,
+                            pair_count=count)
+        self.exact_reads += int(np.sum(self.edge_counts[query] * count))
+        return query, template, (first + where) % store.width, best.astype(np.int64)
+
+
+def global_search(
+    store: TemplateStore,
+    queries: list[tuple[np.ndarray, np.ndarray]],
+    *,
+    keep_ratio: float = 0.9,
+    seeds: int = 64,
+) -> Candidates:
+    """Branch and bound over all templates and shifts for each ``(rows, offsets)`` query.
+
+    Args:
+        keep_ratio: blocks bounded below ``keep_ratio`` times the best exact score
+            are dropped; 1 keeps only what can hold the maximum.
+        seeds: per query and level, the highest-bounded blocks followed down to
+            exact scores for the first lower bound.
+    """
+    if not 0 < keep_ratio <= 1:
+        raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
+    search = _Search(store, queries)
+    nq, levels = len(queries), len(store.bounds)
+    groups = len(store.bounds[0].member_start) - 1
+    blocks = store.width // store.bounds[0].block
+    query = np.repeat(np.arange(nq), groups)
+    top = search.bounds(0, query, np.tile(np.arange(groups), nq), np.zeros_like(query), np.full_like(query, blocks))
+
+    # A first lower bound: follow each level's best few blocks down to exact scores.
+    rows = top
+    for l in range(levels):
+        keep = _top_per_query(rows[0], rows[3], seeds * 4 ** (levels - 1 - l))
+        rows = search.refine(l, rows[0][keep], rows[1][keep], rows[2][keep])
+    seeded = rows
+    lower = np.zeros(nq, np.int64)
+    np.maximum.at(lower, seeded[0], seeded[3])
+    threshold = np.floor(keep_ratio * lower).astype(np.int64)
+
+    # Branch and bound: refine every block whose bound reaches the threshold.
+    rows = top
+    for l in range(levels):
+        keep = rows[3] >= threshold[rows[0]]
+        rows = search.refine(l, rows[0][keep], rows[1][keep], rows[2][keep])
+    q, t, c, s = (np.concatenate([a, b]) for a, b in zip(rows, seeded))
+    q, t, s, c = _best_per_template(q, t, s, c)
+    keep = s >= threshold[q]
+    return Candidates(q[keep], t[keep], s[keep], c[keep], search.bound_reads, search.exact_reads)

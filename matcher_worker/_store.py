@@ -1,0 +1,202 @@
+"""A map's templates on one Warp device: the exact values (uint8 or 2-bit codes) and the bound levels.
+
+The global search (:mod:`._search`) prunes with upper-bound levels built here
+once per map. At a level of shift block ``B``, ``pooled[t, r, m]`` is the largest
+value in columns ``[m B, m B + 2 B - 1)`` of row ``r``: for any shift in block
+``m`` and any query edge whose offset lies in one ``B``-column cell, it is at
+least what the exact score adds, so the cell's edge count times it bounds the
+block. A level may also take the maximum over a ``side`` x ``side`` group of
+neighbouring lattice templates, so one bound covers the whole group.
+
+Block sizes divide the panorama width so that blocks tile the circle exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ._kernels import group_max, pack_codes, pool_shifts
+
+log = logging.getLogger(__name__)
+
+UPLOAD_CHUNK = 512  # templates per host -> device copy while building the levels
+
+
+def two_bit_levels(histogram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """4 levels and the (256,) code of each value for a 2-bit form of templates.
+
+    Zero stays zero (most pixels, and the score of a miss); the nonzero values
+    get three levels by a weighted 1-D k-means over their ``histogram`` (256,),
+    and never round to zero, so the dilation's halo keeps its support.
+
+    Returns:
+        ``levels`` (4,) int32 and ``code_of_value`` (256,) int32.
+    """
+    values = np.arange(1, 256, dtype=np.float64)
+    weights = np.asarray(histogram[1:], np.float64)
+    if weights.sum() == 0:
+        weights = np.ones_like(values)
+    cumulative = np.cumsum(weights) / weights.sum()
+    centres = np.interp([1 / 6, 1 / 2, 5 / 6], cumulative, values)
+    for _ in range(50):
+        nearest = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
+        updated = np.array([np.average(values[nearest == k], weights=weights[nearest == k] + 1e-12)
+                            if np.any(nearest == k) else centres[k] for k in range(3)])
+        if np.allclose(updated, centres):
+            break
+        centres = updated
+    levels = np.concatenate([[0], np.sort(np.rint(centres))]).astype(np.int32)
+    code_of_value = np.zeros(256, np.int32)
+    code_of_value[1:] = 1 + np.argmin(np.abs(values[:, None] - levels[None, 1:]), axis=1)
+    return levels, code_of_value
+
+
+def lattice_groups(positions: np.ndarray, grid_m: float, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Templates grouped by ``side`` x ``side`` cells of their lattice.
+
+    Args:
+        positions: (N, 2) template positions on a lattice of spacing ``grid_m``.
+
+    Returns:
+        ``member_start`` (G + 1,) and ``members`` (N,) int32: group g holds
+        ``members[member_start[g]:member_start[g + 1]]``.
+    """
+    cells = np.rint((positions - positions.min(axis=0)) / grid_m).astype(np.int64) // side
+    key = cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]
+    members = np.argsort(key, kind="stable").astype(np.int32)
+    _, counts = np.unique(key[members], return_counts=True)
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), members
+
+
+DEFAULT_LEVELS = ((2, 24), (2, 8), (1, 8))  # (lattice group side, shift block), coarse to fine
+
+
+@dataclass
+class BoundLevel:
+    """Upper bounds of one level: a block of ``block`` shifts for a group of ``side`` x ``side`` templates.
+
+    Attributes:
+        pooled: (G, H, W / block) uint8, the group's maximum over its members of
+            each row's largest value in columns ``[m block, m block + 2 block - 1)``.
+        member_start, members: the groups (see :func:`lattice_groups`), on the host.
+        group_of: (N,) the group of each template.
+    """
+
+    side: int
+    block: int
+    pooled: wp.array
+    member_start: np.ndarray
+    members: np.ndarray
+    group_of: np.ndarray
+
+
+@dataclass
+class TemplateStore:
+    """Templates and their bound levels on ``device``.
+
+    Attributes:
+        values: (N, H, W) uint8, or (N, H, ceil(W / 4)) uint8 of 2-bit codes.
+        bits: 8 or 2.
+        levels: (4,) int32 value of each 2-bit code (unused at 8 bits).
+        width: W, the panorama width in pixels.
+        bounds: the bound levels, coarse to fine; each level's groups and blocks
+            nest in the previous level's.
+    """
+
+    values: wp.array
+    bits: int
+    levels: wp.array
+    width: int
+    bounds: list[BoundLevel]
+
+    @property
+    def device_bytes(self) -> int:
+        return self.template_bytes + sum(int(level.pooled.capacity) for level in self.bounds)
+
+    @property
+    def template_bytes(self) -> int:
+        return int(self.values.capacity)
+
+
+def level_blocks(width: int, levels=DEFAULT_LEVELS) -> list[tuple[int, int]]:
+    """``levels`` with each block the largest divisor of ``width`` (and of the coarser level's block) it allows."""
+    out, previous = [], width
+    for side, at_most in levels:
+        block = max(d for d in range(1, min(at_most, previous) + 1) if width % d == 0 and previous % d == 0)
+        out.append((side, block))
+        previous = block
+    return out
+
+
+def template_store_bytes(count: int, height: int, width: int, *, bits: int, levels=DEFAULT_LEVELS) -> int:
+    """Device bytes :func:`upload` will need at most (groups counted as one per template)."""
+    values = count * height * (width if bits == 8 else -(-width // 4))
+    return values + sum(count * height * (width // block) for _, block in level_blocks(width, levels))
+
+
+def upload(
+    templates: np.ndarray,
+    positions: np.ndarray,
+    grid_m: float,
+    *,
+    device: wp.context.Device,
+    bits: int = 8,
+    levels=DEFAULT_LEVELS,
+) -> TemplateStore:
+    """Copies ``templates`` (N, H, W) uint8 to ``device`` in the chosen form and builds the bound levels.
+
+    Raises:
+        ValueError: ``bits`` is not 8 or 2, or a level's side does not divide the coarser one's.
+    """
+    if bits not in (8, 2):
+        raise ValueError(f"template bits must be 8 or 2, got {bits}")
+    sides = [side for side, _ in levels]
+    if any(a % b for a, b in zip(sides, sides[1:])):
+        raise ValueError(f"each level's group side must divide the coarser level's, got {sides}")
+    count, height, width = templates.shape
+    if bits == 8:
+        levels_of_code = np.array([0, 1, 2, 3], np.int32)
+        value_of = np.arange(256, dtype=np.int32)
+        code_of_value = np.zeros(256, np.int32)
+        values = wp.empty((count, height, width), dtype=wp.uint8, device=device)
+    else:
+        sample = templates[np.linspace(0, count - 1, min(count, 64)).astype(int)]
+        levels_of_code, code_of_value = two_bit_levels(np.bincount(np.asarray(sample).ravel(), minlength=256))
+        value_of = levels_of_code[code_of_value]
+        values = wp.empty((count, height, -(-width // 4)), dtype=wp.uint8, device=device)
+        log.info("2-bit template levels %s", levels_of_code.tolist())
+    blocks = sorted({block for _, block in level_blocks(width, levels)})
+    per_template = {b: wp.empty((count, height, width // b), dtype=wp.uint8, device=device) for b in blocks}
+    value_of_d = wp.array(value_of, dtype=wp.int32, device=device)
+    code_of_value_d = wp.array(code_of_value, dtype=wp.int32, device=device)
+    for first in range(0, count, UPLOAD_CHUNK):
+        chunk = wp.array(np.ascontiguousarray(templates[first : first + UPLOAD_CHUNK]), dtype=wp.uint8, device=device)
+        n = chunk.shape[0]
+        if bits == 8:
+            wp.copy(values, chunk, dest_offset=first * height * width, count=n * height * width)
+        else:
+            wp.launch(pack_codes, dim=(n, height, values.shape[2]), inputs=[chunk, code_of_value_d, first],
+                      outputs=[values], device=device)
+        for block, pooled in per_template.items():
+            wp.launch(pool_shifts, dim=(n, height, pooled.shape[2]), inputs=[chunk, value_of_d, block, first],
+                      outputs=[pooled], device=device)
+    bounds = []
+    for side, block in level_blocks(width, levels):
+        member_start, members = lattice_groups(np.asarray(positions, np.float64), grid_m, side)
+        group_of = np.empty(count, np.int64)
+        group_of[members] = np.repeat(np.arange(len(member_start) - 1), np.diff(member_start))
+        if side == 1:
+            pooled = per_template[block]  # one template per group, in template order
+            member_start, members = np.arange(count + 1, dtype=np.int32), np.arange(count, dtype=np.int32)
+            group_of = np.arange(count)
+        else:
+            pooled = wp.empty((len(member_start) - 1, height, width // block), dtype=wp.uint8, device=device)
+            wp.launch(group_max, dim=pooled.shape, device=device, outputs=[pooled], inputs=[
+                per_template[block], wp.array(member_start, dtype=wp.int32, device=device),
+                wp.array(members, dtype=wp.int32, device=device)])
+        bounds.append(BoundLevel(side, block, pooled, member_start, members, group_of))
+    return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds)
