@@ -93,7 +93,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     window = tuple(args.window) if args.window else None
     out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window,
-                   dataset=args.dataset)
+                   dataset=args.dataset, bits=args.bits)
     print(f"report: {out / 'report.json'}, tables: {out / 'tables.md'}, plot: {out / 'error_cdf.png'}")
     return 0
 
@@ -200,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, default=Path("out/eval"), help="results folder (default out/eval)")
     ev.add_argument("--window", type=float, nargs=2, metavar=("M_D", "M_THETA"), default=None,
                     help="narrowed search around the true pose instead of global (metres, radians)")
+    ev.add_argument("--bits", type=int, choices=(8, 2), default=8,
+                    help="template storage on the device: 8 (uint8) or 2 (2-bit codes, a quarter of the memory)")
     ev.add_argument("--dataset", type=Path, default=None,
                     help="a recorded dataset folder (camera.toml, poses.csv, images) instead of rendered queries")
     ev.set_defaults(func=cmd_eval)

@@ -109,10 +109,15 @@ def _best_per_template(query, template, best, column) -> tuple[np.ndarray, ...]:
 
 
 def _top_per_query(query: np.ndarray, value: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the ``k`` highest ``value`` of each query."""
-    order = np.lexsort((-value, query))
-    starts = np.searchsorted(query[order], query[order], side="left")
-    return order[np.arange(len(order)) - starts < k]
+    """Indices of the ``k`` highest ``value`` of each query; rows come grouped by query."""
+    bounds = np.flatnonzero(np.diff(query, prepend=-1, append=-1))
+    picks = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        if hi - lo <= k:
+            picks.append(np.arange(lo, hi))
+        else:
+            picks.append(lo + np.argpartition(-value[lo:hi], k - 1)[:k])
+    return np.concatenate(picks) if picks else np.zeros(0, np.int64)
 
 
 def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,13 +138,6 @@ class _Search:
         self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r))) for r, o in queries], device)
         self.edge_counts = np.array([len(r) for r, _ in queries])
         self.bound_reads = self.exact_reads = 0
-        # Children of each group in the next level's groups (the last level's in templates).
-        self.children = []
-        for level, finer in zip(store.bounds, store.bounds[1:] + [None]):
-            group_of_finer = finer.group_of if finer is not None else np.arange(len(level.group_of))
-            pairs = np.unique(np.column_stack([level.group_of, group_of_finer]), axis=0)
-            start = np.searchsorted(pairs[:, 0], np.arange(len(level.member_start)))
-            self.children.append((start, pairs[:, 1]))
 
     def bounds(self, l: int, query, group, first, count):
         """Level ``l`` bounds of each row's blocks ``first .. first + count``, flattened to rows."""
@@ -153,7 +151,7 @@ class _Search:
 
     def refine(self, l: int, query, group, block):
         """Rows of level ``l`` -> their children's rows at level ``l + 1`` (bounds, or exact scores past the last)."""
-        start, children = self.children[l]
+        start, children = self.store.bounds[l].children
         counts = start[group + 1] - start[group]
         row, rank = _expand(counts)
         child = children[start[group[row]] + rank]

@@ -84,6 +84,8 @@ class BoundLevel:
             each row's largest value in columns ``[m block, m block + 2 block - 1)``.
         member_start, members: the groups (see :func:`lattice_groups`), on the host.
         group_of: (N,) the group of each template.
+        children: ``(start, ids)``: group g's groups at the next finer level (at the
+            finest, its templates) are ``ids[start[g]:start[g + 1]]``.
     """
 
     side: int
@@ -92,6 +94,7 @@ class BoundLevel:
     member_start: np.ndarray
     members: np.ndarray
     group_of: np.ndarray
+    children: tuple[np.ndarray, np.ndarray] = (np.zeros(1, np.int64), np.zeros(0, np.int64))
 
 
 @dataclass
@@ -199,4 +202,8 @@ def upload(
                 per_template[block], wp.array(member_start, dtype=wp.int32, device=device),
                 wp.array(members, dtype=wp.int32, device=device)])
         bounds.append(BoundLevel(side, block, pooled, member_start, members, group_of))
+    for level, finer in zip(bounds, bounds[1:] + [None]):
+        finer_group = finer.group_of if finer is not None else np.arange(count)
+        pairs = np.unique(np.column_stack([level.group_of, finer_group]), axis=0)
+        level.children = (np.searchsorted(pairs[:, 0], np.arange(len(level.member_start))), pairs[:, 1])
     return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds)

@@ -45,6 +45,7 @@ def evaluate_map(
     seed: int,
     device: str,
     window: tuple[float, float] | None = None,
+    bits: int = 8,
 ) -> dict:
     """Runs the evaluation on one map; returns its numbers and the per-query rows."""
     from map_builder import load_mesh
@@ -59,17 +60,17 @@ def evaluate_map(
     rng = np.random.default_rng(seed)
     truth = sample_poses(db.occupancy, queries, rng)
     frames = sim.render(truth, seed=seed)
-    matcher = Matcher(db, device=device)
+    matcher = Matcher(db, device=device, bits=bits)
     rows = []
     for i, (pose, frame) in enumerate(zip(truth, frames)):
         rows.append(match_frame(matcher, frame, camera, pose, window))
         if (i + 1) % max(1, queries // 10) == 0:
             log.info("%s: %d of %d queries", db.map_id, i + 1, queries)
-    return summarize(db, rows, device=device)
+    return summarize(db, rows, device=device, bits=bits)
 
 
 def evaluate_dataset(
-    db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None
+    db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None, bits: int = 8
 ) -> dict:
     """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`)."""
     import cv2
@@ -80,7 +81,7 @@ def evaluate_dataset(
 
     dataset = Path(dataset)
     camera, _ = load_camera(dataset / "camera.toml")
-    matcher = Matcher(db, device=device)
+    matcher = Matcher(db, device=device, bits=bits)
     rows = []
     for name, x, y, yaw in read_poses(dataset / "poses.csv"):
         frame = cv2.imread(str(dataset / name), cv2.IMREAD_GRAYSCALE)
@@ -88,7 +89,7 @@ def evaluate_dataset(
             rows.append({"image": name, "x": x, "y": y, "yaw": yaw, "status": "unreadable_image"})
             continue
         rows.append({"image": name, **match_frame(matcher, frame, camera, np.array([x, y, yaw]), window)})
-    return summarize(db, rows, device=device)
+    return summarize(db, rows, device=device, bits=bits)
 
 
 def match_frame(
@@ -113,7 +114,7 @@ def match_frame(
     return row
 
 
-def summarize(db: MapDatabase, rows: list[dict], *, device: str) -> dict:
+def summarize(db: MapDatabase, rows: list[dict], *, device: str, bits: int = 8) -> dict:
     matched = [r for r in rows if "xy_error_m" in r]
     xy = np.array([r["xy_error_m"] for r in matched])
     yaw = np.array([r["yaw_error_rad"] for r in matched])
@@ -128,6 +129,7 @@ def summarize(db: MapDatabase, rows: list[dict], *, device: str) -> dict:
         "grid_m": db.grid_m,
         "templates": db.template_count,
         "db_mb": db.templates.nbytes / 1e6,
+        "template_bits": bits,
         "device": device,
         "queries": n,
         "matched": len(matched),
@@ -241,6 +243,7 @@ def main(
     out: Path = Path("out/eval"),
     window: tuple[float, float] | None = None,
     dataset: Path | None = None,
+    bits: int = 8,
 ) -> Path:
     """Evaluates each map (on rendered queries, or on a recorded ``dataset``) and writes
     ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``."""
@@ -250,9 +253,10 @@ def main(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if dataset is not None:
-        reports = [evaluate_dataset(db, dataset, device=device, window=window) for db in dbs]
+        reports = [evaluate_dataset(db, dataset, device=device, window=window, bits=bits) for db in dbs]
     else:
-        reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window) for db in dbs]
+        reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window, bits=bits)
+                   for db in dbs]
     (out / "report.json").write_text(json.dumps({"seed": seed, "maps": {r["map_id"]: r for r in reports}},
                                                 indent=2) + "\n")
     text = tables(reports)
