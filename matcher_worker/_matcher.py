@@ -45,7 +45,8 @@ class MatchResult:
     the 3 x 3 neighbouring templates' scores); ``covariance`` (3 x 3, x y yaw) is the spread of a
     softmax over that score surface plus the lattice's own quantization;
     ``ambiguity`` is the second hypothesis's score over the best's (near 1:
-    another place looks the same).
+    another place looks the same; 0 when there is none, which for global search
+    by branch and bound means none within ``keep_ratio`` of the best).
     """
 
     status: str
