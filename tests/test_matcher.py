@@ -122,7 +122,9 @@ def box_map(tmp_path_factory, box_room):
     occupancy = build_occupancy(box_room, config.robot, config.occupancy)
     positions = template_positions(occupancy, 0.4)
     cylinder = cylinder_of(config)
-    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map)
+    # Rendered once for every device's tests; on a GPU machine whose Warp has no CPU compiler, there.
+    render_on = "cpu" if wp.is_cpu_available() else "cuda:0"
+    renderer = PanoramaRenderer(box_room, cylinder, camera_height_m=0.75, config=config.map, device=render_on)
     path = tmp_path_factory.mktemp("box") / "map"
     with MapWriter(path, cylinder, len(positions)) as writer:
         writer.append(renderer.templates(positions))
