@@ -87,6 +87,58 @@ def best_shift(
 
 
 @wp.kernel
+def count_children(
+    scores: wp.array2d(dtype=wp.int32),
+    pair_query: wp.array(dtype=wp.int32),
+    pair_group: wp.array(dtype=wp.int32),
+    threshold: wp.array(dtype=wp.int32),
+    child_start: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
+):
+    """counts[p S + s]: the children of block ``s`` of pair ``p`` if its bound reaches its query's threshold, else 0."""
+    p, s = wp.tid()
+    value = scores[p, s]
+    n = int(0)
+    if value >= 0 and value >= threshold[pair_query[p]]:
+        g = pair_group[p]
+        n = child_start[g + 1] - child_start[g]
+    counts[p * scores.shape[1] + s] = n
+
+
+@wp.kernel
+def write_children(
+    counts: wp.array(dtype=wp.int32),
+    offsets: wp.array(dtype=wp.int32),
+    shifts_per_pair: int,
+    pair_query: wp.array(dtype=wp.int32),
+    pair_group: wp.array(dtype=wp.int32),
+    pair_first: wp.array(dtype=wp.int32),
+    child_start: wp.array(dtype=wp.int32),
+    children: wp.array(dtype=wp.int32),
+    ratio: int,
+    out_query: wp.array(dtype=wp.int32),
+    out_group: wp.array(dtype=wp.int32),
+    out_first: wp.array(dtype=wp.int32),
+):
+    """Writes the surviving blocks' children at their ``offsets`` (an exclusive scan of ``counts``).
+
+    A child covers its parent's block ``pair_first[p] + s`` as ``ratio`` finer blocks from
+    ``(pair_first[p] + s) * ratio``.
+    """
+    i = wp.tid()
+    n = counts[i]
+    if n == 0:
+        return
+    p = i // shifts_per_pair
+    g = pair_group[p]
+    first = (pair_first[p] + i % shifts_per_pair) * ratio
+    for c in range(n):
+        out_query[offsets[i] + c] = pair_query[p]
+        out_group[offsets[i] + c] = children[child_start[g] + c]
+        out_first[offsets[i] + c] = first
+
+
+@wp.kernel
 def pack_codes(
     values: wp.array3d(dtype=wp.uint8),
     code_of_value: wp.array(dtype=wp.int32),

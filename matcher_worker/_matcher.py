@@ -14,7 +14,7 @@ from fleet.panorama import column2yaw
 from fleet.query import EdgeQuery, SearchWindow
 
 from ._search import EdgeSet, global_search, score
-from ._store import template_store_bytes, upload
+from ._store import LatticeIndex, template_store_bytes, upload
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,7 @@ class Matcher:
         self.width = db.cylinder.width
         self.positions = np.asarray(db.positions)
         self.global_search = global_search
+        self.lattice = LatticeIndex(self.positions, db.grid_m)
         count, height, width = db.templates.shape
         need = template_store_bytes(count, height, width, bits=bits)
         if self.device.is_cuda and need > 0.9 * self.device.free_memory:
@@ -137,7 +138,7 @@ class Matcher:
         for q, (query, window) in enumerate(zip(queries, windows)):
             chosen = None
             if window is not None:
-                chosen = np.flatnonzero(window.template_mask(self.positions))
+                chosen = self.lattice.in_box(window.x, window.y, window.m_d)
             if chosen is not None and len(chosen) == 0:
                 status.append("empty_window")
             elif query.size == 0:
@@ -214,8 +215,7 @@ class Matcher:
         for q, result in enumerate(results):
             if result.status != "ok":
                 continue
-            centre = self.positions[result.best.template]
-            near = np.flatnonzero(np.all(np.abs(self.positions - centre) <= 1.01 * grid, axis=1))
+            near = self.lattice.neighbours(result.best.template)
             jobs.append((q, near))
         if not jobs:
             return results

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ._kernels import best_shift, score_pairs
+from ._kernels import best_shift, count_children, score_pairs, write_children
 from ._store import TemplateStore
 
 
@@ -55,6 +55,18 @@ def query_cells(rows: np.ndarray, offsets: np.ndarray, block: int) -> tuple[np.n
     return keys // 1_000_000, keys % 1_000_000 - 500_000, counts
 
 
+def launch_scores(source: wp.array, *, bits: int, levels: wp.array, width: int, edges: EdgeSet,
+                  pair_query: wp.array, pair_template: wp.array, pair_first: wp.array, pair_count: wp.array,
+                  span: int) -> wp.array:
+    """(pairs, span) int32 scores on the device, for pair arrays already there."""
+    scores = wp.empty((pair_query.shape[0], span), dtype=wp.int32, device=source.device)
+    if pair_query.shape[0]:
+        wp.launch(score_pairs, dim=scores.shape, device=source.device, outputs=[scores], inputs=[
+            source, bits, levels, width, edges.rows, edges.offsets, edges.weights, edges.start,
+            pair_query, pair_template, pair_first, pair_count])
+    return scores
+
+
 def score(
     source: wp.array,
     *,
@@ -72,18 +84,21 @@ def score(
     device = source.device
     pairs = len(pair_query)
     span = int(np.max(pair_count)) if pairs else 1
-    scores = wp.empty((pairs, span), dtype=wp.int32, device=device)
-    if pairs:
-        wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
-            source, bits, levels, width, edges.rows, edges.offsets, edges.weights, edges.start,
-            *(wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)
-              for a in (pair_query, pair_template, pair_first, pair_count))])
+    scores = launch_scores(source, bits=bits, levels=levels, width=width, edges=edges, span=span,
+                           **{name: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device) for name, a in
+                              (("pair_query", pair_query), ("pair_template", pair_template),
+                               ("pair_first", pair_first), ("pair_count", pair_count))})
     if full:
         return scores.numpy()
-    best = wp.empty(pairs, dtype=wp.int32, device=device)
-    where = wp.empty(pairs, dtype=wp.int32, device=device)
+    return _best(scores)
+
+
+def _best(scores: wp.array) -> tuple[np.ndarray, np.ndarray]:
+    pairs = scores.shape[0]
+    best = wp.empty(pairs, dtype=wp.int32, device=scores.device)
+    where = wp.empty(pairs, dtype=wp.int32, device=scores.device)
     if pairs:
-        wp.launch(best_shift, dim=pairs, inputs=[scores], outputs=[best, where], device=device)
+        wp.launch(best_shift, dim=pairs, inputs=[scores], outputs=[best, where], device=scores.device)
     return best.numpy(), where.numpy()
 
 
@@ -188,14 +203,22 @@ def global_search(
     if not 0 < keep_ratio <= 1:
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
     search = _Search(store, queries)
+    device = store.values.device
     nq, levels = len(queries), len(store.bounds)
     groups = len(store.bounds[0].member_start) - 1
     blocks = store.width // store.bounds[0].block
-    query = np.repeat(np.arange(nq), groups)
-    top = search.bounds(0, query, np.tile(np.arange(groups), nq), np.zeros_like(query), np.full_like(query, blocks))
+    query = np.repeat(np.arange(nq), groups).astype(np.int32)
+    group = np.tile(np.arange(groups), nq).astype(np.int32)
+    pairs = [wp.array(a, dtype=wp.int32, device=device) for a in (query, group, np.zeros_like(query))]
+    top_scores = launch_scores(store.bounds[0].pooled, bits=8, levels=store.levels, width=blocks,
+                               edges=search.edges[0], pair_query=pairs[0], pair_template=pairs[1],
+                               pair_first=pairs[2], pair_count=wp.full(len(query), blocks, dtype=wp.int32,
+                                                                        device=device), span=blocks)
+    search.bound_reads += int(np.sum(search.cell_counts[0][query]) * blocks)
 
-    # A first lower bound: follow each level's best few blocks down to exact scores.
-    rows = top
+    # A first lower bound: follow each level's best few blocks down to exact scores (on the host: few rows).
+    flat = top_scores.numpy().ravel().astype(np.int64)
+    rows = (np.repeat(query, blocks), np.repeat(group, blocks), np.tile(np.arange(blocks), len(query)), flat)
     for l in range(levels):
         keep = _top_per_query(rows[0], rows[3], seeds * 4 ** (levels - 1 - l))
         rows = search.refine(l, rows[0][keep], rows[1][keep], rows[2][keep])
@@ -204,12 +227,44 @@ def global_search(
     np.maximum.at(lower, seeded[0], seeded[3])
     threshold = np.floor(keep_ratio * lower).astype(np.int64)
 
-    # Branch and bound: refine every block whose bound reaches the threshold.
-    rows = top
+    # Branch and bound on the device: each level keeps the blocks whose bound reaches the
+    # threshold and writes out their children; only a count comes back per level.
+    threshold_d = wp.array(threshold.astype(np.int32), dtype=wp.int32, device=device)
+    scores = top_scores
+    mean_edges = float(np.mean(search.edge_counts))
+    found = (np.zeros(0, np.int64),) * 4
     for l in range(levels):
-        keep = rows[3] >= threshold[rows[0]]
-        rows = search.refine(l, rows[0][keep], rows[1][keep], rows[2][keep])
-    q, t, c, s = (np.concatenate([a, b]) for a, b in zip(rows, seeded))
+        child_start, children = store.bounds[l].children_on_device
+        finer = store.bounds[l + 1] if l + 1 < levels else None
+        ratio = store.bounds[l].block // (finer.block if finer is not None else 1)
+        cells = scores.shape[0] * scores.shape[1]
+        counts = wp.empty(cells, dtype=wp.int32, device=device)
+        wp.launch(count_children, dim=scores.shape, device=device, outputs=[counts],
+                  inputs=[scores, pairs[0], pairs[1], threshold_d, child_start])
+        offsets = wp.empty(cells, dtype=wp.int32, device=device)
+        wp.utils.array_scan(counts, offsets, inclusive=False)
+        total = int(offsets[cells - 1 : cells].numpy()[0] + counts[cells - 1 : cells].numpy()[0]) if cells else 0
+        if total == 0:
+            break
+        children_pairs = [wp.empty(total, dtype=wp.int32, device=device) for _ in range(3)]
+        wp.launch(write_children, dim=cells, device=device, outputs=children_pairs,
+                  inputs=[counts, offsets, scores.shape[1], *pairs, child_start, children, ratio])
+        pairs = children_pairs
+        count = wp.full(total, ratio, dtype=wp.int32, device=device)
+        if finer is not None:
+            scores = launch_scores(finer.pooled, bits=8, levels=store.levels, width=store.width // finer.block,
+                                   edges=search.edges[l + 1], pair_query=pairs[0], pair_template=pairs[1],
+                                   pair_first=pairs[2], pair_count=count, span=ratio)
+            search.bound_reads += int(total * ratio * np.mean(search.cell_counts[l + 1]))
+        else:
+            scores = launch_scores(store.values, bits=store.bits, levels=store.levels, width=store.width,
+                                   edges=search.exact_edges, pair_query=pairs[0], pair_template=pairs[1],
+                                   pair_first=pairs[2], pair_count=count, span=ratio)
+            search.exact_reads += int(total * ratio * mean_edges)
+            best, where = _best(scores)
+            q, t, first = (a.numpy().astype(np.int64) for a in pairs)
+            found = (q, t, (first + where) % store.width, best.astype(np.int64))
+    q, t, c, s = (np.concatenate([a, b]) for a, b in zip(found, seeded))
     q, t, s, c = _best_per_template(q, t, s, c)
     keep = s >= threshold[q]
     return Candidates(q[keep], t[keep], s[keep], c[keep], search.bound_reads, search.exact_reads)

@@ -75,6 +75,43 @@ def lattice_groups(positions: np.ndarray, grid_m: float, side: int = 2) -> tuple
 DEFAULT_LEVELS = ((2, 24), (2, 8), (1, 8))  # (lattice group side, shift block), coarse to fine
 
 
+class LatticeIndex:
+    """Finds templates by position in O(window) instead of O(N): positions lie on a ``grid_m`` lattice.
+
+    Args:
+        positions: (N, 2) template positions.
+    """
+
+    def __init__(self, positions: np.ndarray, grid_m: float):
+        self.positions = np.asarray(positions, np.float64)
+        self.grid_m = float(grid_m)
+        self.origin = self.positions.min(axis=0) if len(self.positions) else np.zeros(2)
+        cells = np.rint((self.positions - self.origin) / self.grid_m).astype(np.int64)
+        shape = tuple(cells.max(axis=0) + 1) if len(cells) else (0, 0)
+        self.cells = cells
+        self.table = np.full(shape, -1, np.int64)
+        self.table[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+
+    def in_box(self, x: float, y: float, half: float) -> np.ndarray:
+        """Indices of the templates with |x_t - x| <= half and |y_t - y| <= half (Eq. 18), ascending."""
+        lo = np.floor((np.array([x, y]) - half - self.origin) / self.grid_m - 1e-9).astype(np.int64)
+        hi = np.ceil((np.array([x, y]) + half - self.origin) / self.grid_m + 1e-9).astype(np.int64)
+        lo, hi = np.maximum(lo, 0), np.minimum(hi + 1, self.table.shape)
+        if np.any(hi <= lo):
+            return np.zeros(0, np.int64)
+        found = self.table[lo[0] : hi[0], lo[1] : hi[1]].ravel()
+        found = found[found >= 0]
+        xy = self.positions[found]
+        found = found[(np.abs(xy[:, 0] - x) <= half) & (np.abs(xy[:, 1] - y) <= half)]
+        return np.sort(found)
+
+    def neighbours(self, template: int) -> np.ndarray:
+        """The template and its up to 8 lattice neighbours."""
+        i, j = self.cells[template]
+        block = self.table[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2].ravel()
+        return np.sort(block[block >= 0])
+
+
 @dataclass
 class BoundLevel:
     """Upper bounds of one level: a block of ``block`` shifts for a group of ``side`` x ``side`` templates.
@@ -95,6 +132,7 @@ class BoundLevel:
     members: np.ndarray
     group_of: np.ndarray
     children: tuple[np.ndarray, np.ndarray] = (np.zeros(1, np.int64), np.zeros(0, np.int64))
+    children_on_device: tuple[wp.array, wp.array] | None = None
 
 
 @dataclass
@@ -206,4 +244,6 @@ def upload(
         finer_group = finer.group_of if finer is not None else np.arange(count)
         pairs = np.unique(np.column_stack([level.group_of, finer_group]), axis=0)
         level.children = (np.searchsorted(pairs[:, 0], np.arange(len(level.member_start))), pairs[:, 1])
+        level.children_on_device = tuple(wp.array(a.astype(np.int32), dtype=wp.int32, device=device)
+                                         for a in level.children)
     return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds)

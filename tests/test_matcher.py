@@ -244,3 +244,22 @@ def test_bound_search_finds_the_brute_force_maximum(box_map, device, bits):
     assert found.exact_reads + found.bound_reads < brute_reads / 4  # the bounds did prune
     h, w = db.cylinder.height, db.cylinder.width
     assert bound.store.template_bytes == db.template_count * h * (w if bits == 8 else -(-w // 4))
+
+
+def test_lattice_index_equals_a_scan_of_all_positions():
+    from matcher_worker._store import LatticeIndex
+
+    rng = np.random.default_rng(8)
+    grid = 0.2
+    lattice = np.stack(np.meshgrid(np.arange(30), np.arange(20), indexing="ij"), -1).reshape(-1, 2)
+    positions = (lattice[rng.random(len(lattice)) < 0.7] * grid + [3.1, -2.0]).astype(np.float64)
+    index = LatticeIndex(positions, grid)
+    for _ in range(200):
+        x, y = rng.uniform([2.0, -3.0], [10.0, 3.0])
+        half = rng.choice([0.0, 0.1, 0.2, 0.3, 1.0, 20.0])
+        window = SearchWindow(x, y, 0.0, half, 0.1)
+        np.testing.assert_array_equal(index.in_box(x, y, half), np.flatnonzero(window.template_mask(positions)))
+    for t in rng.choice(len(positions), 30):
+        scan = np.flatnonzero(np.all(np.abs(positions - positions[t]) <= 1.01 * grid, axis=1))
+        np.testing.assert_array_equal(index.neighbours(t), scan)
+    assert len(index.in_box(100.0, 100.0, 0.3)) == 0
