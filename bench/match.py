@@ -120,14 +120,23 @@ def main() -> int:
             common = dict(templates=count, bits=bits, edges=n_edges, device_mb=matcher.device_bytes / 1e6,
                           template_mb=matcher.store.template_bytes / 1e6, agree=agree, xy_error_m=xy_error)
             for b in batches:
-                qs, ws = (queries * (b // len(queries) + 1))[:b], (windows * (b // len(windows) + 1))[:b]
-                t = timed(lambda: matcher.match(qs, ws), args.repeat)
-                rows.append(dict(common, batch=b, search="narrowed", ms=t / b * 1e3))
+                # Batches of b consecutive queries, up to 8 of them, so that batch 1 is not one query's time.
+                n_batches = max(1, min(8, len(queries) // b))
+                chunks = [(queries * (b * n_batches // len(queries) + 1))[i * b : (i + 1) * b] for i in range(n_batches)]
+                boxes = [(windows * (b * n_batches // len(windows) + 1))[i * b : (i + 1) * b] for i in range(n_batches)]
+                per_query = b * n_batches / 1e3
+
+                def run(m, narrowed):
+                    for qs, ws in zip(chunks, boxes):
+                        m.match(qs, ws if narrowed else None)
+
+                t = timed(lambda: run(matcher, True), args.repeat)
+                rows.append(dict(common, batch=b, search="narrowed", ms=t / per_query))
                 if b <= 16:
-                    t = timed(lambda: matcher.match(qs), args.repeat)
-                    rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / b * 1e3))
-                    t = timed(lambda: brute.match(qs), max(1, args.repeat // 2))
-                    rows.append(dict(common, batch=b, search="global, brute force", ms=t / b * 1e3))
+                    t = timed(lambda: run(matcher, False), args.repeat)
+                    rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / per_query))
+                    t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
+                    rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query))
             print(f"{count} templates, {bits}-bit: bound = brute on {agree:.0%} of {len(queries)} queries, "
                   f"median x-y error {xy_error:.3f} m", flush=True)
             del matcher, brute
