@@ -1,0 +1,369 @@
+"""The wire protocol between robots, the scheduler and matcher workers, version 1.
+
+Every message is one frame, integers little-endian::
+
+    offset  size  field
+    0       4     magic b"VGMW"
+    4       2     version (uint16), 1
+    6       2     kind (uint16): 1 localize request, 2 localize reply
+    8       4     header length L in bytes (uint32)
+    12      L     header: UTF-8 JSON object
+    12 + L  ...   array payload: the arrays the header lists, back to back
+
+The header's ``"arrays"`` entry maps each array's name to ``{"dtype", "shape",
+"offset"}``: a numpy type string (little-endian, e.g. ``"<i2"``), the shape, and
+the byte offset into the payload. Everything else in the header is plain JSON,
+so any Zenoh client that can read JSON and raw bytes can speak the protocol.
+
+Localize request (kind 1). Header fields:
+
+``robot_id`` (str), ``map_id`` (str), ``seq`` (int >= 0), ``capture_time_ns``
+(int, the frame's capture time on the robot's clock), ``deadline_ns`` (int,
+Unix time after which the answer is useless; 0 for none), ``camera``
+(``{"id", "width", "height", "fx", "fy", "cx", "cy", "distortion": [k1, k2,
+p1, p2, k3]}``: the intrinsics the edges were undistorted with),
+``edge_fraction`` (float, edge pixels over image pixels), ``yaw_offset_rad``
+(float, camera yaw on the robot), ``window`` (``null`` for a global search, or
+``{"x", "y", "yaw", "m_d", "m_theta"}``: Eq. 18), ``top_k`` (int, 1..32).
+Arrays: ``rows`` and ``offsets``, both ``<i2`` of shape (n,): each edge pixel's
+panorama row and column offset from the optical axis on the map's cylinder.
+
+Localize reply (kind 2). Header fields, no arrays:
+
+``status`` (one of :data:`STATUSES`), ``reason`` (str, empty when ``ok``),
+``robot_id``, ``map_id``, ``seq``, ``capture_time_ns`` (echoed), ``pose``
+(``{"x", "y", "yaw"}`` or ``null``), ``score`` (float in [0, 1] or ``null``),
+``covariance`` (9 floats, row-major 3 x 3 over x, y, yaw, or ``null``),
+``ambiguity`` (float or ``null``), ``hypotheses`` (list of ``{"x", "y",
+"yaw", "score"}``), ``worker_id`` (str or ``null``), ``timings_ms`` (object of
+named durations, e.g. ``queue``, ``match``, ``total``).
+
+A frame that breaks any rule here raises :class:`WireError`, whose message is the
+``reason`` of the ``bad_request`` reply that answers it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fleet.query import EdgeQuery, SearchWindow
+
+MAGIC = b"VGMW"
+VERSION = 1
+KIND_REQUEST = 1
+KIND_REPLY = 2
+PREFIX = struct.Struct("<4sHHI")
+
+MAX_MESSAGE_BYTES = 1 << 20  # a full 320 x 240 edge image is 0.3 MB
+MAX_HEADER_BYTES = 64 << 10
+MAX_EDGES = 200_000
+MAX_TOP_K = 32
+
+STATUSES = (
+    "ok",
+    "too_few_edges",
+    "empty_window",
+    "empty_query",
+    "overloaded",
+    "bad_request",
+    "no_worker",
+    "unknown_map",
+    "deadline_exceeded",
+    "worker_failed",
+)
+
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+class WireError(ValueError):
+    """A message that does not follow the protocol; the text says what is wrong."""
+
+
+@dataclass(frozen=True)
+class LocalizeRequest:
+    """A robot's request: its edges on the map's cylinder and where to look."""
+
+    robot_id: str
+    map_id: str
+    seq: int
+    capture_time_ns: int
+    rows: np.ndarray
+    offsets: np.ndarray
+    edge_fraction: float
+    camera: dict[str, Any] = field(default_factory=dict)
+    yaw_offset_rad: float = 0.0
+    window: SearchWindow | None = None
+    deadline_ns: int = 0
+    top_k: int = 5
+
+    def query(self) -> EdgeQuery:
+        return EdgeQuery(self.rows, self.offsets, self.edge_fraction, self.yaw_offset_rad)
+
+
+@dataclass(frozen=True)
+class LocalizeReply:
+    """The answer to one request: a status, and with ``ok`` a pose."""
+
+    status: str
+    robot_id: str = ""
+    map_id: str = ""
+    seq: int = 0
+    capture_time_ns: int = 0
+    reason: str = ""
+    pose: tuple[float, float, float] | None = None
+    score: float | None = None
+    covariance: np.ndarray | None = None
+    ambiguity: float | None = None
+    hypotheses: tuple[dict[str, float], ...] = ()
+    worker_id: str | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"unknown status {self.status!r}; one of {', '.join(STATUSES)}")
+
+
+def error_reply(status: str, reason: str, request: LocalizeRequest | None = None, **extra) -> LocalizeReply:
+    """A reply without a pose, echoing what is known of the request."""
+    echo = {}
+    if request is not None:
+        echo = dict(robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
+                    capture_time_ns=request.capture_time_ns)
+    return LocalizeReply(status=status, reason=reason, **echo, **extra)
+
+
+# --- framing -------------------------------------------------------------------------------------
+
+
+def _frame(kind: int, header: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    described, payload, offset = {}, [], 0
+    for name, array in arrays.items():
+        array = np.ascontiguousarray(array)
+        little = array.astype(array.dtype.newbyteorder("<"), copy=False)
+        described[name] = {"dtype": little.dtype.str, "shape": list(little.shape), "offset": offset}
+        payload.append(little.tobytes())
+        offset += little.nbytes
+    text = json.dumps({**header, "arrays": described}, separators=(",", ":"), allow_nan=False).encode()
+    return PREFIX.pack(MAGIC, VERSION, kind, len(text)) + text + b"".join(payload)
+
+
+def _unframe(data: bytes | bytearray | memoryview, kind: int) -> tuple[dict, dict[str, np.ndarray]]:
+    data = bytes(data)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError(f"message of {len(data)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
+    if len(data) < PREFIX.size:
+        raise WireError(f"message of {len(data)} bytes is shorter than the {PREFIX.size}-byte frame prefix")
+    magic, version, got_kind, header_len = PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise WireError(f"not a VGM message (magic {magic!r}, expected {MAGIC!r})")
+    if version != VERSION:
+        raise WireError(f"protocol version {version} is not supported (this side speaks {VERSION})")
+    if got_kind != kind:
+        raise WireError(f"message kind {got_kind}, expected {kind}")
+    if header_len > MAX_HEADER_BYTES or PREFIX.size + header_len > len(data):
+        raise WireError(f"header length {header_len} does not fit the {len(data)}-byte message")
+    try:
+        header = json.loads(data[PREFIX.size : PREFIX.size + header_len].decode("utf-8"),
+                            parse_constant=_reject_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise WireError(f"header is not JSON: {error}") from None
+    if not isinstance(header, dict):
+        raise WireError("header is not a JSON object")
+    payload = memoryview(data)[PREFIX.size + header_len :]
+    arrays = {}
+    described = header.pop("arrays", {})
+    if not isinstance(described, dict):
+        raise WireError("header 'arrays' is not an object")
+    for name, spec in described.items():
+        try:
+            dtype = np.dtype(spec["dtype"])
+            shape = tuple(int(s) for s in spec["shape"])
+            offset = int(spec["offset"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise WireError(f"array {name!r} is badly described: {error}") from None
+        if dtype.byteorder == ">" or dtype.kind not in "iuf" or any(s < 0 for s in shape) or offset < 0:
+            raise WireError(f"array {name!r}: unsupported dtype {spec['dtype']!r}, shape {shape} or offset {offset}")
+        nbytes = dtype.itemsize * math.prod(shape)
+        if offset + nbytes > len(payload):
+            raise WireError(f"array {name!r} needs bytes {offset}..{offset + nbytes}; the payload has {len(payload)}")
+        arrays[name] = np.frombuffer(payload, dtype, math.prod(shape), offset).reshape(shape)
+    return header, arrays
+
+
+def _reject_constant(name: str):
+    raise WireError(f"header holds {name}: numbers must be finite")
+
+
+# --- field checks --------------------------------------------------------------------------------
+
+
+def _field(header: dict, name: str, kind, *, required: bool = True, default=None):
+    if name not in header or header[name] is None:
+        if required:
+            raise WireError(f"field {name!r} is missing")
+        return default
+    value = header[name]
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise WireError(f"field {name!r} must be a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise WireError(f"field {name!r} must be finite, got {value}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise WireError(f"field {name!r} must be an integer, got {type(value).__name__}")
+        return value
+    if not isinstance(value, kind):
+        raise WireError(f"field {name!r} must be {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _name(header: dict, name: str) -> str:
+    value = _field(header, name, str)
+    if not _NAME.match(value):
+        raise WireError(f"field {name!r} must be 1-64 characters of A-Z a-z 0-9 _ . -, got {value[:80]!r}")
+    return value
+
+
+def _floats(obj: dict, names: tuple[str, ...], where: str) -> dict[str, float]:
+    if not isinstance(obj, dict):
+        raise WireError(f"field {where!r} must be an object")
+    return {n: _field(obj, n, float) for n in names}
+
+
+# --- requests ------------------------------------------------------------------------------------
+
+
+def encode_request(request: LocalizeRequest) -> bytes:
+    """The frame of ``request``."""
+    window = None
+    if request.window is not None:
+        w = request.window
+        window = {"x": w.x, "y": w.y, "yaw": w.yaw, "m_d": w.m_d, "m_theta": w.m_theta}
+    header = {
+        "robot_id": request.robot_id, "map_id": request.map_id, "seq": int(request.seq),
+        "capture_time_ns": int(request.capture_time_ns), "deadline_ns": int(request.deadline_ns),
+        "camera": request.camera, "edge_fraction": float(request.edge_fraction),
+        "yaw_offset_rad": float(request.yaw_offset_rad), "window": window, "top_k": int(request.top_k),
+    }
+    try:
+        return _frame(KIND_REQUEST, header, {"rows": np.asarray(request.rows, np.int16),
+                                             "offsets": np.asarray(request.offsets, np.int16)})
+    except ValueError as error:  # json refuses NaN and infinities
+        raise WireError(f"request cannot be encoded: {error}") from None
+
+
+def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
+    """The request in ``data``; :class:`WireError` with the reason when it breaks the protocol."""
+    header, arrays = _unframe(data, KIND_REQUEST)
+    seq = _field(header, "seq", int)
+    if seq < 0:
+        raise WireError(f"field 'seq' must not be negative, got {seq}")
+    for name in ("rows", "offsets"):
+        if name not in arrays:
+            raise WireError(f"array {name!r} is missing")
+        if arrays[name].dtype != np.dtype("<i2") or arrays[name].ndim != 1:
+            raise WireError(f"array {name!r} must be 1-D <i2, got {arrays[name].dtype.str} {arrays[name].shape}")
+    rows, offsets = arrays["rows"], arrays["offsets"]
+    if rows.shape != offsets.shape:
+        raise WireError(f"arrays 'rows' and 'offsets' differ in length: {rows.shape[0]} and {offsets.shape[0]}")
+    if rows.shape[0] > MAX_EDGES:
+        raise WireError(f"{rows.shape[0]} edges is over the {MAX_EDGES} limit")
+    if rows.size and rows.min() < 0:
+        raise WireError("array 'rows' holds negative rows")
+    camera = _field(header, "camera", dict, required=False, default={})
+    for key, value in camera.items():
+        if key in ("id", "model"):
+            continue
+        values = value if isinstance(value, list) else [value]
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values):
+            raise WireError(f"camera field {key!r} must be finite numbers, got {value!r}")
+    window = _field(header, "window", dict, required=False)
+    if window is not None:
+        w = _floats(window, ("x", "y", "yaw", "m_d", "m_theta"), "window")
+        if w["m_d"] < 0 or w["m_theta"] < 0:
+            raise WireError(f"window m_d and m_theta must not be negative, got {w['m_d']}, {w['m_theta']}")
+        window = SearchWindow(**w)
+    edge_fraction = _field(header, "edge_fraction", float)
+    if not 0.0 <= edge_fraction <= 1.0:
+        raise WireError(f"field 'edge_fraction' must be in [0, 1], got {edge_fraction}")
+    top_k = _field(header, "top_k", int, required=False, default=5)
+    if not 1 <= top_k <= MAX_TOP_K:
+        raise WireError(f"field 'top_k' must be in 1..{MAX_TOP_K}, got {top_k}")
+    return LocalizeRequest(
+        robot_id=_name(header, "robot_id"), map_id=_name(header, "map_id"), seq=seq,
+        capture_time_ns=_field(header, "capture_time_ns", int), rows=rows, offsets=offsets,
+        edge_fraction=edge_fraction, camera=camera,
+        yaw_offset_rad=_field(header, "yaw_offset_rad", float, required=False, default=0.0),
+        window=window, deadline_ns=_field(header, "deadline_ns", int, required=False, default=0), top_k=top_k,
+    )
+
+
+def peek_request(data: bytes | bytearray | memoryview) -> dict:
+    """The request header without checking or copying the arrays: what the scheduler routes on.
+
+    Raises:
+        WireError: the frame or header is malformed.
+    """
+    header, _ = _unframe(data, KIND_REQUEST)
+    _name(header, "map_id")
+    return header
+
+
+# --- replies -------------------------------------------------------------------------------------
+
+
+def encode_reply(reply: LocalizeReply) -> bytes:
+    """The frame of ``reply``."""
+    header = {
+        "status": reply.status, "reason": reply.reason, "robot_id": reply.robot_id, "map_id": reply.map_id,
+        "seq": int(reply.seq), "capture_time_ns": int(reply.capture_time_ns),
+        "pose": None if reply.pose is None else dict(zip(("x", "y", "yaw"), map(float, reply.pose))),
+        "score": None if reply.score is None else float(reply.score),
+        "covariance": None if reply.covariance is None else [float(v) for v in np.ravel(reply.covariance)],
+        "ambiguity": None if reply.ambiguity is None else float(reply.ambiguity),
+        "hypotheses": [{k: float(v) for k, v in h.items()} for h in reply.hypotheses],
+        "worker_id": reply.worker_id, "timings_ms": {k: float(v) for k, v in reply.timings_ms.items()},
+    }
+    try:
+        return _frame(KIND_REPLY, header, {})
+    except ValueError as error:
+        raise WireError(f"reply cannot be encoded: {error}") from None
+
+
+def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
+    """The reply in ``data``; :class:`WireError` when it breaks the protocol."""
+    header, _ = _unframe(data, KIND_REPLY)
+    status = _field(header, "status", str)
+    if status not in STATUSES:
+        raise WireError(f"unknown status {status!r}")
+    pose = _field(header, "pose", dict, required=False)
+    if pose is not None:
+        p = _floats(pose, ("x", "y", "yaw"), "pose")
+        pose = (p["x"], p["y"], p["yaw"])
+    covariance = _field(header, "covariance", list, required=False)
+    if covariance is not None:
+        if len(covariance) != 9:
+            raise WireError(f"field 'covariance' must hold 9 numbers, got {len(covariance)}")
+        covariance = np.array(covariance, np.float64).reshape(3, 3)
+    hypotheses = tuple(_floats(h, ("x", "y", "yaw", "score"), "hypotheses")
+                       for h in _field(header, "hypotheses", list, required=False, default=[]))
+    timings = _field(header, "timings_ms", dict, required=False, default={})
+    return LocalizeReply(
+        status=status, reason=_field(header, "reason", str, required=False, default=""),
+        robot_id=_field(header, "robot_id", str, required=False, default=""),
+        map_id=_field(header, "map_id", str, required=False, default=""),
+        seq=_field(header, "seq", int, required=False, default=0),
+        capture_time_ns=_field(header, "capture_time_ns", int, required=False, default=0),
+        pose=pose, score=_field(header, "score", float, required=False),
+        covariance=covariance, ambiguity=_field(header, "ambiguity", float, required=False),
+        hypotheses=hypotheses, worker_id=_field(header, "worker_id", str, required=False),
+        timings_ms={k: _field(timings, k, float) for k in timings},
+    )
