@@ -148,6 +148,66 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_worker(args: argparse.Namespace) -> int:
+    from matcher_worker._worker import WorkerConfig, main
+
+    return main(WorkerConfig(worker_id=args.id, maps=args.map, device=args.device, fleet=args.fleet,
+                             connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)),
+                             listen=tuple(args.listen or ()), bits=args.bits,
+                             max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
+                             queue_bound=args.queue_bound))
+
+
+def cmd_pool(args: argparse.Namespace) -> int:
+    from matcher_worker._pool import main
+
+    return main(workers=args.workers, maps=[str(m) for m in args.map], device=args.device, fleet=args.fleet,
+                connect=args.connect or [], bits=args.bits, prefix=args.prefix)
+
+
+def cmd_scheduler(args: argparse.Namespace) -> int:
+    from scheduler import SchedulerConfig, main
+
+    listen = tuple(args.listen or (() if args.connect else ("tcp/127.0.0.1:7447",)))
+    return main(SchedulerConfig(fleet=args.fleet, listen=listen, connect=tuple(args.connect or ()),
+                                default_deadline_ms=args.deadline_ms, attempt_timeout_ms=args.attempt_timeout_ms,
+                                worker_queue_bound=args.worker_queue_bound))
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from fleet import net
+
+    session = net.open_session(connect=args.connect or ["tcp/127.0.0.1:7447"])
+    got = []
+    subscriber = session.declare_subscriber(net.scheduler_stats_key(args.fleet),
+                                            lambda sample: got.append(json.loads(sample.payload.to_bytes())))
+    deadline = time.monotonic() + args.wait
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.05)
+    subscriber.undeclare()
+    session.close()
+    if not got:
+        print(f"no scheduler stats on fleet {args.fleet!r} within {args.wait:g} s", file=sys.stderr)
+        return 2
+    stats = got[-1]
+    if args.json:
+        print(json.dumps(stats, indent=2))
+        return 0
+    counts, lat, routing = stats["counts"], stats["latency_ms"], stats["routing_us"]
+    print(f"scheduler: {counts['requests']} requests; " + ", ".join(f"{k} {v}" for k, v in counts.items()
+                                                                    if k != "requests" and v))
+    print(f"  latency p50/p95/p99 {lat['p50']:.1f}/{lat['p95']:.1f}/{lat['p99']:.1f} ms; routing p99 "
+          f"{routing['p99']:.0f} us")
+    print("| worker | maps | in flight | queue | served | failed | rejected | p50 ms | p95 ms | p99 ms |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for worker_id, w in sorted(stats["workers"].items()):
+        def f(v):
+            return "-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v))
+        print(f"| {worker_id} | {', '.join(w['maps'])} | {w['in_flight']} | {f(w['queue'])} | {w['served']} | "
+              f"{w['failed']} | {f(w['rejected'])} | {f(w['p50_ms'])} | {f(w['p95_ms'])} | {f(w['p99_ms'])} |")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vgm", description="Panorama-VGM fleet localization: maps, matching, fleets."
@@ -217,6 +277,54 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--top-k", type=int, default=5, help="hypotheses to list (default 5)")
     loc.add_argument("--json", action="store_true", help="machine-readable output")
     loc.set_defaults(func=cmd_localize)
+
+    def fleet_options(p, *, connect_help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)"):
+        p.add_argument("--fleet", default="default", help="fleet name in the key expressions (default 'default')")
+        p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help=connect_help)
+
+    worker = commands.add_parser("worker", help="serve maps to the scheduler over Zenoh",
+                                 description="Hold maps on a device and answer match requests.")
+    worker.add_argument("--map", type=Path, action="append", required=True, help="map folder (repeatable)")
+    worker.add_argument("--id", required=True, help="worker id, unique in the fleet")
+    worker.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    worker.add_argument("--bits", type=int, choices=(8, 2), default=8, help="template storage (default 8)")
+    worker.add_argument("--max-batch", type=int, default=64, help="requests per launch at most (default 64)")
+    worker.add_argument("--batch-window-ms", type=float, default=2.0,
+                        help="how long to gather requests into one launch (default 2 ms)")
+    worker.add_argument("--queue-bound", type=int, default=256, help="queued requests before 'overloaded'")
+    worker.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
+    fleet_options(worker)
+    worker.set_defaults(func=cmd_worker)
+
+    pool = commands.add_parser("pool", help="N worker processes, restarted when they die",
+                               description="Start N workers on one machine; pass signals on; restart the dead.")
+    pool.add_argument("--workers", type=int, required=True, help="number of worker processes")
+    pool.add_argument("--map", type=Path, action="append", required=True, help="map folder (repeatable)")
+    pool.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    pool.add_argument("--bits", type=int, choices=(8, 2), default=8, help="template storage (default 8)")
+    pool.add_argument("--prefix", default="w", help="worker ids are PREFIX0, PREFIX1, ... (default w)")
+    fleet_options(pool)
+    pool.set_defaults(func=cmd_pool)
+
+    sched = commands.add_parser("scheduler", help="route robots' requests to workers",
+                                description="Route each localize request to the least-loaded worker with its map.")
+    sched.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                       help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447 unless --connect is given)")
+    sched.add_argument("--deadline-ms", type=float, default=2000.0,
+                       help="deadline of requests that carry none (default 2000)")
+    sched.add_argument("--attempt-timeout-ms", type=float, default=1000.0,
+                       help="time one worker gets before the retry (default 1000)")
+    sched.add_argument("--worker-queue-bound", type=int, default=64,
+                       help="requests in flight per worker before 'overloaded' (default 64)")
+    fleet_options(sched, connect_help="connect to a router instead of listening (repeatable)")
+    sched.set_defaults(func=cmd_scheduler)
+
+    status = commands.add_parser("status", help="live per-worker load and latency",
+                                 description="Print the scheduler's latest stats.")
+    status.add_argument("--wait", type=float, default=3.0, help="seconds to wait for stats (default 3)")
+    status.add_argument("--json", action="store_true", help="machine-readable output")
+    fleet_options(status)
+    status.set_defaults(func=cmd_status)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")

@@ -1,0 +1,285 @@
+"""``vgm scheduler``: routes each robot's request to the least-loaded worker that holds its map.
+
+Zenoh sends every query for a key to the same queryable, so the scheduler picks
+workers itself. Workers are found through their liveliness tokens (history on,
+so workers that started first are seen too) and asked once for the maps they
+hold. A request is forwarded with a non-blocking ``get`` whose callbacks relay
+the worker's reply; the scheduler never waits on its queryable thread.
+
+For each request: ``bad_request`` if its header is malformed, ``no_worker`` if no
+live worker holds its map, ``overloaded`` at once if every such worker already
+has ``worker_queue_bound`` requests in flight, else forwarded within its
+deadline. When the worker's answer does not come (it died, or timed out), the
+request is retried once on another worker if the deadline allows, and
+otherwise answered ``worker_failed`` or ``deadline_exceeded``. Every request gets
+exactly one reply.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleet import net, wire
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SchedulerConfig:
+    fleet: str = net.DEFAULT_FLEET
+    listen: tuple[str, ...] = (net.DEFAULT_ENDPOINT,)
+    connect: tuple[str, ...] = ()
+    default_deadline_ms: float = 2000.0
+    attempt_timeout_ms: float = 1000.0
+    worker_queue_bound: int = 64
+
+
+@dataclass
+class _WorkerState:
+    worker_id: str
+    maps: set[str] = field(default_factory=set)
+    in_flight: int = 0
+    served: int = 0
+    failed: int = 0
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Pending:
+    query: object
+    payload: bytes
+    map_id: str
+    deadline: float  # time.monotonic()
+    received: float
+    tried: list[str] = field(default_factory=list)
+    answered: bool = False
+
+
+class Scheduler:
+    def __init__(self, config: SchedulerConfig):
+        self.config = config
+        self.workers: dict[str, _WorkerState] = {}
+        self.lock = threading.Lock()
+        self.counts = {"requests": 0, "ok": 0, "bad_request": 0, "no_worker": 0, "overloaded": 0, "retries": 0,
+                       "worker_failed": 0, "deadline_exceeded": 0, "other": 0}
+        self.latencies_ms: deque[float] = deque(maxlen=5000)
+        self.routing_us: deque[float] = deque(maxlen=5000)
+        self.session = None
+        self.closed = threading.Event()
+
+    def start(self) -> "Scheduler":
+        c = self.config
+        self.session = net.open_session(listen=c.listen, connect=c.connect)
+        self._alive = self.session.liveliness().declare_subscriber(net.alive_key(c.fleet), self._on_alive,
+                                                                   history=True)
+        self._stats_sub = self.session.declare_subscriber(net.worker_key(c.fleet, "*", "stats"), self._on_stats)
+        self._localize = self.session.declare_queryable(net.localize_key(c.fleet), self._on_request)
+        self._stats_pub = self.session.declare_publisher(net.scheduler_stats_key(c.fleet))
+        threading.Thread(target=self._publish_stats, name="stats", daemon=True).start()
+        log.info("scheduler of fleet %r on %s", c.fleet, ", ".join(c.listen or c.connect))
+        return self
+
+    # --- discovery -------------------------------------------------------------------------------
+
+    def _on_alive(self, sample) -> None:
+        worker_id = net.worker_of(sample.key_expr)
+        if str(sample.kind).endswith("DELETE"):
+            with self.lock:
+                self.workers.pop(worker_id, None)
+            log.info("worker %s left", worker_id)
+            return
+        # Ask for its maps off this thread: a get must not block a callback.
+        self.session.get(net.worker_key(self.config.fleet, worker_id, "info"),
+                         handler=self._info_handler(worker_id), timeout=5.0)
+
+    def _info_handler(self, worker_id: str):
+        import zenoh
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:
+                return
+            try:
+                info = json.loads(reply.ok.payload.to_bytes())
+                maps = set(info["maps"])
+            except (ValueError, KeyError, TypeError):
+                log.warning("worker %s sent unreadable info", worker_id)
+                return
+            with self.lock:
+                self.workers.setdefault(worker_id, _WorkerState(worker_id)).maps = maps
+            log.info("worker %s joined with maps %s", worker_id, ", ".join(sorted(maps)))
+
+        return zenoh.handlers.Callback(on_reply)
+
+    def _on_stats(self, sample) -> None:
+        try:
+            stats = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self.lock:
+            state = self.workers.get(net.worker_of(sample.key_expr))
+            if state is not None:
+                state.stats = stats
+
+    # --- routing ---------------------------------------------------------------------------------
+
+    def _on_request(self, query) -> None:
+        started = time.perf_counter()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self.counts["requests"] += 1
+        try:
+            header = wire.peek_request(payload)
+        except wire.WireError as error:
+            self._answer_now(query, wire.error_reply("bad_request", str(error)))
+            return
+        now = time.monotonic()
+        budget = self.config.default_deadline_ms / 1e3
+        deadline_ns = header.get("deadline_ns")
+        if isinstance(deadline_ns, int) and deadline_ns > 0:
+            budget = (deadline_ns - time.time_ns()) / 1e9
+        echo = {k: header.get(k) for k in ("robot_id", "map_id", "seq", "capture_time_ns")
+                if isinstance(header.get(k), (str, int))}
+        if budget <= 0:
+            self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed", **echo))
+            return
+        pending = _Pending(query, payload, header["map_id"], now + budget, started)
+        status = self._forward(pending)
+        if status is not None:
+            reason = {"no_worker": f"no live worker holds map {pending.map_id!r}",
+                      "overloaded": "every worker holding the map is at its queue bound"}[status]
+            self._answer_now(query, wire.LocalizeReply(status, reason=reason, **echo))
+        self.routing_us.append((time.perf_counter() - started) * 1e6)
+
+    def _pick(self, map_id: str, exclude: list[str]) -> tuple[_WorkerState | None, str | None]:
+        with self.lock:
+            holders = [w for w in self.workers.values() if map_id in w.maps and w.worker_id not in exclude]
+            if not holders:
+                return None, "no_worker"
+            free = [w for w in holders if w.in_flight < self.config.worker_queue_bound]
+            if not free:
+                return None, "overloaded"
+            best = min(free, key=lambda w: (w.in_flight, w.served))
+            best.in_flight += 1
+            return best, None
+
+    def _forward(self, pending: _Pending) -> str | None:
+        """Sends ``pending`` to a worker; returns a status if none can take it."""
+        import zenoh
+
+        worker, status = self._pick(pending.map_id, pending.tried)
+        if worker is None:
+            return status
+        pending.tried.append(worker.worker_id)
+        left = pending.deadline - time.monotonic()
+        # Keep time for one retry on another worker unless this is the retry.
+        timeout = min(left, self.config.attempt_timeout_ms / 1e3) if len(pending.tried) == 1 else left
+        got = []
+
+        def on_reply(reply) -> None:
+            if reply.ok is not None:
+                got.append(reply.ok.payload.to_bytes())
+
+        def on_done() -> None:
+            with self.lock:
+                worker.in_flight = max(0, worker.in_flight - 1)
+                if got:
+                    worker.served += 1
+                else:
+                    worker.failed += 1
+            if got:
+                self._relay(pending, got[0])
+                return
+            if time.monotonic() < pending.deadline - 0.005 and len(pending.tried) < 2:
+                self.counts["retries"] += 1
+                if self._forward(pending) is None:
+                    return
+            late = time.monotonic() >= pending.deadline - 0.005
+            status = "deadline_exceeded" if late else "worker_failed"
+            self._relay(pending, wire.encode_reply(wire.LocalizeReply(
+                status, reason=f"no answer from worker(s) {', '.join(pending.tried)}",
+                **self._echo(pending))))
+
+        self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
+                         handler=zenoh.handlers.Callback(on_reply, on_done), timeout=max(timeout, 0.001))
+        return None
+
+    @staticmethod
+    def _echo(pending: _Pending) -> dict:
+        try:
+            header = wire.peek_request(pending.payload)
+        except wire.WireError:
+            return {}
+        return {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")
+                if isinstance(header.get(k), (str, int))}
+
+    def _relay(self, pending: _Pending, payload: bytes) -> None:
+        if pending.answered:
+            return
+        pending.answered = True
+        try:
+            status = wire.decode_reply(payload).status
+        except wire.WireError:
+            status = "other"
+        self.counts[status if status in self.counts else "other"] += 1
+        self.latencies_ms.append((time.perf_counter() - pending.received) * 1e3)
+        try:
+            with pending.query as query:
+                query.reply(query.key_expr, payload)
+        except Exception:
+            log.debug("relay failed", exc_info=True)
+
+    def _answer_now(self, query, reply: wire.LocalizeReply) -> None:
+        self.counts[reply.status if reply.status in self.counts else "other"] += 1
+        try:
+            with query:
+                query.reply(query.key_expr, wire.encode_reply(reply))
+        except Exception:
+            log.debug("reply failed", exc_info=True)
+
+    # --- stats -----------------------------------------------------------------------------------
+
+    def stats(self) -> dict:
+        def pct(values):
+            a = np.array(values) if values else np.zeros(1)
+            return {f"p{p}": float(v) for p, v in zip((50, 95, 99), np.percentile(a, [50, 95, 99]))}
+
+        with self.lock:
+            workers = {w.worker_id: {"maps": sorted(w.maps), "in_flight": w.in_flight, "served": w.served,
+                                     "failed": w.failed, **{k: w.stats.get(k) for k in
+                                                           ("queue", "p50_ms", "p95_ms", "p99_ms", "rejected")}}
+                       for w in self.workers.values()}
+        return {"counts": dict(self.counts), "latency_ms": pct(list(self.latencies_ms)),
+                "routing_us": pct(list(self.routing_us)), "workers": workers, "time_ns": time.time_ns()}
+
+    def _publish_stats(self) -> None:
+        while not self.closed.wait(1.0):
+            try:
+                self._stats_pub.put(json.dumps(self.stats()).encode())
+            except Exception:
+                log.debug("stats publish failed", exc_info=True)
+
+    def close(self) -> None:
+        self.closed.set()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+
+def main(config: SchedulerConfig) -> int:
+    """Runs the scheduler until SIGTERM or SIGINT."""
+    import signal
+
+    scheduler = Scheduler(config).start()
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+    scheduler.close()
+    return 0

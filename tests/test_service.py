@@ -1,0 +1,195 @@
+"""Scheduler and workers as real processes talking over Zenoh on 127.0.0.1."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet import net, wire
+from fleet.client import LocalizationClient
+from fleet.mapdb import open_map
+from fleet.query import SearchWindow
+
+REPO = Path(__file__).resolve().parents[1]
+VGM = [sys.executable, "-m", "fleet.cli", "-q"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory):
+    out = tmp_path_factory.mktemp("maps") / "small-floor"
+    subprocess.run(VGM + ["-c", "test-small", "map", "build", "--grid", "0.8", "--out", str(out), "--no-progress"],
+                   check=True, cwd=REPO, timeout=300)
+    return open_map(out)
+
+
+def _spawn(args):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen(VGM + args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _wait_for_workers(endpoint, fleet, count, timeout=90.0):
+    """Waits until the scheduler's stats list ``count`` workers with their maps."""
+    session = net.open_session(connect=(endpoint,))
+    seen = {}
+    sub = session.declare_subscriber(net.scheduler_stats_key(fleet),
+                                     lambda s: seen.update(json.loads(s.payload.to_bytes())))
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            if sum(1 for w in seen.get("workers", {}).values() if w["maps"]) >= count:
+                return
+            time.sleep(0.1)
+        raise TimeoutError(f"scheduler did not see {count} workers within {timeout} s: {seen}")
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def service(small_map):
+    """A scheduler and two workers, each its own process."""
+    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "test"
+    procs = {"scheduler": _spawn(["scheduler", "--listen", endpoint, "--fleet", fleet, "--attempt-timeout-ms", "800"])}
+    for worker_id in ("w0", "w1"):
+        procs[worker_id] = _spawn(["worker", "--id", worker_id, "--map", str(small_map.path), "--connect", endpoint,
+                                   "--fleet", fleet])
+    try:
+        _wait_for_workers(endpoint, fleet, 2)
+        yield endpoint, fleet, procs
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs.values():
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def _request(db, seq, *, robot="r1", window=True, deadline_s=2.0, edges=300, map_id=None):
+    rng = np.random.default_rng(seq)
+    h, w = db.cylinder.height, db.cylinder.width
+    x, y = db.positions[seq % db.template_count]
+    return wire.LocalizeRequest(
+        robot_id=robot, map_id=map_id or db.map_id, seq=seq, capture_time_ns=time.time_ns(),
+        rows=rng.integers(0, h, edges).astype(np.int16), offsets=rng.integers(-w // 8, w // 8, edges).astype(np.int16),
+        edge_fraction=0.05, window=SearchWindow(x, y, 0.0, 0.5, 0.3) if window else None,
+        deadline_ns=time.time_ns() + int(deadline_s * 1e9))
+
+
+def test_requests_are_answered_and_spread_over_workers(service, small_map):
+    endpoint, fleet, _ = service
+    with LocalizationClient("r1", fleet=fleet, connect=(endpoint,)) as client:
+        with ThreadPoolExecutor(8) as pool:
+            replies = list(pool.map(lambda i: client.localize(_request(small_map, i), timeout_s=3.0), range(40)))
+    assert all(r.status == "ok" for r in replies), {r.status + ": " + r.reason for r in replies}
+    assert {r.seq for r in replies} == set(range(40))
+    assert all(0.0 <= r.score <= 1.0 and r.covariance.shape == (3, 3) for r in replies)
+    assert {r.worker_id for r in replies} == {"w0", "w1"}  # the least-loaded worker takes each
+
+
+def test_bad_requests_get_bad_request_and_everything_still_serves(service, small_map):
+    endpoint, fleet, procs = service
+    good = wire.encode_request(_request(small_map, 1))
+    header_end = wire.PREFIX.size + wire.PREFIX.unpack_from(good)[3]
+    nan_header = good[:header_end].replace(b'"edge_fraction":0.05', b'"edge_fraction":NaN ')
+    bad_frames = [b"", b"GET / HTTP/1.1", good[:20], good[:-10], nan_header + good[header_end:],
+                  good[:4] + b"\x09\x00" + good[6:], b"\x00" * (wire.MAX_MESSAGE_BYTES + 10)]
+    with LocalizationClient("r2", fleet=fleet, connect=(endpoint,)) as client:
+        for frame in bad_frames:
+            reply = client.localize(frame, timeout_s=3.0)
+            assert reply.status == "bad_request" and reply.reason, (frame[:30], reply)
+        # Straight to a worker, past the scheduler's header check: the worker refuses it too.
+        session = client.session
+        for frame in (good[:-10], wire.encode_request(_request(small_map, 2, edges=3))[:-1]):
+            replies = list(session.get(net.worker_key(fleet, "w0", "match"), payload=frame, timeout=3.0))
+            assert wire.decode_reply(replies[0].ok.payload.to_bytes()).status == "bad_request"
+        # Edges outside the map's cylinder.
+        outside = _request(small_map, 3)
+        outside = wire.LocalizeRequest(**{**outside.__dict__, "rows": np.full(5, 999, np.int16),
+                                          "offsets": np.zeros(5, np.int16)})
+        assert client.localize(outside, timeout_s=3.0).status == "bad_request"
+        assert client.localize(_request(small_map, 4), timeout_s=3.0).status == "ok"
+    assert all(p.poll() is None for p in procs.values())
+
+
+def test_unknown_map_is_no_worker(service, small_map):
+    endpoint, fleet, _ = service
+    with LocalizationClient("r3", fleet=fleet, connect=(endpoint,)) as client:
+        reply = client.localize(_request(small_map, 5, map_id="no-such-map"), timeout_s=3.0)
+    assert reply.status == "no_worker" and "no-such-map" in reply.reason and reply.seq == 5
+
+
+def test_overload_answers_at_once_and_keeps_accepted_latency_bounded(small_map):
+    """A scheduler that allows one request in flight per worker, and slow global queries."""
+    from scheduler import Scheduler, SchedulerConfig
+
+    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "overload"
+    scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,), worker_queue_bound=1)).start()
+    worker = _spawn(["worker", "--id", "slow", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
+    try:
+        _wait_for_workers(endpoint, fleet, 1)
+        with LocalizationClient("r4", fleet=fleet, connect=(endpoint,)) as client:
+            def ask(i):
+                started = time.perf_counter()
+                reply = client.localize(_request(small_map, i, window=False, deadline_s=10.0), timeout_s=12.0)
+                return reply, time.perf_counter() - started
+
+            with ThreadPoolExecutor(12) as pool:
+                results = list(pool.map(ask, range(12)))
+        statuses = [r.status for r, _ in results]
+        assert "overloaded" in statuses and "ok" in statuses, statuses
+        assert set(statuses) <= {"ok", "overloaded"}
+        assert max(t for r, t in results if r.status == "overloaded") < 1.0  # refused at once, not queued
+        assert max(t for r, t in results if r.status == "ok") < 8.0
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+        scheduler.close()
+
+
+def test_a_killed_worker_loses_no_request(service, small_map):
+    """kill -9 one worker mid-stream: every request is answered before its deadline; the rest go to w1."""
+    endpoint, fleet, procs = service
+    replies, killed_at = {}, []
+    with LocalizationClient("r5", fleet=fleet, connect=(endpoint,)) as client:
+        def ask(i):
+            sent = time.monotonic()
+            reply = client.localize(_request(small_map, 100 + i, robot="r5", deadline_s=2.5), timeout_s=4.0)
+            replies[i] = (reply, sent, time.monotonic())
+
+        threads = []
+        for i in range(60):
+            if i == 20:
+                procs["w0"].send_signal(signal.SIGKILL)
+                killed_at.append(time.monotonic())
+            thread = threading.Thread(target=ask, args=(i,))
+            thread.start()
+            threads.append(thread)
+            time.sleep(0.04)
+        for thread in threads:
+            thread.join(timeout=10)
+    assert len(replies) == 60
+    for reply, sent, answered in replies.values():
+        assert reply.status in ("ok", "worker_failed", "deadline_exceeded"), reply
+        assert answered - sent < 2.5 + 0.5  # before the deadline (and its reply's trip)
+    ok = sum(r.status == "ok" for r, _, _ in replies.values())
+    assert ok >= 55, [(i, r.status, r.reason) for i, (r, _, _) in sorted(replies.items()) if r.status != "ok"]
+    late = [r for r, sent, _ in replies.values() if sent > killed_at[0] + 1.0]
+    assert late and all(r.worker_id == "w1" for r in late if r.status == "ok")
