@@ -153,7 +153,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     return main(WorkerConfig(worker_id=args.id, maps=args.map, device=args.device, fleet=args.fleet,
                              connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)),
-                             listen=tuple(args.listen or ()), bits=args.bits,
+                             listen=tuple(args.listen or ()), bits=args.bits, zenoh_config=args.zenoh,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
                              queue_bound=args.queue_bound))
 
@@ -162,7 +162,7 @@ def cmd_pool(args: argparse.Namespace) -> int:
     from matcher_worker._pool import main
 
     return main(workers=args.workers, maps=[str(m) for m in args.map], device=args.device, fleet=args.fleet,
-                connect=args.connect or [], bits=args.bits, prefix=args.prefix)
+                connect=args.connect or [], bits=args.bits, prefix=args.prefix, zenoh_config=args.zenoh)
 
 
 def cmd_scheduler(args: argparse.Namespace) -> int:
@@ -171,13 +171,31 @@ def cmd_scheduler(args: argparse.Namespace) -> int:
     listen = tuple(args.listen or (() if args.connect else ("tcp/127.0.0.1:7447",)))
     return main(SchedulerConfig(fleet=args.fleet, listen=listen, connect=tuple(args.connect or ()),
                                 default_deadline_ms=args.deadline_ms, attempt_timeout_ms=args.attempt_timeout_ms,
-                                worker_queue_bound=args.worker_queue_bound))
+                                worker_queue_bound=args.worker_queue_bound, zenoh_config=args.zenoh))
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from fleet import net
+
+    listen = args.listen or ([] if args.zenoh else ["tcp/0.0.0.0:7447"])
+    session = net.open_session(mode="router", listen=listen, config_file=args.zenoh)
+    log.info("router %s listening on %s", session.zid(), ", ".join(listen) or args.zenoh)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+    session.close()
+    return 0
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     from fleet import net
 
-    session = net.open_session(connect=args.connect or ["tcp/127.0.0.1:7447"])
+    session = net.open_session(connect=args.connect or ["tcp/127.0.0.1:7447"], config_file=args.zenoh)
     got = []
     subscriber = session.declare_subscriber(net.scheduler_stats_key(args.fleet),
                                             lambda sample: got.append(json.loads(sample.payload.to_bytes())))
@@ -281,6 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     def fleet_options(p, *, connect_help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)"):
         p.add_argument("--fleet", default="default", help="fleet name in the key expressions (default 'default')")
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help=connect_help)
+        p.add_argument("--zenoh", default=None, metavar="JSON5",
+                       help="Zenoh configuration file (configs/zenoh/); --connect and --listen add to it")
 
     worker = commands.add_parser("worker", help="serve maps to the scheduler over Zenoh",
                                  description="Hold maps on a device and answer match requests.")
@@ -318,6 +338,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="requests in flight per worker before 'overloaded' (default 64)")
     fleet_options(sched, connect_help="connect to a router instead of listening (repeatable)")
     sched.set_defaults(func=cmd_scheduler)
+
+    router = commands.add_parser("router", help="a Zenoh router for a fleet across hosts",
+                                 description="Run a Zenoh router (the wheel has no zenohd).")
+    router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    router.add_argument("--zenoh", default=None, metavar="JSON5", help="Zenoh configuration file")
+    router.set_defaults(func=cmd_router)
 
     status = commands.add_parser("status", help="live per-worker load and latency",
                                  description="Print the scheduler's latest stats.")

@@ -13,17 +13,18 @@ class LocalizationClient:
     Args:
         robot_id: this robot's name (the request key's last part).
         connect: Zenoh endpoints to connect to (the scheduler, or a router).
+        zenoh_config: a JSON5 Zenoh configuration file (``configs/zenoh/``); ``connect`` is added to it.
         session: an open Zenoh session to reuse instead (not closed by :meth:`close`).
     """
 
     def __init__(self, robot_id: str, *, fleet: str = net.DEFAULT_FLEET,
-                 connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,), session=None):
+                 connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,), zenoh_config: str | None = None, session=None):
         if not wire._NAME.match(robot_id):
             raise ValueError(f"robot id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {robot_id!r}")
         self.robot_id = robot_id
         self.key = net.localize_key(fleet, robot_id)
         self._own = session is None
-        self.session = session if session is not None else net.open_session(connect=connect)
+        self.session = session if session is not None else net.open_session(connect=connect, config_file=zenoh_config)
 
     def localize(self, request: wire.LocalizeRequest | bytes, *, timeout_s: float = 2.0) -> wire.LocalizeReply:
         """The reply to ``request`` (a request, or its encoded frame), or ``deadline_exceeded`` after ``timeout_s``."""

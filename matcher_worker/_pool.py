@@ -18,9 +18,11 @@ log = logging.getLogger(__name__)
 
 
 def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, connect: list[str],
-                   bits: int) -> list[str]:
+                   bits: int, zenoh_config: str | None = None) -> list[str]:
     command = [sys.executable, "-m", "fleet.cli", "worker", "--id", worker_id, "--device", device,
                "--fleet", fleet, "--bits", str(bits)]
+    if zenoh_config:
+        command += ["--zenoh", str(zenoh_config)]
     for m in maps:
         command += ["--map", str(m)]
     for endpoint in connect:
@@ -29,7 +31,7 @@ def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, 
 
 
 def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: list[str], bits: int = 8,
-         prefix: str = "w", restart_delay_s: float = 1.0) -> int:
+         prefix: str = "w", restart_delay_s: float = 1.0, zenoh_config: str | None = None) -> int:
     """Runs ``workers`` worker processes until SIGTERM or SIGINT, restarting any that exit."""
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
@@ -42,8 +44,12 @@ def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: lis
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     ids = [f"{prefix}{i}" for i in range(workers)]
-    procs = {i: subprocess.Popen(worker_command(i, maps, device=device, fleet=fleet, connect=connect, bits=bits))
-             for i in ids}
+
+    def spawn(worker_id):
+        return subprocess.Popen(worker_command(worker_id, maps, device=device, fleet=fleet, connect=connect,
+                                               bits=bits, zenoh_config=zenoh_config))
+
+    procs = {i: spawn(i) for i in ids}
     log.info("pool: %d workers (%s) on %s", workers, ", ".join(ids), device)
     died_at: dict[str, float] = {}
     while not stopping:
@@ -57,8 +63,7 @@ def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: lis
                 log.warning("worker %s exited with %s; restarting in %.1f s", worker_id, code, restart_delay_s)
                 died_at[worker_id] = now
             if now - died_at[worker_id] >= restart_delay_s:
-                procs[worker_id] = subprocess.Popen(worker_command(worker_id, maps, device=device, fleet=fleet,
-                                                                   connect=connect, bits=bits))
+                procs[worker_id] = spawn(worker_id)
                 del died_at[worker_id]
     for proc in procs.values():
         if proc.poll() is None:

@@ -45,6 +45,7 @@ class WorkerConfig:
     max_batch: int = 64
     batch_window_ms: float = 2.0
     queue_bound: int = 256
+    zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
 
 
 class Worker:
@@ -71,7 +72,7 @@ class Worker:
 
     def start(self) -> "Worker":
         c = self.config
-        self.session = net.open_session(connect=c.connect, listen=c.listen)
+        self.session = net.open_session(connect=c.connect, listen=c.listen, config_file=c.zenoh_config)
         self._match = self.session.declare_queryable(net.worker_key(c.fleet, c.worker_id, "match"), self._on_query)
         self._info = self.session.declare_queryable(net.worker_key(c.fleet, c.worker_id, "info"), self._on_info)
         self._stats = self.session.declare_publisher(net.worker_key(c.fleet, c.worker_id, "stats"))

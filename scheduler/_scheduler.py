@@ -39,6 +39,7 @@ class SchedulerConfig:
     default_deadline_ms: float = 2000.0
     attempt_timeout_ms: float = 1000.0
     worker_queue_bound: int = 64
+    zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
 
 
 @dataclass
@@ -76,7 +77,7 @@ class Scheduler:
 
     def start(self) -> "Scheduler":
         c = self.config
-        self.session = net.open_session(listen=c.listen, connect=c.connect)
+        self.session = net.open_session(listen=c.listen, connect=c.connect, config_file=c.zenoh_config)
         self._alive = self.session.liveliness().declare_subscriber(net.alive_key(c.fleet), self._on_alive,
                                                                    history=True)
         self._stats_sub = self.session.declare_subscriber(net.worker_key(c.fleet, "*", "stats"), self._on_stats)

@@ -193,3 +193,22 @@ def test_a_killed_worker_loses_no_request(service, small_map):
     assert ok >= 55, [(i, r.status, r.reason) for i, (r, _, _) in sorted(replies.items()) if r.status != "ok"]
     late = [r for r, sent, _ in replies.values() if sent > killed_at[0] + 1.0]
     assert late and all(r.worker_id == "w1" for r in late if r.status == "ok")
+
+
+def test_multi_host_layout_through_a_router(small_map):
+    """The README's multi-host layout on one machine: a router, and everything else its client."""
+    router_ep = f"tcp/127.0.0.1:{_free_port()}"
+    fleet, client_conf = "routed", str(REPO / "configs" / "zenoh" / "client.json5")
+    procs = [_spawn(["router", "--listen", router_ep])]
+    try:
+        procs.append(_spawn(["scheduler", "--zenoh", client_conf, "--connect", router_ep, "--fleet", fleet]))
+        procs.append(_spawn(["worker", "--id", "remote", "--map", str(small_map.path), "--zenoh", client_conf,
+                             "--connect", router_ep, "--fleet", fleet]))
+        _wait_for_workers(router_ep, fleet, 1)
+        with LocalizationClient("r6", fleet=fleet, connect=(router_ep,), zenoh_config=client_conf) as client:
+            reply = client.localize(_request(small_map, 7), timeout_s=3.0)
+        assert reply.status == "ok" and reply.worker_id == "remote"
+    finally:
+        for proc in procs[::-1]:
+            proc.terminate()
+            proc.wait(timeout=30)
