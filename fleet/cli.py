@@ -332,8 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447 unless --connect is given)")
     sched.add_argument("--deadline-ms", type=float, default=2000.0,
                        help="deadline of requests that carry none (default 2000)")
-    sched.add_argument("--attempt-timeout-ms", type=float, default=1000.0,
-                       help="time one worker gets before the retry (default 1000)")
+    sched.add_argument("--attempt-timeout-ms", type=float, default=None,
+                       help="time the first worker gets before the retry (default half the deadline)")
     sched.add_argument("--worker-queue-bound", type=int, default=64,
                        help="requests in flight per worker before 'overloaded' (default 64)")
     fleet_options(sched, connect_help="connect to a router instead of listening (repeatable)")

@@ -37,7 +37,7 @@ class SchedulerConfig:
     listen: tuple[str, ...] = (net.DEFAULT_ENDPOINT,)
     connect: tuple[str, ...] = ()
     default_deadline_ms: float = 2000.0
-    attempt_timeout_ms: float = 1000.0
+    attempt_timeout_ms: float | None = None  # the first worker's share of a deadline; default half of it
     worker_queue_bound: int = 64
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
 
@@ -178,8 +178,12 @@ class Scheduler:
             return status
         pending.tried.append(worker.worker_id)
         left = pending.deadline - time.monotonic()
-        # Keep time for one retry on another worker unless this is the retry.
-        timeout = min(left, self.config.attempt_timeout_ms / 1e3) if len(pending.tried) == 1 else left
+        # Keep time for one retry on another worker unless this is the retry. A worker that dies
+        # ends its gets at once (its session closes); the timeout is for one that hangs.
+        timeout = left
+        if len(pending.tried) == 1:
+            cap = self.config.attempt_timeout_ms
+            timeout = min(left, cap / 1e3) if cap is not None else left / 2
         got = []
 
         def on_reply(reply) -> None:

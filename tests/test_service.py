@@ -102,6 +102,11 @@ def test_requests_are_answered_and_spread_over_workers(service, small_map):
     assert {r.seq for r in replies} == set(range(40))
     assert all(0.0 <= r.score <= 1.0 and r.covariance.shape == (3, 3) for r in replies)
     assert {r.worker_id for r in replies} == {"w0", "w1"}  # the least-loaded worker takes each
+    status = subprocess.run(VGM + ["status", "--connect", endpoint, "--fleet", fleet, "--json"], cwd=REPO,
+                            capture_output=True, text=True, timeout=60)
+    stats = json.loads(status.stdout)
+    assert set(stats["workers"]) == {"w0", "w1"} and stats["counts"]["ok"] >= 40
+    assert sum(w["served"] for w in stats["workers"].values()) >= 40
 
 
 def test_bad_requests_get_bad_request_and_everything_still_serves(service, small_map):
@@ -212,3 +217,43 @@ def test_multi_host_layout_through_a_router(small_map):
         for proc in procs[::-1]:
             proc.terminate()
             proc.wait(timeout=30)
+
+
+def _children(pid):
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def test_sigterm_finishes_queued_work_and_the_pool_restarts_the_dead(small_map):
+    """A worker told to stop answers everything it has queued; the pool replaces a killed worker."""
+    from scheduler import Scheduler, SchedulerConfig
+
+    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "pool"
+    scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,))).start()
+    pool = _spawn(["pool", "--workers", "2", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
+    try:
+        _wait_for_workers(endpoint, fleet, 2)
+        # Restart: kill -9 one of the pool's workers; the same id comes back.
+        victim = _children(pool.pid)[0]
+        os.kill(victim, signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            alive = _children(pool.pid)
+            if len(alive) == 2 and victim not in alive:
+                break
+            time.sleep(0.2)
+        assert victim not in _children(pool.pid) and len(_children(pool.pid)) == 2
+        _wait_for_workers(endpoint, fleet, 2)
+        # SIGTERM with global (slow on a CPU) requests queued: every one is answered.
+        with LocalizationClient("r7", fleet=fleet, connect=(endpoint,)) as client:
+            with ThreadPoolExecutor(8) as threads:
+                futures = [threads.submit(client.localize, _request(small_map, i, window=False, deadline_s=20.0),
+                                          timeout_s=25.0) for i in range(8)]
+                time.sleep(0.3)
+                pool.send_signal(signal.SIGTERM)
+                replies = [f.result() for f in futures]
+        assert [r.status for r in replies] == ["ok"] * 8, [(r.status, r.reason) for r in replies]
+        assert pool.wait(timeout=60) == 0
+    finally:
+        if pool.poll() is None:
+            pool.kill()
+        scheduler.close()
