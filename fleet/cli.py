@@ -30,6 +30,14 @@ def _storey(value: str | None) -> str | float | None:
         return value
 
 
+def _box(text: str) -> tuple[float, float, float, float]:
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X0,Y0,X1,Y1 in metres, got {text!r}") from None
+    return (x0, y0, x1, y1)
+
+
 def _point(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
@@ -154,6 +162,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return main(WorkerConfig(worker_id=args.id, maps=args.map, device=args.device, fleet=args.fleet,
                              connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)),
                              listen=tuple(args.listen or ()), bits=args.bits, zenoh_config=args.zenoh,
+                             shard=args.shard,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
                              queue_bound=args.queue_bound))
 
@@ -313,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="how long to gather requests into one launch (default 2 ms)")
     worker.add_argument("--queue-bound", type=int, default=256, help="queued requests before 'overloaded'")
     worker.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
+    worker.add_argument("--shard", type=_box, default=None, metavar="X0,Y0,X1,Y1",
+                        help="serve only the templates in this box (a map larger than one GPU)")
     fleet_options(worker)
     worker.set_defaults(func=cmd_worker)
 

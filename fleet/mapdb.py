@@ -121,6 +121,28 @@ class MapDatabase:
     def template_count(self) -> int:
         return int(self.positions.shape[0])
 
+    def shard(self, box: tuple[float, float, float, float], *, margin_m: float | None = None) -> "MapDatabase":
+        """The part of this map whose templates lie in ``box`` = (x0, y0, x1, y1), widened by
+        ``margin_m`` (default one grid step, so refinement has its neighbours at the edge).
+
+        The shard keeps the map id; ``meta["shard"]`` records the box. Its templates are copied
+        into memory.
+
+        Raises:
+            ValueError: the box is malformed or holds no template.
+        """
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if not all(np.isfinite([x0, y0, x1, y1])) or x1 < x0 or y1 < y0:
+            raise ValueError(f"shard box must be finite x0,y0,x1,y1 with x0 <= x1 and y0 <= y1, got {box}")
+        m = self.grid_m if margin_m is None else margin_m
+        xy = self.positions
+        inside = (xy[:, 0] >= x0 - m) & (xy[:, 0] <= x1 + m) & (xy[:, 1] >= y0 - m) & (xy[:, 1] <= y1 + m)
+        if not inside.any():
+            raise ValueError(f"shard box {box} holds no template of map {self.map_id}")
+        index = np.flatnonzero(inside)
+        meta = {**self.meta, "shard": [x0, y0, x1, y1]}
+        return MapDatabase(self.path, meta, xy[index], np.ascontiguousarray(self.templates[index]), self.occupancy)
+
     def summary(self) -> dict[str, Any]:
         """The facts ``vgm map info`` prints."""
         cyl = self.cylinder

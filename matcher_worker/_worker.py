@@ -46,6 +46,7 @@ class WorkerConfig:
     batch_window_ms: float = 2.0
     queue_bound: int = 256
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
+    shard: tuple[float, float, float, float] | None = None  # serve only this x0, y0, x1, y1 box of each map
 
 
 class Worker:
@@ -58,6 +59,8 @@ class Worker:
         self.matchers: dict[str, Matcher] = {}
         for path in config.maps:
             db = open_map(path)
+            if config.shard is not None:
+                db = db.shard(config.shard)
             self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits)
             log.info("worker %s holds map %s (%d templates)", config.worker_id, db.map_id, db.template_count)
         self.inbox: queue.Queue = queue.Queue(maxsize=config.queue_bound)
@@ -86,7 +89,9 @@ class Worker:
         return self
 
     def info(self) -> dict:
+        shard = list(self.config.shard) if self.config.shard is not None else None
         return {"worker_id": self.config.worker_id, "maps": sorted(self.matchers), "device": self.config.device,
+                "shards": {map_id: shard for map_id in self.matchers},
                 "max_batch": self.config.max_batch, "queue_bound": self.config.queue_bound}
 
     def _on_info(self, query) -> None:

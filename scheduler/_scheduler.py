@@ -22,7 +22,7 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -46,10 +46,21 @@ class SchedulerConfig:
 class _WorkerState:
     worker_id: str
     maps: set[str] = field(default_factory=set)
+    shards: dict[str, tuple | None] = field(default_factory=dict)  # map id -> (x0, y0, x1, y1), None: all of it
     in_flight: int = 0
     served: int = 0
     failed: int = 0
     stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Part:
+    """One shard's share of a request (the whole request when a worker holds the whole map)."""
+
+    shard: tuple | None
+    tried: list[str] = field(default_factory=list)
+    reply: bytes | None = None
+    done: bool = False
 
 
 @dataclass
@@ -59,7 +70,8 @@ class _Pending:
     map_id: str
     deadline: float  # time.monotonic()
     received: float
-    tried: list[str] = field(default_factory=list)
+    echo: dict = field(default_factory=dict)
+    parts: list[_Part] = field(default_factory=list)
     answered: bool = False
 
 
@@ -109,11 +121,13 @@ class Scheduler:
             try:
                 info = json.loads(reply.ok.payload.to_bytes())
                 maps = set(info["maps"])
+                shards = {m: (tuple(b) if b is not None else None) for m, b in info.get("shards", {}).items()}
             except (ValueError, KeyError, TypeError):
                 log.warning("worker %s sent unreadable info", worker_id)
                 return
             with self.lock:
-                self.workers.setdefault(worker_id, _WorkerState(worker_id)).maps = maps
+                state = self.workers.setdefault(worker_id, _WorkerState(worker_id))
+                state.maps, state.shards = maps, shards
             log.info("worker %s joined with maps %s", worker_id, ", ".join(sorted(maps)))
 
         return zenoh.handlers.Callback(on_reply)
@@ -139,7 +153,6 @@ class Scheduler:
         except wire.WireError as error:
             self._answer_now(query, wire.error_reply("bad_request", str(error)))
             return
-        now = time.monotonic()
         budget = self.config.default_deadline_ms / 1e3
         deadline_ns = header.get("deadline_ns")
         if isinstance(deadline_ns, int) and deadline_ns > 0:
@@ -149,17 +162,52 @@ class Scheduler:
         if budget <= 0:
             self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed", **echo))
             return
-        pending = _Pending(query, payload, header["map_id"], now + budget, started)
-        status = self._forward(pending)
-        if status is not None:
+        pending = _Pending(query, payload, header["map_id"], time.monotonic() + budget, started, echo)
+        shards, reason = self._plan(pending.map_id, header.get("window"))
+        if shards is None:
+            self._answer_now(query, wire.LocalizeReply("no_worker", reason=reason, **echo))
+            return
+        pending.parts = [_Part(shard) for shard in shards]
+        # Pick every part's worker before sending any, so that a full pool refuses the whole request.
+        chosen = [self._pick(pending.map_id, part.shard, []) for part in pending.parts]
+        if any(worker is None for worker, _ in chosen):
+            with self.lock:
+                for worker, _ in chosen:
+                    if worker is not None:
+                        worker.in_flight -= 1
+            status = next(status for worker, status in chosen if worker is None)
             reason = {"no_worker": f"no live worker holds map {pending.map_id!r}",
                       "overloaded": "every worker holding the map is at its queue bound"}[status]
             self._answer_now(query, wire.LocalizeReply(status, reason=reason, **echo))
+            return
+        for part, (worker, _) in zip(pending.parts, chosen):
+            self._send(pending, part, worker)
         self.routing_us.append((time.perf_counter() - started) * 1e6)
 
-    def _pick(self, map_id: str, exclude: list[str]) -> tuple[_WorkerState | None, str | None]:
+    def _plan(self, map_id: str, window) -> tuple[list | None, str]:
+        """The shards a request needs: ``[None]`` when a worker holds the whole map; else the shards
+        its window touches (narrowed) or all of them (global)."""
         with self.lock:
-            holders = [w for w in self.workers.values() if map_id in w.maps and w.worker_id not in exclude]
+            holders = [w for w in self.workers.values() if map_id in w.maps]
+            if not holders:
+                return None, f"no live worker holds map {map_id!r}"
+            if any(w.shards.get(map_id) is None for w in holders):
+                return [None], ""
+            shards = sorted({w.shards[map_id] for w in holders})
+        if isinstance(window, dict):
+            try:
+                x, y, d = float(window["x"]), float(window["y"]), float(window["m_d"])
+            except (KeyError, TypeError, ValueError):
+                return [shards[0]], ""  # the worker answers bad_request with the details
+            shards = [b for b in shards if b[0] - d <= x <= b[2] + d and b[1] - d <= y <= b[3] + d]
+            if not shards:
+                return None, f"no shard of map {map_id!r} covers the window around ({x:g}, {y:g})"
+        return shards, ""
+
+    def _pick(self, map_id: str, shard, exclude: list[str]) -> tuple[_WorkerState | None, str | None]:
+        with self.lock:
+            holders = [w for w in self.workers.values() if map_id in w.maps and w.worker_id not in exclude
+                       and (shard is None and w.shards.get(map_id) is None or w.shards.get(map_id) == shard)]
             if not holders:
                 return None, "no_worker"
             free = [w for w in holders if w.in_flight < self.config.worker_queue_bound]
@@ -169,19 +217,16 @@ class Scheduler:
             best.in_flight += 1
             return best, None
 
-    def _forward(self, pending: _Pending) -> str | None:
-        """Sends ``pending`` to a worker; returns a status if none can take it."""
+    def _send(self, pending: _Pending, part: _Part, worker: _WorkerState) -> None:
+        """Forwards ``pending`` to ``worker`` for ``part``; retries once elsewhere if no answer comes."""
         import zenoh
 
-        worker, status = self._pick(pending.map_id, pending.tried)
-        if worker is None:
-            return status
-        pending.tried.append(worker.worker_id)
+        part.tried.append(worker.worker_id)
         left = pending.deadline - time.monotonic()
         # Keep time for one retry on another worker unless this is the retry. A worker that dies
         # ends its gets at once (its session closes); the timeout is for one that hangs.
         timeout = left
-        if len(pending.tried) == 1:
+        if len(part.tried) == 1:
             cap = self.config.attempt_timeout_ms
             timeout = min(left, cap / 1e3) if cap is not None else left / 2
         got = []
@@ -197,36 +242,40 @@ class Scheduler:
                     worker.served += 1
                 else:
                     worker.failed += 1
-            if got:
-                self._relay(pending, got[0])
-                return
-            if time.monotonic() < pending.deadline - 0.005 and len(pending.tried) < 2:
-                self.counts["retries"] += 1
-                if self._forward(pending) is None:
+            if not got and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
+                retry, _ = self._pick(pending.map_id, part.shard, part.tried)
+                if retry is not None:
+                    self.counts["retries"] += 1
+                    self._send(pending, part, retry)
                     return
-            late = time.monotonic() >= pending.deadline - 0.005
-            status = "deadline_exceeded" if late else "worker_failed"
-            self._relay(pending, wire.encode_reply(wire.LocalizeReply(
-                status, reason=f"no answer from worker(s) {', '.join(pending.tried)}",
-                **self._echo(pending))))
+            if got:
+                part.reply = got[0]
+            else:
+                late = time.monotonic() >= pending.deadline - 0.005
+                part.reply = wire.encode_reply(wire.LocalizeReply(
+                    "deadline_exceeded" if late else "worker_failed",
+                    reason=f"no answer from worker(s) {', '.join(part.tried)}", **pending.echo))
+            self._part_done(pending, part)
 
         self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
                          handler=zenoh.handlers.Callback(on_reply, on_done), timeout=max(timeout, 0.001))
-        return None
 
-    @staticmethod
-    def _echo(pending: _Pending) -> dict:
-        try:
-            header = wire.peek_request(pending.payload)
-        except wire.WireError:
-            return {}
-        return {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")
-                if isinstance(header.get(k), (str, int))}
+    def _part_done(self, pending: _Pending, part: _Part) -> None:
+        with self.lock:
+            part.done = True
+            if not all(p.done for p in pending.parts):
+                return
+        if len(pending.parts) == 1:
+            self._relay(pending, pending.parts[0].reply)
+        else:
+            self._relay(pending, wire.encode_reply(merge_replies([p.reply for p in pending.parts])))
 
     def _relay(self, pending: _Pending, payload: bytes) -> None:
-        if pending.answered:
-            return
-        pending.answered = True
+        """Answers the robot's query with ``payload``, once."""
+        with self.lock:
+            if pending.answered:
+                return
+            pending.answered = True
         try:
             status = wire.decode_reply(payload).status
         except wire.WireError:
@@ -274,6 +323,31 @@ class Scheduler:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+
+def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:
+    """One reply from the shards' replies to one request: the best-scoring ``ok`` one, with every
+    shard's hypotheses ranked together; a failure only if no shard answered ``ok``."""
+    replies = []
+    for payload in payloads:
+        try:
+            replies.append(wire.decode_reply(payload))
+        except wire.WireError as error:
+            replies.append(wire.LocalizeReply("worker_failed", reason=f"unreadable shard reply: {error}"))
+    ok = [r for r in replies if r.status == "ok"]
+    if not ok:
+        return replies[0]
+    best = max(ok, key=lambda r: r.score)
+    hypotheses = sorted((h for r in ok for h in r.hypotheses), key=lambda h: -h["score"])
+    distinct = [h for h in hypotheses if h is hypotheses[0] or
+                abs(h["x"] - hypotheses[0]["x"]) + abs(h["y"] - hypotheses[0]["y"]) > 1e-9]
+    ambiguity = best.ambiguity
+    others = [r.score for r in ok if r is not best]
+    if others and best.score:
+        ambiguity = max(ambiguity or 0.0, max(others) / best.score)
+    timings = {k: max(r.timings_ms.get(k, 0.0) for r in ok) for k in best.timings_ms}
+    return replace(best, hypotheses=tuple(distinct[: max(len(best.hypotheses), 1)]), ambiguity=ambiguity,
+                   worker_id="+".join(r.worker_id or "?" for r in ok), timings_ms=timings)
 
 
 def main(config: SchedulerConfig) -> int:

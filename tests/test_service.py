@@ -1,6 +1,7 @@
 """Scheduler and workers as real processes talking over Zenoh on 127.0.0.1."""
 
 import json
+import math
 import os
 import signal
 import socket
@@ -256,4 +257,54 @@ def test_sigterm_finishes_queued_work_and_the_pool_restarts_the_dead(small_map):
     finally:
         if pool.poll() is None:
             pool.kill()
+        scheduler.close()
+
+
+def test_shards_serve_a_map_split_over_workers(small_map):
+    """Two workers, each with half of the map: narrowed requests go to the shard(s) of their window,
+    a global request goes to both and their best is merged."""
+    from scheduler import Scheduler, SchedulerConfig
+
+    xs = small_map.positions[:, 0]
+    middle = float(np.median(xs))
+    x0, y0 = small_map.positions.min(axis=0)
+    x1, y1 = small_map.positions.max(axis=0)
+    west, east = f"{x0},{y0},{middle},{y1}", f"{middle + 1e-6},{y0},{x1},{y1}"
+    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "shards"
+    scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,))).start()
+    procs = [_spawn(["worker", "--id", name, "--map", str(small_map.path), "--shard", box, "--connect", endpoint,
+                     "--fleet", fleet]) for name, box in (("west", west), ("east", east))]
+    try:
+        _wait_for_workers(endpoint, fleet, 2)
+        w = small_map.cylinder.width
+        half = int(round(math.radians(35) * w / (2 * math.pi)))
+        offsets = np.arange(-half, half + 1)
+
+        def view(t, column):
+            rows, idx = np.nonzero(small_map.templates[t][:, (column + offsets) % w] == 255)
+            x, y = small_map.positions[t]
+            return wire.LocalizeRequest("r8", small_map.map_id, int(t), time.time_ns(), rows.astype(np.int16),
+                                        offsets[idx].astype(np.int16), 0.05, deadline_ns=time.time_ns() + int(5e9),
+                                        window=SearchWindow(float(x), float(y), -2 * math.pi * column / w, 0.3, 0.2))
+
+        east_t = int(np.argmax(xs))  # the easternmost template
+        west_t = int(np.argmin(xs))
+        with LocalizationClient("r8", fleet=fleet, connect=(endpoint,)) as client:
+            for t, owner in ((east_t, "east"), (west_t, "west")):
+                request = view(t, 100)
+                narrowed = client.localize(request, timeout_s=6.0)
+                assert narrowed.status == "ok" and narrowed.worker_id == owner
+                assert narrowed.score == pytest.approx(1.0)
+                everywhere = client.localize(wire.LocalizeRequest(**{**request.__dict__, "window": None}),
+                                             timeout_s=6.0)
+                assert everywhere.status == "ok" and set(everywhere.worker_id.split("+")) == {"east", "west"}
+                assert everywhere.score == pytest.approx(1.0)
+            outside = wire.LocalizeRequest(**{**view(east_t, 0).__dict__,
+                                              "window": SearchWindow(x1 + 50.0, y1 + 50.0, 0.0, 0.3, 0.2)})
+            reply = client.localize(outside, timeout_s=6.0)
+            assert reply.status == "no_worker" and "no shard" in reply.reason
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait(timeout=30)
         scheduler.close()
