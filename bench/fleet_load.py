@@ -14,7 +14,9 @@ second, status counts, the scheduler's routing time (p99, its own stats) and
 the CPU time per request of the scheduler and of the workers (from /proc). A
 saturation run per worker count (``--saturate``) offers far more than the
 workers can take, to compare the throughput of 1 and 2 workers. Prints a table
-last; --json writes the rows; --plot writes a latency histogram PNG.
+last; --json writes the rows; --plot writes a latency histogram PNG. With
+``--null-workers`` the workers are stand-ins that answer at once, which leaves
+the scheduler's and Zenoh's share of the latency.
 """
 
 from __future__ import annotations
@@ -72,14 +74,47 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_service(map_dir: Path, workers: int, device: str, endpoint: str, fleet: str, bound: int):
+def serve_null(endpoint: str, fleet: str, worker_id: str, map_id: str) -> int:
+    """A stand-in worker that answers every request at once with a canned ``ok``: what is left of the
+    latency is the scheduler's and Zenoh's."""
+    import signal
+
+    session = net.open_session(connect=(endpoint,))
+    canned = wire.encode_reply(wire.LocalizeReply("ok", map_id=map_id, pose=(0.0, 0.0, 0.0), score=1.0,
+                                                  worker_id=worker_id))
+    info = json.dumps({"worker_id": worker_id, "maps": [map_id], "shards": {map_id: None}}).encode()
+
+    def answer(payload):
+        def callback(query):
+            with query:
+                query.reply(query.key_expr, payload)
+        return callback
+
+    keep = [session.declare_queryable(net.worker_key(fleet, worker_id, "match"), answer(canned)),
+            session.declare_queryable(net.worker_key(fleet, worker_id, "info"), answer(info)),
+            session.liveliness().declare_token(net.alive_key(fleet, worker_id))]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+    del keep
+    session.close()
+    return 0
+
+
+def start_service(map_dir: Path, workers: int, device: str, endpoint: str, fleet: str, bound: int,
+                  *, null_workers: bool = False, map_id: str = ""):
     vgm = [sys.executable, "-m", "fleet.cli", "-q"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     procs = [subprocess.Popen(vgm + ["scheduler", "--listen", endpoint, "--fleet", fleet,
                                      "--worker-queue-bound", str(bound)], env=env, cwd=REPO)]
     for i in range(workers):
-        procs.append(subprocess.Popen(vgm + ["worker", "--id", f"w{i}", "--map", str(map_dir), "--device", device,
-                                             "--connect", endpoint, "--fleet", fleet], env=env, cwd=REPO))
+        if null_workers:
+            command = [sys.executable, __file__, "--serve-null", endpoint, fleet, f"w{i}", map_id]
+        else:
+            command = vgm + ["worker", "--id", f"w{i}", "--map", str(map_dir), "--device", device,
+                             "--connect", endpoint, "--fleet", fleet]
+        procs.append(subprocess.Popen(command, env=env, cwd=REPO))
     session = net.open_session(connect=(endpoint,))
     seen = {}
     sub = session.declare_subscriber(net.scheduler_stats_key(fleet),
@@ -142,8 +177,12 @@ def run_load(session, fleet, db, frames, robots: int, rate_hz: float, seconds: f
 
 
 def main() -> int:
+    if len(sys.argv) == 6 and sys.argv[1] == "--serve-null":
+        return serve_null(*sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--map", type=Path, required=True, help="map folder the workers load")
+    parser.add_argument("--null-workers", action="store_true",
+                        help="stand-in workers that answer at once: measures the scheduler and Zenoh alone")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", default="1,2", help="worker counts (default 1,2)")
     parser.add_argument("--robots", default="20,50", help="robot counts at 1 Hz (default 20,50)")
@@ -161,7 +200,8 @@ def main() -> int:
     rows, histograms = [], {}
     for workers in [int(w) for w in args.workers.split(",")]:
         endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", f"load{workers}"
-        procs, session, sub, seen = start_service(args.map, workers, args.device, endpoint, fleet, bound=256)
+        procs, session, sub, seen = start_service(args.map, workers, args.device, endpoint, fleet, bound=256,
+                                                  null_workers=args.null_workers, map_id=db.map_id)
         try:
             loads = [(int(r), 1.0) for r in args.robots.split(",")]
             if args.saturate:
@@ -210,7 +250,8 @@ def main() -> int:
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)
     print()
-    print(f"Fleet load on {os.cpu_count()} CPUs, device {args.device}, map {db.map_id} ({edges} edges per request)")
+    what = "stand-in workers that answer at once" if args.null_workers else f"device {args.device}"
+    print(f"Fleet load on {os.cpu_count()} CPUs, {what}, map {db.map_id} ({edges} edges per request)")
     print("| workers | robots at 1 Hz | offered/s | ok/s | p50 ms | p99 ms | scheduler routing p99 us "
           "| scheduler CPU ms/req | worker CPU ms/req | not ok |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
