@@ -101,12 +101,47 @@ class OccupancyConfig:
 
 
 @dataclass(frozen=True)
+class EkfConfig:
+    """The robot's fusion of odometry and VGM fixes (paper Table IV, Eqs. 19-20)."""
+
+    odometry_hz: float  # odometry (twist) updates
+    predict_hz: float  # EKF prediction steps; the delay slots are this far apart
+    request_hz: float  # VGM requests
+    vgm_xy_std_m: float  # VGM fix noise in x and y
+    vgm_yaw_std_rad: float  # VGM fix noise in yaw
+    odometry_velocity_std: float  # odometry noise: m/s for vx and vy, rad/s for the yaw rate
+    process_accel_std: float  # m/s^2: how much the velocities may change per second
+    process_yaw_accel_std: float  # rad/s^2
+    delay_slots: int  # past states kept for late fixes (Autoware's extend_state_step)
+    pose_smoothing_steps: int  # a fix is applied over this many steps, each with its noise times the steps
+    gate_probability: float  # chi-square gate: fixes outside this probability mass are rejected
+    use_reply_covariance: bool  # the reply's covariance (when it has one) replaces the fixed VGM noise
+    window_base_m: float  # m_bd of Eq. 20
+    window_base_rad: float  # m_btheta of Eq. 20
+    lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally
+    lost_after_rejects: int  # this many rejected fixes in a row also mean lost
+
+    def __post_init__(self) -> None:
+        _require(self.odometry_hz > 0 and self.predict_hz > 0 and self.request_hz > 0, "ekf.*_hz", "must be positive")
+        _require(min(self.vgm_xy_std_m, self.vgm_yaw_std_rad, self.odometry_velocity_std) > 0, "ekf.*_std*",
+                 "must be positive")
+        _require(self.process_accel_std >= 0 and self.process_yaw_accel_std >= 0, "ekf.process_*",
+                 "must not be negative")
+        _require(self.delay_slots >= 1, "ekf.delay_slots", "must be at least 1")
+        _require(self.pose_smoothing_steps >= 1, "ekf.pose_smoothing_steps", "must be at least 1")
+        _require(0.5 < self.gate_probability < 1.0, "ekf.gate_probability", "must be in (0.5, 1)")
+        _require(self.window_base_m >= 0 and self.window_base_rad >= 0, "ekf.window_base_*", "must not be negative")
+        _require(self.lost_xy_std_m > 0 and self.lost_after_rejects >= 1, "ekf.lost_*", "must be positive")
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     robot: RobotConfig
     query: QueryConfig
     map: MapConfig
     occupancy: OccupancyConfig
+    ekf: EkfConfig
 
     def replace(self, **sections: dict[str, Any]) -> "Config":
         """A copy with some keys changed, e.g. ``config.replace(map={"grid_m": 0.4})``."""

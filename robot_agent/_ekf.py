@@ -1,0 +1,252 @@
+"""The robot's EKF: 50 Hz odometry and late, sometimes wrong, 1 Hz VGM fixes (paper Section III).
+
+Delay compensation by augmented state, as Autoware's ekf_localizer does: the state
+holds the current step and the ``delay_slots - 1`` before it, ``predict_hz`` apart,
+with their full joint covariance. A fix captured ``d`` steps ago updates slot
+``d`` (observing that past pose), and the correlation carries the correction to
+the present. A fix older than the stack is rejected.
+
+Each fix passes a chi-square gate first: with ``y`` the residual (yaw wrapped
+relative to the slot's yaw) and ``S = H P H' + R`` from the delayed slot, it is
+accepted when ``y' S^-1 y`` is within the chi-square quantile of 3 degrees of
+freedom at ``gate_probability``. (Autoware compares the square root of that
+distance with a chi-square value; this compares like with like.) An accepted fix
+is spread over ``pose_smoothing_steps`` steps, each with ``R`` times that many, so
+one fix does not jerk the pose.
+
+All times are seconds on the robot's clock (capture times of frames, and the
+times the filter is stepped to).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from fleet.config import EkfConfig
+from fleet.query import SearchWindow
+
+from . import _models as models
+from ._models import OMEGA, STATE_SIZE, THETA, VX, X, Y
+
+N = STATE_SIZE
+
+
+def wrap_angle(angle):
+    """Angles wrapped into [-pi, pi)."""
+    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass
+class _QueuedFix:
+    pose: np.ndarray  # (3,)
+    capture_time_s: float
+    noise: np.ndarray  # (3, 3), already multiplied by the smoothing steps
+    steps_left: int
+
+
+@dataclass
+class EkfDiagnostics:
+    accepted: int = 0
+    rejected_gate: int = 0
+    rejected_too_old: int = 0
+    rejected_in_a_row: int = 0
+    steps_since_fix: int = 0
+    last_mahalanobis2: float | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+class DelayedEkf:
+    """Augmented-state EKF over ``[x, y, theta, vx, vy, omega]``.
+
+    Args:
+        config: rates, noises, slots, gate (``[ekf]`` of the configuration).
+        pose: (3,) initial ``x, y, theta``.
+        time_s: the time of the initial state.
+        pose_std: (3,) initial standard deviations of ``x, y, theta``.
+    """
+
+    def __init__(self, config: EkfConfig, pose, *, time_s: float, pose_std=(1.0, 1.0, 0.5)):
+        pose = np.asarray(pose, np.float64)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"initial pose must be 3 finite numbers, got {pose}")
+        self.config = config
+        self.dt = 1.0 / config.predict_hz
+        self.slots = config.delay_slots
+        self.time_s = float(time_s)
+        state = np.zeros(N)
+        state[[X, Y, THETA]] = pose[0], pose[1], wrap_angle(pose[2])
+        self.state = np.tile(state, self.slots)
+        single = np.diag([pose_std[0] ** 2, pose_std[1] ** 2, pose_std[2] ** 2, 0.5**2, 0.5**2, 0.5**2])
+        # The past slots start as copies of the present: fully correlated.
+        self.covariance = np.kron(np.ones((self.slots, self.slots)), single)
+        self.gate = float(chi2.ppf(config.gate_probability, 3))
+        self.queue: list[_QueuedFix] = []
+        self.diagnostics = EkfDiagnostics()
+        self._q = models.process_noise(self.dt, config.process_accel_std, config.process_yaw_accel_std)
+        self._twist_noise = np.eye(3) * config.odometry_velocity_std**2
+
+    # --- the present -----------------------------------------------------------------------------
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) current ``x, y, theta``."""
+        return self.state[[X, Y, THETA]].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """(3,) current body ``vx, vy, omega``."""
+        return self.state[[VX, VX + 1, OMEGA]].copy()
+
+    @property
+    def pose_covariance(self) -> np.ndarray:
+        """(3, 3) current covariance of ``x, y, theta``."""
+        idx = [X, Y, THETA]
+        return self.covariance[np.ix_(idx, idx)].copy()
+
+    @property
+    def xy_std(self) -> float:
+        """sqrt(C_xx + C_yy) of the current pose: the radius Eq. 20 adds."""
+        return math.sqrt(max(self.covariance[X, X] + self.covariance[Y, Y], 0.0))
+
+    @property
+    def lost(self) -> bool:
+        """Too uncertain, or too many fixes refused in a row, to trust the pose."""
+        return (self.xy_std > self.config.lost_xy_std_m
+                or self.diagnostics.rejected_in_a_row >= self.config.lost_after_rejects)
+
+    def search_window(self) -> SearchWindow:
+        """The narrowed search of Eq. 20 around the current pose."""
+        c = self.config
+        return SearchWindow(float(self.state[X]), float(self.state[Y]), float(self.state[THETA]),
+                            c.window_base_m + self.xy_std, c.window_base_rad + math.sqrt(self.covariance[THETA, THETA]))
+
+    # --- prediction ------------------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One prediction step of ``dt``: the slots shift back and a new present is predicted."""
+        present = self.state[:N]
+        predicted, a = models.motion(present, self.dt)
+        predicted[THETA] = wrap_angle(predicted[THETA])
+        p = self.covariance
+        moved = np.empty_like(p)
+        moved[N:, N:] = p[:-N, :-N]
+        moved[:N, :N] = a @ p[:N, :N] @ a.T + self._q
+        moved[:N, N:] = a @ p[:N, :-N]
+        moved[N:, :N] = moved[:N, N:].T
+        self.covariance = moved
+        self.state = np.concatenate([predicted, self.state[:-N]])
+        self.time_s += self.dt
+        self.diagnostics.steps_since_fix += 1
+        self._apply_queued()
+        if self.xy_std > self.config.lost_xy_std_m and "position uncertain" not in self.diagnostics.warnings:
+            self.diagnostics.warnings.append("position uncertain")
+
+    def advance_to(self, time_s: float) -> int:
+        """Steps until the filter's time reaches ``time_s``; returns the steps taken."""
+        steps = 0
+        while self.time_s + self.dt <= time_s + 1e-9:
+            self.step()
+            steps += 1
+        return steps
+
+    # --- measurements ----------------------------------------------------------------------------
+
+    def update_twist(self, twist, *, std: float | None = None) -> None:
+        """Odometry ``[vx, vy, omega]`` (body frame) at the present."""
+        twist = np.asarray(twist, np.float64)
+        if twist.shape != (3,) or not np.all(np.isfinite(twist)):
+            raise ValueError(f"twist must be 3 finite numbers, got {twist}")
+        noise = self._twist_noise if std is None else np.eye(3) * std**2
+        predicted, h = models.twist_observation(self.state[:N])
+        self._update(0, twist - predicted, h, noise)
+
+    def update_pose(self, pose, capture_time_s: float, *, covariance=None) -> bool:
+        """A VGM fix ``[x, y, theta]`` captured at ``capture_time_s``; True if accepted.
+
+        ``covariance`` (3, 3) is the reply's, used instead of the fixed noise when
+        ``use_reply_covariance`` is set.
+        """
+        pose = np.asarray(pose, np.float64)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)) or not math.isfinite(capture_time_s):
+            raise ValueError(f"fix must be 3 finite numbers with a finite time, got {pose} at {capture_time_s}")
+        c = self.config
+        noise = np.diag([c.vgm_xy_std_m**2, c.vgm_xy_std_m**2, c.vgm_yaw_std_rad**2])
+        if covariance is not None and c.use_reply_covariance:
+            covariance = np.asarray(covariance, np.float64)
+            if covariance.shape == (3, 3) and np.all(np.isfinite(covariance)) and \
+                    np.all(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)) > 0):
+                noise = 0.5 * (covariance + covariance.T)
+        slot = self._slot(capture_time_s)
+        if slot is None:
+            self.diagnostics.rejected_too_old += 1
+            self.diagnostics.rejected_in_a_row += 1
+            return False
+        residual, h = self._pose_residual(pose, slot)
+        s = h @ self.covariance[self._cols(slot)][:, self._cols(slot)] @ h.T + noise
+        distance2 = float(residual @ np.linalg.solve(s, residual))
+        self.diagnostics.last_mahalanobis2 = distance2
+        if distance2 > self.gate:
+            self.diagnostics.rejected_gate += 1
+            self.diagnostics.rejected_in_a_row += 1
+            return False
+        self.diagnostics.accepted += 1
+        self.diagnostics.rejected_in_a_row = 0
+        self.diagnostics.steps_since_fix = 0
+        steps = c.pose_smoothing_steps
+        self.queue.append(_QueuedFix(pose, float(capture_time_s), noise * steps, steps))
+        self._apply_queued()
+        return True
+
+    def _slot(self, capture_time_s: float) -> int | None:
+        delay = int(round((self.time_s - capture_time_s) / self.dt))
+        if delay >= self.slots:
+            return None
+        return max(delay, 0)  # a capture time ahead of the filter is taken as now
+
+    def _cols(self, slot: int) -> slice:
+        return slice(slot * N, (slot + 1) * N)
+
+    def _pose_residual(self, pose: np.ndarray, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        predicted, h = models.pose_observation(self.state[self._cols(slot)])
+        residual = pose - predicted
+        residual[2] = wrap_angle(residual[2])
+        return residual, h
+
+    def _apply_queued(self) -> None:
+        """Applies one share of every queued fix, at the slot of its capture time."""
+        kept = []
+        for fix in self.queue:
+            slot = self._slot(fix.capture_time_s)
+            if slot is None:
+                continue  # fell off the stack
+            residual, h = self._pose_residual(fix.pose, slot)
+            self._update(slot, residual, h, fix.noise)
+            fix.steps_left -= 1
+            if fix.steps_left > 0:
+                kept.append(fix)
+        self.queue = kept
+
+    def _update(self, slot: int, residual: np.ndarray, h_slot: np.ndarray, noise: np.ndarray) -> None:
+        """EKF update of the whole stack with an observation of one slot (``h_slot`` is (m, 6))."""
+        cols = self._cols(slot)
+        p_ht = self.covariance[:, cols] @ h_slot.T  # (6K, m)
+        s = h_slot @ p_ht[cols] + noise
+        gain = np.linalg.solve(s, p_ht.T).T  # P H' S^-1
+        self.state = self.state + gain @ residual
+        self.covariance = self.covariance - gain @ p_ht.T
+        self.covariance = 0.5 * (self.covariance + self.covariance.T)
+        self.state[THETA::N] = wrap_angle(self.state[THETA::N])
+
+
+def allowed_speed(ekf: DelayedEkf, max_speed: float) -> float:
+    """The speed the robot may drive at: full when well localized, falling to 0 as it gets lost
+    (paper Sections III and V: speed from the covariance)."""
+    if ekf.lost:
+        return 0.0
+    base = ekf.config.window_base_m
+    share = (ekf.xy_std - base) / max(ekf.config.lost_xy_std_m - base, 1e-9)
+    return float(max_speed * np.clip(1.0 - share, 0.0, 1.0))

@@ -1,0 +1,162 @@
+"""The robot's EKF against a plain numpy EKF, and its delay compensation, gate and yaw wrap on
+synthetic trajectories with known truth."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from fleet.config import load_config
+from robot_agent._ekf import DelayedEkf, allowed_speed, wrap_angle
+from robot_agent._models import process_noise
+
+
+def _config(**changes):
+    return dataclasses.replace(load_config().ekf, **changes)
+
+
+class PlainEkf:
+    """A textbook EKF over the same state, with the Jacobian written by hand: the reference."""
+
+    def __init__(self, config, pose, std=(1.0, 1.0, 0.5)):
+        self.x = np.array([pose[0], pose[1], pose[2], 0.0, 0.0, 0.0])
+        self.p = np.diag([std[0] ** 2, std[1] ** 2, std[2] ** 2, 0.25, 0.25, 0.25])
+        self.dt = 1.0 / config.predict_hz
+        self.q = process_noise(self.dt, config.process_accel_std, config.process_yaw_accel_std)
+        self.c = config
+
+    def step(self):
+        x, y, th, vx, vy, w = self.x
+        dt = self.dt
+        c, s = math.cos(th), math.sin(th)
+        self.x = np.array([x + (vx * c - vy * s) * dt, y + (vx * s + vy * c) * dt, wrap_angle(th + w * dt), vx, vy, w])
+        a = np.eye(6)
+        a[0, 2], a[0, 3], a[0, 4] = (-vx * s - vy * c) * dt, c * dt, -s * dt
+        a[1, 2], a[1, 3], a[1, 4] = (vx * c - vy * s) * dt, s * dt, c * dt
+        a[2, 5] = dt
+        self.p = a @ self.p @ a.T + self.q
+
+    def update(self, z, idx, r):
+        h = np.zeros((3, 6))
+        h[range(3), idx] = 1
+        y = z - self.x[idx]
+        if idx[2] == 2:
+            y[2] = wrap_angle(y[2])
+        s = h @ self.p @ h.T + r
+        k = self.p @ h.T @ np.linalg.inv(s)
+        self.x = self.x + k @ y
+        self.x[2] = wrap_angle(self.x[2])
+        self.p = (np.eye(6) - k @ h) @ self.p
+
+
+def test_matches_a_plain_numpy_ekf_without_delay():
+    config = _config(delay_slots=1, pose_smoothing_steps=1, gate_probability=0.999999)
+    ekf, plain = DelayedEkf(config, [1.0, 2.0, 0.3], time_s=0.0), PlainEkf(config, [1.0, 2.0, 0.3])
+    rng = np.random.default_rng(0)
+    r_twist = np.eye(3) * config.odometry_velocity_std**2
+    r_pose = np.diag([config.vgm_xy_std_m**2, config.vgm_xy_std_m**2, config.vgm_yaw_std_rad**2])
+    for k in range(40):
+        ekf.step()
+        plain.step()
+        twist = np.array([0.5, 0.1, 0.2]) + rng.normal(0, 0.05, 3)
+        ekf.update_twist(twist)
+        plain.update(twist, [3, 4, 5], r_twist)
+        if k % 10 == 9:
+            fix = plain.x[:3] + rng.normal(0, 0.05, 3)
+            assert ekf.update_pose(fix, ekf.time_s)
+            plain.update(fix, [0, 1, 2], r_pose)
+        np.testing.assert_allclose(ekf.state, plain.x, atol=1e-9)
+        np.testing.assert_allclose(ekf.covariance, plain.p, atol=1e-9)
+
+
+def _drive(ekf, *, seconds, delay_s, fix_std, rng, apply_delay=True, outlier_at=None, yaw0=0.0, omega=0.3):
+    """Drives a circle at 0.5 m/s; 50 Hz odometry, 1 Hz fixes that arrive ``delay_s`` late.
+    Returns the mean x-y error of the filter over the run (after the first second)."""
+    dt_odom = 1 / 50
+    truth = np.array([0.0, 0.0, yaw0])
+    history = []  # (time, truth)
+    pending = []  # (arrival time, capture time, fix)
+    errors, t = [], 0.0
+    vx, vy = 0.5, 0.0
+    results = []
+    while t < seconds:
+        t += dt_odom
+        c, s = math.cos(truth[2]), math.sin(truth[2])
+        truth = truth + np.array([(vx * c - vy * s) * dt_odom, (vx * s + vy * c) * dt_odom, omega * dt_odom])
+        truth[2] = wrap_angle(truth[2])
+        history.append((t, truth.copy()))
+        ekf.advance_to(t)
+        ekf.update_twist(np.array([vx, vy, omega]) + rng.normal(0, 0.02, 3))
+        if abs(t - round(t)) < dt_odom / 2 and t > 0.5:
+            fix = truth + rng.normal(0, fix_std, 3)
+            if outlier_at is not None and abs(t - outlier_at) < dt_odom / 2:
+                fix = fix + np.array([5.0, 0.0, 0.0])
+            pending.append((t + delay_s, t, fix))
+        for item in [p for p in pending if p[0] <= t]:
+            pending.remove(item)
+            results.append(ekf.update_pose(item[2], item[1] if apply_delay else t))
+        if t > 1.0:
+            errors.append(math.hypot(*(ekf.pose[:2] - truth[:2])))
+            errors_yaw = abs(wrap_angle(ekf.pose[2] - truth[2]))
+            assert errors_yaw < 0.5
+    return float(np.mean(errors)), results
+
+
+def test_the_delayed_slot_beats_ignoring_the_delay():
+    config = _config()
+    compensated = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    naive = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    good, _ = _drive(compensated, seconds=30, delay_s=0.6, fix_std=0.03, rng=np.random.default_rng(1))
+    bad, _ = _drive(naive, seconds=30, delay_s=0.6, fix_std=0.03, rng=np.random.default_rng(1), apply_delay=False)
+    assert good < 0.7 * bad, (good, bad)
+    assert good < 0.15
+
+
+def test_a_5_m_outlier_is_rejected_and_a_02_m_fix_accepted():
+    config = _config()
+    ekf = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    for _ in range(20):
+        ekf.step()
+        ekf.update_twist([0.0, 0.0, 0.0])
+    assert not ekf.update_pose(ekf.pose + [5.0, 0.0, 0.0], ekf.time_s)
+    assert ekf.diagnostics.rejected_gate == 1 and ekf.diagnostics.last_mahalanobis2 > ekf.gate
+    assert np.linalg.norm(ekf.pose[:2]) < 0.05  # untouched
+    assert ekf.update_pose(ekf.pose + [0.2, 0.0, 0.0], ekf.time_s)
+    # In a drive: the outlier's second is rejected, the run stays accurate.
+    ekf = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    error, accepted = _drive(ekf, seconds=12, delay_s=0.3, fix_std=0.03, rng=np.random.default_rng(2), outlier_at=6.0)
+    assert accepted.count(False) == 1 and error < 0.15
+
+
+def test_yaw_across_plus_minus_pi():
+    config = _config()
+    ekf = DelayedEkf(config, [0.0, 0.0, math.pi - 0.05], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    error, accepted = _drive(ekf, seconds=8, delay_s=0.3, fix_std=0.02, rng=np.random.default_rng(3),
+                             yaw0=math.pi - 0.05, omega=0.4)  # crosses +pi within the first second
+    assert all(accepted) and error < 0.15
+    assert -math.pi <= ekf.pose[2] < math.pi
+
+
+def test_too_old_fixes_are_rejected_and_the_window_follows_eq_20():
+    config = _config(delay_slots=10)
+    ekf = DelayedEkf(config, [1.0, 1.0, 0.0], time_s=0.0)
+    ekf.advance_to(3.0)
+    assert not ekf.update_pose([1.0, 1.0, 0.0], capture_time_s=1.5)  # 1.5 s ago, the stack holds 1 s
+    assert ekf.diagnostics.rejected_too_old == 1
+    window = ekf.search_window()
+    c = ekf.covariance
+    assert window.m_d == pytest.approx(0.30 + math.sqrt(c[0, 0] + c[1, 1]))
+    assert window.m_theta == pytest.approx(0.15 + math.sqrt(c[2, 2]))
+    with pytest.raises(ValueError):
+        ekf.update_pose([float("nan"), 0.0, 0.0], 3.0)
+
+
+def test_speed_falls_with_uncertainty_and_stops_when_lost():
+    config = _config()
+    sure = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.05, 0.05, 0.05))
+    unsure = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.8, 0.8, 0.3))
+    lost = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(3.0, 3.0, 1.0))
+    assert allowed_speed(sure, 1.0) == pytest.approx(1.0)
+    assert 0.0 < allowed_speed(unsure, 1.0) < 1.0
+    assert lost.lost and allowed_speed(lost, 1.0) == 0.0
