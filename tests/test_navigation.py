@@ -1,0 +1,87 @@
+"""A* on a real map's occupancy, and DWA commands that stay inside the limits and reach the goal."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fleet.config import load_config
+from fleet.mapdb import Occupancy
+from robot_agent._navigation import DwaPlanner, Limits, NoPath, astar
+
+
+@pytest.fixture(scope="module")
+def floor_occupancy():
+    from map_builder import build_occupancy, generate_floor
+
+    config = load_config()
+    return build_occupancy(generate_floor(seed=0), config.robot, config.occupancy)
+
+
+def _far_apart_drivable(occupancy, rng):
+    cells = np.argwhere(occupancy.codes == Occupancy.DRIVABLE)
+    xy = occupancy.cell2world(cells)
+    start = xy[rng.integers(len(xy))]
+    goal = xy[np.argmax(np.linalg.norm(xy - start, axis=1))]
+    return start, goal
+
+
+def test_astar_routes_across_the_floor_through_drivable_cells(floor_occupancy):
+    occ = floor_occupancy
+    start, goal = _far_apart_drivable(occ, np.random.default_rng(0))
+    route = astar(occ, start, goal)
+    assert np.allclose(route[0], start) and np.allclose(route[-1], goal)
+    assert np.all(occ.drivable_at(route))
+    steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
+    assert np.all(steps <= occ.resolution_m * math.sqrt(2) + 1e-9)  # 8-connected
+    length = steps.sum()
+    assert np.linalg.norm(goal - start) <= length < 3 * np.linalg.norm(goal - start)
+    with pytest.raises(NoPath, match="not on drivable"):
+        astar(occ, start, (-100.0, -100.0))
+
+
+def test_dwa_never_commands_past_the_limits(floor_occupancy):
+    limits = Limits()
+    planner = DwaPlanner(floor_occupancy, limits, samples=5)
+    rng = np.random.default_rng(1)
+    cells = np.argwhere(floor_occupancy.codes == Occupancy.DRIVABLE)
+    xy = floor_occupancy.cell2world(cells)
+    for _ in range(60):
+        pose = np.array([*xy[rng.integers(len(xy))], rng.uniform(-math.pi, math.pi)])
+        velocity = rng.uniform(-1, 1, 3) * [0.7, 0.7, 1.0]
+        route = xy[rng.integers(len(xy), size=2)]
+        command = planner.command(pose, velocity, route, speed_limit=rng.choice([None, 0.3]))
+        assert math.hypot(command[0], command[1]) <= limits.max_speed + 1e-9
+        assert abs(command[2]) <= limits.max_yaw_rate + 1e-9
+        dv = np.abs(command - velocity) / planner.period_s
+        assert dv[0] <= limits.max_accel + 1e-6 and dv[1] <= limits.max_accel + 1e-6
+        assert dv[2] <= limits.max_yaw_accel + 1e-6
+
+
+def test_dwa_follows_an_astar_route_to_its_goal(floor_occupancy):
+    occ = floor_occupancy
+    rng = np.random.default_rng(2)
+    cells = np.argwhere(occ.codes == Occupancy.DRIVABLE)
+    xy = occ.cell2world(cells)
+    start = xy[rng.integers(len(xy))]
+    # A goal 4-6 m away by the route.
+    route = None
+    for goal in xy[rng.permutation(len(xy))[:200]]:
+        if 4.0 < np.linalg.norm(goal - start) < 6.0:
+            try:
+                route = astar(occ, start, goal)
+                break
+            except NoPath:
+                continue
+    assert route is not None
+    planner = DwaPlanner(occ, samples=5)
+    pose, velocity = np.array([*start, 0.0]), np.zeros(3)
+    for _ in range(400):  # 40 s
+        velocity = planner.command(pose, velocity, route)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        pose = pose + np.array([velocity[0] * c - velocity[1] * s, velocity[0] * s + velocity[1] * c,
+                                velocity[2]]) * planner.period_s
+        assert occ.drivable_at(pose[None, :2])[0]
+        if np.linalg.norm(pose[:2] - route[-1]) < 0.3:
+            break
+    assert np.linalg.norm(pose[:2] - route[-1]) < 0.3
