@@ -1,0 +1,96 @@
+"""MCAP logs: every topic, schema and count reads back with the mcap reader; a killed writer's file reads."""
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+
+from fleet import logs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _write_every_topic(path):
+    t0 = 1_700_000_000_000_000_000
+    jpeg = cv2.imencode(".jpg", np.full((48, 64), 128, np.uint8))[1].tobytes()
+    rows = np.arange(10, dtype=np.int16)
+    with logs.LogWriter(path) as log:
+        for i in range(100):
+            t = t0 + i * 20_000_000
+            log.write("/odom", t, {"timestamp": logs.stamp(t), "vx": 0.5, "vy": 0.0, "omega": 0.1})
+            if i % 10 == 0:
+                log.write("/robot/pose", t, logs.pose_in_frame(t, i * 0.01, 0.0, 3.0))
+                log.write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": i * 0.01, "y": 0.0, "yaw": 3.0,
+                                              "covariance": list(np.eye(3).ravel()), "accepted": 1, "rejected": 0,
+                                              "lost": False})
+                log.write("/tf", t, logs.frame_transform(t, i * 0.01, 0.0, 3.0))
+                log.write("/truth/pose", t, logs.pose_in_frame(t, i * 0.01, 0.01, 3.0))
+            if i % 50 == 0:
+                log.write("/camera/image", t, {"timestamp": logs.stamp(t), "frame_id": "camera",
+                                               "data": __import__("base64").b64encode(jpeg).decode(), "format": "jpeg"})
+                log.write("/vgm/request", t, {"timestamp": logs.stamp(t), "header": {"seq": i, "map_id": "m"},
+                                              "rows": logs.array_b64(rows), "offsets": logs.array_b64(-rows)})
+                log.write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": {"status": "ok", "seq": i}})
+        log.write("/nav/goal", t0, logs.pose_in_frame(t0, 5.0, 2.0, 0.0))
+        return dict(log.counts)
+
+
+def test_every_topic_reads_back_with_foxglove_schemas(tmp_path):
+    path = tmp_path / "robot.mcap"
+    written = _write_every_topic(path)
+    assert set(written) == set(logs.TOPICS)
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        channels = {c.topic: c for c in summary.channels.values()}
+        counts = {channels_topic: summary.statistics.channel_message_counts[c.id]
+                  for channels_topic, c in channels.items()}
+        assert counts == written
+        for topic, name in logs.TOPICS.items():
+            assert schemas[name].encoding == "jsonschema" and channels[topic].message_encoding == "json"
+            assert json.loads(schemas[name].data)["type"] == "object"
+        assert {"foxglove.PoseInFrame", "foxglove.CompressedImage", "foxglove.FrameTransform"} <= set(schemas)
+        messages = list(reader.iter_messages(topics=["/robot/pose", "/vgm/request", "/camera/image"]))
+    pose = json.loads(messages[0][2].data)
+    assert math.isclose(logs.yaw_of(pose), 3.0, abs_tol=1e-12)
+    request = next(json.loads(m.data) for _, c, m in messages if c.topic == "/vgm/request")
+    np.testing.assert_array_equal(logs.b64_array(request["rows"]), np.arange(10))
+    image = next(json.loads(m.data) for _, c, m in messages if c.topic == "/camera/image")
+    decoded = cv2.imdecode(np.frombuffer(__import__("base64").b64decode(image["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert decoded.shape == (48, 64)
+    # The tolerant reader gives the same messages.
+    assert sum(1 for _ in logs.read_log(path)) == sum(written.values())
+
+
+WRITER = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from fleet import logs
+log = logs.LogWriter({path!r}, flush_s=0.2)
+start = time.time_ns()
+while True:
+    t = time.time_ns()
+    log.write("/odom", t, {{"timestamp": logs.stamp(t), "vx": 0.1, "vy": 0.0, "omega": 0.0}})
+    time.sleep(0.005)
+"""
+
+
+def test_a_killed_writers_file_reads_to_within_a_second_of_the_kill(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(repo=str(REPO), path=str(path))])
+    time.sleep(3.0)
+    killed_ns = time.time_ns()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    times = [t for _, _, t, _ in logs.read_log(path)]
+    assert len(times) > 100
+    assert killed_ns - times[-1] < 1_000_000_000
+    assert times == sorted(times)
