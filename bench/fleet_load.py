@@ -52,7 +52,7 @@ def cpu_seconds(pid: int) -> float:
 
 def replay_frames(db, count: int, rng) -> list[tuple[bytes, tuple[float, float, float]]]:
     """Request frames cut from the map's templates: the 255-valued (edge) pixels a 70° camera would see."""
-    h, w = db.cylinder.height, db.cylinder.width
+    w = db.cylinder.width
     half = int(round(math.radians(35) * w / (2 * math.pi)))
     frames = []
     while len(frames) < count:

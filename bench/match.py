@@ -34,7 +34,7 @@ from _timing import timed  # noqa: E402
 import warp as wp  # noqa: E402
 
 from fleet.config import load_config  # noqa: E402
-from fleet.mapdb import MapDatabase, Occupancy  # noqa: E402
+from fleet.mapdb import MapDatabase  # noqa: E402
 from fleet.panorama import yaw2column  # noqa: E402
 from fleet.query import EdgeQuery, SearchWindow  # noqa: E402
 from map_builder._build import cylinder_of  # noqa: E402

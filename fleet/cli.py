@@ -235,6 +235,53 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pose(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (metres, radians), got {text!r}") from None
+    return (x, y, yaw)
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from sim_fleet._drive import run
+
+    config = _config(args)
+    result = run(config, args.map, robot_id=args.robot_id, start=args.start, goals=args.goal or [],
+                 seconds=args.seconds, connect=args.connect or ["tcp/127.0.0.1:7447"], fleet=args.fleet,
+                 log_path=args.log, device=args.device, known_start=not args.global_start)
+    print(json.dumps(result, indent=2) if args.json else
+          f"{result['robot_id']}: {result['requests']} requests {result['replies']}, fixes accepted "
+          f"{result['fixes_accepted']} rejected {result['fixes_rejected']}; x-y error median "
+          f"{result['median_xy_error_m']:.3f} m, max {result['max_xy_error_m']:.3f} m; log {result['log']}")
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from robot_agent._play import replay
+
+    result = replay(_config(args), args.log)
+    trajectory = result.pop("trajectory")
+    if args.out:
+        np_save(args.out, trajectory)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    line = (f"{args.log}: {result['messages']} messages, {len(trajectory)} poses, fixes accepted "
+            f"{result['fixes_accepted']} rejected {result['fixes_rejected']}")
+    if "median_xy_error_m" in result:
+        line += (f"; against the logged truth: x-y median {result['median_xy_error_m']:.3f} m, max "
+                 f"{result['max_xy_error_m']:.3f} m, yaw median {result['median_yaw_error_rad']:.4f} rad")
+    print(line)
+    return 0
+
+
+def np_save(path: Path, array) -> None:
+    import numpy as np
+
+    np.savetxt(path, array, delimiter=",", header="time_s,x,y,yaw", comments="")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vgm", description="Panorama-VGM fleet localization: maps, matching, fleets."
@@ -363,6 +410,32 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--json", action="store_true", help="machine-readable output")
     fleet_options(status)
     status.set_defaults(func=cmd_status)
+
+    agent = commands.add_parser("agent", help="one robot against a scheduler (simulated camera and base)",
+                                description="Run one robot agent: camera -> requests -> EKF -> navigation, logged.")
+    agent.add_argument("--map", type=Path, required=True, help="map folder (its model renders the camera)")
+    agent.add_argument("--robot-id", default="robot-0", help="the robot's name (default robot-0)")
+    agent.add_argument("--source", choices=("sim",), default="sim",
+                       help="camera and odometry source: sim renders frames at a simulated true pose")
+    agent.add_argument("--start", type=_pose, required=True, metavar="X,Y,YAW", help="true start pose")
+    agent.add_argument("--global-start", action="store_true",
+                       help="do not tell the agent its start: it localizes globally first")
+    agent.add_argument("--goal", type=_point, action="append", default=None, metavar="X,Y",
+                       help="navigation goal (repeatable, visited in order)")
+    agent.add_argument("--seconds", type=float, default=30.0, help="how long to run (default 30)")
+    agent.add_argument("--log", type=Path, default=Path("out/agent/robot.mcap"), help="MCAP log to write")
+    agent.add_argument("--device", default="cpu", help="Warp device of the simulated camera")
+    agent.add_argument("--json", action="store_true", help="machine-readable summary")
+    fleet_options(agent)
+    agent.set_defaults(func=cmd_agent)
+
+    play = commands.add_parser("play", help="replay a robot's MCAP log through the EKF",
+                               description="Replay odometry and replies of a log; the same log gives the same "
+                                           "trajectory every time.")
+    play.add_argument("log", type=Path, help="MCAP log written by vgm agent")
+    play.add_argument("--out", type=Path, default=None, help="write the trajectory as CSV")
+    play.add_argument("--json", action="store_true", help="machine-readable summary")
+    play.set_defaults(func=cmd_play)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")

@@ -40,6 +40,30 @@ class LocalizationClient:
                 return answer
         return wire.LocalizeReply("deadline_exceeded", reason=f"no reply within {timeout_s:g} s")
 
+    def localize_async(self, request: wire.LocalizeRequest, on_reply, *, timeout_s: float = 2.0) -> None:
+        """Sends ``request`` and returns at once; ``on_reply(reply)`` is called exactly once, from a
+        Zenoh thread, with the reply or a ``deadline_exceeded`` one."""
+        import zenoh
+
+        got = []
+        started = time.perf_counter()
+
+        def on_sample(reply) -> None:
+            if reply.ok is not None and not got:
+                try:
+                    got.append(wire.decode_reply(reply.ok.payload.to_bytes()))
+                except wire.WireError as error:
+                    got.append(wire.LocalizeReply("bad_request", reason=f"unreadable reply: {error}"))
+
+        def on_done() -> None:
+            answer = got[0] if got else wire.error_reply("deadline_exceeded", f"no reply within {timeout_s:g} s",
+                                                         request)
+            answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
+            on_reply(answer)
+
+        self.session.get(self.key, payload=wire.encode_request(request),
+                         handler=zenoh.handlers.Callback(on_sample, on_done), timeout=timeout_s)
+
     def close(self) -> None:
         if self._own and self.session is not None:
             self.session.close()

@@ -76,3 +76,19 @@ def box_room_model():
 @pytest.fixture(scope="session")
 def box_room():
     return box_room_model()
+
+
+@pytest.fixture(scope="session")
+def small_floor(tmp_path_factory):
+    """The built-in floor at the 64 x 48 test camera on a 0.8 m grid (797 templates), built once."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from fleet.mapdb import open_map
+
+    out = tmp_path_factory.mktemp("maps") / "small-floor"
+    subprocess.run([sys.executable, "-m", "fleet.cli", "-q", "-c", "test-small", "map", "build", "--grid", "0.8",
+                    "--out", str(out), "--no-progress"], check=True, timeout=300,
+                   cwd=Path(__file__).resolve().parents[1])
+    return open_map(out)

@@ -10,10 +10,8 @@ from test_build_cli import vgm
 
 
 @pytest.fixture(scope="module")
-def small_map(tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval") / "builtin"
-    vgm("-q", "-c", "test-small", "map", "build", "--grid", "0.8", "--out", str(out), "--no-progress")
-    return out
+def small_map(small_floor):
+    return small_floor.path
 
 
 def test_eval_writes_tables_report_and_plot(small_map, tmp_path):

@@ -4,9 +4,7 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -17,60 +15,26 @@ import pytest
 
 from fleet import net, wire
 from fleet.client import LocalizationClient
-from fleet.mapdb import open_map
 from fleet.query import SearchWindow
+from zenoh_procs import REPO, VGM, free_port, spawn, wait_for_workers
 
-REPO = Path(__file__).resolve().parents[1]
-VGM = [sys.executable, "-m", "fleet.cli", "-q"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
-def small_map(tmp_path_factory):
-    out = tmp_path_factory.mktemp("maps") / "small-floor"
-    subprocess.run(VGM + ["-c", "test-small", "map", "build", "--grid", "0.8", "--out", str(out), "--no-progress"],
-                   check=True, cwd=REPO, timeout=300)
-    return open_map(out)
-
-
-def _spawn(args):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen(VGM + args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-def _wait_for_workers(endpoint, fleet, count, timeout=90.0):
-    """Waits until the scheduler's stats list ``count`` workers with their maps."""
-    session = net.open_session(connect=(endpoint,))
-    seen = {}
-    sub = session.declare_subscriber(net.scheduler_stats_key(fleet),
-                                     lambda s: seen.update(json.loads(s.payload.to_bytes())))
-    deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            if sum(1 for w in seen.get("workers", {}).values() if w["maps"]) >= count:
-                return
-            time.sleep(0.1)
-        raise TimeoutError(f"scheduler did not see {count} workers within {timeout} s: {seen}")
-    finally:
-        sub.undeclare()
-        session.close()
+def small_map(small_floor):
+    return small_floor
 
 
 @pytest.fixture(scope="module")
 def service(small_map):
     """A scheduler and two workers, each its own process."""
-    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "test"
-    procs = {"scheduler": _spawn(["scheduler", "--listen", endpoint, "--fleet", fleet, "--attempt-timeout-ms", "800"])}
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "test"
+    procs = {"scheduler": spawn(["scheduler", "--listen", endpoint, "--fleet", fleet, "--attempt-timeout-ms", "800"])}
     for worker_id in ("w0", "w1"):
-        procs[worker_id] = _spawn(["worker", "--id", worker_id, "--map", str(small_map.path), "--connect", endpoint,
+        procs[worker_id] = spawn(["worker", "--id", worker_id, "--map", str(small_map.path), "--connect", endpoint,
                                    "--fleet", fleet])
     try:
-        _wait_for_workers(endpoint, fleet, 2)
+        wait_for_workers(endpoint, fleet, 2)
         yield endpoint, fleet, procs
     finally:
         for proc in procs.values():
@@ -146,11 +110,11 @@ def test_overload_answers_at_once_and_keeps_accepted_latency_bounded(small_map):
     """A scheduler that allows one request in flight per worker, and slow global queries."""
     from scheduler import Scheduler, SchedulerConfig
 
-    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "overload"
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "overload"
     scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,), worker_queue_bound=1)).start()
-    worker = _spawn(["worker", "--id", "slow", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
+    worker = spawn(["worker", "--id", "slow", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
     try:
-        _wait_for_workers(endpoint, fleet, 1)
+        wait_for_workers(endpoint, fleet, 1)
         with LocalizationClient("r4", fleet=fleet, connect=(endpoint,)) as client:
             def ask(i):
                 started = time.perf_counter()
@@ -203,14 +167,14 @@ def test_a_killed_worker_loses_no_request(service, small_map):
 
 def test_multi_host_layout_through_a_router(small_map):
     """The README's multi-host layout on one machine: a router, and everything else its client."""
-    router_ep = f"tcp/127.0.0.1:{_free_port()}"
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
     fleet, client_conf = "routed", str(REPO / "configs" / "zenoh" / "client.json5")
-    procs = [_spawn(["router", "--listen", router_ep])]
+    procs = [spawn(["router", "--listen", router_ep])]
     try:
-        procs.append(_spawn(["scheduler", "--zenoh", client_conf, "--connect", router_ep, "--fleet", fleet]))
-        procs.append(_spawn(["worker", "--id", "remote", "--map", str(small_map.path), "--zenoh", client_conf,
+        procs.append(spawn(["scheduler", "--zenoh", client_conf, "--connect", router_ep, "--fleet", fleet]))
+        procs.append(spawn(["worker", "--id", "remote", "--map", str(small_map.path), "--zenoh", client_conf,
                              "--connect", router_ep, "--fleet", fleet]))
-        _wait_for_workers(router_ep, fleet, 1)
+        wait_for_workers(router_ep, fleet, 1)
         with LocalizationClient("r6", fleet=fleet, connect=(router_ep,), zenoh_config=client_conf) as client:
             reply = client.localize(_request(small_map, 7), timeout_s=3.0)
         assert reply.status == "ok" and reply.worker_id == "remote"
@@ -228,11 +192,11 @@ def test_sigterm_finishes_queued_work_and_the_pool_restarts_the_dead(small_map):
     """A worker told to stop answers everything it has queued; the pool replaces a killed worker."""
     from scheduler import Scheduler, SchedulerConfig
 
-    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "pool"
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "pool"
     scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,))).start()
-    pool = _spawn(["pool", "--workers", "2", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
+    pool = spawn(["pool", "--workers", "2", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
     try:
-        _wait_for_workers(endpoint, fleet, 2)
+        wait_for_workers(endpoint, fleet, 2)
         # Restart: kill -9 one of the pool's workers; the same id comes back.
         victim = _children(pool.pid)[0]
         os.kill(victim, signal.SIGKILL)
@@ -243,7 +207,7 @@ def test_sigterm_finishes_queued_work_and_the_pool_restarts_the_dead(small_map):
                 break
             time.sleep(0.2)
         assert victim not in _children(pool.pid) and len(_children(pool.pid)) == 2
-        _wait_for_workers(endpoint, fleet, 2)
+        wait_for_workers(endpoint, fleet, 2)
         # SIGTERM with global (slow on a CPU) requests queued: every one is answered.
         with LocalizationClient("r7", fleet=fleet, connect=(endpoint,)) as client:
             with ThreadPoolExecutor(8) as threads:
@@ -270,12 +234,12 @@ def test_shards_serve_a_map_split_over_workers(small_map):
     x0, y0 = small_map.positions.min(axis=0)
     x1, y1 = small_map.positions.max(axis=0)
     west, east = f"{x0},{y0},{middle},{y1}", f"{middle + 1e-6},{y0},{x1},{y1}"
-    endpoint, fleet = f"tcp/127.0.0.1:{_free_port()}", "shards"
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "shards"
     scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,))).start()
-    procs = [_spawn(["worker", "--id", name, "--map", str(small_map.path), "--shard", box, "--connect", endpoint,
+    procs = [spawn(["worker", "--id", name, "--map", str(small_map.path), "--shard", box, "--connect", endpoint,
                      "--fleet", fleet]) for name, box in (("west", west), ("east", east))]
     try:
-        _wait_for_workers(endpoint, fleet, 2)
+        wait_for_workers(endpoint, fleet, 2)
         w = small_map.cylinder.width
         half = int(round(math.radians(35) * w / (2 * math.pi)))
         offsets = np.arange(-half, half + 1)

@@ -1,0 +1,68 @@
+"""``vgm play``: a recorded log through the EKF again, for the same fused trajectory every time.
+
+The log's odometry steps and corrects a fresh filter, and its recorded replies
+are applied as fixes when they were applied in the run (their log time), at
+their capture time. The start is the run's first fused pose. When the log holds
+ground truth, the error of the replayed trajectory against it is reported.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from fleet import logs
+from fleet.config import Config
+
+from ._ekf import DelayedEkf
+
+
+def replay(config: Config, path: Path, *, every_s: float = 0.1) -> dict:
+    """Replays ``path``; returns the trajectory ((K, 4) time, x, y, yaw) and its error against the truth."""
+    events, truth = [], []
+    start = None
+    for topic, _, t, message in logs.read_log(path, topics=["/odom", "/vgm/reply", "/truth/pose", "/robot/fused"]):
+        if topic == "/robot/fused" and start is None:
+            start = (t, np.array([message["x"], message["y"], message["yaw"]]))
+        elif topic == "/odom":
+            events.append((t, 0, np.array([message["vx"], message["vy"], message["omega"]])))
+        elif topic == "/vgm/reply":
+            events.append((t, 1, message["header"]))
+        elif topic == "/truth/pose":
+            p = message["pose"]["position"]
+            truth.append((t, p["x"], p["y"], logs.yaw_of(message)))
+    if start is None:
+        raise ValueError(f"{path} holds no /robot/fused message to start from")
+    events.sort(key=lambda e: (e[0], e[1]))
+    ekf = DelayedEkf(config.ekf, start[1], time_s=start[0] / 1e9, pose_std=(0.2, 0.2, 0.1))
+    trajectory, next_sample = [], start[0] / 1e9
+    accepted = rejected = 0
+    for t_ns, kind, payload in events:
+        t = t_ns / 1e9
+        if t < start[0] / 1e9:
+            continue
+        ekf.advance_to(t)
+        if kind == 0:
+            ekf.update_twist(payload)
+        elif payload.get("status") == "ok" and payload.get("pose") is not None:
+            cov = None if payload.get("covariance") is None else np.reshape(payload["covariance"], (3, 3))
+            if ekf.update_pose(payload["pose"], payload["capture_time_ns"] / 1e9, covariance=cov):
+                accepted += 1
+            else:
+                rejected += 1
+        while t >= next_sample:
+            trajectory.append((t, *ekf.pose))
+            next_sample += every_s
+    trajectory = np.array(trajectory)
+    result = {"messages": len(events), "fixes_accepted": accepted, "fixes_rejected": rejected,
+              "trajectory": trajectory}
+    if truth and len(trajectory):
+        truth = np.array(truth)
+        nearest = np.clip(np.searchsorted(truth[:, 0] / 1e9, trajectory[:, 0]), 0, len(truth) - 1)
+        errors = np.hypot(*(trajectory[:, 1:3] - truth[nearest, 1:3]).T)
+        result.update(median_xy_error_m=float(np.median(errors)), max_xy_error_m=float(np.max(errors)))
+        result["median_yaw_error_rad"] = float(np.median(np.abs(
+            (trajectory[:, 3] - truth[nearest, 3] + math.pi) % (2 * math.pi) - math.pi)))
+    return result

@@ -1,0 +1,67 @@
+"""A simulated robot through a real scheduler and worker: fixes, EKF, navigation, its MCAP log, playback."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from fleet.config import load_config
+from robot_agent._play import replay
+from sim_fleet._drive import run
+from zenoh_procs import REPO, free_port, spawn, wait_for_workers
+
+
+@pytest.fixture(scope="module")
+def small_map(small_floor):
+    return small_floor
+
+
+@pytest.fixture(scope="module")
+def service_one(small_map):
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "agent"
+    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
+             spawn(["worker", "--id", "w0", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])]
+    try:
+        wait_for_workers(endpoint, fleet, 1)
+        yield endpoint, fleet
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+def test_a_simulated_robot_localizes_drives_logs_and_replays(small_map, service_one, tmp_path):
+    endpoint, fleet = service_one
+    config = load_config("test-small")
+    positions = small_map.positions
+    start = positions[len(positions) // 2]
+    goal = positions[np.argsort(np.linalg.norm(positions - start, axis=1))[4]]
+    path = tmp_path / "robot.mcap"
+    result = run(config, small_map.path, robot_id="sim-0", start=[*start, 0.0], goals=[tuple(goal)], seconds=8.0,
+                 connect=[endpoint], fleet=fleet, log_path=path)
+    assert result["requests"] >= 6 and result["replies"].get("ok", 0) >= 5, result
+    assert result["fixes_accepted"] >= 4
+    assert result["median_xy_error_m"] < 0.5
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    topics = {c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()}
+    assert topics["/odom"] >= 350 and topics["/robot/pose"] >= 70 and topics["/truth/pose"] == topics["/robot/pose"]
+    assert topics["/vgm/request"] == result["requests"] and topics["/camera/image"] == result["requests"]
+    assert {s.name for s in summary.schemas.values()} >= {"foxglove.PoseInFrame", "foxglove.CompressedImage",
+                                                            "foxglove.FrameTransform"}
+    first, second = replay(config, path), replay(config, path)
+    np.testing.assert_array_equal(first["trajectory"], second["trajectory"])
+    assert first["fixes_accepted"] >= 4 and first["median_xy_error_m"] < 0.5
+
+
+def test_vgm_play_prints_the_error_against_the_truth(small_map, service_one, tmp_path):
+    endpoint, fleet = service_one
+    path = tmp_path / "short.mcap"
+    start = small_map.positions[len(small_map.positions) // 2]
+    run(load_config("test-small"), small_map.path, robot_id="sim-1", start=[*start, 0.5], goals=[], seconds=3.0,
+        connect=[endpoint], fleet=fleet, log_path=path)
+    printed = subprocess.run([sys.executable, "-m", "fleet.cli", "-q", "-c", "test-small", "play", str(path)],
+                             capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert printed.returncode == 0 and "against the logged truth" in printed.stdout, printed.stderr
