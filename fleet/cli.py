@@ -260,7 +260,14 @@ def cmd_agent(args: argparse.Namespace) -> int:
 def cmd_play(args: argparse.Namespace) -> int:
     from robot_agent._play import replay
 
-    result = replay(_config(args), args.log)
+    if args.relocalize:
+        from fleet.client import LocalizationClient
+
+        with LocalizationClient("replay", fleet=args.fleet, connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]),
+                                zenoh_config=args.zenoh) as client:
+            result = replay(_config(args), args.log, relocalize=client)
+    else:
+        result = replay(_config(args), args.log)
     trajectory = result.pop("trajectory")
     if args.out:
         np_save(args.out, trajectory)
@@ -435,6 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("log", type=Path, help="MCAP log written by vgm agent")
     play.add_argument("--out", type=Path, default=None, help="write the trajectory as CSV")
     play.add_argument("--json", action="store_true", help="machine-readable summary")
+    play.add_argument("--relocalize", action="store_true",
+                      help="send the recorded requests to a live scheduler again and use its replies")
+    fleet_options(play)
     play.set_defaults(func=cmd_play)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",

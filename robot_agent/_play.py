@@ -19,20 +19,33 @@ from fleet.config import Config
 from ._ekf import DelayedEkf
 
 
-def replay(config: Config, path: Path, *, every_s: float = 0.1) -> dict:
-    """Replays ``path``; returns the trajectory ((K, 4) time, x, y, yaw) and its error against the truth."""
-    events, truth = [], []
+def replay(config: Config, path: Path, *, every_s: float = 0.1, relocalize=None) -> dict:
+    """Replays ``path``; returns the trajectory ((K, 4) time, x, y, yaw) and its error against the truth.
+
+    Args:
+        relocalize: a :class:`~fleet.client.LocalizationClient`: the recorded requests (their
+            edges and windows) are sent to a live scheduler again, and its replies replace the
+            recorded ones, applied when the recorded ones were.
+    """
+    events, truth, requests, applied_at = [], [], [], {}
     start = None
-    for topic, _, t, message in logs.read_log(path, topics=["/odom", "/vgm/reply", "/truth/pose", "/robot/fused"]):
+    topics = ["/odom", "/vgm/reply", "/truth/pose", "/robot/fused", "/vgm/request"]
+    for topic, _, t, message in logs.read_log(path, topics=topics):
         if topic == "/robot/fused" and start is None:
             start = (t, np.array([message["x"], message["y"], message["yaw"]]))
         elif topic == "/odom":
             events.append((t, 0, np.array([message["vx"], message["vy"], message["omega"]])))
         elif topic == "/vgm/reply":
-            events.append((t, 1, message["header"]))
+            applied_at[message["header"].get("seq")] = t
+            if relocalize is None:
+                events.append((t, 1, message["header"]))
+        elif topic == "/vgm/request":
+            requests.append(message)
         elif topic == "/truth/pose":
             p = message["pose"]["position"]
             truth.append((t, p["x"], p["y"], logs.yaw_of(message)))
+    if relocalize is not None:
+        events += _relocalize(relocalize, requests, applied_at)
     if start is None:
         raise ValueError(f"{path} holds no /robot/fused message to start from")
     events.sort(key=lambda e: (e[0], e[1]))
@@ -55,7 +68,7 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1) -> dict:
         while t >= next_sample:
             trajectory.append((t, *ekf.pose))
             next_sample += every_s
-    trajectory = np.array(trajectory)
+    trajectory = np.array(trajectory).reshape(-1, 4)
     result = {"messages": len(events), "fixes_accepted": accepted, "fixes_rejected": rejected,
               "trajectory": trajectory}
     if truth and len(trajectory):
@@ -66,3 +79,24 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1) -> dict:
         result["median_yaw_error_rad"] = float(np.median(np.abs(
             (trajectory[:, 3] - truth[nearest, 3] + math.pi) % (2 * math.pi) - math.pi)))
     return result
+
+
+def _relocalize(client, requests: list[dict], applied_at: dict) -> list[tuple]:
+    """The recorded requests sent again; their replies as events at the recorded replies' times."""
+    from fleet import wire
+    from fleet.query import SearchWindow
+
+    events = []
+    for message in requests:
+        header = message["header"]
+        window = header.get("window")
+        request = wire.LocalizeRequest(
+            robot_id=client.robot_id, map_id=header["map_id"], seq=int(header["seq"]),
+            capture_time_ns=int(header["capture_time_ns"]), rows=logs.b64_array(message["rows"]),
+            offsets=logs.b64_array(message["offsets"]), edge_fraction=float(header["edge_fraction"]),
+            window=None if window is None else SearchWindow(**window))
+        reply = client.localize(request)
+        t = applied_at.get(request.seq, request.capture_time_ns)
+        events.append((t, 1, {"status": reply.status, "pose": reply.pose, "capture_time_ns": request.capture_time_ns,
+                              "covariance": None if reply.covariance is None else np.ravel(reply.covariance).tolist()}))
+    return events

@@ -54,6 +54,13 @@ def test_a_simulated_robot_localizes_drives_logs_and_replays(small_map, service_
     first, second = replay(config, path), replay(config, path)
     np.testing.assert_array_equal(first["trajectory"], second["trajectory"])
     assert first["fixes_accepted"] >= 4 and first["median_xy_error_m"] < 0.5
+    # The recorded edges sent to the live scheduler again: the worker's answers, deterministic matching.
+    from fleet.client import LocalizationClient
+
+    with LocalizationClient("replay", fleet=fleet, connect=(endpoint,)) as client:
+        again = replay(config, path, relocalize=client)
+    assert again["fixes_accepted"] >= 4
+    np.testing.assert_allclose(again["trajectory"], first["trajectory"], atol=1e-6)
 
 
 def test_vgm_play_prints_the_error_against_the_truth(small_map, service_one, tmp_path):
