@@ -289,6 +289,15 @@ def np_save(path: Path, array) -> None:
     np.savetxt(path, array, delimiter=",", header="time_s,x,y,yaw", comments="")
 
 
+def cmd_loadtest(args: argparse.Namespace) -> int:
+    from sim_fleet._loadtest import main
+
+    connect = args.connect[0] if args.connect else None
+    return main(args.map, robots=args.robots, rate_hz=args.rate, duration_s=args.duration, workers=args.workers,
+                device=args.device, out=args.out, connect=connect, fleet=args.fleet, frames=args.frames,
+                deadline_s=args.deadline_ms / 1e3, global_search=args.global_search)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vgm", description="Panorama-VGM fleet localization: maps, matching, fleets."
@@ -435,6 +444,22 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--json", action="store_true", help="machine-readable summary")
     fleet_options(agent)
     agent.set_defaults(func=cmd_agent)
+
+    load = commands.add_parser("loadtest", help="N robots at 1 Hz through the scheduler: latency, losses",
+                               description="Replay rendered frames from N robots at a rate through a scheduler and "
+                                           "workers; exits 1 if any request got no reply.")
+    load.add_argument("--map", type=Path, required=True, help="map folder")
+    load.add_argument("--robots", type=int, default=100, help="robots (default 100)")
+    load.add_argument("--rate", type=float, default=1.0, help="requests per second per robot (default 1)")
+    load.add_argument("--duration", type=float, default=60.0, help="seconds of load (default 60)")
+    load.add_argument("--workers", type=int, default=1, help="worker processes to start (default 1)")
+    load.add_argument("--device", default="cpu", help="the workers' Warp device (default cpu)")
+    load.add_argument("--frames", type=int, default=64, help="distinct frames rendered and replayed (default 64)")
+    load.add_argument("--deadline-ms", type=float, default=1000.0, help="each request's deadline (default 1000)")
+    load.add_argument("--global-search", action="store_true", help="global requests instead of narrowed ones")
+    load.add_argument("--out", type=Path, default=Path("out/loadtest"), help="results folder (default out/loadtest)")
+    fleet_options(load, connect_help="use the scheduler at this endpoint instead of starting one with workers")
+    load.set_defaults(func=cmd_loadtest, fleet="loadtest")
 
     play = commands.add_parser("play", help="replay a robot's MCAP log through the EKF",
                                description="Replay odometry and replies of a log; the same log gives the same "

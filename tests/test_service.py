@@ -272,3 +272,21 @@ def test_shards_serve_a_map_split_over_workers(small_map):
             proc.terminate()
             proc.wait(timeout=30)
         scheduler.close()
+
+
+def test_vgm_loadtest_reports_every_request(small_map, tmp_path):
+    out = tmp_path / "load"
+    result = subprocess.run(VGM + ["loadtest", "--map", str(small_map.path), "--robots", "20", "--duration", "5",
+                                   "--frames", "16", "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+                            timeout=240)
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((out / "report.json").read_text())
+    for key in ("robots", "sent", "answered", "lost", "status_counts", "latency_ms", "throughput_rps",
+                "worker_share", "localization_error"):
+        assert key in report
+    assert report["robots"] == 20 and report["lost"] == 0 and report["sent"] >= 90
+    assert report["answered"] == report["sent"] and set(report["latency_ms"]) == {"p50", "p95", "p99", "max"}
+    assert report["worker_share"] == {"w0": 1.0}
+    import cv2
+
+    assert cv2.imread(str(out / "latency.png")) is not None
