@@ -270,7 +270,7 @@ def main(map_dir: Path, *, robots: int, rate_hz: float, duration_s: float, worke
     print(f"rendering {frames} frames of {db.map_id} ...", flush=True)
     rendered = prerender(db, frames, device=device if device.startswith("cuda") else "cpu")
     print(f"{len(rendered)} frames, median {int(np.median([len(f.rows) for f in rendered]))} edges", flush=True)
-    window = None if global_search else (0.5, 0.3)
+    window = None if global_search else (max(0.5, db.grid_m), 0.3)  # a sparse lattice needs a wider box
     if connect:
         session = net.open_session(connect=(connect,))
         try:
