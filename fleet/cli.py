@@ -137,21 +137,44 @@ def _window(text: str) -> tuple[float, ...]:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     import map_builder
-    from fleet.mapdb import open_map
+    from fleet.mapdb import MapFormatError, open_map
 
     started = time.perf_counter()
     out = Path(args.out)
     config = _config(args, map={"grid_m": args.grid})
-    path = map_builder.main(config, out=out / "maps" / "builtin-floor", device=args.device, force=True)
-    db = open_map(path)
+    path = out / "maps" / "builtin-floor"
+    try:
+        db = open_map(path)
+        if abs(db.grid_m - args.grid) > 1e-9:
+            raise MapFormatError(f"{path} has grid {db.grid_m} m, the demo asks for {args.grid} m")
+        print(f"using the map in {path}")
+    except (FileNotFoundError, MapFormatError, ValueError):
+        path = map_builder.main(config, out=path, device=args.device, force=True)
+        db = open_map(path)
     picture = map_builder.show_map(db, out / "builtin-floor.png")
+    fleet = None
+    if args.robots > 0:
+        from sim_fleet._demo import run_fleet
+
+        fleet = run_fleet(config, path, out, robots=args.robots, seconds=args.seconds, device=args.device)
     info = db.summary()
     print()
+    if fleet is not None:
+        print("| robot | requests | ok replies | fixes accepted / rejected | median error [m] | max error [m] | "
+              "goals left |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for r in fleet["robots"]:
+            print(f"| {r['robot_id']} | {r['requests']} | {r['replies'].get('ok', 0)} | {r['fixes_accepted']} / "
+                  f"{r['fixes_rejected']} | {r['median_xy_error_m']:.2f} | {r['max_xy_error_m']:.2f} | "
+                  f"{r['goals_left']} |")
+        print()
     print(f"demo finished in {time.perf_counter() - started:.0f} s")
     print(f"  map database  {path}  ({info['templates']} templates at {info['grid_m']:g} m, "
           f"{info['bytes'] / 1e6:.0f} MB, built on {info['build']['device']})")
     print(f"  picture       {picture}  (occupancy, template positions, one panorama)")
-    print(f"  model         {path / 'model.glb'}  (the generated floor as a mesh)")
+    if fleet is not None:
+        print(f"  trajectories  {fleet['trajectories']}  (truth thin, fused thick)")
+        print(f"  MCAP logs     {fleet['logs']}/  (open in Foxglove; replay with vgm play)")
     print(f"  inspect       vgm map info {path}")
     return 0
 
@@ -478,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--grid", type=float, default=0.8,
                       help="template spacing in metres (default 0.8, a few minutes on a CPU; 0.2 on a GPU)")
     demo.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    demo.add_argument("--robots", type=int, default=10, help="simulated robots (default 10; 0: the map only)")
+    demo.add_argument("--seconds", type=float, default=120.0, help="how long they drive (default 120)")
     demo.set_defaults(func=cmd_demo)
     return parser
 

@@ -1,9 +1,10 @@
-"""One simulated robot in real time: ground truth, noisy odometry and rendered frames for a ``RobotAgent``.
+"""Simulated robots in real time: ground truth, noisy odometry and rendered frames for ``RobotAgent`` s.
 
-The true pose follows the agent's commands exactly (a perfect base); odometry
-reports them with Gaussian noise; once a second the simulated camera renders
-the view at the true pose. The clock is the wall clock (so request latencies
-are real), scaled by nothing: one simulated second takes one second.
+Each true pose follows its agent's commands exactly (a perfect base); odometry
+reports them with Gaussian noise; once a second one batched render gives every
+robot the view at its true pose. The clock is the wall clock, so request
+latencies are real: one simulated second takes one second. All agents live in
+this process and share one Zenoh session.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +25,21 @@ from fleet.mapdb import MODEL_FILE, open_map
 log = logging.getLogger(__name__)
 
 
-def run(config: Config, map_dir: Path, *, robot_id: str, start, goals, seconds: float, connect, fleet: str,
-        log_path: Path | None, device: str = "cpu", known_start: bool = True, odometry_noise: float = 0.02,
-        seed: int = 0) -> dict:
-    """Drives one simulated robot for ``seconds``; returns its error against the truth and its counts."""
+@dataclass
+class RobotSpec:
+    robot_id: str
+    start: tuple[float, float, float]
+    goals: list[tuple[float, float]] = field(default_factory=list)
+    log_path: Path | None = None
+    known_start: bool = True
+
+
+def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds: float, connect, fleet: str,
+             device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, progress=None) -> list[dict]:
+    """Drives ``robots`` for ``seconds``; returns one summary per robot (error against the truth, counts).
+
+    ``progress(t, agents, truths)``, if given, is called about once a second.
+    """
     from map_builder import load_mesh
     from robot_agent import Camera
     from robot_agent._agent import RobotAgent
@@ -42,44 +55,81 @@ def run(config: Config, map_dir: Path, *, robot_id: str, start, goals, seconds: 
     sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
                     mount_height_m=float(meta["mount_height_m"]), device=device)
     rng = np.random.default_rng(seed)
-    truth = np.asarray(start, np.float64)
-    writer = logs.LogWriter(log_path) if log_path else None
-    client = LocalizationClient(robot_id, fleet=fleet, connect=tuple(connect))
-    agent = RobotAgent(config, db, camera, lambda request, done: client.localize_async(request, done),
-                       robot_id=robot_id, initial_pose=truth if known_start else None, log_writer=writer)
-    agent.set_goals(goals)
+    client = LocalizationClient("sim", fleet=fleet, connect=tuple(connect))
+    writers = [logs.LogWriter(r.log_path) if r.log_path else None for r in robots]
+    agents = []
+    for spec, writer in zip(robots, writers):
+        robot_client = LocalizationClient(spec.robot_id, fleet=fleet, session=client.session)
+        agent = RobotAgent(config, db, camera, robot_client.localize_async, robot_id=spec.robot_id,
+                           initial_pose=spec.start if spec.known_start else None, log_writer=writer)
+        agent.set_goals(spec.goals)
+        agents.append(agent)
+    truths = np.array([r.start for r in robots], np.float64)
+    commands = np.zeros((len(robots), 3))
+    collisions = np.zeros(len(robots), np.int64)
+    was_blocked = np.zeros(len(robots), bool)
+    errors: list[list[float]] = [[] for _ in robots]
     odom_dt, control_dt = 1.0 / config.ekf.odometry_hz, 0.1
-    errors, command = [], np.zeros(3)
     t0 = time.monotonic()
     t = next_control = next_frame = 0.0
+    next_progress = 1.0
     try:
         while t < seconds:
             t += odom_dt
-            c, s = math.cos(truth[2]), math.sin(truth[2])
-            truth = truth + np.array([command[0] * c - command[1] * s, command[0] * s + command[1] * c,
-                                      command[2]]) * odom_dt
-            truth[2] = (truth[2] + math.pi) % (2 * math.pi) - math.pi
-            agent.on_odometry(t, command + rng.normal(0, odometry_noise, 3))
+            c, s = np.cos(truths[:, 2]), np.sin(truths[:, 2])
+            moved = truths + np.column_stack([commands[:, 0] * c - commands[:, 1] * s,
+                                              commands[:, 0] * s + commands[:, 1] * c, commands[:, 2]]) * odom_dt
+            moved[:, 2] = (moved[:, 2] + math.pi) % (2 * math.pi) - math.pi
+            # The body may touch clearance cells but not pass obstacles: a blocked robot stays put.
+            codes = db.occupancy.code_at(moved[:, :2])
+            blocked = (codes != db.occupancy.DRIVABLE) & (codes != db.occupancy.CLEARANCE)
+            collisions += blocked & ~was_blocked
+            was_blocked = blocked
+            moved[blocked, :2] = truths[blocked, :2]
+            truths = moved
+            noise = rng.normal(0, odometry_noise, commands.shape)
+            for agent, command, n in zip(agents, commands, noise):
+                agent.on_odometry(t, command + n)
             if t >= next_frame:
-                agent.on_frame(t, sim.render(truth[None], seed=int(t * 1000))[0])
+                for agent, frame in zip(agents, sim.render(truths, seed=int(t * 1000))):
+                    agent.on_frame(t, frame)
                 next_frame += 1.0 / config.ekf.request_hz
             if t >= next_control:
-                command = agent.control(t)
-                agent.log_pose(t, truth)
-                if agent.ekf is not None:
-                    errors.append(math.hypot(*(agent.ekf.pose[:2] - truth[:2])))
+                for i, agent in enumerate(agents):
+                    commands[i] = agent.control(t)
+                    agent.log_pose(t, truths[i])
+                    if agent.ekf is not None:
+                        errors[i].append(math.hypot(*(agent.ekf.pose[:2] - truths[i, :2])))
                 next_control += control_dt
+            if progress is not None and t >= next_progress:
+                progress(t, agents, truths)
+                next_progress += 1.0
             lag = t0 + t - time.monotonic()
             if lag > 0:
                 time.sleep(lag)
     finally:
         client.close()
-        if writer:
-            writer.close()
-    e = np.array(errors) if errors else np.array([math.nan])
-    return {"robot_id": robot_id, "seconds": seconds, "requests": agent.stats.requests,
+        for writer in writers:
+            if writer:
+                writer.close()
+    summaries = []
+    for spec, agent, err, truth, hits in zip(robots, agents, errors, truths, collisions):
+        e = np.array(err) if err else np.array([math.nan])
+        summaries.append({
+            "robot_id": spec.robot_id, "seconds": seconds, "requests": agent.stats.requests,
             "replies": agent.stats.replies, "skipped_frames": agent.stats.skipped_frames,
             "fixes_accepted": agent.stats.fixes_accepted, "fixes_rejected": agent.stats.fixes_rejected,
             "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),
-            "travelled_goals_left": len(agent.goals), "final_truth": truth.tolist(),
-            "log": str(log_path) if log_path else None}
+            "goals_left": len(agent.goals), "final_truth": truth.tolist(), "collisions": int(hits),
+            "log": str(spec.log_path) if spec.log_path else None})
+    return summaries
+
+
+def run(config: Config, map_dir: Path, *, robot_id: str, start, goals, seconds: float, connect, fleet: str,
+        log_path: Path | None, device: str = "cpu", known_start: bool = True, odometry_noise: float = 0.02,
+        seed: int = 0) -> dict:
+    """One simulated robot (``vgm agent --source sim``)."""
+    spec = RobotSpec(robot_id, tuple(start), list(goals), log_path, known_start)
+    (summary,) = simulate(config, map_dir, [spec], seconds=seconds, connect=connect, fleet=fleet, device=device,
+                          odometry_noise=odometry_noise, seed=seed)
+    return summary

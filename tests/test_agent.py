@@ -72,3 +72,23 @@ def test_vgm_play_prints_the_error_against_the_truth(small_map, service_one, tmp
     printed = subprocess.run([sys.executable, "-m", "fleet.cli", "-q", "-c", "test-small", "play", str(path)],
                              capture_output=True, text=True, timeout=120, cwd=REPO)
     assert printed.returncode == 0 and "against the logged truth" in printed.stdout, printed.stderr
+
+
+def test_a_fleet_of_simulated_robots_share_one_process(small_map, service_one, tmp_path):
+    from sim_fleet._demo import plot_trajectories, routes
+    from sim_fleet._drive import simulate
+
+    endpoint, fleet = service_one
+    specs = routes(small_map, 3, seed=1)
+    for spec in specs:
+        spec.log_path = tmp_path / f"{spec.robot_id}.mcap"
+    summaries = simulate(load_config("test-small"), small_map.path, specs, seconds=5.0, connect=[endpoint],
+                         fleet=fleet)
+    assert [s["robot_id"] for s in summaries] == ["robot-0", "robot-1", "robot-2"]
+    for s in summaries:
+        assert s["replies"].get("ok", 0) >= 3 and s["fixes_accepted"] >= 2, s
+        assert np.isfinite(s["median_xy_error_m"]) and s["collisions"] >= 0
+    picture = plot_trajectories(small_map, [s.log_path for s in specs], tmp_path / "tracks.png")
+    import cv2
+
+    assert cv2.imread(str(picture)) is not None
