@@ -125,28 +125,22 @@ class DwaPlanner:
         lim = self.limits
         cap = lim.max_speed if speed_limit is None else min(max(speed_limit, 0.0), lim.max_speed)
         vxs, vys, ws = self.window(velocity)
+        candidates = np.stack(np.meshgrid(vxs, vys, ws, indexing="ij"), axis=-1).reshape(-1, 3)
+        speed = np.hypot(candidates[:, 0], candidates[:, 1])
+        candidates, speed = candidates[speed <= lim.max_speed + 1e-9], speed[speed <= lim.max_speed + 1e-9]
         x, y, theta = (float(v) for v in pose)
         target = self._lookahead(np.array([x, y]), route)
-        best, best_score = None, -np.inf
         steps = max(1, int(round(self.horizon_s / self.period_s)))
-        for vx in vxs:
-            for vy in vys:
-                speed = math.hypot(vx, vy)
-                if speed > lim.max_speed + 1e-9:
-                    continue
-                for w in ws:
-                    path = self._roll(x, y, theta, vx, vy, w, steps)
-                    clearance = self._clearance(path)
-                    if clearance is None:
-                        continue
-                    progress = np.linalg.norm(np.array([x, y]) - target) - np.linalg.norm(path[-1, :2] - target)
-                    over_cap = max(0.0, speed - cap)
-                    score = 2.0 * progress + 0.3 * min(clearance, 1.0) + 0.1 * speed - 10.0 * over_cap
-                    if score > best_score:
-                        best, best_score = np.array([vx, vy, w]), score
-        if best is None:
+        paths = self._roll(x, y, theta, candidates, steps)  # (M, steps, 3)
+        clearance = self._clearance(paths)  # (M,), -inf where a roll-out leaves drivable space
+        safe = np.isfinite(clearance)
+        if not safe.any():
             return self._brake(velocity)
-        return best
+        progress = np.linalg.norm(np.array([x, y]) - target) - np.linalg.norm(paths[:, -1, :2] - target, axis=1)
+        score = (2.0 * progress + 0.3 * np.minimum(clearance, 1.0) + 0.1 * speed
+                 - 10.0 * np.maximum(0.0, speed - cap))
+        score[~safe] = -np.inf
+        return candidates[int(np.argmax(score))].copy()
 
     def _brake(self, velocity) -> np.ndarray:
         """As fast a stop as the limits allow."""
@@ -165,20 +159,21 @@ class DwaPlanner:
         along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ahead, axis=0), axis=1))])
         return ahead[min(int(np.searchsorted(along, distance)), len(ahead) - 1)]
 
-    def _roll(self, x, y, theta, vx, vy, w, steps) -> np.ndarray:
+    def _roll(self, x, y, theta, candidates: np.ndarray, steps: int) -> np.ndarray:
+        """(M, steps, 3) poses of each (M, 3) body-velocity candidate held for ``steps`` periods."""
         t = np.arange(1, steps + 1) * self.period_s
-        th = theta + w * t
-        # Integrate the body velocity rotated by the heading at each step.
+        vx, vy, w = (candidates[:, i : i + 1] for i in range(3))
+        th = theta + w * t  # heading at each step
         dx = (vx * np.cos(th) - vy * np.sin(th)) * self.period_s
         dy = (vx * np.sin(th) + vy * np.cos(th)) * self.period_s
-        return np.column_stack([x + np.cumsum(dx), y + np.cumsum(dy), th])
+        return np.stack([x + np.cumsum(dx, axis=1), y + np.cumsum(dy, axis=1), th], axis=-1)
 
-    def _clearance(self, path: np.ndarray) -> float | None:
-        cells = self.occupancy.world2cell(path[:, :2])
+    def _clearance(self, paths: np.ndarray) -> np.ndarray:
+        """(M,) the least clearance along each roll-out; -inf if it leaves drivable space."""
+        cells = self.occupancy.world2cell(paths[..., :2].reshape(-1, 2))
         rows, cols = self.clearance_m.shape
-        if np.any((cells[:, 0] < 0) | (cells[:, 0] >= rows) | (cells[:, 1] < 0) | (cells[:, 1] >= cols)):
-            return None
-        values = self.clearance_m[cells[:, 0], cells[:, 1]]
-        if np.any(values <= 0):
-            return None
-        return float(values.min())
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < rows) & (cells[:, 1] >= 0) & (cells[:, 1] < cols)
+        values = np.full(len(cells), -np.inf)
+        values[inside] = self.clearance_m[cells[inside, 0], cells[inside, 1]]
+        values[values <= 0] = -np.inf
+        return values.reshape(paths.shape[:2]).min(axis=1)
