@@ -120,6 +120,7 @@ class EkfConfig:
     window_base_rad: float  # m_btheta of Eq. 20
     lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally
     lost_after_rejects: int  # this many rejected fixes in a row also mean lost
+    min_fix_score: float  # a narrowed reply scoring below this is refused: the window may be in the wrong place
 
     def __post_init__(self) -> None:
         _require(self.odometry_hz > 0 and self.predict_hz > 0 and self.request_hz > 0, "ekf.*_hz", "must be positive")
@@ -132,6 +133,7 @@ class EkfConfig:
         _require(0.5 < self.gate_probability < 1.0, "ekf.gate_probability", "must be in (0.5, 1)")
         _require(self.window_base_m >= 0 and self.window_base_rad >= 0, "ekf.window_base_*", "must not be negative")
         _require(self.lost_xy_std_m > 0 and self.lost_after_rejects >= 1, "ekf.lost_*", "must be positive")
+        _require(0.0 <= self.min_fix_score < 1.0, "ekf.min_fix_score", "must be in [0, 1)")
 
 
 @dataclass(frozen=True)

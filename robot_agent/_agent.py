@@ -170,7 +170,8 @@ class RobotAgent:
         self.log.write("/tf", t, logs.frame_transform(t, x, y, yaw))
         self.log.write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": float(x), "y": float(y),
                                            "yaw": float(yaw), "covariance": self.ekf.pose_covariance.ravel().tolist(),
-                                           "accepted": d.accepted, "rejected": d.rejected_gate + d.rejected_too_old,
+                                           "accepted": d.accepted,
+                                           "rejected": d.rejected_gate + d.rejected_too_old + d.rejected_score,
                                            "lost": bool(self.ekf.lost)})
         if truth is not None:
             self.log.write("/truth/pose", t, logs.pose_in_frame(t, *truth))
@@ -205,6 +206,10 @@ class RobotAgent:
                 return False  # another place looks the same: wait for a clearer view
             self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
             return True
+        if reply.score is not None and reply.score < self.config.ekf.min_fix_score:
+            self.ekf.refuse_fix()  # several in a row make the robot lost: it stops and searches globally
+            self.stats.fixes_rejected += 1
+            return False
         accepted = self.ekf.update_pose(reply.pose, capture_s, covariance=reply.covariance)
         if accepted:
             self.stats.fixes_accepted += 1

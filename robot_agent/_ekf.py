@@ -53,6 +53,7 @@ class EkfDiagnostics:
     accepted: int = 0
     rejected_gate: int = 0
     rejected_too_old: int = 0
+    rejected_score: int = 0
     rejected_in_a_row: int = 0
     steps_since_fix: int = 0
     last_mahalanobis2: float | None = None
@@ -200,6 +201,11 @@ class DelayedEkf:
         self.queue.append(_QueuedFix(pose, float(capture_time_s), noise * steps, steps))
         self._apply_queued()
         return True
+
+    def refuse_fix(self) -> None:
+        """Counts a fix refused before the filter saw it (a low matching score)."""
+        self.diagnostics.rejected_score += 1
+        self.diagnostics.rejected_in_a_row += 1
 
     def _slot(self, capture_time_s: float) -> int | None:
         delay = int(round((self.time_s - capture_time_s) / self.dt))
