@@ -26,7 +26,6 @@ import json
 import math
 import os
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -68,8 +67,6 @@ def replay_frames(db, count: int, rng) -> list[Frame]:
 def serve_null(endpoint: str, fleet: str, worker_id: str, map_id: str) -> int:
     """A stand-in worker that answers every request at once with a canned ``ok``: what is left of the
     latency is the scheduler's and Zenoh's."""
-    import signal
-
     session = net.open_session(connect=(endpoint,))
     canned = wire.encode_reply(wire.LocalizeReply("ok", map_id=map_id, pose=(0.0, 0.0, 0.0), score=1.0,
                                                   worker_id=worker_id))
@@ -84,10 +81,7 @@ def serve_null(endpoint: str, fleet: str, worker_id: str, map_id: str) -> int:
     keep = [session.declare_queryable(net.worker_key(fleet, worker_id, "match"), answer(canned)),
             session.declare_queryable(net.worker_key(fleet, worker_id, "info"), answer(info)),
             session.liveliness().declare_token(net.alive_key(fleet, worker_id))]
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
+    net.wait_for_stop_signal()
     del keep
     session.close()
     return 0

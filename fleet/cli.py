@@ -207,19 +207,12 @@ def cmd_scheduler(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    import signal
-    import threading
-
     from fleet import net
 
     listen = args.listen or ([] if args.zenoh else ["tcp/0.0.0.0:7447"])
     session = net.open_session(mode="router", listen=listen, config_file=args.zenoh)
     log.info("router %s listening on %s", session.zid(), ", ".join(listen) or args.zenoh)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
+    net.wait_for_stop_signal()
     session.close()
     return 0
 

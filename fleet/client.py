@@ -19,7 +19,7 @@ class LocalizationClient:
 
     def __init__(self, robot_id: str, *, fleet: str = net.DEFAULT_FLEET,
                  connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,), zenoh_config: str | None = None, session=None):
-        if not wire._NAME.match(robot_id):
+        if not wire.is_valid_name(robot_id):
             raise ValueError(f"robot id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {robot_id!r}")
         self.robot_id = robot_id
         self.key = net.localize_key(fleet, robot_id)

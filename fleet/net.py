@@ -70,6 +70,21 @@ def zenoh_config(*, listen: list[str] | tuple[str, ...] = (), connect: list[str]
     return config
 
 
+def wait_for_stop_signal() -> None:
+    """Blocks until SIGTERM or SIGINT: the main loop of every long-running fleet process.
+
+    Waits in short slices so that the handlers run promptly on the main thread.
+    """
+    import signal
+    import threading
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+
+
 def open_session(**kwargs):
     """``zenoh.open(zenoh_config(**kwargs))``; close it with ``session.close()``."""
     import zenoh

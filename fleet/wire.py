@@ -82,6 +82,11 @@ STATUSES = (
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
+def is_valid_name(text: str) -> bool:
+    """Robot, map and worker ids: 1-64 characters of A-Z a-z 0-9 _ . - (safe in a Zenoh key)."""
+    return isinstance(text, str) and bool(_NAME.match(text))
+
+
 class WireError(ValueError):
     """A message that does not follow the protocol; the text says what is wrong."""
 
@@ -227,7 +232,7 @@ def _field(header: dict, name: str, kind, *, required: bool = True, default=None
 
 def _name(header: dict, name: str) -> str:
     value = _field(header, name, str)
-    if not _NAME.match(value):
+    if not is_valid_name(value):
         raise WireError(f"field {name!r} must be 1-64 characters of A-Z a-z 0-9 _ . -, got {value[:80]!r}")
     return value
 

@@ -53,7 +53,7 @@ class Worker:
     """Serves ``vgm/<fleet>/worker/<id>/match`` for the maps in ``config``."""
 
     def __init__(self, config: WorkerConfig):
-        if not wire._NAME.match(config.worker_id):
+        if not wire.is_valid_name(config.worker_id):
             raise ValueError(f"worker id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {config.worker_id!r}")
         self.config = config
         self.matchers: dict[str, Matcher] = {}
@@ -231,13 +231,7 @@ class Worker:
 
 def main(config: WorkerConfig) -> int:
     """Runs a worker until SIGTERM or SIGINT."""
-    import signal
-
     worker = Worker(config).start()
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
+    net.wait_for_stop_signal()
     worker.stop()
     return 0

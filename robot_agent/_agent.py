@@ -137,21 +137,21 @@ class RobotAgent:
         """The body velocity to command now (zeros while the robot has no trustworthy pose)."""
         self._apply_replies(time_s)
         if self.ekf is None or not self.goals:
-            self.velocity = self.planner._brake(self.velocity)
+            self.velocity = self.planner.brake(self.velocity)
             return self.velocity
         pose = self.ekf.pose
         if np.linalg.norm(pose[:2] - np.asarray(self.goals[0])) < 0.3:
             self.goals.pop(0)
             self.route = None
             if not self.goals:
-                self.velocity = self.planner._brake(self.velocity)
+                self.velocity = self.planner.brake(self.velocity)
                 return self.velocity
         if self.route is None:
             try:
                 self.route = astar(self.db.occupancy, pose[:2], self.goals[0])
             except NoPath as error:
                 log.warning("%s: %s", self.robot_id, error)
-                self.velocity = self.planner._brake(self.velocity)
+                self.velocity = self.planner.brake(self.velocity)
                 return self.velocity
             if self.log:
                 t = int(time_s * 1e9)

@@ -135,14 +135,14 @@ class DwaPlanner:
         clearance = self._clearance(paths)  # (M,), -inf where a roll-out leaves drivable space
         safe = np.isfinite(clearance)
         if not safe.any():
-            return self._brake(velocity)
+            return self.brake(velocity)
         progress = np.linalg.norm(np.array([x, y]) - target) - np.linalg.norm(paths[:, -1, :2] - target, axis=1)
         score = (2.0 * progress + 0.3 * np.minimum(clearance, 1.0) + 0.1 * speed
                  - 10.0 * np.maximum(0.0, speed - cap))
         score[~safe] = -np.inf
         return candidates[int(np.argmax(score))].copy()
 
-    def _brake(self, velocity) -> np.ndarray:
+    def brake(self, velocity) -> np.ndarray:
         """As fast a stop as the limits allow."""
         lim, dt = self.limits, self.period_s
         vx, vy, w = velocity

@@ -352,13 +352,7 @@ def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:
 
 def main(config: SchedulerConfig) -> int:
     """Runs the scheduler until SIGTERM or SIGINT."""
-    import signal
-
     scheduler = Scheduler(config).start()
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
-        pass
+    net.wait_for_stop_signal()
     scheduler.close()
     return 0

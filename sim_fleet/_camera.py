@@ -152,3 +152,22 @@ class SimCamera:
 def reference_camera_matrix(width: int, height: int, hfov_deg: float) -> np.ndarray:
     """(3, 3) intrinsics of the configured reference camera."""
     return panorama.intrinsics(width, height, math.radians(hfov_deg))
+
+
+def map_camera(db, *, device: str = "cpu"):
+    """The camera a map was built for and a :class:`SimCamera` of its model: ``(Camera, SimCamera)``.
+
+    The camera is the map's reference camera without distortion, mounted at the map's
+    camera height; the simulated one renders the map's own ``model.glb``.
+    """
+    from fleet.mapdb import MODEL_FILE
+    from map_builder import load_mesh
+    from robot_agent import Camera
+
+    meta = db.meta["camera"]
+    width, height = int(meta["width"]), int(meta["height"])
+    matrix = reference_camera_matrix(width, height, float(meta["hfov_deg"]))
+    model = load_mesh(db.path / MODEL_FILE, floor_z=float(db.meta["model"]["floor_z_m"]))
+    sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
+                    mount_height_m=float(meta["mount_height_m"]), device=device)
+    return Camera(width, height, matrix, np.zeros(5)), sim

@@ -20,7 +20,7 @@ import numpy as np
 from fleet import logs
 from fleet.client import LocalizationClient
 from fleet.config import Config
-from fleet.mapdb import MODEL_FILE, open_map
+from fleet.mapdb import open_map
 
 log = logging.getLogger(__name__)
 
@@ -40,20 +40,12 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
 
     ``progress(t, agents, truths)``, if given, is called about once a second.
     """
-    from map_builder import load_mesh
-    from robot_agent import Camera
     from robot_agent._agent import RobotAgent
 
-    from ._camera import SimCamera, reference_camera_matrix
+    from ._camera import map_camera
 
     db = open_map(map_dir)
-    meta = db.meta["camera"]
-    width, height = int(meta["width"]), int(meta["height"])
-    matrix = reference_camera_matrix(width, height, float(meta["hfov_deg"]))
-    camera = Camera(width, height, matrix, np.zeros(5))
-    model = load_mesh(db.path / MODEL_FILE, floor_z=float(db.meta["model"]["floor_z_m"]))
-    sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
-                    mount_height_m=float(meta["mount_height_m"]), device=device)
+    camera, sim = map_camera(db, device=device)
     rng = np.random.default_rng(seed)
     client = LocalizationClient("sim", fleet=fleet, connect=tuple(connect))
     writers = [logs.LogWriter(r.log_path) if r.log_path else None for r in robots]

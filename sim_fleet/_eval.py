@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fleet.mapdb import MODEL_FILE, MapDatabase, Occupancy, open_map
+from fleet.mapdb import MapDatabase, Occupancy, open_map
 from fleet.query import SearchWindow
 from matcher_worker import Matcher, wrap_angle
 from robot_agent import Camera, TooFewEdges, edge_query
 
-from ._camera import SimCamera, reference_camera_matrix
+from ._camera import map_camera
 
 log = logging.getLogger(__name__)
 
@@ -48,15 +48,7 @@ def evaluate_map(
     bits: int = 8,
 ) -> dict:
     """Runs the evaluation on one map; returns its numbers and the per-query rows."""
-    from map_builder import load_mesh
-
-    cam_meta = db.meta["camera"]
-    width, height = int(cam_meta["width"]), int(cam_meta["height"])
-    matrix = reference_camera_matrix(width, height, float(cam_meta["hfov_deg"]))
-    camera = Camera(width, height, matrix, np.zeros(5))
-    model = load_mesh(db.path / MODEL_FILE, floor_z=float(db.meta["model"]["floor_z_m"]))
-    sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
-                    mount_height_m=float(cam_meta["mount_height_m"]), device=device)
+    camera, sim = map_camera(db, device=device)
     rng = np.random.default_rng(seed)
     truth = sample_poses(db.occupancy, queries, rng)
     frames = sim.render(truth, seed=seed)

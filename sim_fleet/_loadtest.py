@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet import net, wire
-from fleet.mapdb import MODEL_FILE, MapDatabase, open_map
+from fleet.mapdb import MapDatabase, open_map
 from fleet.query import SearchWindow
 
 log = logging.getLogger(__name__)
@@ -47,19 +47,12 @@ class Frame:
 
 def prerender(db: MapDatabase, count: int, *, seed: int = 0, device: str = "cpu", tries: int = 8) -> list[Frame]:
     """Up to ``count`` frames with enough edges, rendered at random drivable poses of ``db``'s model."""
-    from map_builder import load_mesh
-    from robot_agent import Camera, TooFewEdges, edge_query
+    from robot_agent import TooFewEdges, edge_query
 
-    from ._camera import SimCamera, reference_camera_matrix
+    from ._camera import map_camera
     from ._eval import sample_poses
 
-    meta = db.meta["camera"]
-    width, height = int(meta["width"]), int(meta["height"])
-    matrix = reference_camera_matrix(width, height, float(meta["hfov_deg"]))
-    camera = Camera(width, height, matrix, np.zeros(5))
-    model = load_mesh(db.path / MODEL_FILE, floor_z=float(db.meta["model"]["floor_z_m"]))
-    sim = SimCamera(model, width=width, height=height, camera_matrix=matrix,
-                    mount_height_m=float(meta["mount_height_m"]), device=device)
+    camera, sim = map_camera(db, device=device)
     rng = np.random.default_rng(seed)
     frames: list[Frame] = []
     for _ in range(tries):
