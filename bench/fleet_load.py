@@ -1,17 +1,19 @@
 """Fleet load benchmark: N synthetic robots at 1 Hz through a scheduler and worker processes.
 
     python bench/fleet_load.py --map maps/small-floor                 # this machine
-    python bench/fleet_load.py --map DIR --device cuda:0 --robots 1000,5000 --workers 1,2,4
+    python bench/fleet_load.py --map DIR --device cuda:0 --robots 1000,5000 --workers 1,2,4 \
+        --schedulers 1,4 --generators 4
 
 Each robot sends a narrowed request (m_d 0.5 m, m_theta 0.3 rad) once a second
 at its own phase, replaying edge sets cut from the map's own templates (a 70°
 view of template edges), without waiting for the previous answer: an open loop,
-as a fleet is. Scheduler and workers are real processes on 127.0.0.1; the load
-generator is this process, one Zenoh session with non-blocking gets.
+as a fleet is. Schedulers and workers are real processes on 127.0.0.1; the load
+generators are ``--generators`` processes, each one Zenoh session with
+non-blocking gets, spreading robots over the schedulers as agents do.
 
-Per (workers, robots): end-to-end p50/p99 latency, answered requests per
+Per (schedulers, workers, robots): end-to-end p50/p99 latency, answered requests per
 second, status counts, the scheduler's routing time (p99, its own stats) and
-the CPU time per request of the scheduler and of the workers (from /proc). A
+the CPU time per request of the schedulers and of the workers (from /proc). A
 saturation run per worker count (``--saturate``) offers far more than the
 workers can take, to compare the throughput of 1 and 2 workers. Prints a table
 last; --json writes the rows; --plot writes a latency histogram PNG. With
@@ -35,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from fleet import net, wire  # noqa: E402
 from fleet.mapdb import open_map  # noqa: E402
-from sim_fleet._loadtest import Frame, Service, run_load  # noqa: E402
+from sim_fleet._loadtest import Frame, Service, run_load_processes  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -87,6 +89,42 @@ def serve_null(endpoint: str, fleet: str, worker_id: str, map_id: str) -> int:
     return 0
 
 
+def measure(args, db, frames, schedulers: int, workers: int, histograms: dict) -> list[dict]:
+    """The rows of one service layout: each robot count, then the saturation run."""
+    fleet = f"load{schedulers}x{workers}"
+    null = (lambda worker_id, endpoint, fleet: [sys.executable, __file__, "--serve-null", endpoint, fleet,
+                                               worker_id, db.map_id]) if args.null_workers else None
+    rows = []
+    with Service([args.map], workers=workers, device=args.device, fleet=fleet, worker_command=null,
+                 schedulers=schedulers) as service:
+        loads = [int(r) for r in args.robots.split(",")] + ([int(args.saturate)] if args.saturate else [])
+        for robots in loads:
+            run_load_processes(service.endpoint, fleet, db.map_id, frames, robots=min(robots, 20), processes=1,
+                               rate_hz=1.0, seconds=2.0)  # warm-up
+            cpu_before = [cpu_seconds(p.pid) for p in service.procs]
+            outcomes, sent_for = run_load_processes(service.endpoint, fleet, db.map_id, frames, robots=robots,
+                                                    processes=args.generators, rate_hz=1.0, seconds=args.seconds)
+            cpu = [cpu_seconds(p.pid) - c for p, c in zip(service.procs, cpu_before)]
+            time.sleep(1.2)  # one more stats period
+            statuses = {}
+            for o in outcomes:
+                statuses[o.status] = statuses.get(o.status, 0) + 1
+            latencies = np.array([o.latency_ms for o in outcomes if o.status != "lost"])
+            answered, ok = len(latencies), statuses.get("ok", 0)
+            p50, p99 = np.percentile(latencies, [50, 99]) if answered else (math.nan, math.nan)
+            row = dict(schedulers=schedulers, workers=workers, robots=robots, offered_per_s=len(outcomes) / sent_for,
+                       ok_per_s=ok / sent_for, p50_ms=float(p50), p99_ms=float(p99), statuses=statuses,
+                       sent=len(outcomes), answered=answered,
+                       scheduler_cpu_ms=sum(cpu[:schedulers]) / max(answered, 1) * 1e3,
+                       worker_cpu_ms=sum(cpu[schedulers:]) / max(answered, 1) * 1e3,
+                       routing_p99_us=service.routing_p99_us())
+            rows.append(row)
+            histograms[(schedulers, workers, robots)] = latencies
+            print(f"{schedulers} scheduler(s), {workers} worker(s), {robots} robots: {row['ok_per_s']:.0f} ok/s, "
+                  f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, {statuses}", flush=True)
+    return rows
+
+
 def main() -> int:
     if len(sys.argv) == 6 and sys.argv[1] == "--serve-null":
         return serve_null(*sys.argv[2:])
@@ -96,6 +134,9 @@ def main() -> int:
                         help="stand-in workers that answer at once: measures the scheduler and Zenoh alone")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", default="1,2", help="worker counts (default 1,2)")
+    parser.add_argument("--schedulers", default="1", help="scheduler counts (default 1); rows for each")
+    parser.add_argument("--generators", type=int, default=1,
+                        help="load-generator processes (default 1; one sends about 2,000 requests/s)")
     parser.add_argument("--robots", default="20,50", help="robot counts at 1 Hz (default 20,50)")
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds of load per row (default 10)")
     parser.add_argument("--saturate", type=float, default=0.0,
@@ -109,36 +150,9 @@ def main() -> int:
     print(f"map {db.map_id}: {db.template_count} templates, {db.cylinder.height} x {db.cylinder.width}; "
           f"{edges} edges per request; device {args.device}; {os.cpu_count()} CPUs here", flush=True)
     rows, histograms = [], {}
-    for workers in [int(w) for w in args.workers.split(",")]:
-        fleet = f"load{workers}"
-        null = (lambda worker_id, endpoint, fleet: [sys.executable, __file__, "--serve-null", endpoint, fleet,
-                                                   worker_id, db.map_id]) if args.null_workers else None
-        with Service([args.map], workers=workers, device=args.device, fleet=fleet, worker_command=null) as service:
-            loads = [int(r) for r in args.robots.split(",")] + ([int(args.saturate)] if args.saturate else [])
-            for robots in loads:
-                run_load(service.session, fleet, db.map_id, frames, robots=min(robots, 20), rate_hz=1.0,
-                         seconds=2.0)  # warm-up
-                cpu_before = [cpu_seconds(p.pid) for p in service.procs]
-                outcomes, sent_for = run_load(service.session, fleet, db.map_id, frames, robots=robots, rate_hz=1.0,
-                                              seconds=args.seconds)
-                cpu = [cpu_seconds(p.pid) - c for p, c in zip(service.procs, cpu_before)]
-                time.sleep(1.2)  # one more stats period
-                statuses = {}
-                for o in outcomes:
-                    statuses[o.status] = statuses.get(o.status, 0) + 1
-                latencies = np.array([o.latency_ms for o in outcomes if o.status != "lost"])
-                answered, ok = len(latencies), statuses.get("ok", 0)
-                p50, p99 = np.percentile(latencies, [50, 99]) if answered else (math.nan, math.nan)
-                row = dict(workers=workers, robots=robots, offered_per_s=len(outcomes) / sent_for,
-                           ok_per_s=ok / sent_for, p50_ms=float(p50), p99_ms=float(p99), statuses=statuses,
-                           sent=len(outcomes), answered=answered,
-                           scheduler_cpu_ms=cpu[0] / max(answered, 1) * 1e3,
-                           worker_cpu_ms=sum(cpu[1:]) / max(answered, 1) * 1e3,
-                           routing_p99_us=service.stats.get("routing_us", {}).get("p99", math.nan))
-                rows.append(row)
-                histograms[(workers, robots)] = latencies
-                print(f"{workers} worker(s), {robots} robots: {row['ok_per_s']:.0f} ok/s, p50 {p50:.1f} ms, "
-                      f"p99 {p99:.1f} ms, {statuses}", flush=True)
+    for schedulers in [int(n) for n in args.schedulers.split(",")]:
+        for workers in [int(w) for w in args.workers.split(",")]:
+            rows += measure(args, db, frames, schedulers, workers, histograms)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     if args.plot:
@@ -148,9 +162,10 @@ def main() -> int:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(7, 4))
-        for (workers, robots), lat in histograms.items():
+        for (schedulers, workers, robots), lat in histograms.items():
             if len(lat):
-                ax.hist(lat, bins=60, histtype="step", label=f"{workers} worker(s), {robots} robots/s offered")
+                ax.hist(lat, bins=60, histtype="step",
+                        label=f"{schedulers} sched., {workers} worker(s), {robots} robots/s offered")
         ax.set_xlabel("end-to-end latency [ms]")
         ax.set_ylabel("requests")
         ax.set_yscale("log")
@@ -160,12 +175,12 @@ def main() -> int:
     print()
     what = "stand-in workers that answer at once" if args.null_workers else f"device {args.device}"
     print(f"Fleet load on {os.cpu_count()} CPUs, {what}, map {db.map_id} ({edges} edges per request)")
-    print("| workers | robots at 1 Hz | offered/s | ok/s | p50 ms | p99 ms | scheduler routing p99 us "
+    print("| schedulers | workers | robots at 1 Hz | offered/s | ok/s | p50 ms | p99 ms | scheduler routing p99 us "
           "| scheduler CPU ms/req | worker CPU ms/req | not ok |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in rows:
         bad = ", ".join(f"{k} {v}" for k, v in r["statuses"].items() if k != "ok") or "-"
-        print(f"| {r['workers']} | {r['robots']:,} | {r['offered_per_s']:,.0f} | {r['ok_per_s']:,.0f} | "
+        print(f"| {r['schedulers']} | {r['workers']} | {r['robots']:,} | {r['offered_per_s']:,.0f} | {r['ok_per_s']:,.0f} | "
               f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['routing_p99_us']:.0f} | {r['scheduler_cpu_ms']:.2f} | "
               f"{r['worker_cpu_ms']:.2f} | {bad} |")
     return 0

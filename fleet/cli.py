@@ -203,7 +203,8 @@ def cmd_scheduler(args: argparse.Namespace) -> int:
     listen = tuple(args.listen or (() if args.connect else ("tcp/127.0.0.1:7447",)))
     return main(SchedulerConfig(fleet=args.fleet, listen=listen, connect=tuple(args.connect or ()),
                                 default_deadline_ms=args.deadline_ms, attempt_timeout_ms=args.attempt_timeout_ms,
-                                worker_queue_bound=args.worker_queue_bound, zenoh_config=args.zenoh))
+                                worker_queue_bound=args.worker_queue_bound, zenoh_config=args.zenoh,
+                                **({"scheduler_id": args.id} if args.id else {})))
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -221,34 +222,50 @@ def cmd_status(args: argparse.Namespace) -> int:
     from fleet import net
 
     session = net.open_session(connect=args.connect or ["tcp/127.0.0.1:7447"], config_file=args.zenoh)
-    got = []
-    subscriber = session.declare_subscriber(net.scheduler_stats_key(args.fleet),
-                                            lambda sample: got.append(json.loads(sample.payload.to_bytes())))
+    latest: dict[str, dict] = {}  # scheduler id -> its latest stats
+
+    def on_stats(sample) -> None:
+        stats = json.loads(sample.payload.to_bytes())
+        latest[stats.get("scheduler_id") or net.scheduler_of(sample.key_expr)] = stats
+
+    subscriber = session.declare_subscriber(net.scheduler_stats_key(args.fleet), on_stats)
     deadline = time.monotonic() + args.wait
-    while not got and time.monotonic() < deadline:
+    first = None
+    # Schedulers publish once a second: after the first one, wait a period more for the others.
+    while time.monotonic() < deadline and (first is None or time.monotonic() < first + 1.2):
+        if first is None and latest:
+            first = time.monotonic()
         time.sleep(0.05)
     subscriber.undeclare()
     session.close()
-    if not got:
+    if not latest:
         print(f"no scheduler stats on fleet {args.fleet!r} within {args.wait:g} s", file=sys.stderr)
         return 2
-    stats = got[-1]
     if args.json:
-        print(json.dumps(stats, indent=2))
+        print(json.dumps(latest if len(latest) > 1 else next(iter(latest.values())), indent=2))
         return 0
-    counts, lat, routing = stats["counts"], stats["latency_ms"], stats["routing_us"]
-    print(f"scheduler: {counts['requests']} requests; " + ", ".join(f"{k} {v}" for k, v in counts.items()
-                                                                    if k != "requests" and v))
-    print(f"  latency p50/p95/p99 {lat['p50']:.1f}/{lat['p95']:.1f}/{lat['p99']:.1f} ms; routing p99 "
-          f"{routing['p99']:.0f} us")
-    print("| worker | maps | in flight | queue | served | failed | rejected | p50 ms | p95 ms | p99 ms |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for worker_id, w in sorted(stats["workers"].items()):
-        def f(v):
-            return "-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v))
-        print(f"| {worker_id} | {', '.join(w['maps'])} | {w['in_flight']} | {f(w['queue'])} | {w['served']} | "
-              f"{w['failed']} | {f(w['rejected'])} | {f(w['p50_ms'])} | {f(w['p95_ms'])} | {f(w['p99_ms'])} |")
+    for scheduler_id, stats in sorted(latest.items()):
+        counts, lat, routing = stats["counts"], stats["latency_ms"], stats["routing_us"]
+        print(f"scheduler {scheduler_id}: {counts['requests']} requests; " +
+              ", ".join(f"{k} {v}" for k, v in counts.items() if k != "requests" and v))
+        print(f"  latency p50/p95/p99 {lat['p50']:.1f}/{lat['p95']:.1f}/{lat['p99']:.1f} ms; routing p99 "
+              f"{routing['p99']:.0f} us")
+        print("| worker | maps | in flight | queue | served | failed | rejected | p50 ms | p95 ms | p99 ms |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for worker_id, w in sorted(stats["workers"].items()):
+            def f(v):
+                return "-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v))
+            print(f"| {worker_id} | {', '.join(w['maps'])} | {w['in_flight']} | {f(w['queue'])} | {w['served']} | "
+                  f"{w['failed']} | {f(w['rejected'])} | {f(w['p50_ms'])} | {f(w['p95_ms'])} | {f(w['p99_ms'])} |")
     return 0
+
+
+def _name(text: str) -> str:
+    from fleet import wire
+
+    if not wire.is_valid_name(text):
+        raise argparse.ArgumentTypeError(f"expected 1-64 characters of A-Z a-z 0-9 _ . -, got {text!r}")
+    return text
 
 
 def _pose(text: str) -> tuple[float, float, float]:
@@ -311,7 +328,8 @@ def cmd_loadtest(args: argparse.Namespace) -> int:
     connect = args.connect[0] if args.connect else None
     return main(args.map, robots=args.robots, rate_hz=args.rate, duration_s=args.duration, workers=args.workers,
                 device=args.device, out=args.out, connect=connect, fleet=args.fleet, frames=args.frames,
-                deadline_s=args.deadline_ms / 1e3, global_search=args.global_search)
+                deadline_s=args.deadline_ms / 1e3, global_search=args.global_search, schedulers=args.schedulers,
+                generators=args.generators)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -420,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Route each localize request to the least-loaded worker with its map.")
     sched.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447 unless --connect is given)")
+    sched.add_argument("--id", default=None, type=_name,
+                       help="scheduler id, unique in the fleet (default <host>-<pid>); run several to share the load")
     sched.add_argument("--deadline-ms", type=float, default=2000.0,
                        help="deadline of requests that carry none (default 2000)")
     sched.add_argument("--attempt-timeout-ms", type=float, default=None,
@@ -469,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument("--rate", type=float, default=1.0, help="requests per second per robot (default 1)")
     load.add_argument("--duration", type=float, default=60.0, help="seconds of load (default 60)")
     load.add_argument("--workers", type=int, default=1, help="worker processes to start (default 1)")
+    load.add_argument("--schedulers", type=int, default=1, help="scheduler processes to start (default 1)")
+    load.add_argument("--generators", type=int, default=1,
+                      help="load-generator processes the robots are split over (default 1; ~2,000 requests/s each)")
     load.add_argument("--device", default="cpu", help="the workers' Warp device (default cpu)")
     load.add_argument("--frames", type=int, default=64, help="distinct frames rendered and replayed (default 64)")
     load.add_argument("--deadline-ms", type=float, default=1000.0, help="each request's deadline (default 1000)")

@@ -2,9 +2,48 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 from fleet import net, wire
+
+
+class SchedulerDirectory:
+    """The live schedulers of a fleet, from their liveliness tokens, and the key each robot asks on.
+
+    With no scheduler seen yet (or one that does not announce itself) requests go to the
+    shared ``vgm/<fleet>/localize/<robot_id>`` key, which any scheduler serves.
+    """
+
+    def __init__(self, session, fleet: str = net.DEFAULT_FLEET):
+        self.fleet = fleet
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self._subscriber = session.liveliness().declare_subscriber(net.scheduler_alive_key(fleet), self._on_alive,
+                                                                   history=True)
+
+    def _on_alive(self, sample) -> None:
+        scheduler_id = net.scheduler_of(sample.key_expr)
+        with self._lock:
+            if str(sample.kind).endswith("DELETE"):
+                self._live.discard(scheduler_id)
+            else:
+                self._live.add(scheduler_id)
+
+    @property
+    def schedulers(self) -> list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def key_for(self, robot_id: str, *, exclude: tuple = ()) -> str:
+        with self._lock:
+            live = tuple(self._live.difference(exclude))
+        if not live:
+            return net.localize_key(self.fleet, robot_id)
+        return net.scheduler_localize_key(self.fleet, net.pick_scheduler(robot_id, live), robot_id)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
 
 
 class LocalizationClient:
@@ -15,56 +54,78 @@ class LocalizationClient:
         connect: Zenoh endpoints to connect to (the scheduler, or a router).
         zenoh_config: a JSON5 Zenoh configuration file (``configs/zenoh/``); ``connect`` is added to it.
         session: an open Zenoh session to reuse instead (not closed by :meth:`close`).
+        directory: the fleet's :class:`SchedulerDirectory` to share (many robots on one session);
+            by default the client keeps its own.
     """
 
     def __init__(self, robot_id: str, *, fleet: str = net.DEFAULT_FLEET,
-                 connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,), zenoh_config: str | None = None, session=None):
+                 connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,), zenoh_config: str | None = None, session=None,
+                 directory: SchedulerDirectory | None = None):
         if not wire.is_valid_name(robot_id):
             raise ValueError(f"robot id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {robot_id!r}")
         self.robot_id = robot_id
-        self.key = net.localize_key(fleet, robot_id)
         self._own = session is None
         self.session = session if session is not None else net.open_session(connect=connect, config_file=zenoh_config)
+        self._own_directory = directory is None
+        self.directory = directory if directory is not None else SchedulerDirectory(self.session, fleet)
+
+    @property
+    def key(self) -> str:
+        """Where this robot's next request goes (the scheduler that serves it now)."""
+        return self.directory.key_for(self.robot_id)
 
     def localize(self, request: wire.LocalizeRequest | bytes, *, timeout_s: float = 2.0) -> wire.LocalizeReply:
         """The reply to ``request`` (a request, or its encoded frame), or ``deadline_exceeded`` after ``timeout_s``."""
-        payload = request if isinstance(request, (bytes, bytearray)) else wire.encode_request(request)
-        started = time.perf_counter()
-        for reply in self.session.get(self.key, payload=bytes(payload), timeout=timeout_s):
-            if reply.ok is not None:
-                try:
-                    answer = wire.decode_reply(reply.ok.payload.to_bytes())
-                except wire.WireError as error:
-                    return wire.LocalizeReply("bad_request", reason=f"unreadable reply: {error}")
-                answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
-                return answer
-        return wire.LocalizeReply("deadline_exceeded", reason=f"no reply within {timeout_s:g} s")
+        done, answers = threading.Event(), []
+        self.localize_async(request, lambda reply: (answers.append(reply), done.set()), timeout_s=timeout_s)
+        done.wait(timeout_s + 1.0)  # the get ends at its timeout; the margin is for a stuck session
+        return answers[0] if answers else wire.LocalizeReply("deadline_exceeded",
+                                                             reason=f"no reply within {timeout_s:g} s")
 
-    def localize_async(self, request: wire.LocalizeRequest, on_reply, *, timeout_s: float = 2.0) -> None:
+    def localize_async(self, request: wire.LocalizeRequest | bytes, on_reply, *, timeout_s: float = 2.0) -> None:
         """Sends ``request`` and returns at once; ``on_reply(reply)`` is called exactly once, from a
-        Zenoh thread, with the reply or a ``deadline_exceeded`` one."""
+        Zenoh thread, with the reply or a ``deadline_exceeded`` one; it must return quickly.
+
+        A get that ends without a reply while time is left (its scheduler went away) is sent
+        once more to the scheduler that serves the robot now.
+        """
         import zenoh
 
-        got = []
+        payload = bytes(request) if isinstance(request, (bytes, bytearray)) else wire.encode_request(request)
+        echo = request if isinstance(request, wire.LocalizeRequest) else None
         started = time.perf_counter()
+        ends = started + timeout_s
 
-        def on_sample(reply) -> None:
-            if reply.ok is not None and not got:
-                try:
-                    got.append(wire.decode_reply(reply.ok.payload.to_bytes()))
-                except wire.WireError as error:
-                    got.append(wire.LocalizeReply("bad_request", reason=f"unreadable reply: {error}"))
+        def send(key: str, attempt: int) -> None:
+            got = []
 
-        def on_done() -> None:
-            answer = got[0] if got else wire.error_reply("deadline_exceeded", f"no reply within {timeout_s:g} s",
-                                                         request)
-            answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
-            on_reply(answer)
+            def on_sample(reply) -> None:
+                if reply.ok is not None and not got:
+                    try:
+                        got.append(wire.decode_reply(reply.ok.payload.to_bytes()))
+                    except wire.WireError as error:
+                        got.append(wire.LocalizeReply("bad_request", reason=f"unreadable reply: {error}"))
 
-        self.session.get(self.key, payload=wire.encode_request(request),
-                         handler=zenoh.handlers.Callback(on_sample, on_done), timeout=timeout_s)
+            def on_done() -> None:
+                left = ends - time.perf_counter()
+                if not got and attempt == 0 and left > 0.05 and self.session is not None:
+                    # Its token may not be gone yet: leave the silent scheduler out explicitly.
+                    silent = net.scheduler_of(key) if "/scheduler/" in key else None
+                    send(self.directory.key_for(self.robot_id, exclude=(silent,)), 1)
+                    return
+                answer = got[0] if got else wire.error_reply("deadline_exceeded",
+                                                             f"no reply within {timeout_s:g} s", echo)
+                answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
+                on_reply(answer)
+
+            self.session.get(key, payload=payload, handler=zenoh.handlers.Callback(on_sample, on_done, indirect=False),
+                             timeout=max(ends - time.perf_counter(), 0.001))
+
+        send(self.key, 0)
 
     def close(self) -> None:
+        if self._own_directory and self.session is not None:
+            self.directory.close()
         if self._own and self.session is not None:
             self.session.close()
         self.session = None

@@ -5,7 +5,8 @@ Every message is one frame, integers little-endian::
     offset  size  field
     0       4     magic b"VGMW"
     4       2     version (uint16), 1
-    6       2     kind (uint16): 1 localize request, 2 localize reply
+    6       2     kind (uint16): 1 localize request, 2 localize reply, 3 camera frame,
+                  4 odometry, 5 velocity command, 6 stamped pose
     8       4     header length L in bytes (uint32)
     12      L     header: UTF-8 JSON object
     12 + L  ...   array payload: the arrays the header lists, back to back
@@ -37,6 +38,24 @@ Localize reply (kind 2). Header fields, no arrays:
 ``ambiguity`` (float or ``null``), ``hypotheses`` (list of ``{"x", "y",
 "yaw", "score"}``), ``worker_id`` (str or ``null``), ``timings_ms`` (object of
 named durations, e.g. ``queue``, ``match``, ``total``).
+
+Robot streams (kinds 3-6, published, not queried; keys ``vgm/<fleet>/robot/<robot_id>/...``
+in :mod:`fleet.net`). Each header holds ``robot_id`` (str), ``seq`` (int >= 0, per stream) and
+``time_ns`` (int >= 0, Unix time in ns on the publisher's clock: a frame's capture time, an
+odometry sample's measurement time, a command's issue time, a pose's time).
+
+Camera frame (kind 3): ``encoding`` (``"gray8"`` or ``"jpeg"``), ``width`` and ``height`` (int,
+1..8192). Array ``image`` (``|u1``): shape (height, width), row-major 8-bit gray, for ``gray8``;
+the bytes of a JPEG file, shape (n,), for ``jpeg`` (its decoded size must be width x height; the
+receiver checks). A gray8 frame must fit the 1 MB message limit (640 x 480 does); larger, use jpeg.
+
+Odometry (kind 4) and velocity command (kind 5): ``twist`` (``{"vx", "vy", "omega"}``: body
+velocity in m/s and rad/s, x forward, y left, counter-clockwise). No arrays.
+
+Stamped pose (kind 6): ``source`` (``"truth"``: the simulator's true pose; ``"fused"``: the
+agent's EKF), ``pose`` (``{"x", "y", "yaw"}``), ``covariance`` (9 floats as in the reply, or
+``null``). No arrays.
+A stream message that breaks these rules is logged and dropped by its receiver; nothing answers it.
 
 A frame that breaks any rule here raises :class:`WireError`, whose message is the
 ``reason`` of the ``bad_request`` reply that answers it.
@@ -343,6 +362,19 @@ def encode_reply(reply: LocalizeReply) -> bytes:
         raise WireError(f"reply cannot be encoded: {error}") from None
 
 
+def peek_reply_status(data: bytes | bytearray | memoryview) -> str:
+    """The reply's status without checking the rest: what the scheduler counts.
+
+    Raises:
+        WireError: the frame is malformed or the status unknown.
+    """
+    header, _ = _unframe(data, KIND_REPLY)
+    status = _field(header, "status", str)
+    if status not in STATUSES:
+        raise WireError(f"unknown status {status!r}")
+    return status
+
+
 def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
     """The reply in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_REPLY)
@@ -372,3 +404,164 @@ def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
         hypotheses=hypotheses, worker_id=_field(header, "worker_id", str, required=False),
         timings_ms={k: _field(timings, k, float) for k in timings},
     )
+
+
+# --- robot streams (kinds 3-6): camera frames, odometry, velocity commands, poses ----------------
+# The simulator (``vgm sim``) or a real robot publishes frames, odometry and its true pose; an agent
+# publishes velocity commands and its fused pose (keys in fleet.net, ``robot_key``). Same framing.
+
+KIND_CAMERA_FRAME = 3
+KIND_ODOMETRY = 4
+KIND_VELOCITY_COMMAND = 5
+KIND_POSE = 6
+FRAME_ENCODINGS = ("gray8", "jpeg")
+MAX_FRAME_SIDE = 8192
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One camera image: ``data`` is (height, width) uint8 for ``gray8``, or the JPEG file's bytes
+    as a 1-D uint8 array for ``jpeg`` (the receiver decodes it and checks its size)."""
+
+    robot_id: str
+    time_ns: int
+    width: int
+    height: int
+    encoding: str
+    data: np.ndarray
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Body velocity ``(vx, vy, omega)`` measured at ``time_ns`` (m/s, m/s, rad/s; REP-103 body frame)."""
+
+    robot_id: str
+    time_ns: int
+    twist: tuple[float, float, float]
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class VelocityCommand:
+    """The body velocity ``(vx, vy, omega)`` an agent asks its base for, issued at ``time_ns``."""
+
+    robot_id: str
+    time_ns: int
+    twist: tuple[float, float, float]
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class PoseStamped:
+    """A robot's pose at ``time_ns``: its true pose (``source`` ``truth``) or its fused one (``fused``)."""
+
+    robot_id: str
+    time_ns: int
+    pose: tuple[float, float, float]
+    source: str = "truth"
+    covariance: np.ndarray | None = None  # (3, 3) over x, y, yaw
+    seq: int = 0
+
+
+def _stamp_header(message) -> dict:
+    return {"robot_id": message.robot_id, "seq": int(message.seq), "time_ns": int(message.time_ns)}
+
+
+def _stamp_fields(header: dict) -> dict:
+    seq = _field(header, "seq", int, required=False, default=0)
+    time_ns = _field(header, "time_ns", int)
+    if seq < 0 or time_ns < 0:
+        raise WireError(f"fields 'seq' and 'time_ns' must not be negative, got {seq}, {time_ns}")
+    return {"robot_id": _name(header, "robot_id"), "seq": seq, "time_ns": time_ns}
+
+
+def _encode(kind: int, header: dict, arrays: dict[str, np.ndarray], what: str) -> bytes:
+    try:
+        return _frame(kind, header, arrays)
+    except (TypeError, ValueError) as error:  # NaN, infinities, numpy scalars
+        raise WireError(f"{what} cannot be encoded: {error}") from None
+
+
+def encode_camera_frame(frame: CameraFrame) -> bytes:
+    """The frame of a camera image (kind 3)."""
+    header = {**_stamp_header(frame), "encoding": frame.encoding, "width": int(frame.width),
+              "height": int(frame.height)}
+    return _encode(KIND_CAMERA_FRAME, header, {"image": np.asarray(frame.data, np.uint8)}, "camera frame")
+
+
+def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
+    """The camera image in ``data``; :class:`WireError` when it breaks the protocol."""
+    header, arrays = _unframe(data, KIND_CAMERA_FRAME)
+    encoding = _field(header, "encoding", str)
+    if encoding not in FRAME_ENCODINGS:
+        raise WireError(f"field 'encoding' must be one of {', '.join(FRAME_ENCODINGS)}, got {encoding[:40]!r}")
+    width, height = _field(header, "width", int), _field(header, "height", int)
+    if not (1 <= width <= MAX_FRAME_SIDE and 1 <= height <= MAX_FRAME_SIDE):
+        raise WireError(f"frame size {width} x {height} is outside 1..{MAX_FRAME_SIDE} px")
+    image = arrays.get("image")
+    if image is None:
+        raise WireError("array 'image' is missing")
+    if image.dtype != np.uint8:
+        raise WireError(f"array 'image' must be |u1, got {image.dtype.str}")
+    if encoding == "gray8" and image.shape != (height, width):
+        raise WireError(f"a gray8 image must have shape ({height}, {width}), got {image.shape}")
+    if encoding == "jpeg" and (image.ndim != 1 or image.size < 4 or bytes(image[:2]) != b"\xff\xd8"):
+        raise WireError("a jpeg image must be the 1-D bytes of a JPEG file (starting FF D8)")
+    return CameraFrame(**_stamp_fields(header), width=width, height=height, encoding=encoding, data=image)
+
+
+def _twist(header: dict) -> tuple[float, float, float]:
+    t = _floats(_field(header, "twist", dict), ("vx", "vy", "omega"), "twist")
+    return (t["vx"], t["vy"], t["omega"])
+
+
+def _encode_twist(kind: int, message, what: str) -> bytes:
+    vx, vy, omega = (float(v) for v in message.twist)
+    return _encode(kind, {**_stamp_header(message), "twist": {"vx": vx, "vy": vy, "omega": omega}}, {}, what)
+
+
+def encode_odometry(odometry: Odometry) -> bytes:
+    """The frame of an odometry sample (kind 4)."""
+    return _encode_twist(KIND_ODOMETRY, odometry, "odometry")
+
+
+def decode_odometry(data: bytes | bytearray | memoryview) -> Odometry:
+    """The odometry sample in ``data``; :class:`WireError` when it breaks the protocol."""
+    header, _ = _unframe(data, KIND_ODOMETRY)
+    return Odometry(**_stamp_fields(header), twist=_twist(header))
+
+
+def encode_velocity_command(command: VelocityCommand) -> bytes:
+    """The frame of a velocity command (kind 5)."""
+    return _encode_twist(KIND_VELOCITY_COMMAND, command, "velocity command")
+
+
+def decode_velocity_command(data: bytes | bytearray | memoryview) -> VelocityCommand:
+    """The velocity command in ``data``; :class:`WireError` when it breaks the protocol."""
+    header, _ = _unframe(data, KIND_VELOCITY_COMMAND)
+    return VelocityCommand(**_stamp_fields(header), twist=_twist(header))
+
+
+def encode_pose(pose: PoseStamped) -> bytes:
+    """The frame of a stamped pose (kind 6)."""
+    header = {**_stamp_header(pose), "source": pose.source,
+              "pose": dict(zip(("x", "y", "yaw"), (float(v) for v in pose.pose))),
+              "covariance": None if pose.covariance is None else [float(v) for v in np.ravel(pose.covariance)]}
+    return _encode(KIND_POSE, header, {}, "pose")
+
+
+def decode_pose(data: bytes | bytearray | memoryview) -> PoseStamped:
+    """The stamped pose in ``data``; :class:`WireError` when it breaks the protocol."""
+    header, _ = _unframe(data, KIND_POSE)
+    source = _field(header, "source", str)
+    if source not in ("truth", "fused"):
+        raise WireError(f"field 'source' must be 'truth' or 'fused', got {source[:40]!r}")
+    p = _floats(_field(header, "pose", dict), ("x", "y", "yaw"), "pose")
+    covariance = _field(header, "covariance", list, required=False)
+    if covariance is not None:
+        if len(covariance) != 9 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in covariance):
+            raise WireError("field 'covariance' must hold 9 numbers")
+        covariance = np.array(covariance, np.float64).reshape(3, 3)
+    return PoseStamped(**_stamp_fields(header), pose=(p["x"], p["y"], p["yaw"]), source=source,
+                       covariance=covariance)

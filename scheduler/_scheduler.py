@@ -13,12 +13,21 @@ deadline. When the worker's answer does not come (it died, or timed out), the
 request is retried once on another worker if the deadline allows, and
 otherwise answered ``worker_failed`` or ``deadline_exceeded``. Every request gets
 exactly one reply.
+
+Several schedulers may serve one fleet (each with its own ``scheduler_id``): each
+announces itself with a liveliness token and answers on its own key as well as the
+shared one; clients spread robots over them (:func:`fleet.net.pick_scheduler`). A
+worker's queue bound holds per scheduler. All zenoh callbacks of a forwarded
+request run on Zenoh's own threads (``indirect=False``): a Python thread per get
+was most of the scheduler's CPU time.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 import threading
 import time
 from collections import deque
@@ -40,6 +49,13 @@ class SchedulerConfig:
     attempt_timeout_ms: float | None = None  # the first worker's share of a deadline; default half of it
     worker_queue_bound: int = 64
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
+    scheduler_id: str = field(default_factory=lambda: default_scheduler_id())
+
+
+def default_scheduler_id() -> str:
+    """``<host>-<pid>``, made a valid name: unique among the schedulers of a fleet."""
+    host = "".join(ch if ch.isalnum() or ch in "_.-" else "-" for ch in socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
 
 
 @dataclass
@@ -93,10 +109,12 @@ class Scheduler:
         self._alive = self.session.liveliness().declare_subscriber(net.alive_key(c.fleet), self._on_alive,
                                                                    history=True)
         self._stats_sub = self.session.declare_subscriber(net.worker_key(c.fleet, "*", "stats"), self._on_stats)
-        self._localize = self.session.declare_queryable(net.localize_key(c.fleet), self._on_request)
-        self._stats_pub = self.session.declare_publisher(net.scheduler_stats_key(c.fleet))
+        self._localize = [self.session.declare_queryable(key, self._on_request) for key in
+                          (net.localize_key(c.fleet), net.scheduler_localize_key(c.fleet, c.scheduler_id))]
+        self._stats_pub = self.session.declare_publisher(net.scheduler_stats_key(c.fleet, c.scheduler_id))
+        self._token = self.session.liveliness().declare_token(net.scheduler_alive_key(c.fleet, c.scheduler_id))
         threading.Thread(target=self._publish_stats, name="stats", daemon=True).start()
-        log.info("scheduler of fleet %r on %s", c.fleet, ", ".join(c.listen or c.connect))
+        log.info("scheduler %s of fleet %r on %s", c.scheduler_id, c.fleet, ", ".join(c.listen or c.connect))
         return self
 
     # --- discovery -------------------------------------------------------------------------------
@@ -258,7 +276,8 @@ class Scheduler:
             self._part_done(pending, part)
 
         self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
-                         handler=zenoh.handlers.Callback(on_reply, on_done), timeout=max(timeout, 0.001))
+                         handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+                         timeout=max(timeout, 0.001))
 
     def _part_done(self, pending: _Pending, part: _Part) -> None:
         with self.lock:
@@ -277,7 +296,7 @@ class Scheduler:
                 return
             pending.answered = True
         try:
-            status = wire.decode_reply(payload).status
+            status = wire.peek_reply_status(payload)
         except wire.WireError:
             status = "other"
         self.counts[status if status in self.counts else "other"] += 1
@@ -308,7 +327,8 @@ class Scheduler:
                                      "failed": w.failed, **{k: w.stats.get(k) for k in
                                                            ("queue", "p50_ms", "p95_ms", "p99_ms", "rejected")}}
                        for w in self.workers.values()}
-        return {"counts": dict(self.counts), "latency_ms": pct(list(self.latencies_ms)),
+        return {"scheduler_id": self.config.scheduler_id, "counts": dict(self.counts),
+                "latency_ms": pct(list(self.latencies_ms)),
                 "routing_us": pct(list(self.routing_us)), "workers": workers, "time_ns": time.time_ns()}
 
     def _publish_stats(self) -> None:

@@ -77,30 +77,53 @@ def free_endpoint() -> str:
 
 
 class Service:
-    """A scheduler and workers started as processes for a run, and a session to reach them."""
+    """Schedulers and workers started as processes for a run, and a session to reach them.
+
+    The first scheduler listens on ``endpoint``; the others and the workers connect to it.
+    """
 
     def __init__(self, map_dirs: list[Path], *, workers: int, device: str = "cpu", fleet: str = "loadtest",
-                 endpoint: str | None = None, worker_queue_bound: int = 256, worker_command=None):
+                 endpoint: str | None = None, worker_queue_bound: int = 256, worker_command=None,
+                 schedulers: int = 1):
         self.endpoint = endpoint or free_endpoint()
         self.fleet = fleet
         vgm = [sys.executable, "-m", "fleet.cli", "-q"]
-        self.procs = [subprocess.Popen(vgm + ["scheduler", "--listen", self.endpoint, "--fleet", fleet,
-                                              "--worker-queue-bound", str(worker_queue_bound)])]
+        self.scheduler_procs = [
+            subprocess.Popen(vgm + ["scheduler", "--id", f"s{i}", "--fleet", fleet, "--worker-queue-bound",
+                                    str(worker_queue_bound)] +
+                             (["--listen", self.endpoint] if i == 0 else ["--connect", self.endpoint]))
+            for i in range(schedulers)]
+        self.worker_procs = []
         for i in range(workers):
             command = (worker_command(f"w{i}", self.endpoint, fleet) if worker_command else
                        vgm + ["worker", "--id", f"w{i}", "--device", device, "--connect", self.endpoint,
                               "--fleet", fleet] + [a for m in map_dirs for a in ("--map", str(m))])
-            self.procs.append(subprocess.Popen(command))
+            self.worker_procs.append(subprocess.Popen(command))
+        self.procs = self.scheduler_procs + self.worker_procs
         self.session = net.open_session(connect=(self.endpoint,))
-        self.stats: dict = {}
-        self._sub = self.session.declare_subscriber(net.scheduler_stats_key(fleet),
-                                                    lambda s: self.stats.update(json.loads(s.payload.to_bytes())))
+        self.stats: dict[str, dict] = {}  # scheduler id -> its latest stats
+
+        def on_stats(sample) -> None:
+            stats = json.loads(sample.payload.to_bytes())
+            self.stats[stats["scheduler_id"]] = stats
+
+        self._sub = self.session.declare_subscriber(net.scheduler_stats_key(fleet), on_stats)
         deadline = time.monotonic() + 180
-        while sum(1 for w in self.stats.get("workers", {}).values() if w["maps"]) < workers:
+
+        def ready() -> bool:
+            seen = [sum(1 for w in stats.get("workers", {}).values() if w["maps"]) for stats in self.stats.values()]
+            return len(seen) == schedulers and min(seen) >= workers
+
+        while not ready():
             if time.monotonic() > deadline or any(p.poll() is not None for p in self.procs):
                 self.close()
-                raise RuntimeError(f"the scheduler did not see {workers} workers (stats: {self.stats})")
+                raise RuntimeError(f"the schedulers did not see {workers} workers (stats: {self.stats})")
             time.sleep(0.1)
+
+    def routing_p99_us(self) -> float:
+        """The worst scheduler's routing time p99, from their latest stats."""
+        values = [s.get("routing_us", {}).get("p99", math.nan) for s in self.stats.values()]
+        return max(values) if values else math.nan
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -134,10 +157,15 @@ class Outcome:
 
 def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: int, rate_hz: float,
              seconds: float, deadline_s: float = 1.0, window: tuple[float, float] | None = (0.5, 0.3),
-             progress: bool = False) -> tuple[list[Outcome], float]:
-    """Open-loop load of ``robots`` at ``rate_hz`` for ``seconds``; returns the outcomes and the sending time."""
+             progress: bool = False, first_robot: int = 0) -> tuple[list[Outcome], float]:
+    """Open-loop load of ``robots`` (ids ``r<first_robot>`` on) at ``rate_hz`` for ``seconds``; returns the
+    outcomes and the sending time. Robots are spread over the live schedulers as robot agents are."""
     import zenoh
 
+    from fleet.client import SchedulerDirectory
+
+    directory = SchedulerDirectory(session, fleet)
+    time.sleep(0.2)  # the liveliness history
     lock = threading.Lock()
     outcomes: list[Outcome] = []
     outstanding = [0]
@@ -155,7 +183,7 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
         frame = frames[(robot * 7 + seq) % len(frames)]
         x, y, yaw = frame.truth
         search = None if window is None else SearchWindow(x + 0.05, y - 0.05, yaw + 0.02, *window)
-        request = wire.LocalizeRequest(f"r{robot}", map_id, seq, time.time_ns(), frame.rows, frame.offsets,
+        request = wire.LocalizeRequest(f"r{first_robot + robot}", map_id, seq, time.time_ns(), frame.rows, frame.offsets,
                                        frame.edge_fraction, window=search,
                                        deadline_ns=time.time_ns() + int(deadline_s * 1e9))
         sent = time.perf_counter()
@@ -174,7 +202,7 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
             if reply is not None and reply.pose is not None:
                 xy = math.hypot(reply.pose[0] - truth[0], reply.pose[1] - truth[1])
                 yaw_error = abs((reply.pose[2] - truth[2] + math.pi) % (2 * math.pi) - math.pi)
-            outcome = Outcome(robot, sent - started, (time.perf_counter() - sent) * 1e3,
+            outcome = Outcome(first_robot + robot, sent - started, (time.perf_counter() - sent) * 1e3,
                               "lost" if reply is None else reply.status,
                               None if reply is None else reply.worker_id, xy, yaw_error)
             with lock:
@@ -183,8 +211,8 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
 
         with lock:
             outstanding[0] += 1
-        session.get(net.localize_key(fleet, f"r{robot}"), payload=wire.encode_request(request),
-                    handler=zenoh.handlers.Callback(on_reply, on_done), timeout=deadline_s + 1.0)
+        session.get(directory.key_for(request.robot_id), payload=wire.encode_request(request),
+                    handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=deadline_s + 1.0)
         seq += 1
         heapq.heappush(schedule, (due + 1 / rate_hz, robot))
         if progress and due >= next_report:
@@ -198,11 +226,42 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
         time.sleep(0.01)
     if progress:
         print()
+    directory.close()
     with lock:
         done = list(outcomes)
     lost_in_flight = seq - len(done)  # no reply and no end of the get: count them as lost too
     done += [Outcome(-1, sent_for, math.inf, "lost", None, None, None)] * lost_in_flight
     return done, sent_for
+
+
+def _load_process(endpoint: str, fleet: str, map_id: str, frames: list[Frame], robots: int, first_robot: int,
+                  options: dict) -> tuple[list[Outcome], float]:
+    session = net.open_session(connect=(endpoint,))
+    try:
+        return run_load(session, fleet, map_id, frames, robots=robots, first_robot=first_robot, **options)
+    finally:
+        session.close()
+
+
+def run_load_processes(endpoint: str, fleet: str, map_id: str, frames: list[Frame], *, robots: int,
+                       processes: int, **options) -> tuple[list[Outcome], float]:
+    """:func:`run_load` split over ``processes`` generator processes (each its own Zenoh session to
+    ``endpoint``), for loads one Python process cannot send; the robots are divided between them."""
+    if processes <= 1:
+        session = net.open_session(connect=(endpoint,))
+        try:
+            return run_load(session, fleet, map_id, frames, robots=robots, **options)
+        finally:
+            session.close()
+    import multiprocessing
+
+    shares = [robots // processes + (i < robots % processes) for i in range(processes)]
+    firsts = np.cumsum([0] + shares[:-1]).tolist()
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        results = pool.starmap(_load_process, [
+            (endpoint, fleet, map_id, frames, n, first, dict(options, progress=options.get("progress") and i == 0))
+            for i, (n, first) in enumerate(zip(shares, firsts)) if n])
+    return [o for outcomes, _ in results for o in outcomes], max(sent_for for _, sent_for in results)
 
 
 def summarize(outcomes: list[Outcome], sent_for: float, *, robots: int, rate_hz: float) -> dict:
@@ -253,10 +312,11 @@ def plot_latency(outcomes: list[Outcome], path: Path, title: str) -> Path:
 
 def main(map_dir: Path, *, robots: int, rate_hz: float, duration_s: float, workers: int, device: str, out: Path,
          connect: str | None = None, fleet: str = "loadtest", frames: int = 64, deadline_s: float = 1.0,
-         global_search: bool = False) -> int:
+         global_search: bool = False, schedulers: int = 1, generators: int = 1) -> int:
     """Runs the load test and writes ``report.json`` and ``latency.png``; returns 1 if a request was lost."""
-    if robots < 1 or rate_hz <= 0 or duration_s <= 0:
-        raise ValueError(f"--robots, --rate and --duration must be positive, got {robots}, {rate_hz}, {duration_s}")
+    if min(robots, workers, schedulers, generators) < 1 or rate_hz <= 0 or duration_s <= 0:
+        raise ValueError(f"--robots, --workers, --schedulers, --generators, --rate and --duration must be "
+                         f"positive, got {robots}, {workers}, {schedulers}, {generators}, {rate_hz}, {duration_s}")
     db = open_map(map_dir)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -264,20 +324,16 @@ def main(map_dir: Path, *, robots: int, rate_hz: float, duration_s: float, worke
     rendered = prerender(db, frames, device=device if device.startswith("cuda") else "cpu")
     print(f"{len(rendered)} frames, median {int(np.median([len(f.rows) for f in rendered]))} edges", flush=True)
     window = None if global_search else (max(0.5, db.grid_m), 0.3)  # a sparse lattice needs a wider box
+    load = dict(robots=robots, processes=generators, rate_hz=rate_hz, seconds=duration_s, deadline_s=deadline_s,
+                window=window, progress=True)
     if connect:
-        session = net.open_session(connect=(connect,))
-        try:
-            outcomes, sent_for = run_load(session, fleet, db.map_id, rendered, robots=robots, rate_hz=rate_hz,
-                                          seconds=duration_s, deadline_s=deadline_s, window=window, progress=True)
-        finally:
-            session.close()
+        outcomes, sent_for = run_load_processes(connect, fleet, db.map_id, rendered, **load)
     else:
-        with Service([db.path], workers=workers, device=device, fleet=fleet) as service:
-            outcomes, sent_for = run_load(service.session, fleet, db.map_id, rendered, robots=robots,
-                                          rate_hz=rate_hz, seconds=duration_s, deadline_s=deadline_s, window=window,
-                                          progress=True)
+        with Service([db.path], workers=workers, device=device, fleet=fleet, schedulers=schedulers) as service:
+            outcomes, sent_for = run_load_processes(service.endpoint, fleet, db.map_id, rendered, **load)
     report = summarize(outcomes, sent_for, robots=robots, rate_hz=rate_hz)
-    report.update(map_id=db.map_id, workers=workers if not connect else None, device=device,
+    report.update(map_id=db.map_id, workers=workers if not connect else None,
+                  schedulers=schedulers if not connect else None, generators=generators, device=device,
                   cpus=os.cpu_count(), search="global" if global_search else "narrowed")
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     plot_latency(outcomes, out / "latency.png", f"{robots} robots at {rate_hz:g} Hz, {report['answered']} answered")

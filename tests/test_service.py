@@ -16,7 +16,7 @@ import pytest
 from fleet import net, wire
 from fleet.client import LocalizationClient
 from fleet.query import SearchWindow
-from zenoh_procs import REPO, VGM, free_port, spawn, wait_for_workers
+from zenoh_procs import REPO, VGM, free_port, spawn, stop, wait_for_workers
 
 
 
@@ -37,14 +37,7 @@ def service(small_map):
         wait_for_workers(endpoint, fleet, 2)
         yield endpoint, fleet, procs
     finally:
-        for proc in procs.values():
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in procs.values():
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop(procs.values())
 
 
 def _request(db, seq, *, robot="r1", window=True, deadline_s=2.0, edges=300, map_id=None):
@@ -165,6 +158,71 @@ def test_a_killed_worker_loses_no_request(service, small_map):
     assert late and all(r.worker_id == "w1" for r in late if r.status == "ok")
 
 
+def test_two_schedulers_share_the_robots_and_take_over_from_a_dead_one(small_map):
+    """Robots spread over two schedulers; kill -9 one mid-stream: its robots reach the other at once
+    (the client resends a request whose scheduler went silent), and every request is answered."""
+    from fleet.client import SchedulerDirectory
+
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "twosched"
+    procs = {"s0": spawn(["scheduler", "--id", "s0", "--listen", endpoint, "--fleet", fleet]),
+             "s1": spawn(["scheduler", "--id", "s1", "--connect", endpoint, "--fleet", fleet]),
+             "w0": spawn(["worker", "--id", "w0", "--map", str(small_map.path), "--connect", endpoint,
+                          "--fleet", fleet])}
+    robots = [f"r{i}" for i in range(8)]
+    owner = {r: net.pick_scheduler(r, ("s0", "s1")) for r in robots}
+    assert set(owner.values()) == {"s0", "s1"}
+    session = None
+    try:
+        wait_for_workers(endpoint, fleet, 1, schedulers=2)
+        session = net.open_session(connect=(endpoint,))
+        directory = SchedulerDirectory(session, fleet)
+        deadline = time.monotonic() + 10
+        while directory.schedulers != ["s0", "s1"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert directory.schedulers == ["s0", "s1"]
+        clients = {r: LocalizationClient(r, fleet=fleet, session=session, directory=directory) for r in robots}
+        assert {r: net.scheduler_of(c.key) for r, c in clients.items()} == owner
+
+        replies, killed_at = [], []
+        lock = threading.Lock()
+
+        def stream(robot, seconds):
+            ends, seq = time.monotonic() + seconds, 0
+            while time.monotonic() < ends:
+                sent = time.monotonic()
+                reply = clients[robot].localize(_request(small_map, seq, robot=robot, deadline_s=2.0), timeout_s=2.5)
+                with lock:
+                    replies.append((robot, sent, time.monotonic(), reply))
+                seq += 1
+                time.sleep(0.1)
+
+        for robot in robots:
+            stream(robot, 0.01)
+        counts = json.loads(subprocess.run(VGM + ["status", "--connect", endpoint, "--fleet", fleet, "--json"],
+                                           cwd=REPO, capture_output=True, text=True, timeout=60).stdout)
+        threads = [threading.Thread(target=stream, args=(r, 5.0)) for r in robots]
+        for thread in threads:
+            thread.start()
+        time.sleep(1.5)
+        procs["s1"].send_signal(signal.SIGKILL)
+        killed_at.append(time.monotonic())
+        for thread in threads:
+            thread.join(timeout=20)
+        assert all(counts[s]["counts"]["ok"] > 0 for s in ("s0", "s1")), counts  # both served before the kill
+        before = [r for robot, sent, _, r in replies if sent < killed_at[0] - 0.2]
+        after = [r for robot, sent, _, r in replies if sent > killed_at[0] + 2.0 and owner[robot] == "s1"]
+        assert before and all(r.status == "ok" for r in before), {r.status for r in before}
+        assert after and all(r.status == "ok" for r in after), [(r.status, r.reason) for r in after]
+        assert all(done - sent < 2.5 + 0.5 for _, sent, done, _ in replies)
+        not_ok = [(robot, r.status, r.reason) for robot, _, _, r in replies if r.status != "ok"]
+        assert len(not_ok) <= 2, not_ok  # at most a request caught mid-forward in the dead scheduler
+        assert directory.schedulers == ["s0"]
+    finally:
+        if session is not None:
+            session.close()
+        stop(procs.values())
+
+
 def test_multi_host_layout_through_a_router(small_map):
     """The README's multi-host layout on one machine: a router, and everything else its client."""
     router_ep = f"tcp/127.0.0.1:{free_port()}"
@@ -179,9 +237,7 @@ def test_multi_host_layout_through_a_router(small_map):
             reply = client.localize(_request(small_map, 7), timeout_s=3.0)
         assert reply.status == "ok" and reply.worker_id == "remote"
     finally:
-        for proc in procs[::-1]:
-            proc.terminate()
-            proc.wait(timeout=30)
+        stop(procs[::-1])
 
 
 def _children(pid):
@@ -268,9 +324,7 @@ def test_shards_serve_a_map_split_over_workers(small_map):
             reply = client.localize(outside, timeout_s=6.0)
             assert reply.status == "no_worker" and "no shard" in reply.reason
     finally:
-        for proc in procs:
-            proc.terminate()
-            proc.wait(timeout=30)
+        stop(procs)
         scheduler.close()
 
 

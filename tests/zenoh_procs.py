@@ -25,19 +25,37 @@ def spawn(args):
     return subprocess.Popen(VGM + args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def wait_for_workers(endpoint, fleet, count, timeout=90.0):
-    """Waits until the scheduler's stats list ``count`` workers with their maps."""
+def stop(procs) -> None:
+    """SIGTERM every process still running, then wait for each (kill -9 after 30 s)."""
+    procs = list(procs)
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def wait_for_workers(endpoint, fleet, count, timeout=90.0, *, schedulers=1):
+    """Waits until each of ``schedulers`` schedulers' stats list ``count`` workers with their maps."""
     session = net.open_session(connect=(endpoint,))
-    seen = {}
-    sub = session.declare_subscriber(net.scheduler_stats_key(fleet),
-                                     lambda s: seen.update(json.loads(s.payload.to_bytes())))
+    seen = {}  # scheduler id -> latest stats
+
+    def on_stats(sample):
+        stats = json.loads(sample.payload.to_bytes())
+        seen[stats["scheduler_id"]] = stats
+
+    sub = session.declare_subscriber(net.scheduler_stats_key(fleet), on_stats)
     deadline = time.monotonic() + timeout
     try:
         while time.monotonic() < deadline:
-            if sum(1 for w in seen.get("workers", {}).values() if w["maps"]) >= count:
+            ready = [sum(1 for w in stats["workers"].values() if w["maps"]) >= count for stats in list(seen.values())]
+            if len(ready) >= schedulers and all(ready):
                 return
             time.sleep(0.1)
-        raise TimeoutError(f"scheduler did not see {count} workers within {timeout} s: {seen}")
+        raise TimeoutError(f"{schedulers} scheduler(s) did not see {count} workers within {timeout} s: {seen}")
     finally:
         sub.undeclare()
         session.close()
