@@ -157,6 +157,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from sim_fleet._demo import run_fleet
 
         fleet = run_fleet(config, path, out, robots=args.robots, seconds=args.seconds, device=args.device)
+    from fleet import rerun_view
+
+    rrd = rerun_view.from_cli(args, [r["log"] for r in (fleet or {}).get("robots", []) if r.get("log")],
+                              default=out / "fleet.rrd", db=db, always=True)
     info = db.summary()
     print()
     if fleet is not None:
@@ -175,6 +179,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if fleet is not None:
         print(f"  trajectories  {fleet['trajectories']}  (truth thin, fused thick)")
         print(f"  MCAP logs     {fleet['logs']}/  (open in Foxglove; replay with vgm play)")
+    if rrd is not None:
+        print(f"  rerun         {rrd}  (map, trajectories, covariance, Fig. 6; open with: rerun {rrd})")
     print(f"  inspect       vgm map info {path}")
     return 0
 
@@ -283,10 +289,16 @@ def cmd_agent(args: argparse.Namespace) -> int:
     result = run(config, args.map, robot_id=args.robot_id, start=args.start, goals=args.goal or [],
                  seconds=args.seconds, connect=args.connect or ["tcp/127.0.0.1:7447"], fleet=args.fleet,
                  log_path=args.log, device=args.device, known_start=not args.global_start)
+    from fleet import rerun_view
+
+    rrd = rerun_view.from_cli(args, [args.log], default=rerun_view.default_rrd_path(args.log), map_dir=args.map)
+    if rrd is not None:
+        result["rerun"] = str(rrd)
     print(json.dumps(result, indent=2) if args.json else
           f"{result['robot_id']}: {result['requests']} requests {result['replies']}, fixes accepted "
           f"{result['fixes_accepted']} rejected {result['fixes_rejected']}; x-y error median "
-          f"{result['median_xy_error_m']:.3f} m, max {result['max_xy_error_m']:.3f} m; log {result['log']}")
+          f"{result['median_xy_error_m']:.3f} m, max {result['max_xy_error_m']:.3f} m; log {result['log']}"
+          + (f"; rerun recording {rrd} (open with: rerun {rrd})" if rrd else ""))
     return 0
 
 
@@ -304,6 +316,12 @@ def cmd_play(args: argparse.Namespace) -> int:
     trajectory = result.pop("trajectory")
     if args.out:
         np_save(args.out, trajectory)
+    from fleet import rerun_view
+
+    rrd = rerun_view.from_cli(args, [args.log], default=rerun_view.default_rrd_path(args.log), map_dir=args.map,
+                              replayed={rerun_view.robot_ids([args.log])[0]: trajectory})
+    if rrd is not None:
+        result["rerun"] = str(rrd)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -312,6 +330,8 @@ def cmd_play(args: argparse.Namespace) -> int:
     if "median_xy_error_m" in result:
         line += (f"; against the logged truth: x-y median {result['median_xy_error_m']:.3f} m, max "
                  f"{result['max_xy_error_m']:.3f} m, yaw median {result['median_yaw_error_rad']:.4f} rad")
+    if rrd is not None:
+        line += f"; rerun recording {rrd} (open with: rerun {rrd})"
     print(line)
     return 0
 
@@ -402,6 +422,11 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--json", action="store_true", help="machine-readable output")
     loc.set_defaults(func=cmd_localize)
 
+    def rerun_options(p, default: str):
+        p.add_argument("--rerun", nargs="?", const="", default=None, metavar="RRD",
+                       help=f"write a Rerun recording to RRD (default {default}); open it with: rerun RRD")
+        p.add_argument("--rerun-spawn", action="store_true", help="also open a Rerun viewer on it (needs a display)")
+
     def fleet_options(p, *, connect_help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)"):
         p.add_argument("--fleet", default="default", help="fleet name in the key expressions (default 'default')")
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help=connect_help)
@@ -478,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--log", type=Path, default=Path("out/agent/robot.mcap"), help="MCAP log to write")
     agent.add_argument("--device", default="cpu", help="Warp device of the simulated camera")
     agent.add_argument("--json", action="store_true", help="machine-readable summary")
+    rerun_options(agent, "the log's name with .rrd, after the run")
     fleet_options(agent)
     agent.set_defaults(func=cmd_agent)
 
@@ -506,6 +532,10 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("log", type=Path, help="MCAP log written by vgm agent")
     play.add_argument("--out", type=Path, default=None, help="write the trajectory as CSV")
     play.add_argument("--json", action="store_true", help="machine-readable summary")
+    rerun_options(play, "the log's name with .rrd")
+    play.add_argument("--map", type=Path, default=None,
+                      help="the log's map, for the recording's occupancy grid and Fig. 6 (default: maps/<map_id> "
+                           "here or beside the log's folder)")
     play.add_argument("--relocalize", action="store_true",
                       help="send the recorded requests to a live scheduler again and use its replies")
     fleet_options(play)
@@ -519,6 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     demo.add_argument("--robots", type=int, default=10, help="simulated robots (default 10; 0: the map only)")
     demo.add_argument("--seconds", type=float, default=120.0, help="how long they drive (default 120)")
+    rerun_options(demo, "OUT/fleet.rrd; written unless --no-rerun")
+    demo.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
     demo.set_defaults(func=cmd_demo)
     return parser
 
