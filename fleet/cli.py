@@ -352,6 +352,39 @@ def cmd_loadtest(args: argparse.Namespace) -> int:
                 generators=args.generators)
 
 
+def _waypoint(text: str) -> tuple[str, tuple[float, float]]:
+    name, _, xy = text.partition("=")
+    if not name.strip() or not xy:
+        raise argparse.ArgumentTypeError(f"expected NAME=X,Y (e.g. A=3.5,12), got {text!r}")
+    return name.strip(), _point(xy)
+
+
+def cmd_navigate_eval(args: argparse.Namespace) -> int:
+    from sim_fleet._experiments import navigate_eval
+
+    navigate_eval(_config(args), args.map, args.out, routes=args.route, seed=args.seed,
+                  waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
+                  logs=args.logs)
+    print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
+    return 0
+
+
+def cmd_durability(args: argparse.Namespace) -> int:
+    from sim_fleet._experiments import durability
+
+    durability(_config(args), args.map, args.out, route=args.route, trials=args.trials, seed=args.seed,
+               waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
+               max_km=args.max_km, lost_s=args.lost_s, stop_on_collision=not args.keep_going_after_collision)
+    print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
+    return 0
+
+
+def cmd_fuzz(args: argparse.Namespace) -> int:
+    from sim_fleet._fuzz import main
+
+    return main(args.map, count=args.messages, out=args.out, seed=args.seed, device=args.device)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vgm", description="Panorama-VGM fleet localization: maps, matching, fleets."
@@ -525,6 +558,17 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument("--out", type=Path, default=Path("out/loadtest"), help="results folder (default out/loadtest)")
     fleet_options(load, connect_help="use the scheduler at this endpoint instead of starting one with workers")
     load.set_defaults(func=cmd_loadtest, fleet="loadtest")
+
+    fuzz = commands.add_parser("fuzz", help="malformed requests against a live scheduler and worker",
+                               description="Send random, truncated, oversized and NaN-filled requests to a scheduler "
+                                           "and worker it starts; exits 1 if one is lost, one that should fail is "
+                                           "answered ok, or a process dies.")
+    fuzz.add_argument("--map", type=Path, required=True, help="map folder the worker loads")
+    fuzz.add_argument("--messages", type=int, default=100_000, help="messages to send (default 100000)")
+    fuzz.add_argument("--seed", type=int, default=0)
+    fuzz.add_argument("--device", default="cpu", help="the worker's Warp device (default cpu)")
+    fuzz.add_argument("--out", type=Path, default=Path("out/fuzz"), help="results folder (default out/fuzz)")
+    fuzz.set_defaults(func=cmd_fuzz)
 
     play = commands.add_parser("play", help="replay a robot's MCAP log through the EKF",
                                description="Replay odometry and replies of a log; the same log gives the same "

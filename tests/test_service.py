@@ -92,6 +92,24 @@ def test_bad_requests_get_bad_request_and_everything_still_serves(service, small
     assert all(p.poll() is None for p in procs.values())
 
 
+def test_fuzzed_requests_each_get_an_error_reply_and_nothing_dies(service, small_map):
+    """A short `vgm fuzz`: random, cut, flipped, NaN, oversized requests; none lost, none refused here is ok."""
+    from sim_fleet._fuzz import MUTATIONS, run_fuzz
+
+    endpoint, fleet, procs = service
+    session = net.open_session(connect=(endpoint,))
+    try:
+        report = run_fuzz(session, fleet, small_map, count=1500, seed=7)
+        valid = run_fuzz(session, fleet, small_map, count=10, seed=8, only="valid")
+    finally:
+        session.close()
+    assert report["problems"] == 0 and report["lost"] == 0, report["first_problems"]
+    assert set(report["sent_per_mutation"]) == set(MUTATIONS)
+    assert report["replies_per_status"]["bad_request"] > 1000
+    assert valid["replies_per_status"] == {"ok": 10}
+    assert all(proc.poll() is None for proc in procs.values())
+
+
 def test_unknown_map_is_no_worker(service, small_map):
     endpoint, fleet, _ = service
     with LocalizationClient("r3", fleet=fleet, connect=(endpoint,)) as client:
