@@ -210,6 +210,8 @@ def cmd_scheduler(args: argparse.Namespace) -> int:
     return main(SchedulerConfig(fleet=args.fleet, listen=listen, connect=tuple(args.connect or ()),
                                 default_deadline_ms=args.deadline_ms, attempt_timeout_ms=args.attempt_timeout_ms,
                                 worker_queue_bound=args.worker_queue_bound, zenoh_config=args.zenoh,
+                                robot_rate_hz=args.robot_rate, robot_burst=args.robot_burst,
+                                robot_in_flight=args.robot_in_flight,
                                 **({"scheduler_id": args.id} if args.id else {})))
 
 
@@ -504,6 +506,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="time the first worker gets before the retry (default half the deadline)")
     sched.add_argument("--worker-queue-bound", type=int, default=64,
                        help="requests in flight per worker before 'overloaded' (default 64)")
+    sched.add_argument("--robot-rate", type=float, default=20.0,
+                       help="requests/s one robot may send before 'rate_limited' (default 20)")
+    sched.add_argument("--robot-burst", type=int, default=40, help="requests one robot may send at once (default 40)")
+    sched.add_argument("--robot-in-flight", type=int, default=32,
+                       help="requests of one robot in flight at once (default 32)")
     fleet_options(sched, connect_help="connect to a router instead of listening (repeatable)")
     sched.set_defaults(func=cmd_scheduler)
 

@@ -91,6 +91,7 @@ STATUSES = (
     "empty_window",
     "empty_query",
     "overloaded",
+    "rate_limited",
     "bad_request",
     "no_worker",
     "unknown_map",

@@ -6,7 +6,10 @@ so workers that started first are seen too) and asked once for the maps they
 hold. A request is forwarded with a non-blocking ``get`` whose callbacks relay
 the worker's reply; the scheduler never waits on its queryable thread.
 
-For each request: ``bad_request`` if its header is malformed, ``no_worker`` if no
+For each request: ``bad_request`` if its header is malformed, ``rate_limited`` if
+its robot is over its share (a token bucket of ``robot_rate_hz`` with
+``robot_burst``, and at most ``robot_in_flight`` at once: a robot that floods
+cannot take the workers' queues from the others), ``no_worker`` if no
 live worker holds its map, ``overloaded`` at once if every such worker already
 has ``worker_queue_bound`` requests in flight, else forwarded within its
 deadline. When the worker's answer does not come (it died, or timed out), the
@@ -48,8 +51,23 @@ class SchedulerConfig:
     default_deadline_ms: float = 2000.0
     attempt_timeout_ms: float | None = None  # the first worker's share of a deadline; default half of it
     worker_queue_bound: int = 64
+    # Per robot; far above the paper's 1 Hz, so that only a misbehaving robot meets them.
+    robot_rate_hz: float = 20.0
+    robot_burst: int = 40
+    robot_in_flight: int = 32
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
     scheduler_id: str = field(default_factory=lambda: default_scheduler_id())
+
+    def __post_init__(self) -> None:
+        for name in ("default_deadline_ms", "worker_queue_bound", "robot_rate_hz", "robot_burst", "robot_in_flight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"scheduler {name} must be a positive number, got {value!r}")
+        if self.attempt_timeout_ms is not None and not self.attempt_timeout_ms > 0:
+            raise ValueError(f"scheduler attempt_timeout_ms must be positive, got {self.attempt_timeout_ms!r}")
+        if not wire.is_valid_name(self.scheduler_id):
+            raise ValueError(f"scheduler scheduler_id must be 1-64 characters of A-Z a-z 0-9 _ . -, "
+                             f"got {self.scheduler_id!r}")
 
 
 def default_scheduler_id() -> str:
@@ -80,6 +98,13 @@ class _Part:
 
 
 @dataclass
+class _RobotShare:
+    tokens: float
+    refilled: float  # time.monotonic()
+    in_flight: int = 0
+
+
+@dataclass
 class _Pending:
     query: object
     payload: bytes
@@ -89,6 +114,7 @@ class _Pending:
     echo: dict = field(default_factory=dict)
     parts: list[_Part] = field(default_factory=list)
     answered: bool = False
+    robot: _RobotShare | None = None
 
 
 class Scheduler:
@@ -96,8 +122,9 @@ class Scheduler:
         self.config = config
         self.workers: dict[str, _WorkerState] = {}
         self.lock = threading.Lock()
-        self.counts = {"requests": 0, "ok": 0, "bad_request": 0, "no_worker": 0, "overloaded": 0, "retries": 0,
-                       "worker_failed": 0, "deadline_exceeded": 0, "other": 0}
+        self.counts = {"requests": 0, "ok": 0, "bad_request": 0, "no_worker": 0, "overloaded": 0, "rate_limited": 0,
+                       "retries": 0, "worker_failed": 0, "deadline_exceeded": 0, "other": 0}
+        self.robots: dict[str, _RobotShare] = {}
         self.latencies_ms: deque[float] = deque(maxlen=5000)
         self.routing_us: deque[float] = deque(maxlen=5000)
         self.session = None
@@ -180,9 +207,17 @@ class Scheduler:
         if budget <= 0:
             self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed", **echo))
             return
-        pending = _Pending(query, payload, header["map_id"], time.monotonic() + budget, started, echo)
+        robot = self._admit(str(header.get("robot_id")))
+        if robot is None:
+            c = self.config
+            self._answer_now(query, wire.LocalizeReply(
+                "rate_limited", reason=f"over {c.robot_rate_hz:g} requests/s (burst {c.robot_burst}) or "
+                                       f"{c.robot_in_flight} in flight for this robot", **echo))
+            return
+        pending = _Pending(query, payload, header["map_id"], time.monotonic() + budget, started, echo, robot=robot)
         shards, reason = self._plan(pending.map_id, header.get("window"))
         if shards is None:
+            self._release(robot)
             self._answer_now(query, wire.LocalizeReply("no_worker", reason=reason, **echo))
             return
         pending.parts = [_Part(shard) for shard in shards]
@@ -193,6 +228,7 @@ class Scheduler:
                 for worker, _ in chosen:
                     if worker is not None:
                         worker.in_flight -= 1
+            self._release(robot)
             status = next(status for worker, status in chosen if worker is None)
             reason = {"no_worker": f"no live worker holds map {pending.map_id!r}",
                       "overloaded": "every worker holding the map is at its queue bound"}[status]
@@ -201,6 +237,26 @@ class Scheduler:
         for part, (worker, _) in zip(pending.parts, chosen):
             self._send(pending, part, worker)
         self.routing_us.append((time.perf_counter() - started) * 1e6)
+
+    def _admit(self, robot_id: str) -> _RobotShare | None:
+        """The robot's share with one request taken from it, or None when it has none left."""
+        c, now = self.config, time.monotonic()
+        with self.lock:
+            share = self.robots.get(robot_id)
+            if share is None:
+                share = self.robots[robot_id] = _RobotShare(float(c.robot_burst), now)
+            share.tokens = min(float(c.robot_burst), share.tokens + (now - share.refilled) * c.robot_rate_hz)
+            share.refilled = now
+            if share.tokens < 1.0 or share.in_flight >= c.robot_in_flight:
+                return None
+            share.tokens -= 1.0
+            share.in_flight += 1
+            return share
+
+    def _release(self, share: _RobotShare | None) -> None:
+        if share is not None:
+            with self.lock:
+                share.in_flight -= 1
 
     def _plan(self, map_id: str, window) -> tuple[list | None, str]:
         """The shards a request needs: ``[None]`` when a worker holds the whole map; else the shards
@@ -295,6 +351,8 @@ class Scheduler:
             if pending.answered:
                 return
             pending.answered = True
+            if pending.robot is not None:
+                pending.robot.in_flight -= 1
         try:
             status = wire.peek_reply_status(payload)
         except wire.WireError:
@@ -331,8 +389,16 @@ class Scheduler:
                 "latency_ms": pct(list(self.latencies_ms)),
                 "routing_us": pct(list(self.routing_us)), "workers": workers, "time_ns": time.time_ns()}
 
+    def _forget_idle_robots(self, idle_s: float = 60.0) -> None:
+        """Drops the shares of robots silent for ``idle_s`` (a full bucket again, as for a new robot)."""
+        now = time.monotonic()
+        with self.lock:
+            for robot_id in [r for r, s in self.robots.items() if s.in_flight == 0 and now - s.refilled > idle_s]:
+                del self.robots[robot_id]
+
     def _publish_stats(self) -> None:
         while not self.closed.wait(1.0):
+            self._forget_idle_robots()
             try:
                 self._stats_pub.put(json.dumps(self.stats()).encode())
             except Exception:

@@ -110,6 +110,63 @@ def test_fuzzed_requests_each_get_an_error_reply_and_nothing_dies(service, small
     assert all(proc.poll() is None for proc in procs.values())
 
 
+def test_a_flooding_robot_is_rate_limited_and_cannot_starve_the_others(small_map):
+    """One robot sends as fast as it can; four send at 2 Hz: theirs are all ok, its excess is rate_limited."""
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "fair"
+    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet, "--robot-rate", "5", "--robot-burst", "5",
+                    "--robot-in-flight", "2"]),
+             spawn(["worker", "--id", "w0", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])]
+    session = None
+    try:
+        wait_for_workers(endpoint, fleet, 1)
+        session = net.open_session(connect=(endpoint,))
+        flood, lock, slots = {}, threading.Lock(), threading.Semaphore(32)
+
+        def flooder(seconds=3.0):
+            ends, seq = time.monotonic() + seconds, 0
+            client = LocalizationClient("bully", fleet=fleet, session=session)
+            while time.monotonic() < ends and seq < 2000:
+                slots.acquire()
+
+                def done(reply):
+                    with lock:
+                        flood[reply.status] = flood.get(reply.status, 0) + 1
+                    slots.release()
+                client.localize_async(_request(small_map, seq, robot="bully"), done, timeout_s=3.0)
+                seq += 1
+            client.directory.close()
+
+        fair = []
+
+        def robot(name, seconds=3.0):
+            client = LocalizationClient(name, fleet=fleet, session=session)
+            ends, seq = time.monotonic() + seconds, 0
+            while time.monotonic() < ends:
+                sent = time.monotonic()
+                reply = client.localize(_request(small_map, seq, robot=name), timeout_s=3.0)
+                fair.append((reply.status, time.monotonic() - sent))
+                seq += 1
+                time.sleep(max(0.0, 0.5 - (time.monotonic() - sent)))
+            client.directory.close()
+
+        threads = [threading.Thread(target=flooder)] + [threading.Thread(target=robot, args=(f"good{i}",))
+                                                        for i in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=30)
+        for _ in range(32):
+            slots.acquire(timeout=5)
+        assert fair and all(status == "ok" for status, _ in fair), fair
+        assert max(latency for _, latency in fair) < 1.0
+        assert flood.get("rate_limited", 0) > 50, flood
+        assert flood.get("ok", 0) <= 5 + 5 * 3.5 + 3, flood  # the burst plus the rate over the run
+    finally:
+        if session is not None:
+            session.close()
+        stop(procs)
+
+
 def test_unknown_map_is_no_worker(service, small_map):
     endpoint, fleet, _ = service
     with LocalizationClient("r3", fleet=fleet, connect=(endpoint,)) as client:
