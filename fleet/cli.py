@@ -193,7 +193,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
                              listen=tuple(args.listen or ()), bits=args.bits, zenoh_config=args.zenoh,
                              shard=args.shard,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
-                             queue_bound=args.queue_bound))
+                             queue_bound=args.queue_bound, verify=not args.no_verify))
 
 
 def cmd_pool(args: argparse.Namespace) -> int:
@@ -478,6 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--batch-window-ms", type=float, default=2.0,
                         help="how long to gather requests into one launch (default 2 ms)")
     worker.add_argument("--queue-bound", type=int, default=256, help="queued requests before 'overloaded'")
+    worker.add_argument("--no-verify", action="store_true",
+                        help="skip the templates' SHA-256 check on load (sizes and the small files are still checked)")
     worker.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
     worker.add_argument("--shard", type=_box, default=None, metavar="X0,Y0,X1,Y1",
                         help="serve only the templates in this box (a map larger than one GPU)")

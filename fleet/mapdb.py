@@ -121,6 +121,19 @@ class MapDatabase:
     def template_count(self) -> int:
         return int(self.positions.shape[0])
 
+    def disk_state(self) -> tuple[tuple[str, int, int], ...]:
+        """``(file, size, mtime_ns)`` of ``meta.json`` and every file it lists: what changes when the
+        folder is rebuilt or edited under a process that holds the map."""
+        names = [META_FILE, *sorted(self.meta.get("files", {}))]
+        state = []
+        for name in names:
+            try:
+                st = (self.path / name).stat()
+                state.append((name, st.st_size, st.st_mtime_ns))
+            except OSError:
+                state.append((name, -1, -1))
+        return tuple(state)
+
     def shard(self, box: tuple[float, float, float, float], *, margin_m: float | None = None) -> "MapDatabase":
         """The part of this map whose templates lie in ``box`` = (x0, y0, x1, y1), widened by
         ``margin_m`` (default one grid step, so refinement has its neighbours at the edge).

@@ -131,8 +131,9 @@ def zenoh_config(*, listen: list[str] | tuple[str, ...] = (), connect: list[str]
     return config
 
 
-def wait_for_stop_signal() -> None:
-    """Blocks until SIGTERM or SIGINT: the main loop of every long-running fleet process.
+def wait_for_stop_signal(until=None) -> None:
+    """Blocks until SIGTERM or SIGINT (or until the ``threading.Event`` ``until`` is set): the main
+    loop of every long-running fleet process.
 
     Waits in short slices so that the handlers run promptly on the main thread.
     """
@@ -142,7 +143,7 @@ def wait_for_stop_signal() -> None:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(0.5):
+    while not stop.wait(0.5) and not (until is not None and until.is_set()):
         pass
 
 

@@ -10,6 +10,11 @@ request takes the process down.
 Stopping (SIGTERM or :meth:`Worker.stop`): the liveliness token goes first, so
 the scheduler sends nothing new; queued work is finished and answered; then
 the session closes.
+
+Maps are checked on load (sizes, and every file's SHA-256 unless ``verify`` is
+off). A map folder that changes on disk while it is served (rebuilt, edited,
+deleted) is refused: the worker stops as above and exits with status 3, so that
+``vgm pool`` restarts it on the new map, checked again.
 """
 
 from __future__ import annotations
@@ -47,6 +52,10 @@ class WorkerConfig:
     queue_bound: int = 256
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
     shard: tuple[float, float, float, float] | None = None  # serve only this x0, y0, x1, y1 box of each map
+    verify: bool = True  # check the templates' SHA-256 on load (reads every byte once)
+    watch_s: float = 2.0  # how often the map folders are checked for changes
+
+MAP_CHANGED_EXIT = 3
 
 
 class Worker:
@@ -57,8 +66,11 @@ class Worker:
             raise ValueError(f"worker id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {config.worker_id!r}")
         self.config = config
         self.matchers: dict[str, Matcher] = {}
+        self.disk_states: dict[str, tuple] = {}
+        self.map_changed = threading.Event()
         for path in config.maps:
-            db = open_map(path)
+            db = open_map(path, verify=config.verify)
+            self.disk_states[db.map_id] = (db, db.disk_state())
             if config.shard is not None:
                 db = db.shard(config.shard)
             self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits)
@@ -83,6 +95,7 @@ class Worker:
         self._thread.start()
         self._stats_thread = threading.Thread(target=self._publish_stats, name="stats", daemon=True)
         self._stats_thread.start()
+        threading.Thread(target=self._watch_maps, name="map-watch", daemon=True).start()
         # Announce last: the scheduler may route to us as soon as it sees the token.
         self._token = self.session.liveliness().declare_token(net.alive_key(c.fleet, c.worker_id))
         log.info("worker %s serving %s on %s", c.worker_id, ", ".join(self.matchers), c.device)
@@ -215,6 +228,16 @@ class Worker:
             except Exception:
                 log.debug("stats publish failed", exc_info=True)
 
+    def _watch_maps(self) -> None:
+        while not self.done.wait(self.config.watch_s) and not self.map_changed.is_set():
+            for map_id, (db, state) in self.disk_states.items():
+                if db.disk_state() != state:
+                    log.error("worker %s: map %s at %s changed on disk since it was loaded; refusing it and "
+                              "stopping (exit %d, a pool restarts the worker on the new map)",
+                              self.config.worker_id, map_id, db.path, MAP_CHANGED_EXIT)
+                    self.map_changed.set()
+                    return
+
     def stop(self, timeout: float = 30.0) -> None:
         """Stops taking work, answers what is queued, then leaves."""
         if self.session is None:
@@ -232,6 +255,6 @@ class Worker:
 def main(config: WorkerConfig) -> int:
     """Runs a worker until SIGTERM or SIGINT."""
     worker = Worker(config).start()
-    net.wait_for_stop_signal()
+    net.wait_for_stop_signal(until=worker.map_changed)
     worker.stop()
-    return 0
+    return MAP_CHANGED_EXIT if worker.map_changed.is_set() else 0

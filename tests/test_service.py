@@ -167,6 +167,39 @@ def test_a_flooding_robot_is_rate_limited_and_cannot_starve_the_others(small_map
         stop(procs)
 
 
+def test_a_worker_refuses_a_corrupted_map_and_one_that_changes_under_it(small_map, tmp_path):
+    """Checksums on load: a flipped template byte stops the worker before it serves; a map folder
+    rewritten while served makes the worker drain and exit with status 3 (a pool restarts it)."""
+    import shutil
+
+    corrupted = tmp_path / "corrupted"
+    shutil.copytree(small_map.path, corrupted)
+    templates = corrupted / "templates.npy"
+    data = bytearray(templates.read_bytes())
+    data[-100] ^= 0xFF
+    templates.write_bytes(bytes(data))
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "integrity"
+    refused = subprocess.run(VGM + ["worker", "--id", "wc", "--map", str(corrupted), "--connect", endpoint,
+                                    "--fleet", fleet], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "checksum" in refused.stderr, refused.stderr[-500:]
+
+    served = tmp_path / "served"
+    shutil.copytree(small_map.path, served)
+    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
+             spawn(["worker", "--id", "w0", "--map", str(served), "--connect", endpoint, "--fleet", fleet])]
+    try:
+        wait_for_workers(endpoint, fleet, 1)
+        with LocalizationClient("r1", fleet=fleet, connect=(endpoint,)) as client:
+            assert client.localize(_request(small_map, 1)).status == "ok"
+            meta = served / "meta.json"
+            meta.write_text(meta.read_text() + " ")  # any change: a rebuild, an edit
+            assert procs[1].wait(timeout=30) == 3
+            reply = client.localize(_request(small_map, 2))
+        assert reply.status == "no_worker", reply  # the scheduler saw it leave
+    finally:
+        stop(procs)
+
+
 def test_unknown_map_is_no_worker(service, small_map):
     endpoint, fleet, _ = service
     with LocalizationClient("r3", fleet=fleet, connect=(endpoint,)) as client:
