@@ -25,6 +25,8 @@ from fleet.query import SearchWindow
 
 MUTATIONS = ("random_bytes", "truncated", "bit_flips", "nan_field", "oversized", "huge_header_length",
              "wrong_version", "wrong_kind", "bad_arrays", "unknown_map", "edges_off_the_cylinder", "valid")
+# Senders the messages are spread over: each stays far below the scheduler's per-robot rate limit.
+ROBOTS = 1000
 # How often each is drawn: an oversized message is a megabyte on the wire, so it is drawn rarely.
 WEIGHTS = np.array([0.1 if kind == "oversized" else 1.0 for kind in MUTATIONS]) / \
     sum(0.1 if kind == "oversized" else 1.0 for kind in MUTATIONS)
@@ -36,7 +38,7 @@ def valid_request(db: MapDatabase, rng: np.random.Generator, seq: int) -> wire.L
     x, y = db.positions[int(rng.integers(db.template_count))]
     n = int(rng.integers(50, 400))
     return wire.LocalizeRequest(
-        robot_id=f"fuzz{seq % 16}", map_id=db.map_id, seq=seq, capture_time_ns=time.time_ns(),
+        robot_id=f"fuzz{seq % ROBOTS}", map_id=db.map_id, seq=seq, capture_time_ns=time.time_ns(),
         rows=rng.integers(0, h, n).astype(np.int16), offsets=rng.integers(-w // 8, w // 8, n).astype(np.int16),
         edge_fraction=0.05, window=SearchWindow(float(x), float(y), 0.0, 0.5, 0.3),
         deadline_ns=time.time_ns() + int(5e9))
@@ -154,7 +156,7 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
 
         slots.acquire()
         sent[kind] += 1
-        session.get(net.localize_key(fleet, f"fuzz{i % 16}"), payload=payload,
+        session.get(net.localize_key(fleet, f"fuzz{i % ROBOTS}"), payload=payload,
                     handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout_s)
         if progress and (i + 1) % 5000 == 0:
             print(f"\r{i + 1:,} / {count:,} sent, {answered[0]:,} answered", end="", flush=True)
