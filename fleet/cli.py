@@ -226,6 +226,22 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_secure_config(args: argparse.Namespace) -> int:
+    from fleet import security
+
+    def ids(text):
+        return [i for i in (text or "").split(",") if i]
+
+    written = security.write_secure_configs(
+        args.out, fleet=args.fleet, robots=ids(args.robots), schedulers=ids(args.schedulers),
+        workers=ids(args.workers), simulators=ids(args.simulators), monitors=ids(args.monitors),
+        listen=args.listen or ["tls/0.0.0.0:7447"], connect=args.connect or ["tls/localhost:7447"],
+        hosts=ids(args.hosts), auth=args.auth, dev_certs=args.dev_certs, certs=args.certs)
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    return 0
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     from fleet import net
 
@@ -522,6 +538,31 @@ def build_parser() -> argparse.ArgumentParser:
                         help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     router.add_argument("--zenoh", default=None, metavar="JSON5", help="Zenoh configuration file")
     router.set_defaults(func=cmd_router)
+
+    secure = commands.add_parser(
+        "secure-config", help="TLS + access-control configs for a fleet (router and one file per process)",
+        description="Write OUT/router.json5 (TLS only, client certificates or passwords required, an access-control "
+                    "list: each robot only its own requests and streams, each worker only its own keys) and "
+                    "OUT/clients/<role>-<id>.json5 for every identity. Certificates: CERTS/ca.pem, router.pem, "
+                    "router-key.pem, <role>-<id>.pem and -key.pem (common name <role>-<id>), or --dev-certs.")
+    secure.add_argument("--out", type=Path, required=True, help="folder to write the configurations to")
+    secure.add_argument("--fleet", default="default", help="fleet name in the key expressions (default 'default')")
+    for role, example in (("robots", "robot-0,robot-1"), ("schedulers", "s0"), ("workers", "w0,w1"),
+                          ("simulators", "sim"), ("monitors", "ops")):
+        secure.add_argument(f"--{role}", default="", metavar="ID,ID", help=f"{role[:-1]} ids, e.g. {example}")
+    secure.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="the router's endpoint (repeatable; default tls/0.0.0.0:7447)")
+    secure.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="where clients find the router (repeatable; default tls/localhost:7447)")
+    secure.add_argument("--hosts", default="localhost,127.0.0.1", metavar="NAME,IP",
+                        help="the router's names in its dev certificate, as clients connect to it "
+                             "(default localhost,127.0.0.1)")
+    secure.add_argument("--auth", choices=("cert", "password"), default="cert",
+                        help="identity by client certificate (default), or by user name and password over TLS")
+    secure.add_argument("--certs", type=Path, default=None, help="certificate folder (default OUT/certs)")
+    secure.add_argument("--dev-certs", action="store_true",
+                        help="make a development CA and the certificates (kept and extended when run again)")
+    secure.set_defaults(func=cmd_secure_config)
 
     status = commands.add_parser("status", help="live per-worker load and latency",
                                  description="Print the scheduler's latest stats.")

@@ -20,7 +20,9 @@ key expression                             declared by          what
 
 The default layout is local: the scheduler listens on ``tcp/127.0.0.1:7447`` and
 every other process connects to it, multicast scouting off. Across hosts, point
-every process at a router instead (``configs/zenoh/``, README).
+every process at a router instead (``configs/zenoh/``, README). A secure fleet (TLS,
+client certificates, the router's access control per robot, scheduler and worker):
+:mod:`fleet.security`, ``vgm secure-config``, ``configs/zenoh/secure/``.
 
 Several schedulers can serve one fleet: Zenoh sends a query on the shared
 ``localize`` key to one of them only, so a client that knows the live schedulers

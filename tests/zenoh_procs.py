@@ -38,9 +38,9 @@ def stop(procs) -> None:
             proc.kill()
 
 
-def wait_for_workers(endpoint, fleet, count, timeout=90.0, *, schedulers=1):
+def wait_for_workers(endpoint, fleet, count, timeout=90.0, *, schedulers=1, zenoh_config=None):
     """Waits until each of ``schedulers`` schedulers' stats list ``count`` workers with their maps."""
-    session = net.open_session(connect=(endpoint,))
+    session = net.open_session(connect=(endpoint,), config_file=zenoh_config)
     seen = {}  # scheduler id -> latest stats
 
     def on_stats(sample):
