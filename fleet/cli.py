@@ -377,10 +377,32 @@ def _waypoint(text: str) -> tuple[str, tuple[float, float]]:
     return name.strip(), _point(xy)
 
 
+def _setting(text: str) -> tuple[str, str, object]:
+    """``--set ekf.min_fix_score=0.3``: a section, a key and a TOML value."""
+    import tomllib
+
+    name, _, value = text.partition("=")
+    section, _, key = name.strip().partition(".")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = None
+    if not section or not key or parsed is None:
+        raise argparse.ArgumentTypeError(f"expected SECTION.KEY=VALUE (e.g. ekf.min_fix_score=0.3), got {text!r}")
+    return section, key, parsed
+
+
+def _experiment_config(args: argparse.Namespace):
+    overrides: dict = {}
+    for section, key, value in args.set or []:
+        overrides.setdefault(section, {})[key] = value
+    return _config(args, **overrides)
+
+
 def cmd_navigate_eval(args: argparse.Namespace) -> int:
     from sim_fleet._experiments import navigate_eval
 
-    navigate_eval(_config(args), args.map, args.out, routes=args.route, seed=args.seed,
+    navigate_eval(_experiment_config(args), args.map, args.out, routes=args.route, seed=args.seed,
                   waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
                   logs=args.logs)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
@@ -390,7 +412,7 @@ def cmd_navigate_eval(args: argparse.Namespace) -> int:
 def cmd_durability(args: argparse.Namespace) -> int:
     from sim_fleet._experiments import durability
 
-    durability(_config(args), args.map, args.out, route=args.route, trials=args.trials, seed=args.seed,
+    durability(_experiment_config(args), args.map, args.out, route=args.route, trials=args.trials, seed=args.seed,
                waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
                max_km=args.max_km, lost_s=args.lost_s, stop_on_collision=not args.keep_going_after_collision)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
@@ -634,6 +656,42 @@ def build_parser() -> argparse.ArgumentParser:
                       help="send the recorded requests to a live scheduler again and use its replies")
     fleet_options(play)
     play.set_defaults(func=cmd_play)
+
+    def experiment_options(p, default_out: str):
+        p.add_argument("--map", type=Path, required=True, help="map folder (its model renders the camera)")
+        p.add_argument("--out", type=Path, default=Path(default_out), help=f"results folder (default {default_out})")
+        p.add_argument("--waypoint", type=_waypoint, action="append", default=None, metavar="NAME=X,Y",
+                       help="place waypoint A, B or C (repeatable; default: picked on the map, far apart)")
+        p.add_argument("--seed", type=int, default=0, help="trial N uses seed + N (odometry, camera noise)")
+        p.add_argument("--device", default="cpu", help="Warp device of the matcher and camera (default cpu)")
+        p.add_argument("--set", type=_setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
+                       help="override one configuration key, e.g. sim.reply_latency_s=0.5 (repeatable)")
+
+    nav = commands.add_parser("navigate-eval", help="the paper's navigation accuracy (Tables V, VI; Figs. 9, 10)",
+                              description="Drive routes between waypoints in accelerated time (in-process matcher, "
+                                          "simulated reply latency); fused and odometry-only errors against the "
+                                          "truth; report.json, tables.md, error map and error plots.")
+    experiment_options(nav, "out/navigate-eval")
+    nav.add_argument("--route", action="append", default=None, metavar="A,C",
+                     help="one trial per route (repeatable; default the paper's A,C  A,C  A,C,A)")
+    nav.add_argument("--max-minutes", type=float, default=None,
+                     help="simulated time cap per trial (default: the route at 0.2 m/s plus 2 minutes)")
+    nav.add_argument("--logs", action="store_true", help="also write each trial's MCAP log")
+    nav.set_defaults(func=cmd_navigate_eval)
+
+    dur = commands.add_parser("durability", help="the paper's durability test (Table VII)",
+                              description="Loop a route (there and back) in accelerated time until the robot is "
+                                          "lost too long, collides, finds no path, is stuck, or reaches a cap.")
+    experiment_options(dur, "out/durability")
+    dur.add_argument("--route", default="B,C", help="the loop's waypoints (default B,C: B -> C -> B ...)")
+    dur.add_argument("--trials", type=int, default=1, help="trials, each with its own seed (default 1)")
+    dur.add_argument("--max-minutes", type=float, default=77.0,
+                     help="simulated time cap (default 77, the paper's longest run)")
+    dur.add_argument("--max-km", type=float, default=2.59, help="distance cap (default 2.59, the paper's longest)")
+    dur.add_argument("--lost-s", type=float, default=30.0, help="lost this long stops the robot (default 30 s)")
+    dur.add_argument("--keep-going-after-collision", action="store_true",
+                     help="count collisions instead of stopping at the first")
+    dur.set_defaults(func=cmd_durability)
 
     demo = commands.add_parser("demo", help="build the built-in floor's map and draw it (make demo)",
                                description="Build the built-in floor's database and picture.")

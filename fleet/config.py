@@ -137,6 +137,26 @@ class EkfConfig:
 
 
 @dataclass(frozen=True)
+class SimConfig:
+    """The simulated robot's wheel odometry and the accelerated clock's reply delays (not in the paper)."""
+
+    odometry_speed_noise: float  # white noise on each 50 Hz sample: this fraction of |v| on vx, vy, of |omega| on omega
+    odometry_scale_std: float  # scale error of vx, vy and omega (each its own), a fraction
+    odometry_yaw_bias_std: float  # rad/s: yaw-rate bias while the wheels turn
+    odometry_bias_time_s: float  # the biases wander (Ornstein-Uhlenbeck) with this correlation time
+    reply_latency_s: float  # accelerated time: a narrowed request's reply arrives this long after capture
+    global_reply_latency_s: float  # ... and a global one's
+
+    def __post_init__(self) -> None:
+        _require(min(self.odometry_speed_noise, self.odometry_scale_std, self.odometry_yaw_bias_std) >= 0,
+                 "sim.odometry_*", "must not be negative")
+        _require(self.odometry_scale_std < 0.5, "sim.odometry_scale_std", "must be below 0.5")
+        _require(self.odometry_bias_time_s > 0, "sim.odometry_bias_time_s", "must be positive")
+        _require(0 <= self.reply_latency_s <= self.global_reply_latency_s, "sim.reply_latency_s",
+                 "must be in [0, global_reply_latency_s]")
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     robot: RobotConfig
@@ -144,6 +164,7 @@ class Config:
     map: MapConfig
     occupancy: OccupancyConfig
     ekf: EkfConfig
+    sim: SimConfig
 
     def replace(self, **sections: dict[str, Any]) -> "Config":
         """A copy with some keys changed, e.g. ``config.replace(map={"grid_m": 0.4})``."""
