@@ -301,22 +301,58 @@ def _pose(text: str) -> tuple[float, float, float]:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from sim_fleet._drive import run
-
     config = _config(args)
-    result = run(config, args.map, robot_id=args.robot_id, start=args.start, goals=args.goal or [],
-                 seconds=args.seconds, connect=args.connect or ["tcp/127.0.0.1:7447"], fleet=args.fleet,
-                 log_path=args.log, device=args.device, known_start=not args.global_start)
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    robot_ids = [f"robot-{i}" for i in range(args.robots)] if args.robots else (args.robot_id or ["robot-0"])
+    if args.source == "sim":
+        from sim_fleet._drive import run
+
+        if len(robot_ids) != 1 or not args.start or len(args.start) != 1:
+            raise ValueError("--source sim drives one robot: one --robot-id and one --start X,Y,YAW")
+        results = [run(config, args.map, robot_id=robot_ids[0], start=args.start[0], goals=args.goal or [],
+                       seconds=args.seconds, connect=connect, fleet=args.fleet, log_path=args.log,
+                       device=args.device, known_start=not args.global_start)]
+    else:
+        from robot_agent._sources import run_agents
+
+        if args.start and len(args.start) == 1 and len(robot_ids) > 1:
+            raise ValueError(f"give one --start per robot ({len(robot_ids)}), or none to localize globally")
+        log_paths = [args.log] if len(robot_ids) == 1 else [args.log.parent / f"{r}.mcap" for r in robot_ids]
+        results = run_agents(config, args.map, source=args.source, robot_ids=robot_ids, starts=args.start,
+                             goals=args.goal or [], seconds=args.seconds, connect=connect, fleet=args.fleet,
+                             zenoh_config=args.zenoh, log_paths=log_paths, camera_file=args.camera, video=args.video,
+                             zenoh_odometry=args.zenoh_odometry)
+        for result in results:
+            result.pop("trajectory")
     from fleet import rerun_view
 
-    rrd = rerun_view.from_cli(args, [args.log], default=rerun_view.default_rrd_path(args.log), map_dir=args.map)
-    if rrd is not None:
-        result["rerun"] = str(rrd)
-    print(json.dumps(result, indent=2) if args.json else
-          f"{result['robot_id']}: {result['requests']} requests {result['replies']}, fixes accepted "
-          f"{result['fixes_accepted']} rejected {result['fixes_rejected']}; x-y error median "
-          f"{result['median_xy_error_m']:.3f} m, max {result['max_xy_error_m']:.3f} m; log {result['log']}"
-          + (f"; rerun recording {rrd} (open with: rerun {rrd})" if rrd else ""))
+    rrd = rerun_view.from_cli(args, [r["log"] for r in results if r.get("log")],
+                              default=rerun_view.default_rrd_path(args.log), map_dir=args.map)
+    for result in results:
+        if rrd is not None:
+            result["rerun"] = str(rrd)
+        line = (f"{result['robot_id']}: {result['requests']} requests {result['replies']}, fixes accepted "
+                f"{result['fixes_accepted']} rejected {result['fixes_rejected']}")
+        if "frames" in result:
+            line += (f"; {result['frames']} frames, {result['odometry']} odometry, {result['commands']} commands, "
+                     f"{result['bad_messages']} bad messages")
+        if math.isfinite(result["median_xy_error_m"]):
+            line += f"; x-y error median {result['median_xy_error_m']:.3f} m, max {result['max_xy_error_m']:.3f} m"
+        else:
+            line += f"; final pose {result.get('final_pose')} (no ground truth)"
+        line += f"; log {result['log']}"
+        print(json.dumps(result) if args.json else line, flush=True)
+    if rrd is not None and not args.json:
+        print(f"rerun recording {rrd}  (open with: rerun {rrd})")
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim_fleet._world import main
+
+    main(_config(args), args.map, robots=args.robots, seconds=args.seconds, connect=args.connect or [],
+         listen=args.listen or [], fleet=args.fleet, zenoh_config=args.zenoh, starts=args.start or [],
+         device=args.device, seed=args.seed, encoding="jpeg" if args.jpeg else "gray8")
     return 0
 
 
@@ -593,15 +629,29 @@ def build_parser() -> argparse.ArgumentParser:
     fleet_options(status)
     status.set_defaults(func=cmd_status)
 
-    agent = commands.add_parser("agent", help="one robot against a scheduler (simulated camera and base)",
-                                description="Run one robot agent: camera -> requests -> EKF -> navigation, logged.")
+    agent = commands.add_parser("agent", help="robot agents against a scheduler (simulated, networked or a camera)",
+                                description="Run robot agents: camera -> requests -> EKF -> navigation, logged. "
+                                            "Several robots (zenoh source) share one process and session.")
     agent.add_argument("--map", type=Path, required=True, help="map folder (its model renders the camera)")
-    agent.add_argument("--robot-id", default="robot-0", help="the robot's name (default robot-0)")
-    agent.add_argument("--source", choices=("sim",), default="sim",
-                       help="camera and odometry source: sim renders frames at a simulated true pose")
-    agent.add_argument("--start", type=_pose, required=True, metavar="X,Y,YAW", help="true start pose")
+    agent.add_argument("--robot-id", action="append", default=None,
+                       help="the robot's name (default robot-0; repeatable with --source zenoh)")
+    agent.add_argument("--robots", type=int, default=0, metavar="N",
+                       help="robots robot-0 ... robot-N-1 (vgm sim's names) instead of --robot-id")
+    agent.add_argument("--source", choices=("sim", "zenoh", "camera"), default="sim",
+                       help="sim: frames rendered at a simulated true pose in this process; zenoh: vgm sim's "
+                            "(or a robot's) camera and odometry topics, commands back; camera: --video")
+    agent.add_argument("--start", type=_pose, action="append", default=None, metavar="X,Y,YAW",
+                       help="start pose (sim: the true one, required; zenoh/camera: known starts, one per "
+                            "robot; without, each localizes globally first)")
     agent.add_argument("--global-start", action="store_true",
-                       help="do not tell the agent its start: it localizes globally first")
+                       help="sim: do not tell the agent its start: it localizes globally first")
+    agent.add_argument("--camera", type=Path, default=None, metavar="CAMERA.toml",
+                       help="intrinsics (required for --source camera; zenoh: default the map's camera)")
+    agent.add_argument("--video", default=None, metavar="0|PATH|URL",
+                       help="--source camera: a device index, a video file (played in real time) or a URL")
+    agent.add_argument("--zenoh-odometry", action="store_true",
+                       help="--source camera: odometry from vgm/<fleet>/robot/<id>/odom, commands to .../cmd_vel "
+                            "(default: none; the EKF runs on fixes alone and nothing is driven)")
     agent.add_argument("--goal", type=_point, action="append", default=None, metavar="X,Y",
                        help="navigation goal (repeatable, visited in order)")
     agent.add_argument("--seconds", type=float, default=30.0, help="how long to run (default 30)")
@@ -611,6 +661,22 @@ def build_parser() -> argparse.ArgumentParser:
     rerun_options(agent, "the log's name with .rrd, after the run")
     fleet_options(agent)
     agent.set_defaults(func=cmd_agent)
+
+    sim = commands.add_parser("sim", help="the simulated world over Zenoh: cameras, odometry, truth",
+                              description="Simulated robots on a map in real time: publish frames (1 Hz), odometry "
+                                          "(50 Hz) and true poses; drive by the agents' commands (vgm agent "
+                                          "--source zenoh). Prints a JSON summary at the end.")
+    sim.add_argument("--map", type=Path, required=True, help="map folder (its model renders the frames)")
+    sim.add_argument("--robots", type=int, default=1, help="robots robot-0 ... (default 1)")
+    sim.add_argument("--seconds", type=float, default=0.0, help="how long to run (default 0: until SIGTERM/SIGINT)")
+    sim.add_argument("--start", type=_pose, action="append", default=None, metavar="X,Y,YAW",
+                     help="start pose of the next robot (repeatable; the rest start at random template positions)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the random starts, noise and frames (default 0)")
+    sim.add_argument("--jpeg", action="store_true", help="send frames as JPEG (default raw 8-bit gray)")
+    sim.add_argument("--device", default="cpu", help="Warp device of the renderer (default cpu)")
+    sim.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
+    fleet_options(sim)
+    sim.set_defaults(func=cmd_sim)
 
     load = commands.add_parser("loadtest", help="N robots at 1 Hz through the scheduler: latency, losses",
                                description="Replay rendered frames from N robots at a rate through a scheduler and "

@@ -16,10 +16,18 @@ one fix does not jerk the pose.
 
 All times are seconds on the robot's clock (capture times of frames, and the
 times the filter is stepped to).
+
+Covariance ellipse warnings: after every step the x-y covariance's 95 % ellipse is
+checked; when its semi-major axis first grows beyond ``ellipse_warning_m`` (default:
+the lost bound ``lost_xy_std_m``, which the ellipse crosses before sqrt(C_xx + C_yy)
+does), a warning is counted in :class:`EkfDiagnostics` and logged (at most once per
+30 s of filter time, with the count); it is armed again once the axis is back under
+80 % of the bound.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -33,6 +41,12 @@ from . import _models as models
 from ._models import OMEGA, STATE_SIZE, THETA, VX, X, Y
 
 N = STATE_SIZE
+ELLIPSE_PROBABILITY = 0.95
+ELLIPSE_REARM = 0.8  # the warning is armed again below this share of the bound
+MAX_WARNINGS = 20  # the diagnostics keep the latest this many warning texts
+ELLIPSE_LOG_EVERY_S = 30.0  # a filter logs its ellipse warnings at most this often
+
+log = logging.getLogger(__name__)
 
 
 def wrap_angle(angle):
@@ -58,6 +72,8 @@ class EkfDiagnostics:
     steps_since_fix: int = 0
     last_mahalanobis2: float | None = None
     warnings: list[str] = field(default_factory=list)
+    ellipse_warnings: int = 0  # times the 95 % ellipse grew beyond the bound
+    ellipse_semi_major_m: float = 0.0  # the latest 95 % ellipse's semi-major axis
 
 
 class DelayedEkf:
@@ -68,9 +84,13 @@ class DelayedEkf:
         pose: (3,) initial ``x, y, theta``.
         time_s: the time of the initial state.
         pose_std: (3,) initial standard deviations of ``x, y, theta``.
+        ellipse_warning_m: warn when the 95 % x-y ellipse's semi-major axis exceeds this
+            (default ``config.lost_xy_std_m``).
+        name: who the filter belongs to, in the warnings.
     """
 
-    def __init__(self, config: EkfConfig, pose, *, time_s: float, pose_std=(1.0, 1.0, 0.5)):
+    def __init__(self, config: EkfConfig, pose, *, time_s: float, pose_std=(1.0, 1.0, 0.5),
+                 ellipse_warning_m: float | None = None, name: str = "ekf"):
         pose = np.asarray(pose, np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"initial pose must be 3 finite numbers, got {pose}")
@@ -87,6 +107,13 @@ class DelayedEkf:
         self.gate = float(chi2.ppf(config.gate_probability, 3))
         self.queue: list[_QueuedFix] = []
         self.diagnostics = EkfDiagnostics()
+        self.ellipse_warning_m = float(config.lost_xy_std_m if ellipse_warning_m is None else ellipse_warning_m)
+        if not self.ellipse_warning_m > 0:
+            raise ValueError(f"ellipse_warning_m must be positive, got {ellipse_warning_m}")
+        self.name = name
+        self._ellipse_scale = math.sqrt(float(chi2.ppf(ELLIPSE_PROBABILITY, 2)))
+        self._ellipse_armed = True
+        self._ellipse_logged_s = -math.inf
         self._q = models.process_noise(self.dt, config.process_accel_std, config.process_yaw_accel_std)
         self._twist_noise = np.eye(3) * config.odometry_velocity_std**2
 
@@ -119,6 +146,14 @@ class DelayedEkf:
         return (self.xy_std > self.config.lost_xy_std_m
                 or self.diagnostics.rejected_in_a_row >= self.config.lost_after_rejects)
 
+    def covariance_ellipse(self, probability: float = ELLIPSE_PROBABILITY) -> tuple[float, float, float]:
+        """The x-y confidence ellipse of the current pose: ``(semi-major m, semi-minor m, angle rad)``,
+        the angle of the major axis from +x."""
+        values, vectors = np.linalg.eigh(self.covariance[:2, :2])
+        scale = math.sqrt(float(chi2.ppf(probability, 2)))
+        major, minor = (scale * math.sqrt(max(float(v), 0.0)) for v in values[::-1])
+        return major, minor, math.atan2(vectors[1, 1], vectors[0, 1])
+
     def search_window(self) -> SearchWindow:
         """The narrowed search of Eq. 20 around the current pose."""
         c = self.config
@@ -145,6 +180,28 @@ class DelayedEkf:
         self._apply_queued()
         if self.xy_std > self.config.lost_xy_std_m and "position uncertain" not in self.diagnostics.warnings:
             self.diagnostics.warnings.append("position uncertain")
+        self._check_ellipse()
+
+    def _check_ellipse(self) -> None:
+        """Warns once when the 95 % ellipse grows beyond the bound; armed again once it shrinks."""
+        c = self.covariance
+        # The larger eigenvalue of the 2 x 2 block, in closed form: this runs every step.
+        half_trace, det = 0.5 * (c[0, 0] + c[1, 1]), c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+        largest = half_trace + math.sqrt(max(half_trace * half_trace - det, 0.0))
+        major = self._ellipse_scale * math.sqrt(max(largest, 0.0))
+        d = self.diagnostics
+        d.ellipse_semi_major_m = major
+        if self._ellipse_armed and major > self.ellipse_warning_m:
+            self._ellipse_armed = False
+            d.ellipse_warnings += 1
+            text = (f"t={self.time_s:.1f} s: 95 % position ellipse {major:.2f} m (semi-major) is beyond "
+                    f"{self.ellipse_warning_m:.2f} m, {d.steps_since_fix * self.dt:.1f} s since the last fix")
+            d.warnings = (d.warnings + [text])[-MAX_WARNINGS:]
+            if self.time_s - self._ellipse_logged_s >= ELLIPSE_LOG_EVERY_S:
+                self._ellipse_logged_s = self.time_s
+                log.warning("%s: %s (%d such warnings so far)", self.name, text, d.ellipse_warnings)
+        elif not self._ellipse_armed and major < ELLIPSE_REARM * self.ellipse_warning_m:
+            self._ellipse_armed = True
 
     def advance_to(self, time_s: float) -> int:
         """Steps until the filter's time reaches ``time_s``; returns the steps taken."""

@@ -1,6 +1,7 @@
 """Simulated robots in real time: ground truth, noisy odometry and rendered frames for ``RobotAgent`` s.
 
-Each true pose follows its agent's commands exactly (a perfect base); odometry
+Each true pose follows its agent's commands exactly (a perfect base, blocked by
+obstacles: :class:`~sim_fleet._world.Bodies`, the same as ``vgm sim``'s); odometry
 reports them with Gaussian noise; once a second one batched render gives every
 robot the view at its true pose. The clock is the wall clock, so request
 latencies are real: one simulated second takes one second. All agents live in
@@ -43,6 +44,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     from robot_agent._agent import RobotAgent
 
     from ._camera import map_camera
+    from ._world import Bodies, noisy_odometry
 
     db = open_map(map_dir)
     camera, sim = map_camera(db, device=device)
@@ -56,10 +58,8 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
                            initial_pose=spec.start if spec.known_start else None, log_writer=writer)
         agent.set_goals(spec.goals)
         agents.append(agent)
-    truths = np.array([r.start for r in robots], np.float64)
+    bodies = Bodies(db.occupancy, [r.start for r in robots])
     commands = np.zeros((len(robots), 3))
-    collisions = np.zeros(len(robots), np.int64)
-    was_blocked = np.zeros(len(robots), bool)
     errors: list[list[float]] = [[] for _ in robots]
     odom_dt, control_dt = 1.0 / config.ekf.odometry_hz, 0.1
     t0 = time.monotonic()
@@ -68,20 +68,10 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     try:
         while t < seconds:
             t += odom_dt
-            c, s = np.cos(truths[:, 2]), np.sin(truths[:, 2])
-            moved = truths + np.column_stack([commands[:, 0] * c - commands[:, 1] * s,
-                                              commands[:, 0] * s + commands[:, 1] * c, commands[:, 2]]) * odom_dt
-            moved[:, 2] = (moved[:, 2] + math.pi) % (2 * math.pi) - math.pi
-            # The body may touch clearance cells but not pass obstacles: a blocked robot stays put.
-            codes = db.occupancy.code_at(moved[:, :2])
-            blocked = (codes != db.occupancy.DRIVABLE) & (codes != db.occupancy.CLEARANCE)
-            collisions += blocked & ~was_blocked
-            was_blocked = blocked
-            moved[blocked, :2] = truths[blocked, :2]
-            truths = moved
-            noise = rng.normal(0, odometry_noise, commands.shape)
-            for agent, command, n in zip(agents, commands, noise):
-                agent.on_odometry(t, command + n)
+            bodies.step(commands, odom_dt)
+            truths = bodies.poses
+            for agent, twist in zip(agents, noisy_odometry(commands, rng, odometry_noise)):
+                agent.on_odometry(t, twist)
             if t >= next_frame:
                 for agent, frame in zip(agents, sim.render(truths, seed=int(t * 1000))):
                     agent.on_frame(t, frame)
@@ -105,7 +95,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
             if writer:
                 writer.close()
     summaries = []
-    for spec, agent, err, truth, hits in zip(robots, agents, errors, truths, collisions):
+    for spec, agent, err, truth, hits in zip(robots, agents, errors, bodies.poses, bodies.collisions):
         e = np.array(err) if err else np.array([math.nan])
         summaries.append({
             "robot_id": spec.robot_id, "seconds": seconds, "requests": agent.stats.requests,

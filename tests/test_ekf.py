@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from fleet.config import load_config
 from robot_agent._ekf import DelayedEkf, allowed_speed, wrap_angle
@@ -160,3 +161,46 @@ def test_speed_falls_with_uncertainty_and_stops_when_lost():
     assert allowed_speed(sure, 1.0) == pytest.approx(1.0)
     assert 0.0 < allowed_speed(unsure, 1.0) < 1.0
     assert lost.lost and allowed_speed(lost, 1.0) == 0.0
+
+
+def test_a_growing_covariance_ellipse_warns_once_and_rearms_after_fixes(caplog):
+    config = _config()
+    ekf = DelayedEkf(config, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05), ellipse_warning_m=1.0,
+                     name="r7")
+    major, minor, _ = ekf.covariance_ellipse()
+    assert major == pytest.approx(math.sqrt(chi2.ppf(0.95, 2)) * 0.1) and minor == pytest.approx(major)
+    # Odometry only, no fixes: the position variance grows until the 95 % ellipse passes 1 m.
+    with caplog.at_level("WARNING", logger="robot_agent._ekf"):
+        for _ in range(600):
+            ekf.step()
+            ekf.update_twist([0.5, 0.0, 0.0])
+            if ekf.diagnostics.ellipse_warnings:
+                break
+    d = ekf.diagnostics
+    assert d.ellipse_warnings == 1 and 1.0 < d.ellipse_semi_major_m < 1.05, d
+    ekf.step()  # the check runs after each prediction step, on the closed form of the 2 x 2 eigenvalue
+    assert d.ellipse_semi_major_m == pytest.approx(ekf.covariance_ellipse()[0])
+    assert [r.getMessage() for r in caplog.records if "ellipse" in r.getMessage()][0].startswith("r7: t=")
+    assert ekf.xy_std < config.lost_xy_std_m  # a warning before the robot is lost
+    for _ in range(50):  # still beyond the bound: no second warning
+        ekf.step()
+        ekf.update_twist([0.5, 0.0, 0.0])
+    assert ekf.diagnostics.ellipse_warnings == 1
+    # Fixes shrink it under 80 % of the bound, which arms the warning again; a second gap warns again.
+    for _ in range(30):
+        for _ in range(10):
+            ekf.step()
+            ekf.update_twist([0.5, 0.0, 0.0])
+        ekf.update_pose(ekf.pose, ekf.time_s)
+    assert ekf.diagnostics.ellipse_semi_major_m < 0.8
+    for _ in range(600):
+        ekf.step()
+        ekf.update_twist([0.5, 0.0, 0.0])
+    assert ekf.diagnostics.ellipse_warnings == 2
+    assert sum("ellipse" in w for w in ekf.diagnostics.warnings) == 2
+
+
+def test_a_well_fixed_drive_raises_no_ellipse_warning():
+    ekf = DelayedEkf(_config(), [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
+    _drive(ekf, seconds=10, delay_s=0.3, fix_std=0.05, rng=np.random.default_rng(4))
+    assert ekf.diagnostics.ellipse_warnings == 0 and 0 < ekf.diagnostics.ellipse_semi_major_m < 1.0

@@ -1,0 +1,550 @@
+"""Camera and odometry sources that feed :class:`RobotAgent` s on the wall clock, and the loop that runs them.
+
+Sources (each one robot's; several run in one process, one thread, :func:`run_live`):
+
+* :class:`ZenohSource`: the streams of ``vgm sim`` (or of a real robot that publishes
+  them): camera frames on ``vgm/<fleet>/robot/<id>/camera``, odometry on ``.../odom``, the
+  true pose on ``.../truth``; the agent's commands go back on ``.../cmd_vel`` and its fused
+  pose on ``.../pose`` (wire kinds 3-6, :mod:`fleet.wire`).
+* :class:`VideoSource`: ``cv2.VideoCapture`` on a device index, a file or a URL, with the
+  intrinsics of a ``camera.toml``. Odometry comes from Zenoh (``.../odom``) when a session
+  is given, and commands then go to ``.../cmd_vel`` for the base that publishes it. Without
+  one the EKF runs on the fixes alone (a constant-velocity prediction between them) and
+  **no navigation commands are sent**: the camera has no base to drive. That mode is weak:
+  the 95 % ellipse passes 2 m between 1 Hz fixes, so the gate lets a look-alike view in
+  (``tests/test_sources.py`` measures it); give the odometry of a base where there is one.
+* ``vgm agent --source sim`` (everything in one process) stays in :mod:`sim_fleet._drive`.
+
+Time: every source stamps in Unix ns (a file's frames: the run's start plus the frame's
+position in the file, paced in real time). :func:`run_live` hands the agent seconds since
+the run's epoch, so requests carry capture times on one clock with the odometry. Bad
+messages and unreadable frames are logged (the first few, then every 100th) and dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fleet import net, wire
+from fleet.panorama import intrinsics
+
+from ._query import Camera, load_camera
+
+log = logging.getLogger(__name__)
+
+LOG_FIRST_BAD = 5  # bad messages logged one by one; after that every 100th
+RING = {"camera": 4, "odom": 512, "truth": 16}  # samples kept per subscriber between two polls
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str  # "odom" (value: (3,) twist) or "frame" (value: (h, w) uint8 gray image)
+    time_ns: int  # Unix ns
+    value: np.ndarray
+
+
+@dataclass
+class SourceStats:
+    frames: int = 0
+    odometry: int = 0
+    commands: int = 0
+    bad_messages: int = 0
+    dropped_frames: int = 0
+    reasons: collections.Counter = field(default_factory=collections.Counter)
+
+
+class Source:
+    """What :func:`run_live` asks of a source; this base is a source that never says anything."""
+
+    kind = "none"
+    has_base = False  # commands are sent (:meth:`command`)
+
+    def __init__(self, robot_id: str):
+        if not wire.is_valid_name(robot_id):
+            raise ValueError(f"robot id must be 1-64 characters of A-Z a-z 0-9 _ . -, got {robot_id!r}")
+        self.robot_id = robot_id
+        self.stats = SourceStats()
+        self.truth: np.ndarray | None = None  # the latest true pose, where the source knows it
+        self.truth_time_ns = 0
+
+    @property
+    def finished(self) -> bool:
+        """Nothing more will come (a file that ended)."""
+        return False
+
+    def start(self, epoch_ns: int) -> None:
+        """The run begins at ``epoch_ns`` (Unix ns)."""
+
+    def poll(self) -> list[Event]:
+        """The events that came since the last call, oldest first."""
+        return []
+
+    def command(self, time_ns: int, twist) -> None:
+        """The agent's velocity command for the base."""
+
+    def publish_pose(self, time_ns: int, pose, covariance) -> None:
+        """The agent's fused pose, for whoever listens."""
+
+    def close(self) -> None:
+        pass
+
+    def bad(self, reason: str) -> None:
+        """Counts and logs (the first few, then every 100th) a message or frame that was dropped."""
+        s = self.stats
+        s.bad_messages += 1
+        s.reasons[reason.split(":")[0]] += 1
+        if s.bad_messages <= LOG_FIRST_BAD or s.bad_messages % 100 == 0:
+            log.warning("%s: dropped (%d so far): %s", self.robot_id, s.bad_messages, reason)
+
+
+class _RobotStreams:
+    """The Zenoh side of one robot: ring-buffered subscribers polled from the runner's thread
+    (no Python thread per subscriber), and publishers."""
+
+    def __init__(self, session, fleet: str, robot_id: str, *, listen: tuple[str, ...], speak: tuple[str, ...]):
+        import zenoh
+
+        self.subscribers = {what: session.declare_subscriber(net.robot_key(fleet, robot_id, what),
+                                                             zenoh.handlers.RingChannel(RING[what]))
+                            for what in listen}
+        self.publishers = {what: session.declare_publisher(net.robot_key(fleet, robot_id, what)) for what in speak}
+        self.seq = collections.Counter()
+
+    def drain(self, what: str) -> list[bytes]:
+        subscriber, got = self.subscribers[what], []
+        while (sample := subscriber.try_recv()) is not None:
+            got.append(sample.payload.to_bytes())
+        return got
+
+    def put(self, what: str, message: bytes) -> None:
+        self.publishers[what].put(message)
+        self.seq[what] += 1
+
+    def close(self) -> None:
+        for entity in [*self.subscribers.values(), *self.publishers.values()]:
+            entity.undeclare()
+        self.subscribers, self.publishers = {}, {}
+
+
+def _decode(source: Source, decode, payload: bytes):
+    """``decode(payload)`` for ``source``'s robot, or None (counted and logged) when it is bad."""
+    try:
+        message = decode(payload)
+    except wire.WireError as error:
+        source.bad(f"malformed {decode.__name__.removeprefix('decode_')}: {error}")
+        return None
+    if message.robot_id != source.robot_id:
+        source.bad(f"robot mismatch: a message of {message.robot_id!r} on {source.robot_id!r}'s key")
+        return None
+    return message
+
+
+class _ZenohOdometry:
+    """Mixin: odometry from ``.../odom``, commands to ``.../cmd_vel``, the fused pose to ``.../pose``."""
+
+    streams: _RobotStreams
+
+    def _odometry_events(self) -> list[Event]:
+        events = []
+        for payload in self.streams.drain("odom"):
+            odom = _decode(self, wire.decode_odometry, payload)
+            if odom is not None:
+                self.stats.odometry += 1
+                events.append(Event("odom", odom.time_ns, np.array(odom.twist, np.float64)))
+        return events
+
+    def command(self, time_ns: int, twist) -> None:
+        message = wire.VelocityCommand(self.robot_id, int(time_ns), tuple(float(v) for v in twist),
+                                       seq=self.streams.seq["cmd_vel"])
+        self.streams.put("cmd_vel", wire.encode_velocity_command(message))
+        self.stats.commands += 1
+
+    def publish_pose(self, time_ns: int, pose, covariance) -> None:
+        message = wire.PoseStamped(self.robot_id, int(time_ns), tuple(float(v) for v in pose), source="fused",
+                                   covariance=np.asarray(covariance), seq=self.streams.seq["pose"])
+        self.streams.put("pose", wire.encode_pose(message))
+
+
+def check_frame_size(width: int, height: int, camera: Camera, where: str) -> bool:
+    """True if a ``width`` x ``height`` frame must be resized to the calibration, False if it has its
+    size; a ValueError when its aspect ratio differs (the intrinsics would not describe it)."""
+    if (width, height) == (camera.width, camera.height):
+        return False
+    if abs(width * camera.height - height * camera.width) <= 0.01 * width * camera.height:
+        return True  # the same view scaled (a camera at another resolution): resized to the calibration
+    raise ValueError(f"{where}: frames are {width} x {height} px, the calibration is {camera.width} x "
+                     f"{camera.height} px (another aspect ratio: calibrate this resolution)")
+
+
+def to_gray(image: np.ndarray, camera: Camera, where: str) -> np.ndarray:
+    """A BGR or gray uint8 frame -> gray at the calibration size; ValueError on a size that does not fit."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if image.dtype != np.uint8 or image.ndim != 2:
+        raise ValueError(f"{where}: frames must be 8-bit gray or BGR, got {image.dtype} {image.shape}")
+    if check_frame_size(image.shape[1], image.shape[0], camera, where):
+        image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    return image
+
+
+class ZenohSource(_ZenohOdometry, Source):
+    """One simulated (``vgm sim``) or networked robot's camera, odometry and truth over Zenoh.
+
+    Args:
+        session: an open Zenoh session (shared by all the robots of a process).
+        fleet: the fleet's name in the keys.
+        robot_id: the robot.
+        camera: its calibration: frames of another size are resized if the aspect ratio
+            matches, else dropped as bad.
+    """
+
+    kind = "zenoh"
+    has_base = True
+
+    def __init__(self, session, fleet: str, robot_id: str, camera: Camera):
+        super().__init__(robot_id)
+        self.camera = camera
+        self.streams = _RobotStreams(session, fleet, robot_id, listen=("camera", "odom", "truth"),
+                                     speak=("cmd_vel", "pose"))
+
+    def poll(self) -> list[Event]:
+        events = self._odometry_events()
+        for payload in self.streams.drain("camera"):
+            frame = _decode(self, wire.decode_camera_frame, payload)
+            image = None if frame is None else self._image(frame)
+            if image is not None:
+                self.stats.frames += 1
+                events.append(Event("frame", frame.time_ns, image))
+        for payload in self.streams.drain("truth"):
+            truth = _decode(self, wire.decode_pose, payload)
+            if truth is not None and truth.time_ns >= self.truth_time_ns:
+                self.truth, self.truth_time_ns = np.array(truth.pose), truth.time_ns
+        events.sort(key=lambda e: e.time_ns)
+        return events
+
+    def _image(self, frame: wire.CameraFrame) -> np.ndarray | None:
+        image = frame.data
+        if frame.encoding == "jpeg":
+            image = cv2.imdecode(frame.data, cv2.IMREAD_GRAYSCALE)
+            if image is None or image.shape != (frame.height, frame.width):
+                self.bad(f"bad jpeg: does not decode to {frame.width} x {frame.height}")
+                return None
+        try:
+            return to_gray(image, self.camera, f"{self.robot_id} camera topic")
+        except ValueError as error:
+            self.bad(f"frame size: {error}")
+            return None
+
+    def close(self) -> None:
+        self.streams.close()
+
+
+class VideoSource(_ZenohOdometry, Source):
+    """Frames from ``cv2.VideoCapture``: a device index (``0`` or ``"0"``), a video file or a URL.
+
+    Frames become grayscale at the calibration's size (a frame of the same aspect ratio is
+    resized; another aspect ratio is a ValueError). A device or URL's frame is stamped when
+    it is grabbed, and only the latest waits for the agent; a file plays in real time, each
+    frame stamped with the run's start plus its position in the file, and the source
+    finishes cleanly at its end.
+
+    Without ``session`` there is no odometry: the EKF runs on the fixes alone and no
+    navigation commands are sent. With one, odometry comes from ``vgm/<fleet>/robot/<id>/odom``
+    and commands go to ``.../cmd_vel`` (a real base that speaks the wire protocol).
+
+    Args:
+        video: device index, file path or URL.
+        camera: a :class:`Camera` or the path of its ``camera.toml``.
+        robot_id: the robot.
+        session, fleet: Zenoh odometry and commands (optional).
+
+    Raises:
+        ValueError: the calibration is missing or wrong, the video cannot be opened or gives no
+            frame, or its frames do not fit the calibration.
+    """
+
+    kind = "camera"
+
+    def __init__(self, video, camera: Camera | str | Path, *, robot_id: str = "camera-0", session=None,
+                 fleet: str = net.DEFAULT_FLEET):
+        super().__init__(robot_id)
+        self.camera = camera if isinstance(camera, Camera) else load_camera(camera)[0]
+        if isinstance(video, str) and video.isdigit():
+            video = int(video)
+        self.name = f"video {video!r}"
+        # A file, or an image sequence (frame_%04d.png): played in real time; a device or URL: live.
+        self.is_file = isinstance(video, (str, Path)) and (Path(video).is_file() or "%" in str(video))
+        if isinstance(video, (str, Path)) and not self.is_file and "://" not in str(video):
+            raise ValueError(f"cannot open {self.name}: no such file (a device index or a URL also work)")
+        self.capture = cv2.VideoCapture(video if isinstance(video, int) else str(video))
+        if not self.capture.isOpened():
+            raise ValueError(f"cannot open {self.name}: OpenCV's VideoCapture refused it")
+        if isinstance(video, int):  # ask a device for the calibrated size; check what it gives
+            self.capture.set(cv2.CAP_PROP_FRAME_WIDTH, self.camera.width)
+            self.capture.set(cv2.CAP_PROP_FRAME_HEIGHT, self.camera.height)
+        self.fps = self.capture.get(cv2.CAP_PROP_FPS) or 0.0
+        ok, image = self.capture.read()
+        if not ok or image is None:
+            self.capture.release()
+            raise ValueError(f"{self.name} opened but gave no frame")
+        try:
+            first = to_gray(image, self.camera, self.name)
+        except ValueError:
+            self.capture.release()
+            raise
+        self._pending = (self._position_ns(0), first)
+        self.has_base = session is not None
+        self.streams = None if session is None else _RobotStreams(session, fleet, robot_id, listen=("odom",),
+                                                                   speak=("cmd_vel", "pose"))
+        self._frames: collections.deque = collections.deque(maxlen=None if self.is_file else 2)
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self._done.is_set() and not self._frames
+
+    def start(self, epoch_ns: int) -> None:
+        if not self.is_file:
+            self._pending = None  # a live source's first frame (read to check it) is stale by now
+        self._thread = threading.Thread(target=self._read, args=(epoch_ns,), name=f"video-{self.robot_id}",
+                                        daemon=True)
+        self._thread.start()
+
+    def _position_ns(self, index: int) -> int:
+        """A file frame's time from the start of the file, just after it was read."""
+        ms = self.capture.get(cv2.CAP_PROP_POS_MSEC)
+        if (ms <= 0 and index > 0) or not math.isfinite(ms):
+            ms = 1e3 * index / self.fps if self.fps > 0 else 1e3 * index / 30.0
+        return int(round(ms * 1e6))
+
+    def _read(self, epoch_ns: int) -> None:
+        index = 0
+        try:
+            while not self._stop.is_set():
+                if self._pending is not None:
+                    position_ns, image = self._pending
+                    self._pending = None
+                    stamp = epoch_ns + position_ns if self.is_file else time.time_ns()
+                else:
+                    if not self.capture.grab():
+                        if not self.is_file:
+                            log.warning("%s: %s stopped giving frames", self.robot_id, self.name)
+                        break
+                    index += 1
+                    stamp = time.time_ns()
+                    ok, image = self.capture.retrieve()
+                    if not ok or image is None:
+                        self.bad(f"unreadable frame: {self.name} frame {index}")
+                        continue
+                    if self.is_file:
+                        stamp = epoch_ns + self._position_ns(index)
+                try:
+                    gray = to_gray(image, self.camera, self.name)
+                except ValueError as error:  # a stream that changed its size on the way
+                    self.bad(f"frame size: {error}")
+                    continue
+                if self.is_file:  # real time: wait until the frame's moment has come
+                    while not self._stop.is_set() and time.time_ns() < stamp:
+                        time.sleep(min(0.05, (stamp - time.time_ns()) / 1e9))
+                if len(self._frames) == self._frames.maxlen:
+                    self.stats.dropped_frames += 1
+                self._frames.append(Event("frame", stamp, gray))
+        except cv2.error as error:
+            log.error("%s: %s failed: %s", self.robot_id, self.name, error)
+        finally:
+            self._done.set()
+
+    def poll(self) -> list[Event]:
+        events = [] if self.streams is None else self._odometry_events()
+        while self._frames:
+            events.append(self._frames.popleft())
+            self.stats.frames += 1
+        events.sort(key=lambda e: e.time_ns)
+        return events
+
+    def command(self, time_ns: int, twist) -> None:
+        if self.streams is not None:
+            super().command(time_ns, twist)
+
+    def publish_pose(self, time_ns: int, pose, covariance) -> None:
+        if self.streams is not None:
+            super().publish_pose(time_ns, pose, covariance)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.capture.release()
+        if self.streams is not None:
+            self.streams.close()
+
+
+# --- the loop ------------------------------------------------------------------------------------
+
+
+def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading.Event | None = None,
+             odometry_timeout_s: float = 0.5, drain_s: float = 2.5, poll_s: float = 0.005) -> list[dict]:
+    """Runs ``pairs`` of ``(RobotAgent, Source)`` on the wall clock for ``seconds`` (or until
+    ``stop`` is set, or every source has finished); returns one summary per robot.
+
+    Each source's odometry and frames go to its agent as they come (the agent requests a fix
+    once a second); at ``control_hz`` each agent's command goes to its source's base, its pose
+    to the log and to Zenoh. Where no odometry came for ``odometry_timeout_s`` the loop steps
+    the EKF itself (prediction alone: the constant-velocity model between fixes). Events
+    stamped before the run began (queued while it set up) are dropped. When
+    every source has finished, replies still in flight get ``drain_s`` to land. All agent
+    calls happen on this thread.
+    """
+    pairs = list(pairs)
+    epoch_ns = time.time_ns()
+    for _, source in pairs:
+        source.start(epoch_ns)
+    last_odometry = [-math.inf] * len(pairs)
+    errors: list[list[float]] = [[] for _ in pairs]
+    tracks: list[list[tuple[float, float, float, float]]] = [[] for _ in pairs]
+    control_dt = 1.0 / control_hz
+    next_control = 0.0
+    ended_at = None
+    while True:
+        t = (time.time_ns() - epoch_ns) / 1e9
+        if t >= seconds or (stop is not None and stop.is_set()):
+            break
+        if ended_at is None and all(source.finished for _, source in pairs):
+            ended_at = t
+        if ended_at is not None and (t - ended_at > drain_s or not any(a.in_flight for a, _ in pairs)):
+            break
+        for i, (agent, source) in enumerate(pairs):
+            for event in source.poll():
+                if event.time_ns < epoch_ns:
+                    continue  # queued before the run began (or a clock behind ours): not on the agent's time line
+                at = (event.time_ns - epoch_ns) / 1e9
+                if event.kind == "odom":
+                    agent.on_odometry(at, event.value)
+                    last_odometry[i] = t
+                else:
+                    agent.on_frame(at, event.value)
+        if t >= next_control:
+            next_control = max(next_control + control_dt, t)
+            now_ns = epoch_ns + int(t * 1e9)
+            for i, (agent, source) in enumerate(pairs):
+                if agent.ekf is not None and t - last_odometry[i] > odometry_timeout_s:
+                    agent.ekf.advance_to(t)  # fixes alone: the EKF's prediction carries the pose
+                velocity = agent.control(t)  # also applies the replies that came in
+                if source.has_base:
+                    source.command(now_ns, velocity)  # zeros while the robot has no pose
+                if agent.ekf is None:
+                    continue
+                agent.ekf.name = agent.robot_id
+                pose = agent.ekf.pose
+                source.publish_pose(now_ns, pose, agent.ekf.pose_covariance)
+                tracks[i].append((t, *map(float, pose)))
+                truth = source.truth if abs(now_ns - source.truth_time_ns) < 0.5e9 else None
+                agent.log_pose(t, truth)
+                if truth is not None:
+                    errors[i].append(math.hypot(*(pose[:2] - truth[:2])))
+        time.sleep(poll_s)
+    elapsed = (time.time_ns() - epoch_ns) / 1e9
+    return [_summary(agent, source, err, np.array(track).reshape(-1, 4), elapsed)
+            for (agent, source), err, track in zip(pairs, errors, tracks)]
+
+
+def _summary(agent, source: Source, errors: list[float], track: np.ndarray, seconds: float) -> dict:
+    e = np.array(errors) if errors else np.array([math.nan])
+    ekf = agent.ekf
+    s = source.stats
+    return {
+        "robot_id": agent.robot_id, "source": source.kind, "seconds": round(seconds, 3),
+        "frames": s.frames, "odometry": s.odometry, "commands": s.commands, "bad_messages": s.bad_messages,
+        "bad_reasons": dict(s.reasons), "dropped_frames": s.dropped_frames,
+        "requests": agent.stats.requests, "replies": agent.stats.replies,
+        "skipped_frames": agent.stats.skipped_frames, "fixes_accepted": agent.stats.fixes_accepted,
+        "fixes_rejected": agent.stats.fixes_rejected,
+        "ellipse_warnings": 0 if ekf is None else ekf.diagnostics.ellipse_warnings,
+        "final_pose": None if ekf is None else ekf.pose.tolist(), "lost": None if ekf is None else bool(ekf.lost),
+        "goals_left": len(agent.goals), "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),
+        "trajectory": track,
+    }
+
+
+# --- agents in one process -----------------------------------------------------------------------
+
+
+def map_reference_camera(db) -> Camera:
+    """The camera a map was built for (undistorted, level): the simulator's camera."""
+    meta = db.meta["camera"]
+    width, height = int(meta["width"]), int(meta["height"])
+    return Camera(width, height, intrinsics(width, height, math.radians(float(meta["hfov_deg"]))), np.zeros(5))
+
+
+def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=None, goals=(), seconds: float,
+               connect, fleet: str = net.DEFAULT_FLEET, zenoh_config: str | None = None,
+               log_paths=None, camera_file=None, video=None, zenoh_odometry: bool = False,
+               stop: threading.Event | None = None) -> list[dict]:
+    """``vgm agent --source zenoh|camera``: agents for ``robot_ids`` in this process, one Zenoh session.
+
+    Args:
+        source: ``zenoh`` (``vgm sim`` or a robot on the network) or ``camera`` (``video``
+            through :class:`VideoSource`, one robot).
+        starts: known start poses, one per robot, or None (each localizes globally first).
+        goals: navigation goals every robot visits in order (not with a camera without odometry).
+        camera_file: the camera.toml (required for ``camera``; for ``zenoh`` the map's camera by default).
+        zenoh_odometry: with ``camera``: odometry from ``vgm/<fleet>/robot/<id>/odom``.
+    """
+    from fleet import logs
+    from fleet.client import LocalizationClient
+    from fleet.mapdb import open_map
+
+    from ._agent import RobotAgent
+
+    if source not in ("zenoh", "camera"):
+        raise ValueError(f"unknown source {source!r}: zenoh or camera")
+    if source == "camera" and (camera_file is None or video is None):
+        raise ValueError("--source camera needs --camera CAMERA.toml and --video DEVICE|PATH|URL")
+    if source == "camera" and len(robot_ids) != 1:
+        raise ValueError("--source camera drives one robot (one video)")
+    if starts is not None and len(starts) != len(robot_ids):
+        raise ValueError(f"{len(starts)} start poses for {len(robot_ids)} robots")
+    db = open_map(map_dir)
+    camera = load_camera(camera_file)[0] if camera_file is not None else map_reference_camera(db)
+    client = LocalizationClient(robot_ids[0], fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
+    pairs, writers = [], []
+    try:
+        for i, robot_id in enumerate(robot_ids):
+            if source == "zenoh":
+                src = ZenohSource(client.session, fleet, robot_id, camera)
+            else:
+                src = VideoSource(video, camera, robot_id=robot_id, fleet=fleet,
+                                  session=client.session if zenoh_odometry else None)
+            if goals and not src.has_base:
+                log.warning("%s: a camera without odometry has no base to drive: goals ignored", robot_id)
+            writer = logs.LogWriter(log_paths[i]) if log_paths else None
+            writers.append(writer)
+            robot_client = LocalizationClient(robot_id, fleet=fleet, session=client.session,
+                                              directory=client.directory)
+            agent = RobotAgent(config, db, camera, robot_client.localize_async, robot_id=robot_id,
+                               initial_pose=None if starts is None else starts[i], log_writer=writer)
+            agent.set_goals(list(goals) if src.has_base else [])
+            pairs.append((agent, src))
+        summaries = run_live(pairs, seconds=seconds, stop=stop)
+    finally:
+        for _, src in pairs:
+            src.close()
+        time.sleep(0.1)  # replies still on Zenoh's threads land in queues nobody reads: harmless
+        client.close()
+        for writer in writers:
+            if writer:
+                writer.close()
+    for summary, path in zip(summaries, log_paths or [None] * len(summaries)):
+        summary["log"] = None if path is None else str(path)
+    return summaries
