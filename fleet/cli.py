@@ -450,9 +450,18 @@ def cmd_durability(args: argparse.Namespace) -> int:
 
     durability(_experiment_config(args), args.map, args.out, route=args.route, trials=args.trials, seed=args.seed,
                waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
-               max_km=args.max_km, lost_s=args.lost_s, stop_on_collision=not args.keep_going_after_collision)
+               max_km=args.max_km, lost_s=args.lost_s, stop_on_collision=not args.keep_going_after_collision,
+               max_wall_minutes=args.max_wall_minutes)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
     return 0
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from sim_fleet._soak import Chaos, main
+
+    chaos = Chaos(kill_worker_every_s=args.kill_worker_every or None, restart_scheduler_at_s=args.restart_scheduler_at)
+    return main(_config(args), args.map, robots=args.robots, duration_s=args.duration, chaos=chaos, out=args.out,
+                device=args.device, seed=args.seed)
 
 
 def cmd_fuzz(args: argparse.Namespace) -> int:
@@ -696,6 +705,22 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument("--out", type=Path, default=Path("out/loadtest"), help="results folder (default out/loadtest)")
     fleet_options(load, connect_help="use the scheduler at this endpoint instead of starting one with workers")
     load.set_defaults(func=cmd_loadtest, fleet="loadtest")
+
+    soak = commands.add_parser("soak", help="the system under load while workers and schedulers are killed",
+                               description="Router, 2 schedulers, 2 workers and simulated robots; kill -9 a worker "
+                                           "every S seconds and a scheduler once; exits 1 if a request got no "
+                                           "answer or a process crashed.")
+    soak.add_argument("--map", type=Path, required=True, help="map folder the workers load (its model renders)")
+    soak.add_argument("--robots", type=int, default=20, help="simulated robots (default 20)")
+    soak.add_argument("--duration", type=float, default=120.0, help="seconds (default 120)")
+    soak.add_argument("--kill-worker-every", type=float, default=120.0, metavar="S",
+                      help="kill -9 a worker every S seconds, restarted 1 s later (default 120; 0: never)")
+    soak.add_argument("--restart-scheduler-at", type=float, default=None, metavar="T",
+                      help="kill -9 and restart a scheduler T seconds in (default: never)")
+    soak.add_argument("--device", default="cpu", help="the workers' and cameras' Warp device (default cpu)")
+    soak.add_argument("--seed", type=int, default=0)
+    soak.add_argument("--out", type=Path, default=Path("out/soak"), help="results folder (default out/soak)")
+    soak.set_defaults(func=cmd_soak)
 
     fuzz = commands.add_parser("fuzz", help="malformed requests against a live scheduler and worker",
                                description="Send random, truncated, oversized and NaN-filled requests to a scheduler "

@@ -2,10 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from fleet import net, wire
+
+
+# How long past its deadline a request's answer is still waited for: the service's own
+# deadline_exceeded reply comes at the deadline, and then travels back.
+REPLY_MARGIN_S = 0.5
+_RETRIES = None
+_RETRIES_LOCK = threading.Lock()
+
+
+def _later(fn, *args) -> None:
+    """Runs ``fn(*args)`` on this process's retry thread: zenoh callbacks may not send gets themselves."""
+    global _RETRIES
+    with _RETRIES_LOCK:
+        if _RETRIES is None:
+            _RETRIES = ThreadPoolExecutor(1, thread_name_prefix="vgm-retry")
+    _RETRIES.submit(fn, *args)
 
 
 class SchedulerDirectory:
@@ -75,26 +93,32 @@ class LocalizationClient:
         return self.directory.key_for(self.robot_id)
 
     def localize(self, request: wire.LocalizeRequest | bytes, *, timeout_s: float = 2.0) -> wire.LocalizeReply:
-        """The reply to ``request`` (a request, or its encoded frame), or ``deadline_exceeded`` after ``timeout_s``."""
+        """The reply to ``request`` (a request, or its encoded frame), or ``no_reply`` after ``timeout_s``."""
         done, answers = threading.Event(), []
         self.localize_async(request, lambda reply: (answers.append(reply), done.set()), timeout_s=timeout_s)
-        done.wait(timeout_s + 1.0)  # the get ends at its timeout; the margin is for a stuck session
-        return answers[0] if answers else wire.LocalizeReply("deadline_exceeded",
-                                                             reason=f"no reply within {timeout_s:g} s")
+        done.wait(timeout_s + REPLY_MARGIN_S + 1.0)  # the get ends before; this is for a stuck session
+        return answers[0] if answers else wire.LocalizeReply("no_reply", reason=f"no reply within {timeout_s:g} s")
 
     def localize_async(self, request: wire.LocalizeRequest | bytes, on_reply, *, timeout_s: float = 2.0) -> None:
         """Sends ``request`` and returns at once; ``on_reply(reply)`` is called exactly once, from a
-        Zenoh thread, with the reply or a ``deadline_exceeded`` one; it must return quickly.
+        Zenoh thread, with the reply, or a ``no_reply`` one when nothing came back (the service
+        answers ``deadline_exceeded`` itself when it saw the request but ran out of time); it
+        must return quickly.
 
+        A request without a deadline gets ``timeout_s`` as its deadline, and the answer is waited
+        for :data:`REPLY_MARGIN_S` longer, so that the service's own ``deadline_exceeded`` arrives.
         A get that ends without a reply while time is left (its scheduler went away) is sent
         once more to the scheduler that serves the robot now.
         """
         import zenoh
 
+        if isinstance(request, wire.LocalizeRequest) and not request.deadline_ns:
+            # The service's deadline, so that it answers deadline_exceeded before we stop listening.
+            request = dataclasses.replace(request, deadline_ns=time.time_ns() + int(timeout_s * 1e9))
         payload = bytes(request) if isinstance(request, (bytes, bytearray)) else wire.encode_request(request)
         echo = request if isinstance(request, wire.LocalizeRequest) else None
         started = time.perf_counter()
-        ends = started + timeout_s
+        ends = started + timeout_s + REPLY_MARGIN_S
 
         def send(key: str, attempt: int) -> None:
             got = []
@@ -111,10 +135,10 @@ class LocalizationClient:
                 if not got and attempt == 0 and left > 0.05 and self.session is not None:
                     # Its token may not be gone yet: leave the silent scheduler out explicitly.
                     silent = net.scheduler_of(key) if "/scheduler/" in key else None
-                    send(self.directory.key_for(self.robot_id, exclude=(silent,)), 1)
+                    # Not from here: a get issued on Zenoh's own callback thread deadlocks.
+                    _later(send, self.directory.key_for(self.robot_id, exclude=(silent,)), 1)
                     return
-                answer = got[0] if got else wire.error_reply("deadline_exceeded",
-                                                             f"no reply within {timeout_s:g} s", echo)
+                answer = got[0] if got else wire.error_reply("no_reply", f"no reply within {timeout_s:g} s", echo)
                 answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
                 on_reply(answer)
 

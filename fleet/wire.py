@@ -97,6 +97,7 @@ STATUSES = (
     "unknown_map",
     "deadline_exceeded",
     "worker_failed",
+    "no_reply",  # never sent: what a client reports when nothing came back (the request was lost)
 )
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")

@@ -96,10 +96,27 @@ class Worker:
         self._stats_thread = threading.Thread(target=self._publish_stats, name="stats", daemon=True)
         self._stats_thread.start()
         threading.Thread(target=self._watch_maps, name="map-watch", daemon=True).start()
+        self._warm_up()
         # Announce last: the scheduler may route to us as soon as it sees the token.
         self._token = self.session.liveliness().declare_token(net.alive_key(c.fleet, c.worker_id))
         log.info("worker %s serving %s on %s", c.worker_id, ", ".join(self.matchers), c.device)
         return self
+
+    def _warm_up(self) -> None:
+        """One narrowed and one global match per map before announcing: loading the kernels takes
+        seconds, which the first robots' requests would otherwise wait for."""
+        from fleet.query import EdgeQuery, SearchWindow
+
+        for map_id, matcher in self.matchers.items():
+            h, w = matcher.db.cylinder.height, matcher.db.cylinder.width
+            rows = np.arange(64, dtype=np.int16) % h
+            offsets = (np.arange(64, dtype=np.int16) % (w // 8)).astype(np.int16)
+            x, y = matcher.db.positions[0]
+            started = time.perf_counter()
+            matcher.match([EdgeQuery(rows, offsets, 0.05, 0.0)] * 2,
+                          [SearchWindow(float(x), float(y), 0.0, 0.5, 0.3), None])
+            log.info("worker %s: map %s warmed up in %.1f s", self.config.worker_id, map_id,
+                     time.perf_counter() - started)
 
     def info(self) -> dict:
         shard = list(self.config.shard) if self.config.shard is not None else None

@@ -34,6 +34,7 @@ import socket
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -129,6 +130,7 @@ class Scheduler:
         self.routing_us: deque[float] = deque(maxlen=5000)
         self.session = None
         self.closed = threading.Event()
+        self._retries = ThreadPoolExecutor(2, thread_name_prefix="retry")
 
     def start(self) -> "Scheduler":
         c = self.config
@@ -320,7 +322,8 @@ class Scheduler:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
                     self.counts["retries"] += 1
-                    self._send(pending, part, retry)
+                    # Not from here: a get issued on Zenoh's own callback thread deadlocks.
+                    self._retries.submit(self._send, pending, part, retry)
                     return
             if got:
                 part.reply = got[0]
@@ -331,9 +334,16 @@ class Scheduler:
                     reason=f"no answer from worker(s) {', '.join(part.tried)}", **pending.echo))
             self._part_done(pending, part)
 
-        self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
-                         handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-                         timeout=max(timeout, 0.001))
+        try:
+            self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
+                             handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+                             timeout=max(timeout, 0.001))
+        except Exception as error:  # a closing session: the request still gets its one reply
+            with self.lock:
+                worker.in_flight = max(0, worker.in_flight - 1)
+            part.reply = wire.encode_reply(wire.LocalizeReply("worker_failed", reason=f"cannot forward: {error}",
+                                                              **pending.echo))
+            self._part_done(pending, part)
 
     def _part_done(self, pending: _Pending, part: _Part) -> None:
         with self.lock:
@@ -406,8 +416,12 @@ class Scheduler:
 
     def close(self) -> None:
         self.closed.set()
+        self._retries.shutdown(wait=False, cancel_futures=True)
         if self.session is not None:
-            self.session.close()
+            try:
+                self.session.close()
+            except Exception as error:  # e.g. the router went first; nothing is left to lose
+                log.warning("scheduler session did not close cleanly: %s", error)
             self.session = None
 
 

@@ -152,7 +152,7 @@ def test_a_robot_cannot_ask_for_another_robot_nor_the_workers(fleet, small_floor
     # As a client: r0's credentials asking as r1 get no answer at all.
     with LocalizationClient("r1", fleet=FLEET, session=r0) as client:
         reply = client.localize(_request(small_floor, 4, robot="r1"), timeout_s=1.5)
-    assert reply.status == "deadline_exceeded"
+    assert reply.status == "no_reply"
     # The scheduler (and probe, a scheduler identity) may ask the worker.
     assert _get(fleet["sessions"]["scheduler-probe"], net.worker_key(FLEET, "w0", "info")) == [
         net.worker_key(FLEET, "w0", "info")]
