@@ -780,6 +780,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated time cap (default 77, the paper's longest run)")
     dur.add_argument("--max-km", type=float, default=2.59, help="distance cap (default 2.59, the paper's longest)")
     dur.add_argument("--lost-s", type=float, default=30.0, help="lost this long stops the robot (default 30 s)")
+    dur.add_argument("--max-wall-minutes", type=float, default=None,
+                     help="real minutes a trial may take (a CPU budget; default none). SIGINT/SIGTERM also end "
+                          "a trial with its report")
     dur.add_argument("--keep-going-after-collision", action="store_true",
                      help="count collisions instead of stopping at the first")
     dur.set_defaults(func=cmd_durability)

@@ -28,7 +28,7 @@ import numpy as np
 
 from fleet import logs, wire
 from fleet.config import Config
-from fleet.mapdb import MapDatabase
+from fleet.mapdb import MapDatabase, Occupancy
 
 from ._kinematics import integrate, step_bodies
 from ._odometry import WheelOdometry
@@ -117,6 +117,7 @@ class Sample:
     distance_m: float  # the true path's length so far
     xy_std_m: float  # NaN while the agent has no pose
     lost: bool
+    touching: bool = False  # the body touches an obstacle (its centre is off drivable space)
 
 
 class AcceleratedRobot:
@@ -156,8 +157,10 @@ class AcceleratedRobot:
         self.control_every = max(1, round(config.ekf.odometry_hz / CONTROL_HZ))
         self.ticks = 0
         self.distance_m = 0.0
-        self.collisions = 0
+        self.collisions = 0  # steps where an obstacle started to hold the body back
         self.blocked = False
+        self.contacts = 0  # times the true centre left drivable space: the body touched an obstacle
+        self.touching = False
         self.samples: list[Sample] = []
 
     @property
@@ -174,6 +177,9 @@ class AcceleratedRobot:
         self.blocked = bool(blocked)
         self.distance_m += math.hypot(*(moved[:2] - self.truth[:2]))
         self.truth = moved
+        touching = bool(self.db.occupancy.code_at(moved[None, :2])[0] != Occupancy.DRIVABLE)
+        self.contacts += int(touching and not self.touching)
+        self.touching = touching
         # The wheels turn as the body moves: a blocked body's stall too (it may still turn in place).
         moving = self.command if not blocked else np.array([0.0, 0.0, self.command[2]])
         reading = self.odometry.measure(moving, self.dt)
@@ -189,7 +195,7 @@ class AcceleratedRobot:
         ekf = self.agent.ekf
         sample = Sample(t, self.truth.copy(), ekf.pose if ekf is not None else np.full(3, math.nan),
                         self.dead.copy(), self.distance_m, ekf.xy_std if ekf is not None else math.nan,
-                        ekf is None or ekf.lost)
+                        ekf is None or ekf.lost, self.touching)
         self.samples.append(sample)
         return sample
 

@@ -15,9 +15,12 @@ the robot's own A*.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +31,7 @@ import numpy as np
 from fleet.config import Config
 from fleet.mapdb import MapDatabase, Occupancy, open_map
 
-from ._accelerated import AcceleratedRobot, InProcessService
+from ._accelerated import CONTROL_HZ, AcceleratedRobot, InProcessService
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +80,18 @@ def geodesic_m(occupancy: Occupancy, source_xy) -> np.ndarray:
     return out
 
 
+OPEN_CLEARANCE_M = 0.6  # waypoints lie this far inside drivable space, preferably in its widely joined part
+OPEN_SHARE = 0.6  # ... unless keeping to that part shortens the A-C route below this share
+
+
 def pick_waypoints(db: MapDatabase, given: dict[str, tuple[float, float]] | None = None) -> dict[str, tuple]:
     """Waypoints ``A``, ``B``, ``C`` (those in ``given`` kept): A and C far apart along drivable routes, B far
-    from both; all at least ``min(1 m, half the widest clearance)`` from the drivable edge, all joined by A*.
+    from both, each at least ``min(OPEN_CLEARANCE_M, half the widest clearance)`` inside drivable space, and
+    all joined by A*.
+
+    They are picked in the largest part that passages that wide join (corridors and halls, not the rooms
+    behind doors, which a 0.4 m template grid cannot guide a robot through reliably), unless that part's
+    A-C route is under ``OPEN_SHARE`` of the whole floor's (a flat where every passage is a door).
 
     Raises:
         ValueError: a given waypoint is off drivable space, or A* finds no route between two of them.
@@ -87,35 +99,50 @@ def pick_waypoints(db: MapDatabase, given: dict[str, tuple[float, float]] | None
     from robot_agent._navigation import NoPath, astar
 
     occ = db.occupancy
-    given = dict(given or {})
     free = occ.codes == Occupancy.DRIVABLE
     if not free.any():
         raise ValueError(f"map {db.map_id} has no drivable cells")
     clearance = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5) * occ.resolution_m
-    candidates = free & (clearance >= min(1.0, 0.5 * float(clearance.max())))
+    candidates = free & (clearance >= min(OPEN_CLEARANCE_M, 0.5 * float(clearance.max())))
+    points, span = _far_apart(occ, candidates, given)
+    count, labels = cv2.connectedComponents(candidates.astype(np.uint8), connectivity=8)
+    if count > 2:
+        sizes = np.bincount(labels[candidates])
+        largest = labels == int(np.argmax(sizes[1:]) + 1)
+        open_points, open_span = _far_apart(occ, largest, given)
+        if open_span >= OPEN_SHARE * span:
+            points = open_points
+    for a, b in (("A", "C"), ("B", "C"), ("A", "B")):
+        try:
+            astar(occ, points[a], points[b])
+        except NoPath as error:
+            raise ValueError(f"waypoints {a} and {b}: {error}") from None
+    return {name: (round(points[name][0], 3), round(points[name][1], 3)) for name in sorted(points)}
+
+
+def _far_apart(occupancy: Occupancy, candidates: np.ndarray, given: dict | None) -> tuple[dict, float]:
+    """A, C at the ends of the longest route among ``candidates`` (a double sweep), B farthest from both
+    (given ones kept); and the A-C route length."""
+    points = dict(given or {})
     cells = np.argwhere(candidates)
-    xy = occ.cell2world(cells)
+    xy = occupancy.cell2world(cells)
 
     def farthest(score: np.ndarray) -> tuple[float, float]:
         values = score[cells[:, 0], cells[:, 1]]
         values = np.where(np.isfinite(values), values, -np.inf)
         return tuple(float(v) for v in xy[int(np.argmax(values))])
 
-    if "A" not in given:
+    if "A" not in points:
         seed = xy[int(np.argmin(np.linalg.norm(xy - xy.mean(axis=0), axis=1)))]
-        given["A"] = farthest(geodesic_m(occ, seed))
-    from_a = geodesic_m(occ, given["A"])
-    if "C" not in given:
-        given["C"] = farthest(from_a)
-    from_c = geodesic_m(occ, given["C"])
-    if "B" not in given:
-        given["B"] = farthest(np.minimum(from_a, from_c))
-    for a, b in (("A", "C"), ("B", "C"), ("A", "B")):
-        try:
-            astar(occ, given[a], given[b])
-        except NoPath as error:
-            raise ValueError(f"waypoints {a} and {b}: {error}") from None
-    return {name: (round(given[name][0], 3), round(given[name][1], 3)) for name in sorted(given)}
+        points["A"] = farthest(geodesic_m(occupancy, seed))
+    from_a = geodesic_m(occupancy, points["A"])
+    if "C" not in points:
+        points["C"] = farthest(from_a)
+    from_c = geodesic_m(occupancy, points["C"])
+    if "B" not in points:
+        points["B"] = farthest(np.minimum(from_a, from_c))
+    c = occupancy.world2cell(np.asarray(points["C"])[None])[0]
+    return points, float(from_a[c[0], c[1]])
 
 
 def start_pose(db: MapDatabase, here, towards) -> tuple[float, float, float]:
@@ -141,6 +168,7 @@ class StopRules:
     no_path_s: float = 10.0  # A* finds no route from the fused pose this long
     stuck_s: float = 60.0  # moved under 0.5 m this long while localized
     stop_on_collision: bool = False
+    max_wall_s: float = math.inf  # real seconds this drive may take (a CPU budget)
 
 
 def drive(robot: AcceleratedRobot, legs: list[tuple[str, tuple[float, float]]], rules: StopRules, *,
@@ -148,9 +176,31 @@ def drive(robot: AcceleratedRobot, legs: list[tuple[str, tuple[float, float]]], 
     """Visits ``legs`` in order (over and over when ``loop``) until all are reached or a rule stops it.
 
     Returns the cause (``arrived``, ``lost``, ``collision``, ``no_path``, ``stuck``, ``time_cap``,
-    ``distance_cap``), the legs reached and the time each was reached.
+    ``distance_cap``, ``wall_cap``, or ``interrupted`` by SIGINT or SIGTERM), the legs reached and the time
+    each was reached.
     """
+    with _interruptible() as interrupted:
+        return _drive(robot, legs, rules, loop, progress, interrupted)
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """A flag that SIGINT and SIGTERM set (in the main thread), so a long drive ends with its report."""
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = {sig: signal.signal(sig, lambda *_: flag.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _drive(robot, legs, rules: StopRules, loop: bool, progress, interrupted: threading.Event) -> dict:
     agent = robot.agent
+    wall_start = time.perf_counter()
     leg = 0
     agent.set_goals([legs[0][1]])
     reached: list[tuple[str, float, float]] = []
@@ -187,6 +237,10 @@ def drive(robot: AcceleratedRobot, legs: list[tuple[str, tuple[float, float]]], 
             cause = "distance_cap"
         elif t >= rules.max_s:
             cause = "time_cap"
+        elif interrupted.is_set():
+            cause = "interrupted"
+        elif time.perf_counter() - wall_start >= rules.max_wall_s:
+            cause = "wall_cap"
         if progress is not None and (t >= next_progress or cause):
             progress(robot, sample, len(reached))
             next_progress = t + 10.0
@@ -224,7 +278,7 @@ def errors(robot: AcceleratedRobot) -> dict[str, np.ndarray]:
     return {"t": np.array([x.t for x in s]), "distance": np.array([x.distance_m for x in s]), "truth": truth,
             "fused_xy": np.hypot(*(fused[:, :2] - truth[:, :2]).T), "fused_yaw": yaw(fused),
             "odometry_xy": np.hypot(*(dead[:, :2] - truth[:, :2]).T), "odometry_yaw": yaw(dead),
-            "lost": np.array([x.lost for x in s], bool)}
+            "lost": np.array([x.lost for x in s], bool), "touching": np.array([x.touching for x in s], bool)}
 
 
 def error_stats(xy: np.ndarray, yaw: np.ndarray) -> dict:
@@ -243,19 +297,20 @@ def summary(robot: AcceleratedRobot, result: dict, wall_s: float) -> dict:
     e = errors(robot)
     stats = robot.agent.stats
     d = robot.agent.ekf.diagnostics if robot.agent.ekf is not None else None
-    match_ms = np.array(robot.service.match_ms[-max(stats.requests, 1):] or [math.nan])
+    match_ms = robot.service.match_ms[-stats.requests:] if stats.requests else []
     return {
         **result,
         "distance_m": float(robot.distance_m), "time_s": float(robot.t), "time_min": float(robot.t / 60.0),
         "fused": error_stats(e["fused_xy"], e["fused_yaw"]),
         "odometry_only": error_stats(e["odometry_xy"], e["odometry_yaw"]),
-        "lost_s": float(e["lost"].sum() / 10.0),
-        "collisions": int(robot.collisions), "requests": stats.requests, "replies": dict(stats.replies),
+        "lost_s": float(e["lost"].sum() / CONTROL_HZ),
+        "collisions": int(robot.collisions), "contacts": int(robot.contacts),
+        "requests": stats.requests, "replies": dict(stats.replies),
         "skipped_frames": stats.skipped_frames, "fixes_accepted": stats.fixes_accepted,
         "fixes_rejected": stats.fixes_rejected,
         "rejected_by": None if d is None else {"gate": d.rejected_gate, "too_old": d.rejected_too_old,
                                                "score": d.rejected_score},
-        "match_ms_median": float(np.nanmedian(match_ms)), "wall_s": float(wall_s),
+        "match_ms_median": float(np.median(match_ms)) if match_ms else None, "wall_s": float(wall_s),
         "speedup": float(robot.t / wall_s) if wall_s > 0 else None,
     }
 
@@ -307,6 +362,11 @@ def plot_error_map(db: MapDatabase, e: dict, waypoints: dict, path: Path, title:
     dots = ax.scatter(e["truth"][keep, 0], e["truth"][keep, 1], c=e["fused_xy"][keep], cmap="jet", vmin=0, vmax=top,
                       s=6, zorder=3)
     fig.colorbar(dots, ax=ax, label="x-y error of the fused pose [m]", shrink=0.8)
+    touch = e["touching"] & ~np.concatenate([[False], e["touching"][:-1]])
+    if touch.any():
+        ax.plot(e["truth"][touch, 0], e["truth"][touch, 1], "mx", ms=9, mew=2, zorder=4,
+                label="body touches an obstacle")
+        ax.legend(fontsize=8, loc="lower right")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
@@ -418,13 +478,16 @@ def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str]
             e, out / f"trial-{number}-odometry-vs-fused.png",
             f"{db.map_id}, trial {number} ({row['route']}): odometry only vs fused").name
         trials.append(row)
+        if row["cause"] == "interrupted":
+            break
     return _write_report(out, navigation_tables, experiment="navigation accuracy (paper Tables V, VI)", db=db,
                          points=points, device=device, config=config, trials=trials)
 
 
 def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", trials: int = 1, seed: int = 0,
                waypoints: dict | None = None, device: str = "cpu", max_minutes: float = 77.0,
-               max_km: float = 2.59, lost_s: float = 30.0, stop_on_collision: bool = True) -> dict:
+               max_km: float = 2.59, lost_s: float = 30.0, stop_on_collision: bool = True,
+               max_wall_minutes: float | None = None) -> dict:
     """Table VII: loops of ``route`` (there and back) until something stops the robot.
 
     Writes ``report.json``, ``tables.md`` and ``trial-N-durability.png`` to ``out``; returns the report.
@@ -437,7 +500,8 @@ def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", 
     legs = [(n, points[n]) for n in loop[1:] + loop[:1]]
     cycle_m = _route_length(db, loop + loop[:1], points)
     rules = StopRules(max_s=60.0 * max_minutes, max_m=1000.0 * max_km, lost_s=lost_s,
-                      stop_on_collision=stop_on_collision)
+                      stop_on_collision=stop_on_collision,
+                      max_wall_s=60.0 * max_wall_minutes if max_wall_minutes else math.inf)
     rows = []
     for number in range(1, trials + 1):
         robot = AcceleratedRobot(config, db, start=start_pose(db, points[names[0]], points[names[1]]),
@@ -455,8 +519,14 @@ def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", 
         row["picture"] = plot_error_compare(
             e, out / f"trial-{number}-durability.png",
             f"{db.map_id}, durability {number} ({row['route']}): stopped by {row['cause']}", against="t").name
+        row["error_map"] = plot_error_map(
+            db, e, points, out / f"trial-{number}-error-map.png",
+            f"{db.map_id}, durability {number} ({row['route']}, {row['distance_m']:.0f} m): fused x-y error").name
         rows.append(row)
-    caps = {"minutes": max_minutes, "km": max_km, "lost_s": lost_s, "stop_on_collision": stop_on_collision}
+        if row["cause"] == "interrupted":
+            break
+    caps = {"minutes": max_minutes, "km": max_km, "lost_s": lost_s, "stop_on_collision": stop_on_collision,
+            "wall_minutes": max_wall_minutes}
     return _write_report(out, durability_tables, experiment="durability (paper Table VII)", db=db, points=points,
                          device=device, config=config, trials=rows, caps=caps)
 
@@ -486,11 +556,11 @@ def navigation_tables(report: dict) -> str:
     """Tables V and VI as Markdown, ours (fused, odometry only) beside the paper's."""
     lines = [f"Table V: routes, trip distance and time ({report['map_id']}, grid {report['grid_m']:g} m)", "",
              "| trial | route | planned [m] | driven [m] | time [min] | ended | requests | fixes accepted / "
-             "rejected | skipped frames | collisions |", "|---|---|---:|---:|---:|---|---:|---:|---:|---:|"]
+             "rejected | skipped frames | collisions / contacts |", "|---|---|---:|---:|---:|---|---:|---:|---:|---:|"]
     for r in report["trials"]:
         lines.append(f"| {r['trial']} | {r['route']} | {r['planned_m']:.0f} | {r['distance_m']:.0f} | "
                      f"{r['time_min']:.1f} | {r['cause']} | {r['requests']} | {r['fixes_accepted']} / "
-                     f"{r['fixes_rejected']} | {r['skipped_frames']} | {r['collisions']} |")
+                     f"{r['fixes_rejected']} | {r['skipped_frames']} | {r['collisions']} / {r.get('contacts', '-')} |")
     lines += ["", "Table VI: pose error against the truth", "",
               "| trial | estimate | max x,y [m] | max θ [rad] | mean x,y [m] | mean θ [rad] | median x,y [m] | "
               "median θ [rad] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
@@ -510,13 +580,14 @@ def durability_tables(report: dict) -> str:
     """Table VII as Markdown, ours beside the paper's."""
     lines = [f"Table VII: durability ({report['map_id']}, grid {report['grid_m']:g} m; caps "
              f"{report['caps']['minutes']:g} min, {report['caps']['km']:g} km)", "",
-             "| trial | route | cycles | trip distance [m] | time [min] | stopped by | collisions | requests | "
-             "fixes rejected | lost [s] | median / max x,y error [m] |",
+             "| trial | route | cycles | trip distance [m] | time [min] | stopped by | collisions / contacts | "
+             "requests | fixes rejected | lost [s] | median / max x,y error [m] |",
              "|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
     for r in report["trials"]:
         lines.append(f"| {r['trial']} | {r['route']} | {r['cycles']} | {r['distance_m']:.0f} | {r['time_min']:.1f} | "
-                     f"{r['cause']} | {r['collisions']} | {r['requests']} | {r['fixes_rejected']} | "
+                     f"{r['cause']} | {r['collisions']} / {r.get('contacts', '-')} | {r['requests']} | "
+                     f"{r['fixes_rejected']} | "
                      f"{r['lost_s']:.0f} | {_f(r['fused']['median_xy_m'], 2)} / {_f(r['fused']['max_xy_m'], 2)} |")
     for trial, route, cycles, dist, minutes, why in PAPER_TABLE_VII:
-        lines.append(f"| paper {trial} | {route} | {cycles} | {dist} | {minutes} | {why} | 0 | - | - | - | - |")
+        lines.append(f"| paper {trial} | {route} | {cycles} | {dist} | {minutes} | {why} | 0 / 0 | - | - | - | - |")
     return "\n".join(lines) + "\n"

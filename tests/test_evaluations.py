@@ -137,3 +137,7 @@ def test_durability_ends_with_a_named_cause_and_its_counts(small_floor, tmp_path
     capped = durability(config, small_floor.path, tmp_path / "capped", route="A,C", waypoints=CORRIDOR,
                         max_km=0.005, seed=3)
     assert capped["trials"][0]["cause"] == "distance_cap" and capped["trials"][0]["distance_m"] >= 5.0
+    # And a CPU budget ends it with its report too.
+    budget = durability(config, small_floor.path, tmp_path / "budget", route="A,C", waypoints=CORRIDOR,
+                        max_wall_minutes=1e-6, seed=3)
+    assert budget["trials"][0]["cause"] == "wall_cap" and (tmp_path / "budget" / "report.json").is_file()
