@@ -18,9 +18,10 @@ topic                      schema                     what
 ``/truth/pose``            ``foxglove.PoseInFrame``   ground truth, when a simulator knows it
 =========================  =========================  ==============================================
 
-The writer does not chunk: each message goes to the file as it is written, and
-the file is flushed every ``flush_s`` seconds, so a process killed mid-run leaves
-a file that :func:`read_log` reads back up to about that long before the kill.
+The file is chunked and zstd-compressed, with the summary and indexes that make
+it quick to open; the chunk in progress is closed and written every ``flush_s``
+seconds, so a process killed mid-run leaves a file that :func:`read_log` reads
+back up to about that long before the kill.
 """
 
 from __future__ import annotations
@@ -120,7 +121,7 @@ class LogWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
+        self._writer = Writer(self._file, use_chunking=True, compression=CompressionType.ZSTD)
         self._writer.start(profile=profile, library="panorama-vgm")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -149,7 +150,7 @@ class LogWriter:
                                  int(time_ns), self._sequence)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         if time.monotonic() - self._flushed_at >= self._flush_s:
-            self._file.flush()
+            self._writer.flush()  # closes the chunk in progress: what a kill -9 would lose
             self._flushed_at = time.monotonic()
 
     def close(self) -> None:

@@ -58,7 +58,7 @@ def _query_at(template_index: int, yaw: float, yaw_offset: float = 0.0):
     return np.array(rows, np.int16), np.array(offsets, np.int16)
 
 
-def _write_log(path, *, truth=True, seconds=3.0, yaw_offset=0.0):
+def _write_log(path, *, truth=True, seconds=3.0, yaw_offset=0.0, flush_s=0.5):
     """A robot standing still at template 4 (2, 2) with yaw 0.5: fused poses at 10 Hz with a growing covariance,
     three requests (camera JPEG, edges); replies: ok and accepted, ok and rejected (a wrong pose), and a failure."""
     yaw = 0.5
@@ -66,7 +66,7 @@ def _write_log(path, *, truth=True, seconds=3.0, yaw_offset=0.0):
     accepted = rejected = 0
     replies = {1: (0, "ok", (2.02, 1.98, yaw)), 2: (1, "ok", (3.0, 3.0, yaw + 1.0)), 3: (2, "no_worker", None)}
     jpeg = base64.b64encode(cv2.imencode(".jpg", np.full((24, 32), 128, np.uint8))[1].tobytes()).decode()
-    with logs.LogWriter(path) as log:
+    with logs.LogWriter(path, flush_s=flush_s) as log:
         for k in range(int(seconds * 10)):
             t = int(k * 1e8)
             if k in (5, 15, 25):
@@ -199,7 +199,7 @@ def test_an_empty_log_gives_the_map_alone(tmp_path):
 
 
 def test_a_truncated_log_draws_what_it_holds(tmp_path):
-    path = _write_log(tmp_path / "cut.mcap")
+    path = _write_log(tmp_path / "cut.mcap", flush_s=0.0)  # a chunk per message, as a long run has many
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     rrd = rerun_view.save(tmp_path / "cut.rrd", [path])
