@@ -201,7 +201,9 @@ class RobotAgent:
         if reply.status != "ok" or reply.pose is None:
             return False
         capture_s = reply.capture_time_ns / 1e9
-        if self.ekf is None:
+        if self.ekf is None or self.ekf.lost:
+            # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
+            # a global answer must be clear on its own, and then it starts the filter afresh.
             if reply.score < self.min_global_score or (reply.ambiguity or 0.0) > self.max_global_ambiguity:
                 return False  # another place looks the same: wait for a clearer view
             self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
