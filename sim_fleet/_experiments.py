@@ -394,7 +394,10 @@ def plot_error_compare(e: dict, path: Path, title: str, *, against: str = "dista
         axis.grid(True, alpha=0.3)
     if e["lost"].any():
         top.fill_between(e[against], 0, 1, where=e["lost"], color="0.8", transform=top.get_xaxis_transform(),
-                         label="lost (no pose trusted)")
+                         label="lost (no pose trusted; the robot stands)")
+        for axis in (top, bottom):  # on a distance axis a lost robot's span is a line: mark where it began
+            for x in e[against][e["lost"] & ~np.concatenate([[False], e["lost"][:-1]])]:
+                axis.axvline(x, color="0.5", ls="--", lw=0.8)
     top.legend(fontsize=8, loc="upper left")
     bottom.set_xlabel("distance driven [m]" if against == "distance" else "time [s]")
     top.set_title(title)
