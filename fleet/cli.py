@@ -440,7 +440,7 @@ def cmd_navigate_eval(args: argparse.Namespace) -> int:
 
     navigate_eval(_experiment_config(args), args.map, args.out, routes=args.route, seed=args.seed,
                   waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
-                  logs=args.logs)
+                  logs=args.logs, camera_preset=args.camera)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
     return 0
 
@@ -451,7 +451,7 @@ def cmd_durability(args: argparse.Namespace) -> int:
     durability(_experiment_config(args), args.map, args.out, route=args.route, trials=args.trials, seed=args.seed,
                waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
                max_km=args.max_km, lost_s=args.lost_s, stop_on_collision=not args.keep_going_after_collision,
-               max_wall_minutes=args.max_wall_minutes)
+               max_wall_minutes=args.max_wall_minutes, camera_preset=args.camera)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
     return 0
 
@@ -757,6 +757,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--device", default="cpu", help="Warp device of the matcher and camera (default cpu)")
         p.add_argument("--set", type=_setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
                        help="override one configuration key, e.g. sim.reply_latency_s=0.5 (repeatable)")
+        p.add_argument("--camera", default=None, metavar="PRESET",
+                       help="simulated camera preset: plain, realistic or busy (default: map_camera's, realistic)")
 
     nav = commands.add_parser("navigate-eval", help="the paper's navigation accuracy (Tables V, VI; Figs. 9, 10)",
                               description="Drive routes between waypoints in accelerated time (in-process matcher, "

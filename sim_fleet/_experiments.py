@@ -417,7 +417,7 @@ def _parse_route(text: str) -> list[str]:
     return names
 
 
-def _setup(config: Config, map_dir: Path, waypoints, device: str):
+def _setup(config: Config, map_dir: Path, waypoints, device: str, camera_preset: str | None):
     from ._camera import map_camera
 
     db = open_map(map_dir)
@@ -425,7 +425,7 @@ def _setup(config: Config, map_dir: Path, waypoints, device: str):
     started = time.perf_counter()
     service = InProcessService(db.path, device=device, latency_s=config.sim.reply_latency_s,
                                global_latency_s=config.sim.global_reply_latency_s)
-    camera = map_camera(db, device=device)
+    camera = map_camera(db, device=device, options=camera_preset)
     print(f"map {db.map_id}: {db.template_count} templates at {db.grid_m:g} m, loaded in "
           f"{time.perf_counter() - started:.0f} s; waypoints " +
           ", ".join(f"{n} ({x:.1f}, {y:.1f})" for n, (x, y) in points.items()), flush=True)
@@ -444,7 +444,7 @@ def _route_length(db: MapDatabase, names: list[str], points: dict) -> float:
 
 def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str] | None = None, seed: int = 0,
                   waypoints: dict | None = None, device: str = "cpu", max_minutes: float | None = None,
-                  logs: bool = False) -> dict:
+                  logs: bool = False, camera_preset: str | None = None) -> dict:
     """Tables V and VI, Figs. 9 and 10: one trial per route (default the paper's A,C / A,C / A,C,A).
 
     Writes ``report.json``, ``tables.md`` and per trial ``trial-N-error-map.png`` and
@@ -452,7 +452,7 @@ def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str]
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    db, points, service, camera = _setup(config, map_dir, waypoints, device)
+    db, points, service, camera = _setup(config, map_dir, waypoints, device, camera_preset)
     trials = []
     for number, text in enumerate(routes or ["A,C", "A,C", "A,C,A"], start=1):
         names = _parse_route(text)
@@ -484,20 +484,21 @@ def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str]
         if row["cause"] == "interrupted":
             break
     return _write_report(out, navigation_tables, experiment="navigation accuracy (paper Tables V, VI)", db=db,
-                         points=points, device=device, config=config, trials=trials)
+                         points=points, device=device, config=config, trials=trials,
+                         camera_preset=_preset_name(camera_preset))
 
 
 def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", trials: int = 1, seed: int = 0,
                waypoints: dict | None = None, device: str = "cpu", max_minutes: float = 77.0,
                max_km: float = 2.59, lost_s: float = 30.0, stop_on_collision: bool = True,
-               max_wall_minutes: float | None = None) -> dict:
+               max_wall_minutes: float | None = None, camera_preset: str | None = None) -> dict:
     """Table VII: loops of ``route`` (there and back) until something stops the robot.
 
     Writes ``report.json``, ``tables.md`` and ``trial-N-durability.png`` to ``out``; returns the report.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    db, points, service, camera = _setup(config, map_dir, waypoints, device)
+    db, points, service, camera = _setup(config, map_dir, waypoints, device, camera_preset)
     names = _parse_route(route)
     loop = names + names[-2:0:-1]  # B,C -> B C (B); A,B,C -> A B C B (A)
     legs = [(n, points[n]) for n in loop[1:] + loop[:1]]
@@ -531,7 +532,14 @@ def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", 
     caps = {"minutes": max_minutes, "km": max_km, "lost_s": lost_s, "stop_on_collision": stop_on_collision,
             "wall_minutes": max_wall_minutes}
     return _write_report(out, durability_tables, experiment="durability (paper Table VII)", db=db, points=points,
-                         device=device, config=config, trials=rows, caps=caps)
+                         device=device, config=config, trials=rows, caps=caps,
+                         camera_preset=_preset_name(camera_preset))
+
+
+def _preset_name(preset) -> str:
+    from ._camera import DEFAULT_PRESET
+
+    return DEFAULT_PRESET if preset is None else str(preset)
 
 
 def _write_report(out: Path, tables, *, experiment: str, db: MapDatabase, points: dict, device: str, config: Config,
