@@ -204,8 +204,10 @@ class RobotAgent:
         if self.ekf is None or self.ekf.lost:
             # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
             # a global answer must be clear on its own, and then it starts the filter afresh.
-            if reply.score < self.min_global_score or (reply.ambiguity or 0.0) > self.max_global_ambiguity:
-                return False  # another place looks the same: wait for a clearer view
+            least = self.min_global_score if self.ekf is None else max(self.min_global_score,
+                                                                       self.config.ekf.min_fix_score)
+            if reply.score < least or (reply.ambiguity or 0.0) > self.max_global_ambiguity:
+                return False  # a poor match, or another place looks the same: wait for a clearer view
             self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
             return True
         if reply.score is not None and reply.score < self.config.ekf.min_fix_score:
