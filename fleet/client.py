@@ -96,6 +96,8 @@ class LocalizationClient:
         """The reply to ``request`` (a request, or its encoded frame), or ``no_reply`` after ``timeout_s``."""
         done, answers = threading.Event(), []
         self.localize_async(request, lambda reply: (answers.append(reply), done.set()), timeout_s=timeout_s)
+        if isinstance(request, wire.LocalizeRequest) and request.deadline_ns:
+            timeout_s = max(timeout_s, (request.deadline_ns - time.time_ns()) / 1e9)
         done.wait(timeout_s + REPLY_MARGIN_S + 1.0)  # the get ends before; this is for a stuck session
         return answers[0] if answers else wire.LocalizeReply("no_reply", reason=f"no reply within {timeout_s:g} s")
 
@@ -105,8 +107,8 @@ class LocalizationClient:
         answers ``deadline_exceeded`` itself when it saw the request but ran out of time); it
         must return quickly.
 
-        A request without a deadline gets ``timeout_s`` as its deadline, and the answer is waited
-        for :data:`REPLY_MARGIN_S` longer, so that the service's own ``deadline_exceeded`` arrives.
+        A request without a deadline gets ``timeout_s`` as its deadline (one with a deadline is
+        waited for until then instead), and the answer is waited for :data:`REPLY_MARGIN_S` longer, so that the service's own ``deadline_exceeded`` arrives.
         A get that ends without a reply while time is left (its scheduler went away) is sent
         once more to the scheduler that serves the robot now.
         """
@@ -115,6 +117,8 @@ class LocalizationClient:
         if isinstance(request, wire.LocalizeRequest) and not request.deadline_ns:
             # The service's deadline, so that it answers deadline_exceeded before we stop listening.
             request = dataclasses.replace(request, deadline_ns=time.time_ns() + int(timeout_s * 1e9))
+        elif isinstance(request, wire.LocalizeRequest):
+            timeout_s = max(0.05, (request.deadline_ns - time.time_ns()) / 1e9)  # the request's own deadline
         payload = bytes(request) if isinstance(request, (bytes, bytearray)) else wire.encode_request(request)
         echo = request if isinstance(request, wire.LocalizeRequest) else None
         started = time.perf_counter()

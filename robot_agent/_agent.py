@@ -16,6 +16,7 @@ import base64
 import logging
 import math
 import queue
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -30,6 +31,9 @@ from ._navigation import DwaPlanner, Limits, NoPath, astar
 from ._query import Camera, TooFewEdges, edge_query
 
 log = logging.getLogger(__name__)
+
+NARROWED_DEADLINE_S = 2.0  # a request's deadline on the wall clock (the service answers deadline_exceeded)
+GLOBAL_DEADLINE_S = 8.0
 
 
 @dataclass
@@ -111,7 +115,9 @@ class RobotAgent:
             camera={"width": c.width, "height": c.height, "fx": float(c.matrix[0, 0]), "fy": float(c.matrix[1, 1]),
                     "cx": float(c.matrix[0, 2]), "cy": float(c.matrix[1, 2]),
                     "distortion": [float(v) for v in c.distortion]},
-            yaw_offset_rad=query.yaw_offset_rad, window=window)
+            yaw_offset_rad=query.yaw_offset_rad, window=window,
+            # A global search reads every template: seconds on a CPU worker, not the narrowed ~10 ms.
+            deadline_ns=time.time_ns() + int((NARROWED_DEADLINE_S if window is not None else GLOBAL_DEADLINE_S) * 1e9))
         self.seq += 1
         self.in_flight = True
         self.last_request_s = time_s
