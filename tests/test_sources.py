@@ -178,7 +178,9 @@ def test_vgm_sim_and_a_zenoh_agent_as_processes(small_floor, service, tmp_path):
     robot0, robot1 = world_summary["robots"]
     assert robot0["commands"] >= 60 and robot0["distance_m"] > 1.0, world_summary  # collisions: 0-2 measured
     assert robot1["commands"] == 0 and robot1["distance_m"] == 0.0  # nobody drives it: it stays put
-    assert world_summary["bad_commands"] == 0 and world_summary["published"]["frames"] >= 2 * 8
+    # Both robots get every frame the agent saw (the world falls behind the wall clock on a busy CPU,
+    # so not a fixed 2 x 8: 14 once in CI).
+    assert world_summary["bad_commands"] == 0 and world_summary["published"]["frames"] >= 2 * summary["frames"]
     assert (tmp_path / "robot-0.mcap").stat().st_size > 0
 
 
