@@ -76,6 +76,14 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+def serves(stats_by_scheduler: dict[str, dict], *, workers: int, schedulers: int = 1) -> bool:
+    """True when at least ``schedulers`` schedulers' latest stats each list ``workers`` workers
+    holding their maps: the service is up."""
+    seen = [sum(1 for w in stats.get("workers", {}).values() if w["maps"])
+            for stats in list(stats_by_scheduler.values())]
+    return len(seen) >= schedulers and min(seen, default=0) >= workers
+
+
 class Service:
     """Schedulers and workers started as processes for a run, and a session to reach them.
 
@@ -110,11 +118,7 @@ class Service:
         self._sub = self.session.declare_subscriber(net.scheduler_stats_key(fleet), on_stats)
         deadline = time.monotonic() + 180
 
-        def ready() -> bool:
-            seen = [sum(1 for w in stats.get("workers", {}).values() if w["maps"]) for stats in self.stats.values()]
-            return len(seen) == schedulers and min(seen) >= workers
-
-        while not ready():
+        while not serves(self.stats, workers=workers, schedulers=schedulers):
             if time.monotonic() > deadline or any(p.poll() is not None for p in self.procs):
                 self.close()
                 raise RuntimeError(f"the schedulers did not see {workers} workers (stats: {self.stats})")

@@ -29,7 +29,7 @@ from fleet import net
 from fleet.config import Config
 from fleet.mapdb import open_map
 
-from ._loadtest import free_endpoint
+from ._loadtest import free_endpoint, serves
 
 
 @dataclass
@@ -113,8 +113,7 @@ def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
-            ready = [sum(1 for w in s["workers"].values() if w["maps"]) for s in list(seen.values())]
-            if len(ready) >= schedulers and min(ready) >= workers:
+            if serves(seen, workers=workers, schedulers=schedulers):
                 return
             processes.check()
             time.sleep(0.2)

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 from fleet.config import load_config
 from robot_agent._play import replay
 from sim_fleet._drive import run
-from zenoh_procs import REPO, free_port, spawn, wait_for_workers
+from zenoh_procs import REPO, one_worker_service
 
 
 @pytest.fixture(scope="module")
@@ -20,16 +20,8 @@ def small_map(small_floor):
 
 @pytest.fixture(scope="module")
 def service_one(small_map):
-    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "agent"
-    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
-             spawn(["worker", "--id", "w0", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])]
-    try:
-        wait_for_workers(endpoint, fleet, 1)
-        yield endpoint, fleet
-    finally:
-        for proc in procs:
-            proc.terminate()
-            proc.wait(timeout=30)
+    with one_worker_service(small_map.path, "agent") as service:
+        yield service
 
 
 def test_a_simulated_robot_localizes_drives_logs_and_replays(small_map, service_one, tmp_path):

@@ -16,7 +16,7 @@ from fleet import net, wire
 from fleet.config import load_config
 from robot_agent._query import Camera
 from robot_agent._sources import VideoSource, ZenohSource, map_reference_camera, run_live
-from zenoh_procs import REPO, VGM, free_port, spawn, stop, wait_for_workers
+from zenoh_procs import REPO, VGM, free_port, one_worker_service
 
 FPS, SECONDS = 5.0, 10.0
 START = np.array([20.0, 10.4, 0.0])  # the corridor of the built-in floor
@@ -30,14 +30,8 @@ def walk(t):
 
 @pytest.fixture(scope="module")
 def service(small_floor):
-    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "sources"
-    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
-             spawn(["worker", "--id", "w0", "--map", str(small_floor.path), "--connect", endpoint, "--fleet", fleet])]
-    try:
-        wait_for_workers(endpoint, fleet, 1)
-        yield endpoint, fleet
-    finally:
-        stop(procs)
+    with one_worker_service(small_floor.path, "sources") as service:
+        yield service
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,11 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from fleet import net
+from sim_fleet._loadtest import serves
 
 REPO = Path(__file__).resolve().parents[1]
 VGM = [sys.executable, "-m", "fleet.cli", "-q"]
@@ -51,11 +53,23 @@ def wait_for_workers(endpoint, fleet, count, timeout=90.0, *, schedulers=1, zeno
     deadline = time.monotonic() + timeout
     try:
         while time.monotonic() < deadline:
-            ready = [sum(1 for w in stats["workers"].values() if w["maps"]) >= count for stats in list(seen.values())]
-            if len(ready) >= schedulers and all(ready):
+            if serves(seen, workers=count, schedulers=schedulers):
                 return
             time.sleep(0.1)
         raise TimeoutError(f"{schedulers} scheduler(s) did not see {count} workers within {timeout} s: {seen}")
     finally:
         sub.undeclare()
         session.close()
+
+
+@contextmanager
+def one_worker_service(map_path, fleet):
+    """A scheduler and one worker (``w0``) on a free loopback port: yields ``(endpoint, fleet)``."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
+             spawn(["worker", "--id", "w0", "--map", str(map_path), "--connect", endpoint, "--fleet", fleet])]
+    try:
+        wait_for_workers(endpoint, fleet, 1)
+        yield endpoint, fleet
+    finally:
+        stop(procs)
