@@ -460,8 +460,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
     from sim_fleet._soak import Chaos, main
 
     chaos = Chaos(kill_worker_every_s=args.kill_worker_every or None, restart_scheduler_at_s=args.restart_scheduler_at)
-    return main(_config(args), args.map, robots=args.robots, duration_s=args.duration, chaos=chaos, out=args.out,
-                device=args.device, seed=args.seed)
+    return main(_experiment_config(args), args.map, robots=args.robots, duration_s=args.duration, chaos=chaos,
+                out=args.out, device=args.device, seed=args.seed)
 
 
 def cmd_fuzz(args: argparse.Namespace) -> int:
@@ -719,6 +719,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="kill -9 and restart a scheduler T seconds in (default: never)")
     soak.add_argument("--device", default="cpu", help="the workers' and cameras' Warp device (default cpu)")
     soak.add_argument("--seed", type=int, default=0)
+    soak.add_argument("--set", type=_setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
+                      help="override one configuration key of the robots, e.g. ekf.odometry_hz=10 (repeatable)")
     soak.add_argument("--out", type=Path, default=Path("out/soak"), help="results folder (default out/soak)")
     soak.set_defaults(func=cmd_soak)
 

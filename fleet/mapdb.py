@@ -71,6 +71,19 @@ class Occupancy:
         y = self.origin_xy[1] + (cells[:, 0] + 0.5) * self.resolution_m
         return np.stack([x, y], axis=1)
 
+    def sample(self, grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``grid`` (a float32 image shaped like ``codes``) at world points ``x``, ``y`` (both (M, K)),
+        the value of the cell each point falls in, 0 beyond the grid; (M, K) float32.
+
+        One OpenCV call, for the many points a planner checks: remap's nearest neighbour rounds, so
+        a coordinate half a cell lower gives :meth:`world2cell`'s floor.
+        """
+        import cv2
+
+        col = ((np.asarray(x) - self.origin_xy[0]) / self.resolution_m - 0.5).astype(np.float32)
+        row = ((np.asarray(y) - self.origin_xy[1]) / self.resolution_m - 0.5).astype(np.float32)
+        return cv2.remap(grid, col, row, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
     def code_at(self, xy: np.ndarray) -> np.ndarray:
         """(N,) the code at world points; OUTSIDE beyond the grid."""
         cells = self.world2cell(xy)

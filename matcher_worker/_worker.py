@@ -3,9 +3,15 @@
 Zenoh runs a queryable's callbacks one at a time on one thread, so the callback
 only stamps the query and queues it. One batching thread takes what arrives
 within ``batch_window_ms`` (or ``max_batch`` requests), checks each request,
-scores all of a map's requests in one :meth:`Matcher.match` and replies to each.
-A request that cannot be served gets a reply with its status and reason; no
-request takes the process down.
+scores all of a map's narrowed requests in one :meth:`Matcher.match` and
+replies to each. A request that cannot be served gets a reply with its status
+and reason; no request takes the process down.
+
+Global requests (no search window) read every template: half a second on a CPU
+against a millisecond for a narrowed one. They wait in a backlog of their own,
+and between two batches of narrowed work the thread runs at most
+``global_batch`` of them, so a lost robot's search never holds up the tracking
+of the others. The backlog is bounded too (``queue_bound``).
 
 Stopping (SIGTERM or :meth:`Worker.stop`): the liveliness token goes first, so
 the scheduler sends nothing new; queued work is finished and answered; then
@@ -50,6 +56,7 @@ class WorkerConfig:
     max_batch: int = 64
     batch_window_ms: float = 2.0
     queue_bound: int = 256
+    global_batch: int | None = None  # globals run between narrowed batches (default: 1 on a CPU, else max_batch)
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
     shard: tuple[float, float, float, float] | None = None  # serve only this x0, y0, x1, y1 box of each map
     verify: bool = True  # check the templates' SHA-256 on load (reads every byte once)
@@ -76,6 +83,8 @@ class Worker:
             self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits)
             log.info("worker %s holds map %s (%d templates)", config.worker_id, db.map_id, db.template_count)
         self.inbox: queue.Queue = queue.Queue(maxsize=config.queue_bound)
+        self.backlog: deque = deque()  # (query, received, request) of global requests, oldest first
+        self.global_batch = config.global_batch or (1 if config.device == "cpu" else config.max_batch)
         self.stopping = threading.Event()
         self.done = threading.Event()
         self.latencies_ms: deque[float] = deque(maxlen=2000)
@@ -149,14 +158,14 @@ class Worker:
 
     def _serve(self) -> None:
         window = self.config.batch_window_ms / 1e3
-        while not (self.stopping.is_set() and self.inbox.empty()):
-            try:
-                first = self.inbox.get(timeout=0.05)
+        while not (self.stopping.is_set() and self.inbox.empty() and not self.backlog):
+            batch = []
+            try:  # with globals waiting, take only what is already here
+                batch.append(self.inbox.get(timeout=0 if self.backlog else 0.05))
             except queue.Empty:
-                continue
-            batch = [first]
+                pass
             until = time.perf_counter() + window
-            while len(batch) < self.config.max_batch:
+            while batch and len(batch) < self.config.max_batch:
                 left = until - time.perf_counter()
                 if left <= 0:
                     break
@@ -164,19 +173,39 @@ class Worker:
                     batch.append(self.inbox.get(timeout=left))
                 except queue.Empty:
                     break
-            self.in_flight = len(batch)
-            try:
-                self._process(batch)
-            except Exception as error:  # a bug must not leave askers waiting or kill the worker
-                log.exception("batch failed")
-                for query, _ in batch:
-                    self._reply(query, wire.error_reply("worker_failed", f"{type(error).__name__}: {error}"))
-            self.in_flight = 0
+            if batch:
+                self._guarded(self._process, batch, [query for query, _ in batch])
+            if self.backlog:
+                jobs = [self.backlog.popleft() for _ in range(min(self.global_batch, len(self.backlog)))]
+                self._guarded(self._match_globals, jobs, [query for query, _, _ in jobs])
         self.done.set()
+
+    def _guarded(self, work, jobs, queries) -> None:
+        """``work(jobs)``; if it fails, every one of ``queries`` is answered ``worker_failed``."""
+        self.in_flight = len(queries)
+        try:
+            work(jobs)
+        except Exception as error:  # a bug must not leave askers waiting or kill the worker
+            log.exception("batch failed")
+            for query in queries:
+                self._reply(query, wire.error_reply("worker_failed", f"{type(error).__name__}: {error}"))
+        self.in_flight = 0
+
+    def _match_globals(self, jobs) -> None:
+        """Global requests from the backlog: those past their deadline are answered so, the rest matched."""
+        now_ns = time.time_ns()
+        due = []
+        for query, received, request in jobs:
+            if request.deadline_ns and now_ns > request.deadline_ns:
+                self._reply(query, wire.error_reply("deadline_exceeded", "the deadline passed while global "
+                                                    "searches ahead of it ran", request))
+            else:
+                due.append((query, received, request))
+        self._match_and_reply(due)
 
     def _process(self, batch) -> None:
         self.counts["batches"] += 1
-        by_map: dict[str, list] = {}
+        narrowed = []
         now_ns = time.time_ns()
         for query, received in batch:
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -201,7 +230,21 @@ class Worker:
                     "bad_request", f"edges outside map {request.map_id}'s {cylinder.height} x {cylinder.width} "
                     "cylinder", request))
                 continue
-            by_map.setdefault(request.map_id, []).append((query, received, request))
+            if request.window is not None:
+                narrowed.append((query, received, request))
+            elif len(self.backlog) >= self.config.queue_bound:
+                self.counts["rejected"] += 1
+                self._reply(query, wire.error_reply("overloaded", f"worker {self.config.worker_id} has "
+                                                    f"{len(self.backlog)} global searches waiting", request))
+            else:
+                self.backlog.append((query, received, request))
+        self._match_and_reply(narrowed)
+
+    def _match_and_reply(self, jobs) -> None:
+        """One :meth:`Matcher.match` per map over ``jobs`` ``(query, received, request)``, and the replies."""
+        by_map: dict[str, list] = {}
+        for job in jobs:
+            by_map.setdefault(job[2].map_id, []).append(job)
         for map_id, jobs in by_map.items():
             started = time.perf_counter()
             results = self.matchers[map_id].match([r.query() for _, _, r in jobs], [r.window for _, _, r in jobs],
@@ -235,6 +278,7 @@ class Worker:
         latencies = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
         p50, p95, p99 = np.percentile(latencies, [50, 95, 99])
         return {"worker_id": self.config.worker_id, "maps": sorted(self.matchers), "queue": self.inbox.qsize(),
+                "global_backlog": len(self.backlog),
                 "in_flight": self.in_flight, "queue_bound": self.config.queue_bound, **self.counts,
                 "p50_ms": float(p50), "p95_ms": float(p95), "p99_ms": float(p99), "time_ns": time.time_ns()}
 

@@ -39,6 +39,7 @@ GLOBAL_DEADLINE_S = 8.0
 @dataclass
 class AgentStats:
     requests: int = 0
+    global_requests: int = 0  # of the requests, those without a search window (no pose, or lost)
     replies: dict[str, int] = field(default_factory=dict)
     skipped_frames: int = 0
     fixes_accepted: int = 0
@@ -122,6 +123,7 @@ class RobotAgent:
         self.in_flight = True
         self.last_request_s = time_s
         self.stats.requests += 1
+        self.stats.global_requests += window is None
         if self.log:
             jpeg = cv2.imencode(".jpg", frame)[1].tobytes()
             self.log.write("/camera/image", t_ns, {"timestamp": logs.stamp(t_ns), "frame_id": "camera",

@@ -17,6 +17,13 @@ one fix does not jerk the pose.
 All times are seconds on the robot's clock (capture times of frames, and the
 times the filter is stepped to).
 
+Odometry samples between two prediction steps are fused as one update, when the
+state is next read: odometry observes the present's velocities linearly, so k
+samples ``z_i`` with noise ``R_i`` are exactly one sample of their
+information-weighted mean with noise ``(sum R_i^-1)^-1``. At 50 Hz odometry and
+10 Hz prediction this is a fifth of the updates of the 300-dimensional stack,
+with the same result.
+
 Covariance ellipse warnings: after every step the x-y covariance's 95 % ellipse is
 checked; when its semi-major axis first grows beyond ``ellipse_warning_m`` (default:
 the lost bound ``lost_xy_std_m``, which the ellipse crosses before sqrt(C_xx + C_yy)
@@ -100,10 +107,10 @@ class DelayedEkf:
         self.time_s = float(time_s)
         state = np.zeros(N)
         state[[X, Y, THETA]] = pose[0], pose[1], wrap_angle(pose[2])
-        self.state = np.tile(state, self.slots)
+        self._state = np.tile(state, self.slots)
         single = np.diag([pose_std[0] ** 2, pose_std[1] ** 2, pose_std[2] ** 2, 0.5**2, 0.5**2, 0.5**2])
         # The past slots start as copies of the present: fully correlated.
-        self.covariance = np.kron(np.ones((self.slots, self.slots)), single)
+        self._covariance = np.kron(np.ones((self.slots, self.slots)), single)
         self.gate = float(chi2.ppf(config.gate_probability, 3))
         self.queue: list[_QueuedFix] = []
         self.diagnostics = EkfDiagnostics()
@@ -115,30 +122,77 @@ class DelayedEkf:
         self._ellipse_armed = True
         self._ellipse_logged_s = -math.inf
         self._q = models.process_noise(self.dt, config.process_accel_std, config.process_yaw_accel_std)
-        self._twist_noise = np.eye(3) * config.odometry_velocity_std**2
+        self._twist_information = np.eye(3) / config.odometry_velocity_std**2
+        # The odometry model is linear: its casadi Jacobian is the same at every state, so it is taken once.
+        self._twist_h = models.twist_observation(np.zeros(N))[1]
+        # Odometry not yet fused: sums of R_i^-1 and of R_i^-1 z_i (see the module docstring).
+        self._odometry_information = np.zeros((3, 3))
+        self._odometry_weighted = np.zeros(3)
+        self._present_cache: tuple[np.ndarray, np.ndarray] | None = None
+
+    # The stack is fused with pending odometry whenever it is read, inside the class or out.
+
+    @property
+    def state(self) -> np.ndarray:
+        """(6 K,) the stacked states, present first."""
+        self._fuse_odometry()
+        return self._state
+
+    @state.setter
+    def state(self, value: np.ndarray) -> None:
+        self._state = value
+        self._present_cache = None
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(6 K, 6 K) their joint covariance."""
+        self._fuse_odometry()
+        return self._covariance
+
+    @covariance.setter
+    def covariance(self, value: np.ndarray) -> None:
+        self._covariance = value
+        self._present_cache = None
 
     # --- the present -----------------------------------------------------------------------------
+
+    def _present(self) -> tuple[np.ndarray, np.ndarray]:
+        """(6,) state and (6, 6) covariance of the present, with the odometry not fused yet: that update's
+        rows for the present alone, so reading the pose (10 Hz per robot) never touches the whole stack."""
+        if self._present_cache is None:
+            x, p = self._state[:N].copy(), self._covariance[:N, :N].copy()
+            if self._odometry_information.any():
+                noise, twist = self._pending_odometry()
+                h = self._twist_h
+                s = h @ p @ h.T + noise
+                gain = np.linalg.solve(s, h @ p).T  # P H' S^-1 of the present, (6, 3)
+                x += gain @ (twist - h @ x)
+                x[THETA] = wrap_angle(x[THETA])
+                p -= gain @ s @ gain.T
+            self._present_cache = (x, p)
+        return self._present_cache
 
     @property
     def pose(self) -> np.ndarray:
         """(3,) current ``x, y, theta``."""
-        return self.state[[X, Y, THETA]].copy()
+        return self._present()[0][[X, Y, THETA]]
 
     @property
     def velocity(self) -> np.ndarray:
         """(3,) current body ``vx, vy, omega``."""
-        return self.state[[VX, VX + 1, OMEGA]].copy()
+        return self._present()[0][[VX, VX + 1, OMEGA]]
 
     @property
     def pose_covariance(self) -> np.ndarray:
         """(3, 3) current covariance of ``x, y, theta``."""
         idx = [X, Y, THETA]
-        return self.covariance[np.ix_(idx, idx)].copy()
+        return self._present()[1][np.ix_(idx, idx)]
 
     @property
     def xy_std(self) -> float:
         """sqrt(C_xx + C_yy) of the current pose: the radius Eq. 20 adds."""
-        return math.sqrt(max(self.covariance[X, X] + self.covariance[Y, Y], 0.0))
+        p = self._present()[1]
+        return math.sqrt(max(p[X, X] + p[Y, Y], 0.0))
 
     @property
     def lost(self) -> bool:
@@ -149,16 +203,16 @@ class DelayedEkf:
     def covariance_ellipse(self, probability: float = ELLIPSE_PROBABILITY) -> tuple[float, float, float]:
         """The x-y confidence ellipse of the current pose: ``(semi-major m, semi-minor m, angle rad)``,
         the angle of the major axis from +x."""
-        values, vectors = np.linalg.eigh(self.covariance[:2, :2])
+        values, vectors = np.linalg.eigh(self._present()[1][:2, :2])
         scale = math.sqrt(float(chi2.ppf(probability, 2)))
         major, minor = (scale * math.sqrt(max(float(v), 0.0)) for v in values[::-1])
         return major, minor, math.atan2(vectors[1, 1], vectors[0, 1])
 
     def search_window(self) -> SearchWindow:
         """The narrowed search of Eq. 20 around the current pose."""
-        c = self.config
-        return SearchWindow(float(self.state[X]), float(self.state[Y]), float(self.state[THETA]),
-                            c.window_base_m + self.xy_std, c.window_base_rad + math.sqrt(self.covariance[THETA, THETA]))
+        c, (x, p) = self.config, self._present()
+        return SearchWindow(float(x[X]), float(x[Y]), float(x[THETA]),
+                            c.window_base_m + self.xy_std, c.window_base_rad + math.sqrt(p[THETA, THETA]))
 
     # --- prediction ------------------------------------------------------------------------------
 
@@ -170,7 +224,9 @@ class DelayedEkf:
         p = self.covariance
         moved = np.empty_like(p)
         moved[N:, N:] = p[:-N, :-N]
-        moved[:N, :N] = a @ p[:N, :N] @ a.T + self._q
+        present = a @ p[:N, :N] @ a.T
+        # Exactly symmetric, as the rest of the stack stays (the updates subtract W' W).
+        moved[:N, :N] = 0.5 * (present + present.T) + self._q
         moved[:N, N:] = a @ p[:N, :-N]
         moved[N:, :N] = moved[:N, N:].T
         self.covariance = moved
@@ -184,7 +240,7 @@ class DelayedEkf:
 
     def _check_ellipse(self) -> None:
         """Warns once when the 95 % ellipse grows beyond the bound; armed again once it shrinks."""
-        c = self.covariance
+        c = self._present()[1]
         # The larger eigenvalue of the 2 x 2 block, in closed form: this runs every step.
         half_trace, det = 0.5 * (c[0, 0] + c[1, 1]), c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
         largest = half_trace + math.sqrt(max(half_trace * half_trace - det, 0.0))
@@ -218,9 +274,26 @@ class DelayedEkf:
         twist = np.asarray(twist, np.float64)
         if twist.shape != (3,) or not np.all(np.isfinite(twist)):
             raise ValueError(f"twist must be 3 finite numbers, got {twist}")
-        noise = self._twist_noise if std is None else np.eye(3) * std**2
-        predicted, h = models.twist_observation(self.state[:N])
-        self._update(0, twist - predicted, h, noise)
+        if std is not None and not (math.isfinite(std) and std > 0):
+            raise ValueError(f"odometry std must be a positive number, got {std}")
+        information = self._twist_information if std is None else np.eye(3) / std**2
+        self._odometry_information += information
+        self._odometry_weighted += information @ twist
+        self._present_cache = None
+
+    def _pending_odometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3, 3) noise and (3,) twist of the odometry not fused yet, as one sample."""
+        noise = np.linalg.inv(self._odometry_information)
+        return noise, noise @ self._odometry_weighted
+
+    def _fuse_odometry(self) -> None:
+        """One update of the stack with the odometry received since the last (see the module docstring)."""
+        if not self._odometry_information.any():
+            return
+        noise, twist = self._pending_odometry()
+        self._odometry_information = np.zeros((3, 3))
+        self._odometry_weighted = np.zeros(3)
+        self._update(0, twist - self._twist_h @ self._state[:N], self._twist_h, noise)
 
     def update_pose(self, pose, capture_time_s: float, *, covariance=None) -> bool:
         """A VGM fix ``[x, y, theta]`` captured at ``capture_time_s``; True if accepted.
@@ -296,13 +369,16 @@ class DelayedEkf:
     def _update(self, slot: int, residual: np.ndarray, h_slot: np.ndarray, noise: np.ndarray) -> None:
         """EKF update of the whole stack with an observation of one slot (``h_slot`` is (m, 6))."""
         cols = self._cols(slot)
-        p_ht = self.covariance[:, cols] @ h_slot.T  # (6K, m)
+        p_ht = self._covariance[:, cols] @ h_slot.T  # (6K, m)
         s = h_slot @ p_ht[cols] + noise
-        gain = np.linalg.solve(s, p_ht.T).T  # P H' S^-1
-        self.state = self.state + gain @ residual
-        self.covariance = self.covariance - gain @ p_ht.T
-        self.covariance = 0.5 * (self.covariance + self.covariance.T)
-        self.state[THETA::N] = wrap_angle(self.state[THETA::N])
+        # With S = L L' and W = L^-1 H P: the gain is W' L^-1 and P H' S^-1 H P is W' W, which numpy
+        # computes as an exactly symmetric product, subtracted in place (the stack is 6K x 6K).
+        chol = np.linalg.cholesky(s)
+        w = np.linalg.solve(chol, p_ht.T)  # (m, 6K)
+        self._state = self._state + w.T @ np.linalg.solve(chol, residual)
+        self._covariance -= w.T @ w
+        self._state[THETA::N] = wrap_angle(self._state[THETA::N])
+        self._present_cache = None
 
 
 def allowed_speed(ekf: DelayedEkf, max_speed: float) -> float:

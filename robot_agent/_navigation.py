@@ -20,59 +20,86 @@ import numpy as np
 
 from fleet.mapdb import Occupancy
 
-_MOVES = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0),
-          (-1, -1, math.sqrt(2)), (-1, 1, math.sqrt(2)), (1, -1, math.sqrt(2)), (1, 1, math.sqrt(2))]
-
 
 class NoPath(ValueError):
     """Start or goal is not drivable, or no drivable route joins them."""
 
 
 def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
-    """The shortest 8-connected route over drivable cells, (K, 2) world points from start to goal.
+    """A short 8-connected route over drivable cells, (K, 2) world points from ``start_xy`` to ``goal_xy``.
+
+    The search runs on cells twice the occupancy's size, each drivable where all four of its cells
+    are (a quarter of the cells, so a quarter of the time: a fleet's robots replan at every goal);
+    the DWA follows the route a metre ahead, so it needs no finer one. Where that grid has no route
+    (a passage narrower than a coarse cell, or start or goal too near a wall), the search runs on
+    the occupancy itself. Diagonal steps never cut a blocked corner.
 
     Raises:
         NoPath: start or goal off drivable space, or not connected.
     """
     free = occupancy.codes == Occupancy.DRIVABLE
-    start = tuple(int(v) for v in occupancy.world2cell(np.asarray(start_xy, np.float64)[None])[0])
-    goal = tuple(int(v) for v in occupancy.world2cell(np.asarray(goal_xy, np.float64)[None])[0])
+    start_xy, goal_xy = np.asarray(start_xy, np.float64)[:2], np.asarray(goal_xy, np.float64)[:2]
+    start, goal = (tuple(int(v) for v in occupancy.world2cell(xy[None])[0]) for xy in (start_xy, goal_xy))
     rows, cols = free.shape
-    for name, (r, c) in (("start", start), ("goal", goal)):
+    for name, (r, c), xy in (("start", start, start_xy), ("goal", goal, goal_xy)):
         if not (0 <= r < rows and 0 <= c < cols and free[r, c]):
-            raise NoPath(f"{name} {start_xy if name == 'start' else goal_xy} is not on drivable space")
+            raise NoPath(f"{name} {tuple(xy)} is not on drivable space")
+    coarse = free[: rows // 2 * 2, : cols // 2 * 2].reshape(rows // 2, 2, cols // 2, 2).all(axis=(1, 3))
+    cells = _search(coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2))
+    if cells is not None:
+        centres = occupancy.cell2world(2 * cells + 0.5)  # coarse (r, c) -> the middle of its four cells
+    else:
+        cells = _search(free, start, goal)
+        if cells is None:
+            raise NoPath(f"no drivable route from {tuple(start_xy)} to {tuple(goal_xy)}")
+        centres = occupancy.cell2world(cells)
+    return np.concatenate([start_xy[None], centres, goal_xy[None]])
 
-    def heuristic(r, c):  # octile distance: exact on an empty 8-connected grid
-        dr, dc = abs(r - goal[0]), abs(c - goal[1])
-        return (dr + dc) + (math.sqrt(2) - 2) * min(dr, dc)
 
-    cost = np.full(free.shape, np.inf)
-    parent = np.full(free.shape + (2,), -1, np.int32)
-    cost[start] = 0.0
-    frontier = [(heuristic(*start), 0.0, start)]
+def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> np.ndarray | None:
+    """A* with the octile heuristic over a (R, C) bool grid: the (K, 2) cells from ``start`` to ``goal``,
+    or None if either is blocked or they are not joined."""
+    rows, cols = passable.shape
+    for r, c in (start, goal):
+        if not (0 <= r < rows and 0 <= c < cols and passable[r, c]):
+            return None
+    # Plain Python over flat cell indices of a grid with a blocked border: numpy's per-element
+    # indexing would triple the time of this loop.
+    width = cols + 2
+    open_cell = np.pad(passable, 1).ravel().tolist()
+    source, target = (start[0] + 1) * width + start[1] + 1, (goal[0] + 1) * width + goal[1] + 1
+    goal_r, goal_c = divmod(target, width)
+    straight = [(-width, 0, 0), (width, 0, 0), (-1, 0, 0), (1, 0, 0)]
+    diagonal = [(-width - 1, -width, -1), (-width + 1, -width, 1), (width - 1, width, -1), (width + 1, width, 1)]
+    root2, octile = math.sqrt(2), math.sqrt(2) - 2
+    cost = {source: 0.0}
+    parent = {source: source}
+    frontier = [(0.0, 0.0, source)]
     while frontier:
-        _, g, (r, c) = heapq.heappop(frontier)
-        if (r, c) == goal:
+        _, g, cell = heapq.heappop(frontier)
+        if cell == target:
             break
-        if g > cost[r, c]:
+        if g > cost[cell]:
             continue
-        for dr, dc, step in _MOVES:
-            nr, nc = r + dr, c + dc
-            if not (0 <= nr < rows and 0 <= nc < cols and free[nr, nc]):
-                continue
-            if dr and dc and not (free[r + dr, c] and free[r, c + dc]):  # no corner cutting
-                continue
-            ng = g + step
-            if ng < cost[nr, nc]:
-                cost[nr, nc] = ng
-                parent[nr, nc] = (r, c)
-                heapq.heappush(frontier, (ng + heuristic(nr, nc), ng, (nr, nc)))
-    if not np.isfinite(cost[goal]):
-        raise NoPath(f"no drivable route from {start_xy} to {goal_xy}")
-    cells = [goal]
-    while cells[-1] != start:
-        cells.append(tuple(parent[cells[-1]]))
-    return occupancy.cell2world(np.array(cells[::-1]))
+        for moves, step in ((straight, 1.0), (diagonal, root2)):
+            for offset, side_a, side_b in moves:
+                near = cell + offset
+                if not open_cell[near] or (side_a and not (open_cell[cell + side_a] and open_cell[cell + side_b])):
+                    continue
+                ng = g + step
+                if ng < cost.get(near, math.inf):
+                    cost[near] = ng
+                    parent[near] = cell
+                    r, c = divmod(near, width)
+                    dr, dc = abs(r - goal_r), abs(c - goal_c)  # octile distance: exact on an empty grid
+                    heapq.heappush(frontier, (ng + dr + dc + octile * min(dr, dc), ng, near))
+    if target not in cost:
+        return None
+    path = [target]
+    while path[-1] != source:
+        path.append(parent[path[-1]])
+    flat = np.array(path[::-1])
+    return np.stack([flat // width - 1, flat % width - 1], axis=1)
 
 
 @dataclass(frozen=True)
@@ -103,15 +130,17 @@ class DwaPlanner:
         self.horizon_s = horizon_s
         self.samples = samples
         free = (occupancy.codes == Occupancy.DRIVABLE).astype(np.uint8)
-        self.clearance_m = cv2.distanceTransform(free, cv2.DIST_L2, 5) * occupancy.resolution_m
+        self.clearance_m = cv2.distanceTransform(free, cv2.DIST_L2, 5) * occupancy.resolution_m  # float32
 
     def window(self, velocity) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The reachable ``vx``, ``vy``, ``omega`` samples from the current body ``velocity``."""
         lim, dt = self.limits, self.period_s
         vx, vy, w = velocity
+        spread = np.linspace(-dt, dt, self.samples)
 
         def axis(v, accel, bound):
-            return np.unique(np.clip(np.linspace(v - accel * dt, v + accel * dt, self.samples), -bound, bound))
+            clipped = np.clip(v + accel * spread, -bound, bound)
+            return clipped[np.concatenate([[True], np.diff(clipped) > 0])]  # sorted: drop the clipped repeats
 
         return axis(vx, lim.max_accel, lim.max_speed), axis(vy, lim.max_accel, lim.max_speed), \
             axis(w, lim.max_yaw_accel, lim.max_yaw_rate)
@@ -126,17 +155,18 @@ class DwaPlanner:
         cap = lim.max_speed if speed_limit is None else min(max(speed_limit, 0.0), lim.max_speed)
         vxs, vys, ws = self.window(velocity)
         candidates = np.stack(np.meshgrid(vxs, vys, ws, indexing="ij"), axis=-1).reshape(-1, 3)
-        speed = np.hypot(candidates[:, 0], candidates[:, 1])
-        candidates, speed = candidates[speed <= lim.max_speed + 1e-9], speed[speed <= lim.max_speed + 1e-9]
         x, y, theta = (float(v) for v in pose)
         target = self._lookahead(np.array([x, y]), route)
         steps = max(1, int(round(self.horizon_s / self.period_s)))
-        paths = self._roll(x, y, theta, candidates, steps)  # (M, steps, 3)
-        clearance = self._clearance(paths)  # (M,), -inf where a roll-out leaves drivable space
+        xs, ys = (a.reshape(len(candidates), steps) for a in self._roll(x, y, theta, vxs, vys, ws, steps))
+        speed = np.hypot(candidates[:, 0], candidates[:, 1])
+        reachable = speed <= lim.max_speed + 1e-9
+        candidates, speed, xs, ys = candidates[reachable], speed[reachable], xs[reachable], ys[reachable]
+        clearance = self._clearance(xs, ys)  # (M,), -inf where a roll-out leaves drivable space
         safe = np.isfinite(clearance)
         if not safe.any():
             return self.brake(velocity)
-        progress = np.linalg.norm(np.array([x, y]) - target) - np.linalg.norm(paths[:, -1, :2] - target, axis=1)
+        progress = math.hypot(x - target[0], y - target[1]) - np.hypot(xs[:, -1] - target[0], ys[:, -1] - target[1])
         score = (2.0 * progress + 0.3 * np.minimum(clearance, 1.0) + 0.1 * speed
                  - 10.0 * np.maximum(0.0, speed - cap))
         score[~safe] = -np.inf
@@ -159,21 +189,18 @@ class DwaPlanner:
         along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ahead, axis=0), axis=1))])
         return ahead[min(int(np.searchsorted(along, distance)), len(ahead) - 1)]
 
-    def _roll(self, x, y, theta, candidates: np.ndarray, steps: int) -> np.ndarray:
-        """(M, steps, 3) poses of each (M, 3) body-velocity candidate held for ``steps`` periods."""
+    def _roll(self, x, y, theta, vxs, vys, ws, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """World x and y, each (VX, VY, W, steps), of every velocity of the grid ``vxs x vys x ws`` held
+        for ``steps`` periods. The heading depends on omega alone, so the trigonometry is done once per omega."""
         t = np.arange(1, steps + 1) * self.period_s
-        vx, vy, w = (candidates[:, i : i + 1] for i in range(3))
-        th = theta + w * t  # heading at each step
-        dx = (vx * np.cos(th) - vy * np.sin(th)) * self.period_s
-        dy = (vx * np.sin(th) + vy * np.cos(th)) * self.period_s
-        return np.stack([x + np.cumsum(dx, axis=1), y + np.cumsum(dy, axis=1), th], axis=-1)
+        heading = theta + ws[:, None] * t  # (W, steps)
+        cos_sum = np.cumsum(np.cos(heading), axis=1) * self.period_s
+        sin_sum = np.cumsum(np.sin(heading), axis=1) * self.period_s
+        vx, vy = vxs[:, None, None, None], vys[None, :, None, None]
+        return x + vx * cos_sum - vy * sin_sum, y + vx * sin_sum + vy * cos_sum
 
-    def _clearance(self, paths: np.ndarray) -> np.ndarray:
-        """(M,) the least clearance along each roll-out; -inf if it leaves drivable space."""
-        cells = self.occupancy.world2cell(paths[..., :2].reshape(-1, 2))
-        rows, cols = self.clearance_m.shape
-        inside = (cells[:, 0] >= 0) & (cells[:, 0] < rows) & (cells[:, 1] >= 0) & (cells[:, 1] < cols)
-        values = np.full(len(cells), -np.inf)
-        values[inside] = self.clearance_m[cells[inside, 0], cells[inside, 1]]
-        values[values <= 0] = -np.inf
-        return values.reshape(paths.shape[:2]).min(axis=1)
+    def _clearance(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """(M,) the least clearance along each roll-out (``xs``, ``ys``: (M, steps)); -inf if it leaves
+        drivable space (beyond the grid too)."""
+        least = self.occupancy.sample(self.clearance_m, xs, ys).min(axis=1)
+        return np.where(least > 0, least, -np.inf)

@@ -323,8 +323,11 @@ class Scheduler:
                 if retry is not None:
                     self.counts["retries"] += 1
                     # Not from here: a get issued on Zenoh's own callback thread deadlocks.
-                    self._retries.submit(self._send, pending, part, retry)
-                    return
+                    try:
+                        self._retries.submit(self._send, pending, part, retry)
+                        return
+                    except RuntimeError:  # shut down: this scheduler is closing, answer as things stand
+                        pass
             if got:
                 part.reply = got[0]
             else:

@@ -99,6 +99,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
         e = np.array(err) if err else np.array([math.nan])
         summaries.append({
             "robot_id": spec.robot_id, "seconds": seconds, "requests": agent.stats.requests,
+            "global_requests": agent.stats.global_requests,
             "replies": agent.stats.replies, "skipped_frames": agent.stats.skipped_frames,
             "fixes_accepted": agent.stats.fixes_accepted, "fixes_rejected": agent.stats.fixes_rejected,
             "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -30,6 +31,8 @@ from fleet.config import Config
 from fleet.mapdb import open_map
 
 from ._loadtest import free_endpoint, serves
+
+TIMELINE_EVERY_S = 10.0
 
 
 @dataclass
@@ -50,7 +53,17 @@ class Processes:
     killed: list[tuple[float, str]] = field(default_factory=list)
     crashes: list[tuple[str, int]] = field(default_factory=list)
     down: set[str] = field(default_factory=set)  # killed on purpose, not started again yet
+    cpu_s: dict[str, float] = field(default_factory=dict)  # CPU seconds by name, over all its lives
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def _count_cpu(self, name: str) -> None:
+        """Adds the CPU time of ``name``'s current process (read from /proc: Linux only) to ``cpu_s``."""
+        try:
+            fields = Path(f"/proc/{self.procs[name].pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            return
+        ticks = int(fields[11]) + int(fields[12])  # utime, stime
+        self.cpu_s[name] = self.cpu_s.get(name, 0.0) + ticks / os.sysconf("SC_CLK_TCK")
 
     def start(self, name: str) -> None:
         with self.lock:
@@ -60,6 +73,7 @@ class Processes:
     def kill(self, name: str, now_s: float) -> None:
         with self.lock:
             self.down.add(name)
+            self._count_cpu(name)
             self.procs[name].send_signal(signal.SIGKILL)
             self.procs[name].wait(timeout=30)
             self.killed.append((now_s, name))
@@ -75,6 +89,9 @@ class Processes:
 
     def stop(self) -> None:
         """Workers and schedulers first, the router they talk through last."""
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                self._count_cpu(name)
         order = sorted(self.procs.items(), key=lambda item: item[0] == "router")
         for group in ([p for n, p in order if n != "router"], [p for n, p in order if n == "router"]):
             for proc in group:
@@ -171,6 +188,9 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
         print(f"soak: router, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
         wait_until_served(processes)
 
+        # Cumulative counts every TIMELINE_EVERY_S simulated seconds, from the start.
+        timeline: list[dict] = [{"t_s": 0.0, "wall_s": 0.0, "sent": 0, "answers": {}, "median_error_m": None}]
+
         def progress(t, agents, truths):
             schedule.tick(t)
             processes.check()
@@ -179,24 +199,36 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
                 for status, n in a.stats.replies.items():
                     replies[status] = replies.get(status, 0) + n
             errors = [math.hypot(*(a.ekf.pose[:2] - p[:2])) for a, p in zip(agents, truths) if a.ekf is not None]
+            if t + 1e-6 >= TIMELINE_EVERY_S * len(timeline):
+                timeline.append({"t_s": round(t, 1), "wall_s": round(time.monotonic() - wall_start, 1),
+                                 "sent": sum(a.stats.requests for a in agents), "answers": dict(replies),
+                                 "median_error_m": round(float(np.median(errors)), 3) if errors else None})
             print(f"\r  {t:5.0f} / {duration_s:.0f} s  {sum(a.stats.requests for a in agents)} requests  "
                   f"{replies.get('ok', 0)} ok  {replies.get('no_reply', 0)} lost  kills {len(processes.killed)}  "
                   f"crashes {len(processes.crashes)}  median error {np.median(errors) if errors else math.nan:.2f} m ",
                   end="", flush=True)
 
+        wall_start, cpu_start = time.monotonic(), os.times()
         summaries = simulate(config, db.path, specs, seconds=duration_s, connect=[processes.endpoint],
                              fleet=processes.fleet, device=device, seed=seed, progress=progress)
+        wall_s, cpu = time.monotonic() - wall_start, os.times()
         print()
         processes.check()
     finally:
         schedule.finish()
         processes.stop()
     report = summarize(summaries, processes, robots=robots, duration_s=duration_s, chaos=chaos)
+    report["wall_s"] = round(wall_s, 1)
+    report["timeline"] = timeline
+    report["cpu_s"] = {"robots": round(cpu.user + cpu.system - cpu_start.user - cpu_start.system, 1),
+                       **{name: round(v, 1) for name, v in sorted(processes.cpu_s.items())}}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "robots.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    plot_timeline(report, out / "soak.png")
     print(f"{report['sent']} requests: {report['answered_by_status']}; lost {report['lost']}; "
           f"kills {len(report['kills'])}; crashes {report['crashes']}; collisions {report['collisions']}; "
           f"x-y error median {report['localization_error']['median_m']:.2f} m")
-    print(f"report: {out / 'report.json'}")
+    print(f"report: {out / 'report.json'}, per robot: {out / 'robots.json'}, timeline: {out / 'soak.png'}")
     return 1 if report["lost"] or report["crashes"] else 0
 
 
@@ -209,6 +241,7 @@ def summarize(summaries: list[dict], processes: Processes, *, robots: int, durat
     medians = np.array([s["median_xy_error_m"] for s in summaries], float)
     return {
         "robots": robots, "duration_s": duration_s, "chaos": vars(chaos), "sent": sent,
+        "global_requests": sum(s["global_requests"] for s in summaries),
         "answered": sum(n for status, n in statuses.items() if status != "no_reply"),
         "answered_by_status": {k: v for k, v in statuses.items() if k != "no_reply"},
         "lost": statuses.get("no_reply", 0),
@@ -222,3 +255,38 @@ def summarize(summaries: list[dict], processes: Processes, *, robots: int, durat
                                else math.nan,
                                "max_m": float(max(s["max_xy_error_m"] for s in summaries))},
     }
+
+
+def plot_timeline(report: dict, path: Path) -> Path:
+    """Answers per second by status and the robots' median x-y error over the soak, with its kills."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["timeline"]
+    fig, (rate_ax, error_ax) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, height_ratios=(2, 1))
+    if len(rows) >= 2:
+        t = np.array([r["t_s"] for r in rows])
+        mid, dt = 0.5 * (t[1:] + t[:-1]), np.diff(t)
+        statuses = sorted({s for r in rows for s in r["answers"]}, key=lambda s: (s != "ok", s))
+        for status in statuses:
+            counts = np.array([r["answers"].get(status, 0) for r in rows], float)
+            rate_ax.plot(mid, np.diff(counts) / dt, label="lost (no answer)" if status == "no_reply" else status,
+                         lw=1.5 if status == "ok" else 1.0)
+        sent = np.array([r["sent"] for r in rows], float)
+        rate_ax.plot(mid, np.diff(sent) / dt, "k:", lw=1, label="sent")
+        error_ax.plot(t, [np.nan if r["median_error_m"] is None else r["median_error_m"] for r in rows], "C0")
+    for kill in report["kills"]:
+        for ax in (rate_ax, error_ax):
+            ax.axvline(kill["at_s"], color="C3" if kill["process"].startswith("w") else "C4", lw=0.6, alpha=0.6)
+    rate_ax.set_ylabel("per second (robots' clock)")
+    rate_ax.set_title(f"{report['robots']} robots, {report['duration_s']:.0f} s: {report['sent']:,} sent, "
+                      f"{report['lost']} lost, {report['crashes']} crashes (lines: worker kills red, scheduler violet)")
+    rate_ax.legend(loc="center right", fontsize=8)
+    error_ax.set_ylabel("median x-y error [m]")
+    error_ax.set_xlabel("simulated s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

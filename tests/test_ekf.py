@@ -71,6 +71,32 @@ def test_matches_a_plain_numpy_ekf_without_delay():
         np.testing.assert_allclose(ekf.covariance, plain.p, atol=1e-9)
 
 
+def test_odometry_between_steps_fused_as_one_update_matches_one_update_per_sample():
+    config = _config(delay_slots=1, pose_smoothing_steps=1, gate_probability=0.999999)
+    ekf, plain = DelayedEkf(config, [1.0, 2.0, 0.3], time_s=0.0), PlainEkf(config, [1.0, 2.0, 0.3])
+    rng = np.random.default_rng(1)
+    for k in range(30):
+        ekf.step()
+        plain.step()
+        for _ in range(5):  # 50 Hz odometry, 10 Hz steps; some samples with their own noise
+            twist = np.array([0.4, -0.1, 0.3]) + rng.normal(0, 0.05, 3)
+            std = None if rng.random() < 0.5 else float(rng.uniform(0.1, 1.5))
+            ekf.update_twist(twist, std=std)
+            plain.update(twist, [3, 4, 5], np.eye(3) * (config.odometry_velocity_std if std is None else std) ** 2)
+            # The present as read between steps, before the stack is updated.
+            np.testing.assert_allclose(np.r_[ekf.pose, ekf.velocity], plain.x, atol=1e-9)
+            np.testing.assert_allclose(ekf.pose_covariance, plain.p[:3, :3], atol=1e-9)
+        if k % 10 == 9:
+            fix = plain.x[:3] + rng.normal(0, 0.05, 3)
+            assert ekf.update_pose(fix, ekf.time_s)
+            plain.update(fix, [0, 1, 2], np.diag([config.vgm_xy_std_m**2] * 2 + [config.vgm_yaw_std_rad**2]))
+        np.testing.assert_allclose(ekf.state, plain.x, atol=1e-9)
+        np.testing.assert_allclose(ekf.covariance, plain.p, atol=1e-9)
+        np.testing.assert_array_equal(ekf.covariance, ekf.covariance.T)
+    with pytest.raises(ValueError, match="std"):
+        ekf.update_twist([0.0, 0.0, 0.0], std=0.0)
+
+
 def _drive(ekf, *, seconds, delay_s, fix_std, rng, apply_delay=True, outlier_at=None, yaw0=0.0, omega=0.3):
     """Drives a circle at 0.5 m/s; 50 Hz odometry, 1 Hz fixes that arrive ``delay_s`` late.
     Returns the mean x-y error of the filter over the run (after the first second)."""

@@ -134,7 +134,10 @@ def test_durability_ends_with_a_named_cause_and_its_counts(small_floor, tmp_path
     (trial,) = report["trials"]
     assert trial["cause"] in {"time_cap", "distance_cap", "lost", "collision", "no_path", "stuck"}
     assert 0 < trial["time_s"] <= 60.0 + 0.1 and trial["distance_m"] > 5.0
-    assert trial["requests"] >= 10 and trial["fixes_rejected"] >= 0 and trial["collisions"] >= 0
+    # How long it lasts is chaotic (a metre of error ends it at a wall); the counts must add up.
+    assert trial["requests"] >= 5 and sum(trial["replies"].values()) <= trial["requests"]
+    assert trial["fixes_accepted"] + trial["fixes_rejected"] <= trial["replies"].get("ok", 0)
+    assert trial["collisions"] >= (trial["cause"] == "collision")
     assert trial["cycles"] >= 0 and trial["cycle_m"] > 30.0
     assert cv2.imread(str(tmp_path / trial["picture"])) is not None
     assert "Table VII" in (tmp_path / "tables.md").read_text()

@@ -32,12 +32,63 @@ def test_astar_routes_across_the_floor_through_drivable_cells(floor_occupancy):
     route = astar(occ, start, goal)
     assert np.allclose(route[0], start) and np.allclose(route[-1], goal)
     assert np.all(occ.drivable_at(route))
+    # Every step drivable along its length, not only at its ends.
+    along = route[:-1, None] + np.linspace(0, 1, 9)[None, :, None] * np.diff(route, axis=0)[:, None]
+    assert np.all(occ.drivable_at(along.reshape(-1, 2)))
     steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
-    assert np.all(steps <= occ.resolution_m * math.sqrt(2) + 1e-9)  # 8-connected
+    assert np.all(steps <= 2 * occ.resolution_m * math.sqrt(2) + 1e-9)  # 8-connected on cells of twice the size
     length = steps.sum()
     assert np.linalg.norm(goal - start) <= length < 3 * np.linalg.norm(goal - start)
     with pytest.raises(NoPath, match="not on drivable"):
         astar(occ, start, (-100.0, -100.0))
+
+
+def _fine_optimum(occ, start, goal):
+    """The shortest 8-connected route length on the occupancy's own cells (no corner cutting), by
+    scipy's Dijkstra: the reference for A*."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    free = np.pad(occ.codes == Occupancy.DRIVABLE, 1)  # a blocked border: no move leaves the grid
+    rows, cols = free.shape
+    inner = np.arange(rows * cols).reshape(rows, cols)[1:-1, 1:-1]
+    src, dst, weight = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):  # the other four are these reversed
+        ok = free[1:-1, 1:-1] & free[1 + dr:rows - 1 + dr, 1 + dc:cols - 1 + dc]
+        if dr and dc:
+            ok &= free[1 + dr:rows - 1 + dr, 1:-1] & free[1:-1, 1 + dc:cols - 1 + dc]
+        src.append(inner[ok])
+        dst.append(inner[ok] + dr * cols + dc)
+        weight.append(np.full(ok.sum(), math.hypot(dr, dc)))
+    graph = coo_matrix((np.concatenate(weight), (np.concatenate(src), np.concatenate(dst))), shape=(rows * cols,) * 2)
+    (r0, c0), (r1, c1) = occ.world2cell(np.array([start, goal])) + 1
+    return dijkstra(graph.tocsr(), directed=False, indices=r0 * cols + c0)[r1 * cols + c1] * occ.resolution_m
+
+
+def test_astar_routes_are_within_a_few_percent_of_the_shortest(floor_occupancy):
+    occ = floor_occupancy
+    rng = np.random.default_rng(3)
+    cells = np.argwhere(occ.codes == Occupancy.DRIVABLE)
+    xy = occ.cell2world(cells)
+    for _ in range(4):
+        start, goal = xy[rng.integers(len(xy))], xy[rng.integers(len(xy))]
+        length = np.linalg.norm(np.diff(astar(occ, start, goal), axis=0), axis=1).sum()
+        shortest = _fine_optimum(occ, start, goal)
+        assert shortest - 1e-9 <= length <= 1.08 * shortest + 4 * occ.resolution_m
+
+
+def test_astar_takes_a_passage_too_narrow_for_the_coarse_grid():
+    codes = np.full((40, 41), Occupancy.DRIVABLE, np.uint8)
+    codes[20, :] = Occupancy.OBSTACLE  # a wall across the floor ...
+    codes[19:22, 21] = Occupancy.DRIVABLE  # ... with a gap one cell wide (and no coarse cell all drivable in it)
+    occ = Occupancy(codes, (0.0, 0.0), 0.05)
+    route = astar(occ, (0.3, 0.3), (1.8, 1.8))
+    assert np.all(occ.drivable_at(route))
+    crossing = route[np.argmin(np.abs(route[:, 1] - 1.025))]
+    assert occ.world2cell(crossing[None])[0, 1] == 21
+    codes[20, 21] = Occupancy.OBSTACLE
+    with pytest.raises(NoPath, match="no drivable route"):
+        astar(Occupancy(codes, (0.0, 0.0), 0.05), (0.3, 0.3), (1.8, 1.8))
 
 
 def test_dwa_never_commands_past_the_limits(floor_occupancy):

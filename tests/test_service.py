@@ -235,6 +235,38 @@ def test_overload_answers_at_once_and_keeps_accepted_latency_bounded(small_map):
         scheduler.close()
 
 
+def test_narrowed_requests_do_not_wait_behind_global_searches(small_map):
+    """One worker, eight global searches queued, then ten narrowed requests: the narrowed ones are
+    answered between the globals (each a few hundred ms on a CPU), not after all of them."""
+    from scheduler import Scheduler, SchedulerConfig
+
+    endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "lanes"
+    scheduler = Scheduler(SchedulerConfig(fleet=fleet, listen=(endpoint,))).start()
+    worker = spawn(["worker", "--id", "w", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])
+    try:
+        wait_for_workers(endpoint, fleet, 1)
+        with LocalizationClient("lanes", fleet=fleet, connect=(endpoint,)) as client:
+            def ask(i, window):
+                sent = time.monotonic()
+                reply = client.localize(_request(small_map, i, robot=f"r{i}", window=window, deadline_s=30.0),
+                                        timeout_s=40.0)
+                return reply, sent, time.monotonic()
+
+            with ThreadPoolExecutor(18) as pool:
+                globals_ = [pool.submit(ask, i, False) for i in range(8)]
+                time.sleep(0.3)  # the first global is being matched
+                narrowed = [pool.submit(ask, 100 + i, True) for i in range(10)]
+                globals_, narrowed = [f.result() for f in globals_], [f.result() for f in narrowed]
+        assert all(r.status == "ok" for r, _, _ in globals_ + narrowed), [r.status for r, _, _ in globals_ + narrowed]
+        last_narrowed = max(done for _, _, done in narrowed)
+        assert last_narrowed < max(done for _, _, done in globals_)  # globals were still waiting
+        assert sum(done > last_narrowed for _, _, done in globals_) >= 4
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+        scheduler.close()
+
+
 def test_a_killed_worker_loses_no_request(service, small_map):
     """kill -9 one worker mid-stream: every request is answered before its deadline; the rest go to w1."""
     endpoint, fleet, procs = service
