@@ -121,6 +121,7 @@ class EkfConfig:
     lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally
     lost_after_rejects: int  # this many rejected fixes in a row also mean lost
     min_fix_score: float  # a narrowed reply scoring below this is refused: the window may be in the wrong place
+    lost_retry_max_s: float  # a lost robot's global searches that fail back off from 1 / request_hz up to this
 
     def __post_init__(self) -> None:
         _require(self.odometry_hz > 0 and self.predict_hz > 0 and self.request_hz > 0, "ekf.*_hz", "must be positive")
@@ -134,6 +135,8 @@ class EkfConfig:
         _require(self.window_base_m >= 0 and self.window_base_rad >= 0, "ekf.window_base_*", "must not be negative")
         _require(self.lost_xy_std_m > 0 and self.lost_after_rejects >= 1, "ekf.lost_*", "must be positive")
         _require(0.0 <= self.min_fix_score < 1.0, "ekf.min_fix_score", "must be in [0, 1)")
+        _require(self.lost_retry_max_s >= 1.0 / self.request_hz, "ekf.lost_retry_max_s",
+                 "must be at least one request period (1 / ekf.request_hz)")
 
 
 @dataclass(frozen=True)

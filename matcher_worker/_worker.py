@@ -180,6 +180,13 @@ class Worker:
                 self._guarded(self._match_globals, jobs, [query for query, _, _ in jobs])
         self.done.set()
 
+    def answer_now(self, batch) -> None:
+        """Answers every request of ``batch`` ``(query, received)`` before returning, global ones too:
+        the in-process service of accelerated time, which has no batching thread."""
+        self._process(batch)
+        while self.backlog:
+            self._match_globals([self.backlog.popleft()])
+
     def _guarded(self, work, jobs, queries) -> None:
         """``work(jobs)``; if it fails, every one of ``queries`` is answered ``worker_failed``."""
         self.in_flight = len(queries)

@@ -70,6 +70,8 @@ class RobotAgent:
                                                                 pose_std=(0.2, 0.2, 0.1))
         self.replies: queue.Queue = queue.Queue()
         self.in_flight = False
+        self.in_flight_global = False
+        self.global_wait_s = 1.0 / config.ekf.request_hz  # grows while global searches fail (lost_retry_max_s)
         self.seq = 0
         self.last_request_s = -math.inf
         self.stats = AgentStats()
@@ -97,7 +99,9 @@ class RobotAgent:
 
     def on_frame(self, time_s: float, frame: np.ndarray) -> None:
         """A camera frame captured at ``time_s``: a request if one is due and none is in flight."""
-        if self.in_flight or time_s - self.last_request_s < 1.0 / self.config.ekf.request_hz - 1e-9:
+        searching = self.ekf is None or self.ekf.lost
+        wait = self.global_wait_s if searching else 1.0 / self.config.ekf.request_hz
+        if self.in_flight or time_s - self.last_request_s < wait - 1e-9:
             return
         q = self.config.query
         try:
@@ -120,7 +124,7 @@ class RobotAgent:
             # A global search reads every template: seconds on a CPU worker, not the narrowed ~10 ms.
             deadline_ns=time.time_ns() + int((NARROWED_DEADLINE_S if window is not None else GLOBAL_DEADLINE_S) * 1e9))
         self.seq += 1
-        self.in_flight = True
+        self.in_flight, self.in_flight_global = True, window is None
         self.last_request_s = time_s
         self.stats.requests += 1
         self.stats.global_requests += window is None
@@ -202,7 +206,12 @@ class RobotAgent:
                           "covariance": None if reply.covariance is None else np.ravel(reply.covariance).tolist(),
                           "timings_ms": reply.timings_ms}
                 self.log.write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": header})
-            self.apply_reply(reply)
+            taken = self.apply_reply(reply)
+            if self.in_flight_global and reply.status == "ok":
+                # An answer too unclear to start from: the robot stands still, so the same view would
+                # give the same answer; wait twice as long before the next (ekf.lost_retry_max_s).
+                self.global_wait_s = 1.0 / self.config.ekf.request_hz if taken else \
+                    min(2.0 * self.global_wait_s, self.config.ekf.lost_retry_max_s)
 
     def apply_reply(self, reply: wire.LocalizeReply) -> bool:
         """A reply as a fix (or as the first pose); True if it was taken."""

@@ -25,8 +25,16 @@ class NoPath(ValueError):
     """Start or goal is not drivable, or no drivable route joins them."""
 
 
+WALL_MARGIN_M = 0.4  # routes keep this much room beyond the robot's radius from obstacles where they can
+WALL_COST = 2.0  # a step at the edge of drivable space costs this much more than one WALL_MARGIN_M away
+
+
 def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
     """A short 8-connected route over drivable cells, (K, 2) world points from ``start_xy`` to ``goal_xy``.
+
+    A step costs its length times ``1 + WALL_COST * (1 - d / WALL_MARGIN_M)`` within ``WALL_MARGIN_M``
+    of the drivable space's edge (``d`` from it), its length beyond: routes keep to the middle of
+    corridors and doors, so a pose error of a few decimetres does not touch a wall.
 
     The search runs on cells twice the occupancy's size, each drivable where all four of its cells
     are (a quarter of the cells, so a quarter of the time: a fleet's robots replan at every goal);
@@ -45,20 +53,29 @@ def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
         if not (0 <= r < rows and 0 <= c < cols and free[r, c]):
             raise NoPath(f"{name} {tuple(xy)} is not on drivable space")
     coarse = free[: rows // 2 * 2, : cols // 2 * 2].reshape(rows // 2, 2, cols // 2, 2).all(axis=(1, 3))
-    cells = _search(coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2))
+    cells = _search(coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2),
+                    _wall_cost(coarse, 2 * occupancy.resolution_m))
     if cells is not None:
         centres = occupancy.cell2world(2 * cells + 0.5)  # coarse (r, c) -> the middle of its four cells
     else:
-        cells = _search(free, start, goal)
+        cells = _search(free, start, goal, _wall_cost(free, occupancy.resolution_m))
         if cells is None:
             raise NoPath(f"no drivable route from {tuple(start_xy)} to {tuple(goal_xy)}")
         centres = occupancy.cell2world(cells)
     return np.concatenate([start_xy[None], centres, goal_xy[None]])
 
 
-def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> np.ndarray | None:
+def _wall_cost(passable: np.ndarray, cell_m: float) -> np.ndarray:
+    """(R, C) extra cost factor of a step into each cell of ``passable`` (see :func:`astar`)."""
+    depth_m = cv2.distanceTransform(passable.astype(np.uint8), cv2.DIST_L2, 5) * cell_m - 0.5 * cell_m
+    return WALL_COST * np.clip(1.0 - depth_m / WALL_MARGIN_M, 0.0, 1.0)
+
+
+def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
+            extra: np.ndarray | None = None) -> np.ndarray | None:
     """A* with the octile heuristic over a (R, C) bool grid: the (K, 2) cells from ``start`` to ``goal``,
-    or None if either is blocked or they are not joined."""
+    or None if either is blocked or they are not joined. A step into a cell costs its length times
+    ``1 + extra`` there (``extra`` (R, C) >= 0; none by default), so the heuristic stays admissible."""
     rows, cols = passable.shape
     for r, c in (start, goal):
         if not (0 <= r < rows and 0 <= c < cols and passable[r, c]):
@@ -67,6 +84,7 @@ def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int])
     # indexing would triple the time of this loop.
     width = cols + 2
     open_cell = np.pad(passable, 1).ravel().tolist()
+    factor = (1.0 + np.pad(extra if extra is not None else np.zeros(passable.shape), 1)).ravel().tolist()
     source, target = (start[0] + 1) * width + start[1] + 1, (goal[0] + 1) * width + goal[1] + 1
     goal_r, goal_c = divmod(target, width)
     straight = [(-width, 0, 0), (width, 0, 0), (-1, 0, 0), (1, 0, 0)]
@@ -86,7 +104,7 @@ def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int])
                 near = cell + offset
                 if not open_cell[near] or (side_a and not (open_cell[cell + side_a] and open_cell[cell + side_b])):
                     continue
-                ng = g + step
+                ng = g + step * factor[near]
                 if ng < cost.get(near, math.inf):
                     cost[near] = ng
                     parent[near] = cell
@@ -191,9 +209,9 @@ class DwaPlanner:
 
     def _roll(self, x, y, theta, vxs, vys, ws, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """World x and y, each (VX, VY, W, steps), of every velocity of the grid ``vxs x vys x ws`` held
-        for ``steps`` periods. The heading depends on omega alone, so the trigonometry is done once per omega."""
-        t = np.arange(1, steps + 1) * self.period_s
-        heading = theta + ws[:, None] * t  # (W, steps)
+        for ``steps`` periods. The heading depends on omega alone, so the trigonometry is done once per omega.
+        Each period moves along the heading at its start, as the simulated base does (``sim_fleet._kinematics``)."""
+        heading = theta + ws[:, None] * (np.arange(steps) * self.period_s)  # (W, steps)
         cos_sum = np.cumsum(np.cos(heading), axis=1) * self.period_s
         sin_sum = np.cumsum(np.sin(heading), axis=1) * self.period_s
         vx, vy = vxs[:, None, None, None], vys[None, :, None, None]

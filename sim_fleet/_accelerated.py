@@ -86,7 +86,7 @@ class InProcessService:
 
     def send(self, request: wire.LocalizeRequest, on_reply) -> None:
         query = _LocalQuery(wire.encode_request(request))
-        self.worker._process([(query, time.perf_counter())])
+        self.worker.answer_now([(query, time.perf_counter())])
         if query.answer is None:
             raise RuntimeError(f"the worker gave no reply to request {request.seq} of {request.robot_id}")
         if query.answer.timings_ms and "match" in query.answer.timings_ms:

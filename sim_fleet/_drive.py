@@ -2,7 +2,7 @@
 
 Each true pose follows its agent's commands exactly (a perfect base, blocked by
 obstacles: :class:`~sim_fleet._world.Bodies`, the same as ``vgm sim``'s); odometry
-reports them with Gaussian noise; once a second one batched render gives every
+reports them with Gaussian noise (a blocked robot's wheels stall); once a second one batched render gives every
 robot the view at its true pose. The clock is the wall clock, so request
 latencies are real: one simulated second takes one second. All agents live in
 this process and share one Zenoh session.
@@ -68,9 +68,9 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     try:
         while t < seconds:
             t += odom_dt
-            bodies.step(commands, odom_dt)
+            blocked = bodies.step(commands, odom_dt)
             truths = bodies.poses
-            for agent, twist in zip(agents, noisy_odometry(commands, rng, odometry_noise)):
+            for agent, twist in zip(agents, noisy_odometry(commands, blocked, rng, odometry_noise)):
                 agent.on_odometry(t, twist)
             if t >= next_frame:
                 for agent, frame in zip(agents, sim.render(truths, seed=int(t * 1000))):

@@ -63,9 +63,11 @@ class Bodies:
         return blocked
 
 
-def noisy_odometry(commands: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
-    """What the wheels report: the commanded body velocity with Gaussian noise."""
-    return commands + rng.normal(0, std, commands.shape)
+def noisy_odometry(commands: np.ndarray, blocked: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
+    """What the wheels report: the (N, 3) commanded body velocities with Gaussian noise, except that a
+    blocked body's wheels stall (no x-y motion; it may still turn), as in accelerated time."""
+    moving = np.where(np.asarray(blocked, bool)[:, None], commands * [0.0, 0.0, 1.0], commands)
+    return moving + rng.normal(0, std, commands.shape)
 
 
 @dataclass
@@ -187,10 +189,10 @@ class World:
             now_s = time.monotonic() - started
             self._take_commands(now_s)
             commands = self.commands(now_s)
-            self.bodies.step(commands, dt)
+            blocked = self.bodies.step(commands, dt)
             tick += 1
             stamp_ns = epoch_ns + tick * period_ns
-            odometry = noisy_odometry(commands, self.rng, self.odometry_noise)
+            odometry = noisy_odometry(commands, blocked, self.rng, self.odometry_noise)
             for robot_id, twist in zip(self.robot_ids, odometry):
                 message = wire.Odometry(robot_id, stamp_ns, tuple(map(float, twist)), seq=tick)
                 self.publishers[robot_id, "odom"].put(wire.encode_odometry(message))

@@ -88,3 +88,37 @@ def test_a_fleet_of_simulated_robots_share_one_process(small_map, service_one, t
     import cv2
 
     assert cv2.imread(str(picture)) is not None
+
+
+def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
+    """Global answers too unclear to start from double the wait (1, 2, 4, 8, 8 s: ekf.lost_retry_max_s);
+    a clear one starts the filter, and tracking asks every second again."""
+    from fleet import wire
+    from robot_agent._agent import RobotAgent
+    from sim_fleet._camera import map_camera
+
+    config = load_config("test-small")
+    camera, sim = map_camera(small_map, device="cpu")
+    here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
+    frame = sim.render(np.array([here]), seed=1)[0]  # it stands still: the same view
+    sent = []  # (time, global?)
+
+    def send(request, on_reply):
+        t = request.capture_time_ns / 1e9
+        sent.append((t, request.window is None))
+        clear = t >= 20.0
+        on_reply(wire.LocalizeReply("ok", request.robot_id, request.map_id, request.seq, request.capture_time_ns,
+                                    pose=here, score=0.9 if clear else 0.1, ambiguity=0.0 if clear else 0.99))
+
+    agent = RobotAgent(config, small_map, camera, send, robot_id="lost", initial_pose=None)
+    for k in range(1, 301):  # 30 s, frames at 1 Hz, the controller at 10 Hz
+        t = k * 0.1
+        agent.on_odometry(t, np.zeros(3))
+        if k % 10 == 0:
+            agent.on_frame(t, frame)
+        agent.control(t)
+    searches = [t for t, is_global in sent if is_global]
+    assert np.allclose(np.diff(searches)[:4], [2.0, 4.0, 8.0, 8.0], atol=0.15), searches  # after 1, 3, 7, 15 s
+    assert agent.ekf is not None and searches[-1] >= 20.0  # the clear answer started the filter
+    tracking = [t for t, is_global in sent if not is_global]
+    assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking

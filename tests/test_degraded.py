@@ -24,6 +24,7 @@ class Outage:
     def __init__(self, robot: AcceleratedRobot, timeout_s: float = 2.5):
         self.robot, self.service, self.timeout_s = robot, robot.service, timeout_s
         self.global_after_outage = 0
+        self.silent_globals: list[float] = []  # capture times of the global requests left unanswered
         self.restarts: list[wire.LocalizeReply] = []  # the fixes a lost robot started again from
         agent, apply = robot.agent, robot.agent.apply_reply
 
@@ -39,6 +40,8 @@ class Outage:
     def send(self, request: wire.LocalizeRequest, on_reply) -> None:
         t = request.capture_time_ns / 1e9
         if OUTAGE[0] <= t < OUTAGE[1]:
+            if request.window is None:
+                self.silent_globals.append(t)
             silent = wire.error_reply("no_reply", f"no reply within {self.timeout_s:g} s", request)
             heapq.heappush(self.service.pending, (t + self.timeout_s, -request.seq, on_reply, silent))
             return
@@ -79,6 +82,9 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     first_lost = lost[0].t
     stopped = [speed for s, speed, _ in silent if s.t > first_lost + 1.0]
     assert stopped and max(stopped) < 0.05  # lost: it stands still
+    # No answer is no reason to wait longer: it asks again a request period after each timeout.
+    gaps = np.diff(outage.silent_globals)
+    assert len(gaps) >= 5 and gaps.max() < 1.0 / config.ekf.request_hz + 2.5 + 1.0, gaps
     after = during(OUTAGE[1], OUTAGE[1] + 40.0)
     assert outage.global_after_outage >= 1  # lost: it searched globally once service returned
     found = [s for s, _, _ in after if not s.lost]

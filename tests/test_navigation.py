@@ -65,7 +65,7 @@ def _fine_optimum(occ, start, goal):
     return dijkstra(graph.tocsr(), directed=False, indices=r0 * cols + c0)[r1 * cols + c1] * occ.resolution_m
 
 
-def test_astar_routes_are_within_a_few_percent_of_the_shortest(floor_occupancy):
+def test_astar_routes_are_not_much_longer_than_the_shortest(floor_occupancy):
     occ = floor_occupancy
     rng = np.random.default_rng(3)
     cells = np.argwhere(occ.codes == Occupancy.DRIVABLE)
@@ -74,7 +74,18 @@ def test_astar_routes_are_within_a_few_percent_of_the_shortest(floor_occupancy):
         start, goal = xy[rng.integers(len(xy))], xy[rng.integers(len(xy))]
         length = np.linalg.norm(np.diff(astar(occ, start, goal), axis=0), axis=1).sum()
         shortest = _fine_optimum(occ, start, goal)
-        assert shortest - 1e-9 <= length <= 1.08 * shortest + 4 * occ.resolution_m
+        assert shortest - 1e-9 <= length <= 1.25 * shortest + 4 * occ.resolution_m  # they keep off the walls
+
+
+def test_astar_keeps_off_the_walls_where_there_is_room():
+    codes = np.full((60, 200), Occupancy.OBSTACLE, np.uint8)
+    codes[10:50] = Occupancy.DRIVABLE  # a corridor: drivable y from 0.5 to 2.5 m
+    occ = Occupancy(codes, (0.0, 0.0), 0.05)
+    route = astar(occ, (0.5, 0.6), (9.5, 0.6))  # both ends 0.1 m from the edge
+    middle = route[len(route) // 3: 2 * len(route) // 3]
+    assert np.all(middle[:, 1] - 0.5 >= 0.3)  # the shortest route would run along the edge
+    length = np.linalg.norm(np.diff(route, axis=0), axis=1).sum()
+    assert length < 9.0 * 1.1
 
 
 def test_astar_takes_a_passage_too_narrow_for_the_coarse_grid():
