@@ -78,6 +78,7 @@ class RobotAgent:
         self.limits = Limits()
         self.planner = DwaPlanner(db.occupancy, self.limits)
         self.route: np.ndarray | None = None
+        self._no_path = ""  # the last route that could not be planned, said once
         self.goals: list[tuple[float, float]] = []
         self.velocity = np.zeros(3)
         self.min_global_score = min_global_score
@@ -162,7 +163,9 @@ class RobotAgent:
             try:
                 self.route = astar(self.db.occupancy, pose[:2], self.goals[0])
             except NoPath as error:
-                log.warning("%s: %s", self.robot_id, error)
+                if str(error) != self._no_path:  # once, not at every control step
+                    log.warning("%s: %s", self.robot_id, error)
+                self._no_path = str(error)
                 self.velocity = self.planner.brake(self.velocity)
                 return self.velocity
             if self.log:

@@ -51,7 +51,7 @@ def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
     rows, cols = free.shape
     for name, (r, c), xy in (("start", start, start_xy), ("goal", goal, goal_xy)):
         if not (0 <= r < rows and 0 <= c < cols and free[r, c]):
-            raise NoPath(f"{name} {tuple(xy)} is not on drivable space")
+            raise NoPath(f"{name} ({xy[0]:.2f}, {xy[1]:.2f}) is not on drivable space")
     coarse = free[: rows // 2 * 2, : cols // 2 * 2].reshape(rows // 2, 2, cols // 2, 2).all(axis=(1, 3))
     cells = _search(coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2),
                     _wall_cost(coarse, 2 * occupancy.resolution_m))
@@ -60,7 +60,8 @@ def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
     else:
         cells = _search(free, start, goal, _wall_cost(free, occupancy.resolution_m))
         if cells is None:
-            raise NoPath(f"no drivable route from {tuple(start_xy)} to {tuple(goal_xy)}")
+            raise NoPath(f"no drivable route from ({start_xy[0]:.2f}, {start_xy[1]:.2f}) to "
+                         f"({goal_xy[0]:.2f}, {goal_xy[1]:.2f})")
         centres = occupancy.cell2world(cells)
     return np.concatenate([start_xy[None], centres, goal_xy[None]])
 

@@ -20,9 +20,10 @@ exactly one reply.
 Several schedulers may serve one fleet (each with its own ``scheduler_id``): each
 announces itself with a liveliness token and answers on its own key as well as the
 shared one; clients spread robots over them (:func:`fleet.net.pick_scheduler`). A
-worker's queue bound holds per scheduler. All zenoh callbacks of a forwarded
-request run on Zenoh's own threads (``indirect=False``): a Python thread per get
-was most of the scheduler's CPU time.
+worker's queue bound holds per scheduler. The callbacks of a forwarded request
+run on Zenoh's own threads (``indirect=False``: a Python thread per get was most
+of the scheduler's CPU time) and only take note; what may wait (a retry's get,
+the reply to the robot) goes to a small thread pool.
 """
 
 from __future__ import annotations
@@ -130,7 +131,11 @@ class Scheduler:
         self.routing_us: deque[float] = deque(maxlen=5000)
         self.session = None
         self.closed = threading.Event()
-        self._retries = ThreadPoolExecutor(2, thread_name_prefix="retry")
+        # Work that a worker's answer sets off (a retry's get, the relay of the answer to the robot) runs
+        # here, never on the Zenoh thread that delivered the answer: a get, or a reply that waits for a
+        # congested link, would block that thread, and with it every message it still has to read
+        # (seen in the 100-robot soak: the scheduler stopped reading its socket).
+        self._handoff = ThreadPoolExecutor(4, thread_name_prefix="handoff")
 
     def start(self) -> "Scheduler":
         c = self.config
@@ -322,9 +327,8 @@ class Scheduler:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
                     self.counts["retries"] += 1
-                    # Not from here: a get issued on Zenoh's own callback thread deadlocks.
                     try:
-                        self._retries.submit(self._send, pending, part, retry)
+                        self._handoff.submit(self._send, pending, part, retry)
                         return
                     except RuntimeError:  # shut down: this scheduler is closing, answer as things stand
                         pass
@@ -335,7 +339,10 @@ class Scheduler:
                 part.reply = wire.encode_reply(wire.LocalizeReply(
                     "deadline_exceeded" if late else "worker_failed",
                     reason=f"no answer from worker(s) {', '.join(part.tried)}", **pending.echo))
-            self._part_done(pending, part)
+            try:
+                self._handoff.submit(self._part_done, pending, part)
+            except RuntimeError:  # closing: answer from here, nothing else is left to wait for
+                self._part_done(pending, part)
 
         try:
             self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
@@ -419,7 +426,7 @@ class Scheduler:
 
     def close(self) -> None:
         self.closed.set()
-        self._retries.shutdown(wait=False, cancel_futures=True)
+        self._handoff.shutdown(wait=False, cancel_futures=True)
         if self.session is not None:
             try:
                 self.session.close()
