@@ -36,7 +36,7 @@ from robot_agent._navigation import DwaPlanner, _search, astar  # noqa: E402
 
 def ekf_ms_per_robot_second(config, robots: int, seconds: int, rng) -> float:
     """Wall ms of one robot-second of filtering, averaged over ``robots`` filters run side by side."""
-    filters = [DelayedEkf(config.ekf, [0.0, 0.0, 0.0], time_s=0.0) for _ in range(robots)]
+    filters = [DelayedEkf(config.ekf, [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.2, 0.2, 0.1)) for _ in range(robots)]
     odometry_dt = 1.0 / config.ekf.odometry_hz
     reads_every = round(config.ekf.odometry_hz / 10)  # the controller's 10 Hz
     started = time.perf_counter()
