@@ -29,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fleet.config import load_config  # noqa: E402
-from fleet.mapdb import Occupancy, open_map  # noqa: E402
+from fleet.mapdb import open_map  # noqa: E402
 from robot_agent._ekf import DelayedEkf  # noqa: E402
-from robot_agent._navigation import DwaPlanner, _search, astar  # noqa: E402
+from robot_agent._navigation import DwaPlanner, _grids, _search, astar  # noqa: E402
 
 
 def ekf_ms_per_robot_second(config, robots: int, seconds: int, rng) -> float:
@@ -94,10 +94,10 @@ def main() -> int:
     ms = (time.perf_counter() - started) * 1e3 / len(cases)
     rows.append(("DWA command (343 velocities, 1.5 s roll-out)", "call", ms, 10 * ms))
 
-    free = db.occupancy.codes == Occupancy.DRIVABLE
+    fine = _grids(db.occupancy).fine
     for name, plan in (("A*, coarse grid with fallback", lambda a, b: astar(db.occupancy, a, b)),
                        ("A*, the occupancy's own cells", lambda a, b: _search(
-                           free, *(tuple(db.occupancy.world2cell(p[None])[0]) for p in (a, b))))):
+                           fine, *(tuple(db.occupancy.world2cell(p[None])[0]) for p in (a, b))))):
         started = time.perf_counter()
         for a, b in pairs:
             plan(a, b)

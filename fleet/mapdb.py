@@ -24,6 +24,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,15 @@ class Occupancy:
         x = self.origin_xy[0] + (cells[:, 1] + 0.5) * self.resolution_m
         y = self.origin_xy[1] + (cells[:, 0] + 0.5) * self.resolution_m
         return np.stack([x, y], axis=1)
+
+    @cached_property
+    def clearance_m(self) -> np.ndarray:
+        """(R, C) float32: metres from each cell to the nearest cell that is not drivable (0 on those),
+        computed once per grid (the codes are not changed in place)."""
+        import cv2
+
+        free = (self.codes == self.DRIVABLE).astype(np.uint8)
+        return cv2.distanceTransform(free, cv2.DIST_L2, 5) * np.float32(self.resolution_m)
 
     def sample(self, grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``grid`` (a float32 image shaped like ``codes``) at world points ``x``, ``y`` (both (M, K)),

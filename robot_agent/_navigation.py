@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import heapq
 import math
+import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -45,20 +47,18 @@ def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
     Raises:
         NoPath: start or goal off drivable space, or not connected.
     """
-    free = occupancy.codes == Occupancy.DRIVABLE
     start_xy, goal_xy = np.asarray(start_xy, np.float64)[:2], np.asarray(goal_xy, np.float64)[:2]
     start, goal = (tuple(int(v) for v in occupancy.world2cell(xy[None])[0]) for xy in (start_xy, goal_xy))
-    rows, cols = free.shape
+    rows, cols = occupancy.codes.shape
     for name, (r, c), xy in (("start", start, start_xy), ("goal", goal, goal_xy)):
-        if not (0 <= r < rows and 0 <= c < cols and free[r, c]):
+        if not (0 <= r < rows and 0 <= c < cols and occupancy.codes[r, c] == Occupancy.DRIVABLE):
             raise NoPath(f"{name} ({xy[0]:.2f}, {xy[1]:.2f}) is not on drivable space")
-    coarse = free[: rows // 2 * 2, : cols // 2 * 2].reshape(rows // 2, 2, cols // 2, 2).all(axis=(1, 3))
-    cells = _search(coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2),
-                    _wall_cost(coarse, 2 * occupancy.resolution_m))
+    grids = _grids(occupancy)
+    cells = _search(grids.coarse, (start[0] // 2, start[1] // 2), (goal[0] // 2, goal[1] // 2))
     if cells is not None:
         centres = occupancy.cell2world(2 * cells + 0.5)  # coarse (r, c) -> the middle of its four cells
     else:
-        cells = _search(free, start, goal, _wall_cost(free, occupancy.resolution_m))
+        cells = _search(grids.fine, start, goal)
         if cells is None:
             raise NoPath(f"no drivable route from ({start_xy[0]:.2f}, {start_xy[1]:.2f}) to "
                          f"({goal_xy[0]:.2f}, {goal_xy[1]:.2f})")
@@ -66,26 +66,65 @@ def astar(occupancy: Occupancy, start_xy, goal_xy) -> np.ndarray:
     return np.concatenate([start_xy[None], centres, goal_xy[None]])
 
 
-def _wall_cost(passable: np.ndarray, cell_m: float) -> np.ndarray:
-    """(R, C) extra cost factor of a step into each cell of ``passable`` (see :func:`astar`)."""
-    depth_m = cv2.distanceTransform(passable.astype(np.uint8), cv2.DIST_L2, 5) * cell_m - 0.5 * cell_m
-    return WALL_COST * np.clip(1.0 - depth_m / WALL_MARGIN_M, 0.0, 1.0)
+@dataclass(frozen=True)
+class _Grid:
+    """One grid A* searches, flattened with a blocked border for the search loop."""
+
+    passable: np.ndarray  # (R, C) bool
+    width: int  # C + 2: a row of the flattened grid
+    open_cell: list  # passable, flattened
+    factor: list  # 1 + the wall cost of a step into each cell, flattened
 
 
-def _search(passable: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
-            extra: np.ndarray | None = None) -> np.ndarray | None:
-    """A* with the octile heuristic over a (R, C) bool grid: the (K, 2) cells from ``start`` to ``goal``,
-    or None if either is blocked or they are not joined. A step into a cell costs its length times
-    ``1 + extra`` there (``extra`` (R, C) >= 0; none by default), so the heuristic stays admissible."""
-    rows, cols = passable.shape
+def _grid(passable: np.ndarray, clearance_m: np.ndarray, cell_m: float) -> _Grid:
+    """``passable`` (R, C) with its cells' clearance (see :func:`astar` for the cost)."""
+    extra = WALL_COST * np.clip(1.0 - (clearance_m - 0.5 * cell_m) / WALL_MARGIN_M, 0.0, 1.0)
+    # Plain Python lists over flat cell indices: numpy's per-element indexing would triple the
+    # time of the search loop.
+    return _Grid(passable, passable.shape[1] + 2, np.pad(passable, 1).ravel().tolist(),
+                 (1.0 + np.pad(extra, 1)).ravel().tolist())
+
+
+class _Grids:
+    """The coarse grid of an occupancy and, when first needed, its own cells, ready to search."""
+
+    def __init__(self, occupancy: Occupancy):
+        free = occupancy.codes == Occupancy.DRIVABLE
+        rows, cols = free.shape
+        coarse = free[: rows // 2 * 2, : cols // 2 * 2].reshape(rows // 2, 2, cols // 2, 2).all(axis=(1, 3))
+        cell_m = 2 * occupancy.resolution_m
+        self.coarse = _grid(coarse, cv2.distanceTransform(coarse.astype(np.uint8), cv2.DIST_L2, 5) * cell_m, cell_m)
+        # Not the occupancy itself: the cache below must not keep it alive.
+        self._fine = (free, occupancy.clearance_m, occupancy.resolution_m)
+
+    @cached_property
+    def fine(self) -> _Grid:
+        return _grid(*self._fine)
+
+
+_GRIDS: dict[int, tuple[weakref.ref, _Grids]] = {}
+
+
+def _grids(occupancy: Occupancy) -> _Grids:
+    """``occupancy``'s grids, prepared once and shared while it lives: every robot of a fleet plans on
+    the same map, at every goal, and the preparation was a third of a plan's time."""
+    key = id(occupancy)
+    entry = _GRIDS.get(key)
+    if entry is None or entry[0]() is not occupancy:
+        entry = (weakref.ref(occupancy, lambda _, key=key: _GRIDS.pop(key, None)), _Grids(occupancy))
+        _GRIDS[key] = entry
+    return entry[1]
+
+
+def _search(grid: _Grid, start: tuple[int, int], goal: tuple[int, int]) -> np.ndarray | None:
+    """A* with the octile heuristic over ``grid``: the (K, 2) cells from ``start`` to ``goal``, or None if
+    either is blocked or they are not joined. A step into a cell costs its length times the cell's
+    factor (>= 1), so the heuristic stays admissible."""
+    rows, cols = grid.passable.shape
     for r, c in (start, goal):
-        if not (0 <= r < rows and 0 <= c < cols and passable[r, c]):
+        if not (0 <= r < rows and 0 <= c < cols and grid.passable[r, c]):
             return None
-    # Plain Python over flat cell indices of a grid with a blocked border: numpy's per-element
-    # indexing would triple the time of this loop.
-    width = cols + 2
-    open_cell = np.pad(passable, 1).ravel().tolist()
-    factor = (1.0 + np.pad(extra if extra is not None else np.zeros(passable.shape), 1)).ravel().tolist()
+    width, open_cell, factor = grid.width, grid.open_cell, grid.factor
     source, target = (start[0] + 1) * width + start[1] + 1, (goal[0] + 1) * width + goal[1] + 1
     goal_r, goal_c = divmod(target, width)
     straight = [(-width, 0, 0), (width, 0, 0), (-1, 0, 0), (1, 0, 0)]
@@ -148,8 +187,7 @@ class DwaPlanner:
         self.period_s = period_s
         self.horizon_s = horizon_s
         self.samples = samples
-        free = (occupancy.codes == Occupancy.DRIVABLE).astype(np.uint8)
-        self.clearance_m = cv2.distanceTransform(free, cv2.DIST_L2, 5) * occupancy.resolution_m  # float32
+        self.clearance_m = occupancy.clearance_m
 
     def window(self, velocity) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The reachable ``vx``, ``vy``, ``omega`` samples from the current body ``velocity``."""

@@ -102,7 +102,7 @@ def pick_waypoints(db: MapDatabase, given: dict[str, tuple[float, float]] | None
     free = occ.codes == Occupancy.DRIVABLE
     if not free.any():
         raise ValueError(f"map {db.map_id} has no drivable cells")
-    clearance = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5) * occ.resolution_m
+    clearance = occ.clearance_m
     candidates = free & (clearance >= min(OPEN_CLEARANCE_M, 0.5 * float(clearance.max())))
     points, span = _far_apart(occ, candidates, given)
     count, labels = cv2.connectedComponents(candidates.astype(np.uint8), connectivity=8)
