@@ -21,8 +21,8 @@ Odometry samples between two prediction steps are fused as one update, when the
 state is next read: odometry observes the present's velocities linearly, so k
 samples ``z_i`` with noise ``R_i`` are exactly one sample of their
 information-weighted mean with noise ``(sum R_i^-1)^-1``. At 50 Hz odometry and
-10 Hz prediction this is a fifth of the updates of the 300-dimensional stack,
-with the same result.
+10 Hz prediction this is a fifth of the updates of the stack (6 x ``delay_slots``
+states), with the same result.
 
 Covariance ellipse warnings: after every step the x-y covariance's 95 % ellipse is
 checked; when its semi-major axis first grows beyond ``ellipse_warning_m`` (default:
@@ -130,7 +130,7 @@ class DelayedEkf:
         self._odometry_weighted = np.zeros(3)
         self._present_cache: tuple[np.ndarray, np.ndarray] | None = None
 
-    # The stack is fused with pending odometry whenever it is read, inside the class or out.
+    # The whole stack, fused with the odometry received so far (reads of the present need not be).
 
     @property
     def state(self) -> np.ndarray:
@@ -138,21 +138,11 @@ class DelayedEkf:
         self._fuse_odometry()
         return self._state
 
-    @state.setter
-    def state(self, value: np.ndarray) -> None:
-        self._state = value
-        self._present_cache = None
-
     @property
     def covariance(self) -> np.ndarray:
         """(6 K, 6 K) their joint covariance."""
         self._fuse_odometry()
         return self._covariance
-
-    @covariance.setter
-    def covariance(self, value: np.ndarray) -> None:
-        self._covariance = value
-        self._present_cache = None
 
     # --- the present -----------------------------------------------------------------------------
 
@@ -218,19 +208,20 @@ class DelayedEkf:
 
     def step(self) -> None:
         """One prediction step of ``dt``: the slots shift back and a new present is predicted."""
-        present = self.state[:N]
-        predicted, a = models.motion(present, self.dt)
+        self._fuse_odometry()
+        predicted, a = models.motion(self._state[:N], self.dt)
         predicted[THETA] = wrap_angle(predicted[THETA])
-        p = self.covariance
+        p = self._covariance
         moved = np.empty_like(p)
         moved[N:, N:] = p[:-N, :-N]
-        present = a @ p[:N, :N] @ a.T
+        block = a @ p[:N, :N] @ a.T
         # Exactly symmetric, as the rest of the stack stays (the updates subtract W' W).
-        moved[:N, :N] = 0.5 * (present + present.T) + self._q
+        moved[:N, :N] = 0.5 * (block + block.T) + self._q
         moved[:N, N:] = a @ p[:N, :-N]
         moved[N:, :N] = moved[:N, N:].T
-        self.covariance = moved
-        self.state = np.concatenate([predicted, self.state[:-N]])
+        self._covariance = moved
+        self._state = np.concatenate([predicted, self._state[:-N]])
+        self._present_cache = None
         self.time_s += self.dt
         self.diagnostics.steps_since_fix += 1
         self._apply_queued()
