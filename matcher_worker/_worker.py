@@ -201,14 +201,15 @@ class Worker:
     def _match_globals(self, jobs) -> None:
         """Global requests from the backlog: those past their deadline are answered so, the rest matched."""
         now_ns = time.time_ns()
-        due = []
-        for query, received, request in jobs:
-            if request.deadline_ns and now_ns > request.deadline_ns:
-                self._reply(query, wire.error_reply("deadline_exceeded", "the deadline passed while global "
-                                                    "searches ahead of it ran", request))
-            else:
-                due.append((query, received, request))
-        self._match_and_reply(due)
+        self._match_and_reply([(query, received, request) for query, received, request in jobs if not self._expired(
+            query, request, now_ns, "the deadline passed while global searches ahead of it ran")])
+
+    def _expired(self, query, request, now_ns: int, why: str) -> bool:
+        """True, with a ``deadline_exceeded`` reply, when ``request``'s deadline is past at ``now_ns``."""
+        if request.deadline_ns and now_ns > request.deadline_ns:
+            self._reply(query, wire.error_reply("deadline_exceeded", why, request))
+            return True
+        return False
 
     def _process(self, batch) -> None:
         self.counts["batches"] += 1
@@ -226,9 +227,7 @@ class Worker:
                 self._reply(query, wire.error_reply("unknown_map", f"worker {self.config.worker_id} does not hold "
                                                     f"map {request.map_id!r}", request))
                 continue
-            if request.deadline_ns and now_ns > request.deadline_ns:
-                self._reply(query, wire.error_reply("deadline_exceeded", "the deadline passed before matching",
-                                                    request))
+            if self._expired(query, request, now_ns, "the deadline passed before matching"):
                 continue
             cylinder = matcher.db.cylinder
             if request.rows.size and (request.rows.max() >= cylinder.height

@@ -327,11 +327,8 @@ class Scheduler:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
                     self.counts["retries"] += 1
-                    try:
-                        self._handoff.submit(self._send, pending, part, retry)
-                        return
-                    except RuntimeError:  # shut down: this scheduler is closing, answer as things stand
-                        pass
+                    if self._hand_off(self._send, pending, part, retry):
+                        return  # else closing: answer as things stand
             if got:
                 part.reply = got[0]
             else:
@@ -339,10 +336,8 @@ class Scheduler:
                 part.reply = wire.encode_reply(wire.LocalizeReply(
                     "deadline_exceeded" if late else "worker_failed",
                     reason=f"no answer from worker(s) {', '.join(part.tried)}", **pending.echo))
-            try:
-                self._handoff.submit(self._part_done, pending, part)
-            except RuntimeError:  # closing: answer from here, nothing else is left to wait for
-                self._part_done(pending, part)
+            if not self._hand_off(self._part_done, pending, part):
+                self._part_done(pending, part)  # closing: nothing else is left to wait for
 
         try:
             self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
@@ -354,6 +349,14 @@ class Scheduler:
             part.reply = wire.encode_reply(wire.LocalizeReply("worker_failed", reason=f"cannot forward: {error}",
                                                               **pending.echo))
             self._part_done(pending, part)
+
+    def _hand_off(self, fn, *args) -> bool:
+        """Runs ``fn(*args)`` on the handoff pool; False once the scheduler is closing (the pool is shut)."""
+        try:
+            self._handoff.submit(fn, *args)
+            return True
+        except RuntimeError:
+            return False
 
     def _part_done(self, pending: _Pending, part: _Part) -> None:
         with self.lock:
