@@ -108,7 +108,8 @@ class LocalizationClient:
         must return quickly.
 
         A request without a deadline gets ``timeout_s`` as its deadline (one with a deadline is
-        waited for until then instead), and the answer is waited for :data:`REPLY_MARGIN_S` longer, so that the service's own ``deadline_exceeded`` arrives.
+        waited for until then instead), and the answer is waited for :data:`REPLY_MARGIN_S`
+        longer, so that the service's own ``deadline_exceeded`` arrives.
         A get that ends without a reply while time is left (its scheduler went away) is sent
         once more to the scheduler that serves the robot now.
         """

@@ -30,7 +30,7 @@ from fleet import logs, wire
 from fleet.config import Config
 from fleet.mapdb import MapDatabase, Occupancy
 
-from ._kinematics import integrate, step_bodies
+from ._kinematics import integrate, step_bodies, wheel_twists
 from ._odometry import WheelOdometry
 
 CONTROL_HZ = 10.0  # the agent's control and pose-logging rate (as in the real-time simulator)
@@ -180,9 +180,7 @@ class AcceleratedRobot:
         touching = bool(self.db.occupancy.code_at(moved[None, :2])[0] != Occupancy.DRIVABLE)
         self.contacts += int(touching and not self.touching)
         self.touching = touching
-        # The wheels turn as the body moves: a blocked body's stall too (it may still turn in place).
-        moving = self.command if not blocked else np.array([0.0, 0.0, self.command[2]])
-        reading = self.odometry.measure(moving, self.dt)
+        reading = self.odometry.measure(wheel_twists(self.command[None], [blocked])[0], self.dt)
         self.dead = integrate(self.dead, reading, self.dt)
         self.agent.on_odometry(t, reading)
         if self.ticks % self.frame_every == 0:

@@ -2,10 +2,11 @@
 
 Each true pose follows its agent's commands exactly (a perfect base, blocked by
 obstacles: :class:`~sim_fleet._world.Bodies`, the same as ``vgm sim``'s); odometry
-reports them with Gaussian noise (a blocked robot's wheels stall); once a second one batched render gives every
-robot the view at its true pose. The clock is the wall clock, so request
-latencies are real: one simulated second takes one second. All agents live in
-this process and share one Zenoh session.
+reports them with Gaussian noise (a blocked robot's wheels stall); once a second
+one batched render gives every robot the view at its true pose. The clock keeps
+pace with the wall clock, so request latencies are real: one simulated second
+takes one second, or longer when the machine cannot keep up (the loop then runs
+flat out). All agents live in this process and share one Zenoh session.
 """
 
 from __future__ import annotations

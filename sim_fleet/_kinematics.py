@@ -4,7 +4,8 @@ A body velocity ``(vx, vy, omega)`` in the robot frame moves a pose ``(x, y, yaw
 for ``dt`` (:func:`integrate`; dead reckoning uses the same step). A true body may
 touch clearance cells but not pass obstacles: :func:`step_bodies` holds a blocked
 body where it was and says which were blocked, so a caller can count collisions
-as the steps where a body becomes blocked.
+as the steps where a body becomes blocked; a blocked body's wheels stall
+(:func:`wheel_twists`), which is what its odometry measures.
 """
 
 from __future__ import annotations
@@ -37,3 +38,10 @@ def step_bodies(occupancy: Occupancy, truths: np.ndarray, commands: np.ndarray,
     blocked = (codes != Occupancy.DRIVABLE) & (codes != Occupancy.CLEARANCE)
     moved[blocked, :2] = np.asarray(truths)[blocked, :2]
     return moved, blocked
+
+
+def wheel_twists(commands: np.ndarray, blocked: np.ndarray) -> np.ndarray:
+    """(N, 3) the body twists the wheels of (N, 3) ``commands`` drive: a blocked body's wheels stall
+    in x and y (it may still turn in place)."""
+    commands = np.asarray(commands, np.float64)
+    return np.where(np.asarray(blocked, bool)[:, None], commands * [0.0, 0.0, 1.0], commands)

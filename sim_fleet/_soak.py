@@ -199,11 +199,12 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
                 for status, n in a.stats.replies.items():
                     replies[status] = replies.get(status, 0) + n
             errors = [math.hypot(*(a.ekf.pose[:2] - p[:2])) for a, p in zip(agents, truths) if a.ekf is not None]
+            sent = sum(a.stats.requests for a in agents)
             if t + 1e-6 >= TIMELINE_EVERY_S * len(timeline):
                 timeline.append({"t_s": round(t, 1), "wall_s": round(time.monotonic() - wall_start, 1),
-                                 "sent": sum(a.stats.requests for a in agents), "answers": dict(replies),
+                                 "sent": sent, "answers": dict(replies),
                                  "median_error_m": round(float(np.median(errors)), 3) if errors else None})
-            print(f"\r  {t:5.0f} / {duration_s:.0f} s  {sum(a.stats.requests for a in agents)} requests  "
+            print(f"\r  {t:5.0f} / {duration_s:.0f} s  {sent} requests  "
                   f"{replies.get('ok', 0)} ok  {replies.get('no_reply', 0)} lost  kills {len(processes.killed)}  "
                   f"crashes {len(processes.crashes)}  median error {np.median(errors) if errors else math.nan:.2f} m ",
                   end="", flush=True)

@@ -30,7 +30,7 @@ import numpy as np
 
 from fleet import net, wire
 
-from ._kinematics import step_bodies
+from ._kinematics import step_bodies, wheel_twists
 
 log = logging.getLogger(__name__)
 
@@ -64,10 +64,9 @@ class Bodies:
 
 
 def noisy_odometry(commands: np.ndarray, blocked: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
-    """What the wheels report: the (N, 3) commanded body velocities with Gaussian noise, except that a
-    blocked body's wheels stall (no x-y motion; it may still turn), as in accelerated time."""
-    moving = np.where(np.asarray(blocked, bool)[:, None], commands * [0.0, 0.0, 1.0], commands)
-    return moving + rng.normal(0, std, commands.shape)
+    """What the wheels report: the twists they drive (:func:`~sim_fleet._kinematics.wheel_twists`: a
+    blocked body's stall) with Gaussian noise."""
+    return wheel_twists(commands, blocked) + rng.normal(0, std, commands.shape)
 
 
 @dataclass
