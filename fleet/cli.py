@@ -49,7 +49,22 @@ def _point(text: str) -> tuple[float, float]:
 def cmd_map_build(args: argparse.Namespace) -> int:
     import map_builder
 
-    config = _config(args, map={"grid_m": args.grid} if args.grid else None)
+    overrides: dict = {}
+    for section, key, value in args.set or []:
+        overrides.setdefault(section, {})[key] = value
+    if args.grid is not None:
+        overrides.setdefault("map", {})["grid_m"] = args.grid
+    config = _config(args, **overrides)
+    if isinstance(args.storey, str) and args.storey.strip().casefold() == "all":
+        if args.model is None or args.start is not None:
+            raise ValueError("--storey all needs --model FILE.ifc and takes no --start")
+        done = map_builder.build_all_storeys(config, model_path=args.model, out=args.out, device=args.device,
+                                             force=args.force, progress=not args.no_progress)
+        for name, path in done.built:
+            print(f"storey {name!r}: map database {path}")
+        for name, why in done.skipped:
+            print(f"storey {name!r}: skipped: {why}")
+        return 0
     path = map_builder.main(
         config,
         model_path=args.model,
@@ -75,13 +90,29 @@ def cmd_map_info(args: argparse.Namespace) -> int:
         return 0
     build = info["build"]
     print(f"map {info['map_id']} at {info['path']} (format {info['format_version']})")
-    print(f"  model      {info['model']['source']} storey {info['model']['storey'] or '-'}")
-    print(f"  templates  {info['templates']} at {info['grid_m']:g} m over {info['free_area_m2']:.1f} m2 drivable")
+    model = info["model"]
+    print(f"  model      {model['source']} storey {model['storey'] or '-'} (floor at z={model['floor_z_m']:.2f} m)")
+    if model.get("storeys"):
+        found = ", ".join(f"{s['name']!r} at {s['elevation_m']:.2f} m" for s in model["storeys"])
+        print(f"  storeys    {len(model['storeys'])}: {found}")
+    plan = info.get("floor_plan")
+    if plan:
+        areas = plan["areas_m2"]
+        used = [s for s in plan["spaces"] if s["used"]]
+        print(f"  inside     from {plan['inside_from_text']}: {areas['inside']:.1f} m2")
+        print(f"  IfcSpace   {len(used)} of {len(plan['spaces'])} taken as rooms, {areas['spaces']:.1f} m2"
+              + "".join(f"\n               refused {s['name']} {s['long_name']}: {s['reason']}"
+                        for s in plan["spaces"] if not s["used"]))
+        print(f"  floor      {areas['floor']:.1f} m2 modelled, {areas['missing_floor']:.1f} m2 added where the model "
+              f"has none, {areas['holes']:.1f} m2 of holes kept as obstacles")
+    excluded = info["render"].get("exclude_kinds")
+    print(f"  templates  {info['templates']} at {info['grid_m']:g} m over {info['free_area_m2']:.1f} m2 drivable"
+          + (f" (without {', '.join(excluded)})" if excluded else ""))
     print(f"  panorama   {info['panorama_height']} x {info['panorama_width']} px, R = {info['cylinder_radius_px']:.2f} px")
     print(f"  size       {info['bytes'] / 1e6:.1f} MB of templates ({info['bytes_per_template'] / 1e3:.1f} kB each), "
           f"{info['bytes_on_disk'] / 1e6:.1f} MB on disk")
     print(f"  built      {build['created_utc']} on {build['device']} ({build['device_name']}), "
-          f"{build['templates_per_s']} templates/s")
+          f"{build['templates_per_s']} templates/s, {build['total_s']:.1f} s in all")
     if args.verify:
         print("  verified   templates checksum matches")
     return 0
@@ -489,7 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     description="Render a building model's edge panoramas into maps/<map_id>/.")
     build.add_argument("--model", type=Path, default=None,
                        help="IFC, OBJ, PLY, GLB or STL file (default: the built-in generated floor)")
-    build.add_argument("--storey", default=None, help="IFC storey name or elevation in metres (default: ground)")
+    build.add_argument("--storey", default=None,
+                       help="IFC storey name or elevation in metres (default: ground), or 'all': one map per "
+                            "storey with rooms, in --out (default maps/) as <model>-<storey>-g<grid>/")
     build.add_argument("--grid", type=float, default=None, help="template spacing in metres (default 0.2)")
     build.add_argument("--out", type=Path, default=None, help="map folder (default maps/<map_id>)")
     build.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
@@ -498,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a point of the free region to map, in metres (default: the largest region)")
     build.add_argument("--force", action="store_true", help="replace an existing map folder")
     build.add_argument("--no-progress", action="store_true", help="no progress bar")
+    build.add_argument("--set", type=_setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
+                       help="change one configuration key, e.g. 'map.exclude_kinds=[\"furnishingelement\"]' "
+                            "(repeatable)")
     build.set_defaults(func=cmd_map_build)
 
     info = map_commands.add_parser("info", help="print a database's facts", description="Check and describe a map.")

@@ -77,9 +77,14 @@ class MapConfig:
     max_range_m: float  # rays that hit nothing within this range count as a miss
     batch_size_cpu: int  # templates per launch on the CPU
     batch_size_gpu: int  # templates per launch on a GPU
+    # Element kinds left out of the templates (not out of the occupancy, where they stay
+    # obstacles, nor out of model.glb, which simulated cameras render): "furnishingelement"
+    # (IfcFurnishingElement), "furniture", ... compared without "Ifc" and case.
+    exclude_kinds: tuple[str, ...]
 
     def __post_init__(self) -> None:
         _require(self.grid_m > 0.0, "map.grid_m", "must be positive")
+        _require(all(kind.strip() for kind in self.exclude_kinds), "map.exclude_kinds", "names must not be empty")
         _require(1 <= self.dilation_px <= 32, "map.dilation_px", "must be in [1, 32]")
         _require(0 <= self.dilation_floor <= 255, "map.dilation_floor", "must be in [0, 255]")
         _require(0.0 < self.edge_normal_angle_deg < 90.0, "map.edge_normal_angle_deg", "must be in (0, 90)")
@@ -267,7 +272,7 @@ def _convert(hint: Any, value: Any, key: str) -> Any:
         return value
     origin = typing.get_origin(hint)
     if origin in (list, tuple):
-        if not isinstance(value, list):
+        if not isinstance(value, (list, tuple)):  # a tuple comes back from Config.replace
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         (item,) = set(typing.get_args(hint)) - {Ellipsis}
         return tuple(_convert(item, v, f"{key}[{i}]") for i, v in enumerate(value))

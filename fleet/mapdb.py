@@ -197,6 +197,8 @@ class MapDatabase:
             "free_area_m2": round(self.occupancy.drivable_area_m2, 3),
             "camera": self.meta["camera"],
             "model": self.meta["model"],
+            "floor_plan": self.meta.get("floor_plan"),  # maps built before it was recorded have none
+            "render": self.meta.get("render", {}),
             "build": self.meta["build"],
         }
 

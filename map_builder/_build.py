@@ -9,6 +9,7 @@ import platform
 import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +20,9 @@ from fleet import __version__, mapdb, panorama
 from fleet.config import Config
 
 from ._floorgen import generate_floor
-from ._loaders import load_model, save_model_glb
-from ._model import BuildingModel
-from ._occupancy import build_occupancy, template_positions
+from ._loaders import IFC_SUFFIXES, load_model, read_ifc, save_model_glb
+from ._model import BuildingModel, Element, ModelError
+from ._occupancy import FloorPlan, build_floor_plan, missing_floor_patch, template_positions
 from ._render import PanoramaRenderer
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,20 @@ def load_source(model_path: str | Path | None, *, storey: str | float | None, se
     if model_path is None:
         return generate_floor(seed=seed)
     return load_model(model_path, storey=storey)
+
+
+def complete_model(model: BuildingModel, plan: FloorPlan) -> BuildingModel:
+    """The model with a floor wherever the plan found the inside without one (see
+    :func:`~map_builder._occupancy.missing_floor_patch`): what templates and simulated cameras see."""
+    vertices, faces = missing_floor_patch(plan, model.floor_z)
+    if len(faces) == 0:
+        return model
+    ifc = any(el.kind.startswith("Ifc") for el in model.elements)
+    # The kind of a modelled floor, so that where the two meet no edge is drawn between them.
+    element = Element(name="floor added by vgm (the model has none here)", kind="IfcSlab" if ifc else "floor")
+    log.info("added a floor at z=%.2f m where the model has none: %.1f m² (%d triangles)",
+             model.floor_z, plan.areas_m2["missing_floor"], len(faces))
+    return model.with_element(element, vertices, faces)
 
 
 def render_templates(
@@ -108,16 +123,112 @@ def main(
         force: replace an existing map at ``out``.
     """
     started = time.perf_counter()
+    storeys = None
     with wp.ScopedTimer("load model", print=False) as timer:
-        model = load_source(model_path, storey=storey, seed=seed)
+        if model_path is not None and Path(model_path).suffix.lower() in IFC_SUFFIXES:
+            building = read_ifc(model_path)
+            model, storeys = building.storey_model(storey), building.storeys
+        else:
+            model = load_source(model_path, storey=storey, seed=seed)
     log.info("model %s: %s (%.1f s)", model.source, model.summary(), timer.elapsed / 1000)
+    return build_map(config, model, out=out, device=device, seed=seed, start_xy=start_xy, force=force,
+                     progress=progress, storeys=storeys, started=started)
+
+
+@dataclass(frozen=True)
+class StoreyBuilds:
+    """What ``vgm map build --storey all`` did: the maps it built and the storeys it skipped, with why."""
+
+    built: list[tuple[str, Path]]
+    skipped: list[tuple[str, str]]
+
+
+def build_all_storeys(
+    config: Config,
+    *,
+    model_path: str | Path,
+    out: str | Path | None = None,
+    device: str = "cpu",
+    force: bool = False,
+    progress: bool = True,
+) -> StoreyBuilds:
+    """One map per storey of an IFC model that has rooms, as ``<out>/<model>-<storey>-g<grid>/``.
+
+    The file's geometry is read once. A storey is skipped, and the reason kept, when it has no
+    rooms (no ``IfcSpace`` while the model states rooms on other storeys: a foundation, a roof),
+    or when no map can be made of it (:class:`ModelError`: nothing inside, everything blocked).
+
+    Args:
+        out: the folder the maps go in (default ``maps/``).
+
+    Raises:
+        ModelError: not an IFC file, unreadable, or not one storey could be mapped.
+    """
+    if Path(model_path).suffix.lower() not in IFC_SUFFIXES:
+        raise ModelError(f"--storey all needs an IFC model with storeys; {model_path} is a mesh (one storey)")
+    building = read_ifc(model_path)
+    root = Path(out) if out else DEFAULT_MAPS_ROOT
+    with_rooms = {z for name, z in building.storeys if building.storey_spaces(z)}
+    built, skipped = [], []
+    for name, z in building.storeys:
+        label = f"{name!r} at {z:.2f} m"
+        if with_rooms and z not in with_rooms:
+            skipped.append((name, "no rooms: the model states rooms (IfcSpace) on other storeys, none here"))
+            log.info("storey %s skipped: %s", label, skipped[-1][1])
+            continue
+        started = time.perf_counter()
+        try:
+            model = building.storey_model(name)
+            target = root / default_map_id(model, config.map.grid_m)
+            path = build_map(config, model, out=target, device=device, force=force, progress=progress,
+                             storeys=building.storeys, started=started)
+        except ModelError as error:
+            skipped.append((name, str(error)))
+            log.info("storey %s skipped: %s", label, error)
+            continue
+        built.append((name, path))
+    if not built:
+        reasons = "; ".join(f"{name!r}: {why}" for name, why in skipped)
+        raise ModelError(f"no storey of {model_path} could be mapped: {reasons}")
+    return StoreyBuilds(built=built, skipped=skipped)
+
+
+def build_map(
+    config: Config,
+    model: BuildingModel,
+    *,
+    out: str | Path | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+    start_xy: tuple[float, float] | None = None,
+    force: bool = False,
+    progress: bool = True,
+    storeys: tuple[tuple[str, float], ...] | None = None,
+    started: float | None = None,
+) -> Path:
+    """Builds the template database of a loaded model (see :func:`main`); returns its folder.
+
+    Args:
+        storeys: (name, elevation) of every storey of the model's file, for the map's record.
+        started: ``time.perf_counter()`` when loading began, so the build time counts it.
+    """
+    started = time.perf_counter() if started is None else started
     grid_m = config.map.grid_m
     target = Path(out) if out else DEFAULT_MAPS_ROOT / default_map_id(model, grid_m, seed)
 
-    occupancy = build_occupancy(model, config.robot, config.occupancy, start_xy=start_xy)
+    plan = build_floor_plan(model, config.robot, config.occupancy, start_xy=start_xy)
+    occupancy = plan.occupancy
     positions = template_positions(occupancy, grid_m)
     if len(positions) == 0:
-        raise ValueError(f"no template positions at grid {grid_m} m: the drivable area is too small")
+        raise ModelError(
+            f"no template positions at grid {grid_m} m: the drivable area ({occupancy.drivable_area_m2:.2f} m²) "
+            "holds no lattice point; try a finer --grid"
+        )
+    scene = complete_model(model, plan)  # what a camera sees: model.glb, for simulated cameras too
+    rendered = scene.without_kinds(config.map.exclude_kinds)
+    if config.map.exclude_kinds:
+        log.info("templates leave out %s: %d of %d elements", ", ".join(config.map.exclude_kinds),
+                 len(scene.elements) - len(rendered.elements), len(scene.elements))
     cylinder = cylinder_of(config)
     log.info(
         "%d templates at %.2f m over %.1f m2, each %d x %d px (%.1f MB in all)",
@@ -125,22 +236,24 @@ def main(
         len(positions) * cylinder.height * cylinder.width / 1e6,
     )
     renderer = PanoramaRenderer(
-        model, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map, device=device
+        rendered, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map, device=device
     )
     batch = config.map.batch_size_cpu if renderer.caster.device.is_cpu else config.map.batch_size_gpu
     with mapdb.MapWriter(target, cylinder, len(positions), force=force) as writer:
         render_s = render_templates(renderer, positions, writer, batch_size=batch, progress=progress)
-        save_model_glb(model, writer.path_for(mapdb.MODEL_FILE))
+        save_model_glb(scene, writer.path_for(mapdb.MODEL_FILE))
         meta = {
             "map_id": target.name,
             "model": {
                 "source": model.source,
                 "sha256": model.source_sha256,
                 "storey": model.storey,
+                "storeys": [{"name": name, "elevation_m": round(z, 4)} for name, z in storeys or ()],
                 "floor_z_m": model.floor_z,
                 "triangles": int(len(model.faces)),
                 "elements": int(len(model.elements)),
             },
+            "floor_plan": plan.summary(),
             "camera": {
                 "width": config.camera.width,
                 "height": config.camera.height,
@@ -156,6 +269,7 @@ def main(
                 "edge_normal_angle_deg": config.map.edge_normal_angle_deg,
                 "edge_plane_gap_m": config.map.edge_plane_gap_m,
                 "max_range_m": config.map.max_range_m,
+                "exclude_kinds": list(config.map.exclude_kinds),
             },
             "build": {
                 "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
@@ -170,7 +284,7 @@ def main(
         }
         path = writer.commit(meta, positions, occupancy)
     log.info(
-        "built %s: %d templates in %.1f s (%.1f templates/s on %s)",
-        path, len(positions), render_s, len(positions) / max(render_s, 1e-9), renderer.device,
+        "built %s: %d templates in %.1f s (%.1f templates/s on %s); %s",
+        path, len(positions), render_s, len(positions) / max(render_s, 1e-9), renderer.device, plan.describe(),
     )
     return path

@@ -9,12 +9,13 @@ import os
 import re
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._model import BuildingModel, Element, ModelError, file_sha256, merge_parts
+from ._model import BuildingModel, Element, ModelError, Space, file_sha256, merge_parts
 
 if TYPE_CHECKING:  # both are heavy imports; only the loader that needs one pays for it
     import ifcopenshell
@@ -49,6 +50,7 @@ _STOREY_ELEVATION_TOLERANCE_M = 0.5
 # Floor detection on meshes.
 _FLOOR_NORMAL_Z = 0.9
 _FLOOR_BIN_M = 0.02
+_FLOOR_MIN_FOOTPRINT_SHARE = 0.2
 
 _STEP_MAGIC = b"ISO-10303-21;"
 _STEP_TRAILER = b"END-ISO-10303-21"
@@ -111,7 +113,8 @@ def load_ifc(path: str | os.PathLike[str], *, storey: str | float | None = None)
     Keeps every visible product (not spaces, openings, annotations, grids or
     virtual elements) whose vertical extent overlaps the band from half a metre
     below the storey's floor to half a metre above the next storey's floor:
-    what a robot's camera on that storey can see.
+    what a robot's camera on that storey can see. The storey's ``IfcSpace``
+    shapes come along as :attr:`BuildingModel.spaces`.
 
     Args:
         path: the ``.ifc`` file.
@@ -123,34 +126,89 @@ def load_ifc(path: str | os.PathLike[str], *, storey: str | float | None = None)
     Raises:
         ModelError: unreadable or truncated file, no such storey, no geometry.
     """
+    return read_ifc(path).storey_model(storey)
+
+
+@dataclass(frozen=True)
+class IfcBuilding:
+    """Every visible product and every ``IfcSpace`` of an IFC file, read once.
+
+    :meth:`storey_model` cuts one storey out of it, so that building every storey
+    (``vgm map build --storey all``) evaluates the file's geometry once.
+
+    Attributes:
+        path: the file.
+        sha256: hash of its bytes.
+        storeys: (name, elevation in metres) of every ``IfcBuildingStorey``, lowest first.
+        parts: (element, vertices (V, 3), faces (F, 3)) of every visible product, world metres.
+        spaces: every ``IfcSpace`` with a shape.
+    """
+
+    path: Path
+    sha256: str
+    storeys: tuple[tuple[str, float], ...]
+    parts: tuple[tuple[Element, np.ndarray, np.ndarray], ...]
+    spaces: tuple[Space, ...]
+
+    def pick_storey(self, storey: str | float | None = None) -> tuple[str, float]:
+        """(name, elevation) of the storey ``storey`` names; see :func:`load_ifc`."""
+        return _pick_storey(self.storeys, storey, self.path)
+
+    def storey_spaces(self, floor_z: float) -> tuple[Space, ...]:
+        """The spaces whose shape starts at this storey's floor (the nearest storey to their bottom)."""
+        elevations = np.array([z for _, z in self.storeys])
+        out = []
+        for space in self.spaces:
+            nearest = elevations[np.argmin(np.abs(elevations - space.z_min))]
+            if abs(nearest - floor_z) < 1e-6 and abs(space.z_min - floor_z) <= _BAND_MARGIN_M:
+                out.append(space)
+        return tuple(out)
+
+    def storey_model(self, storey: str | float | None = None) -> BuildingModel:
+        """The :class:`BuildingModel` of one storey (see :func:`load_ifc`)."""
+        started = time.perf_counter()
+        name, floor_z = self.pick_storey(storey)
+        above = [z for _, z in self.storeys if z > floor_z + 1e-3]
+        band_top = (min(above) if above else floor_z + _TOP_STOREY_HEIGHT_M) + _BAND_MARGIN_M
+        band_bottom = floor_z - _BAND_MARGIN_M
+        parts = [part for part in self.parts if part[1][:, 2].max() > band_bottom and part[1][:, 2].min() < band_top]
+        n_outside = len(self.parts) - len(parts)
+        if not parts:
+            raise ModelError(
+                f"IFC file {self.path} has no geometry near storey {name!r} "
+                f"(z {band_bottom:.2f}..{band_top:.2f} m; {n_outside} products lie outside it)"
+            )
+        spaces = self.storey_spaces(floor_z)
+        model = merge_parts(
+            parts, floor_z=floor_z, source=str(self.path), source_sha256=self.sha256, storey=name, spaces=spaces
+        )
+        log.info(
+            "storey %r of %s: %d triangles, %d elements, %d IfcSpace (%d products outside z %.2f..%.2f m, %.1f s)",
+            name, self.path.name, len(model.faces), len(model.elements), len(spaces), n_outside,
+            band_bottom, band_top, time.perf_counter() - started,
+        )
+        return model
+
+
+def read_ifc(path: str | os.PathLike[str]) -> IfcBuilding:
+    """Reads an IFC file's storeys, visible products and spaces (see :class:`IfcBuilding`).
+
+    Raises:
+        ModelError: unreadable or truncated file, no storey, no geometry.
+    """
     path = Path(path)
     started = time.perf_counter()
     ifc = _open_ifc(path)
-    storeys = _storeys(ifc)
-    name, floor_z = _pick_storey(storeys, storey, path)
-    above = [z for _, z, _ in storeys if z > floor_z + 1e-3]
-    band_top = (min(above) if above else floor_z + _TOP_STOREY_HEIGHT_M) + _BAND_MARGIN_M
-    band_bottom = floor_z - _BAND_MARGIN_M
-
-    parts, n_outside = _ifc_parts(ifc, path, band_bottom, band_top)
-    if not parts:
-        raise ModelError(
-            f"IFC file {path} has no geometry near storey {name!r} "
-            f"(z {band_bottom:.2f}..{band_top:.2f} m; {n_outside} products lie outside it)"
-        )
-    model = merge_parts(
-        parts,
-        floor_z=floor_z,
-        source=str(path),
-        source_sha256=file_sha256(path),
-        storey=name,
-    )
+    storeys = tuple((name, z) for name, z, _ in _storeys(ifc))
+    if not storeys:
+        raise ModelError(f"IFC file {path} has no IfcBuildingStorey to load")
+    parts, spaces = _ifc_parts(ifc, path)
     log.info(
-        "loaded %s storey %r: %d triangles, %d elements in %.1f s (%d products outside z %.2f..%.2f m)",
-        path.name, name, len(model.faces), len(model.elements),
-        time.perf_counter() - started, n_outside, band_bottom, band_top,
+        "read %s: %d storeys (%s), %d products with geometry, %d IfcSpace in %.1f s",
+        path.name, len(storeys), ", ".join(f"{n!r} at {z:.2f} m" for n, z in storeys), len(parts), len(spaces),
+        time.perf_counter() - started,
     )
-    return model
+    return IfcBuilding(path=path, sha256=file_sha256(path), storeys=storeys, parts=tuple(parts), spaces=tuple(spaces))
 
 
 def _is_ifc_file(obj: Any) -> bool:
@@ -224,19 +282,18 @@ def _storeys(ifc: ifcopenshell.file) -> list[tuple[str, float, Any]]:
 
 
 def _pick_storey(
-    storeys: list[tuple[str, float, Any]], storey: str | float | None, path: Path
+    storeys: tuple[tuple[str, float], ...], storey: str | float | None, path: Path
 ) -> tuple[str, float]:
     if not storeys:
         raise ModelError(f"IFC file {path} has no IfcBuildingStorey to load")
-    available = ", ".join(f"{n!r} at {z:.2f} m" for n, z, _ in storeys)
+    available = ", ".join(f"{n!r} at {z:.2f} m" for n, z in storeys)
     if isinstance(storey, bool):
         raise TypeError("storey must be a name, an elevation in metres or None, not a bool")
     if storey is None:
-        name, z, _ = min(storeys, key=lambda item: abs(item[1]))
-        return name, z
+        return min(storeys, key=lambda item: abs(item[1]))
     if isinstance(storey, str):
         wanted = storey.strip().casefold()
-        matches = [(n, z) for n, z, _ in storeys if n.strip().casefold() == wanted]
+        matches = [(n, z) for n, z in storeys if n.strip().casefold() == wanted]
         if matches:
             if len(matches) > 1:
                 log.warning("%s has %d storeys named %r; taking the lowest", path.name, len(matches), storey)
@@ -246,7 +303,7 @@ def _pick_storey(
         except ValueError:
             raise ModelError(f"IFC file {path} has no storey named {storey!r}; available: {available}") from None
     target = float(storey)
-    name, z, _ = min(storeys, key=lambda item: abs(item[1] - target))
+    name, z = min(storeys, key=lambda item: abs(item[1] - target))
     if not math.isfinite(target) or abs(z - target) > _STOREY_ELEVATION_TOLERANCE_M:
         raise ModelError(
             f"IFC file {path} has no storey within {_STOREY_ELEVATION_TOLERANCE_M} m of "
@@ -255,10 +312,8 @@ def _pick_storey(
     return name, z
 
 
-def _ifc_parts(
-    ifc: ifcopenshell.file, path: Path, band_bottom: float, band_top: float
-) -> tuple[list[tuple[Element, np.ndarray, np.ndarray]], int]:
-    """Per-product world-space triangles inside the z band, and how many products fell outside."""
+def _ifc_parts(ifc: ifcopenshell.file, path: Path) -> tuple[list[tuple[Element, np.ndarray, np.ndarray]], list[Space]]:
+    """World-space triangles of every visible product, and every space's shape."""
     ifcopenshell = _import_ifcopenshell()
     settings = ifcopenshell.geom.settings()
     settings.set("use-world-coords", True)
@@ -267,37 +322,47 @@ def _ifc_parts(
             settings.set("weld-vertices", True)
     except (AttributeError, RuntimeError):  # older ifcopenshell: option absent or named differently
         pass
+    # IfcSpace is read for the rooms it states, never rendered (see IFC_EXCLUDED_CLASSES).
+    excluded = [kind for kind in IFC_EXCLUDED_CLASSES if kind != "IfcSpace"]
     try:
-        iterator = ifcopenshell.geom.iterator(
-            settings, ifc, _worker_count(), exclude=list(IFC_EXCLUDED_CLASSES)
-        )
+        iterator = ifcopenshell.geom.iterator(settings, ifc, _worker_count(), exclude=excluded)
         has_shapes = iterator.initialize()
     except Exception as exc:
         raise ModelError(f"cannot read IFC file {path}: geometry failed: {type(exc).__name__}: {exc}") from exc
     if not has_shapes:
         raise ModelError(f"IFC file {path} has no geometry (no product has a body shape)")
 
-    parts = []
-    n_outside = 0
+    parts, spaces = [], []
     while True:
         shape = iterator.get()
         product = ifc.by_id(shape.id)
+        # The iterator converts lengths to metres (unless convert-back-units is set).
+        vertices = np.asarray(ifcopenshell.util.shape.get_vertices(shape.geometry), np.float64).reshape(-1, 3)
+        faces = np.asarray(ifcopenshell.util.shape.get_faces(shape.geometry), np.int64).reshape(-1, 3)
+        if len(faces) and product.is_a("IfcSpace"):
+            spaces.append(_space(product, vertices, faces))
         # The iterator's exclude filter already matches subtypes; this guards
         # ifcopenshell versions whose filter does not.
-        if not any(product.is_a(kind) for kind in IFC_EXCLUDED_CLASSES):
-            # The iterator converts lengths to metres (unless convert-back-units is set).
-            vertices = np.asarray(ifcopenshell.util.shape.get_vertices(shape.geometry), np.float64).reshape(-1, 3)
-            faces = np.asarray(ifcopenshell.util.shape.get_faces(shape.geometry), np.int64).reshape(-1, 3)
-            if len(faces):
-                z_lo, z_hi = vertices[:, 2].min(), vertices[:, 2].max()
-                if z_hi > band_bottom and z_lo < band_top:
-                    element = Element(name=product.Name or "", kind=product.is_a(), guid=product.GlobalId)
-                    parts.append((element, vertices, faces))
-                else:
-                    n_outside += 1
+        elif len(faces) and not any(product.is_a(kind) for kind in IFC_EXCLUDED_CLASSES):
+            element = Element(name=product.Name or "", kind=product.is_a(), guid=product.GlobalId)
+            parts.append((element, vertices, faces))
         if not iterator.next():
             break
-    return parts, n_outside
+    return parts, spaces
+
+
+def _space(product, vertices: np.ndarray, faces: np.ndarray) -> Space:
+    triangles = vertices[faces][..., :2]
+    edge_a, edge_b = triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    flat_area = 0.5 * np.abs(edge_a[:, 0] * edge_b[:, 1] - edge_a[:, 1] * edge_b[:, 0])
+    return Space(
+        name=product.Name or "",
+        long_name=getattr(product, "LongName", None) or "",
+        footprint=triangles[flat_area > 1e-9],  # a wall of the volume projects to a line
+        z_min=float(vertices[:, 2].min()),
+        z_max=float(vertices[:, 2].max()),
+        guid=product.GlobalId,
+    )
 
 
 def _worker_count() -> int:
@@ -431,7 +496,15 @@ def _detect_floor_z(triangles: np.ndarray) -> float:
         return z_min
     heights, areas = centre_z[floorish], double_area[floorish]
     bins = np.floor((heights - z_min) / _FLOOR_BIN_M).astype(np.int64)
-    best = np.argmax(np.bincount(bins, weights=areas))
+    area_by_bin = np.bincount(bins, weights=areas) / 2
+    best = np.argmax(area_by_bin)
+    # A model without a floor still has level faces low down (desk and bed tops): far less
+    # than its footprint, so the floor is where its walls stand.
+    footprint = float(np.prod(np.ptp(triangles[..., :2].reshape(-1, 2), axis=0)))
+    if area_by_bin[best] < _FLOOR_MIN_FOOTPRINT_SHARE * footprint:
+        log.info("no floor surface in the model (the largest level area low down is %.1f m² of a %.1f m² "
+                 "footprint): the floor is its lowest point, z=%.2f m", area_by_bin[best], footprint, z_min)
+        return z_min
     # The area-weighted mean inside the winning bin, not its centre: the bin
     # only groups nearly level faces, their actual height is the answer.
     in_bin = bins == best

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+import re
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,33 @@ class Element:
 
 
 @dataclass(frozen=True)
+class Space:
+    """A room as the model states it (an ``IfcSpace``): where a robot may be, never rendered.
+
+    Attributes:
+        name: the space's number or short name (``IfcSpace.Name``, e.g. "A102").
+        long_name: its descriptive name (``IfcSpace.LongName``, e.g. "Living Room").
+        footprint: (T, 3, 2) float64 the xy projections of its shape's triangles, metres; their
+            union is the room's floor outline.
+        z_min: the bottom of its shape, metres.
+        z_max: the top of its shape, metres.
+        guid: ``IfcSpace.GlobalId``.
+    """
+
+    name: str
+    long_name: str
+    footprint: np.ndarray
+    z_min: float
+    z_max: float
+    guid: str = ""
+
+    @property
+    def label(self) -> str:
+        """``"A102 Living Room"``: the name and long name, whichever the model gives."""
+        return " ".join(part for part in dict.fromkeys((self.name, self.long_name)) if part)
+
+
+@dataclass(frozen=True)
 class BuildingModel:
     """Triangle soup of one storey's surroundings, in metres, z up.
 
@@ -42,6 +70,8 @@ class BuildingModel:
         storey: name of the chosen storey ("" for meshes).
         passable_kinds: element kinds a robot passes through (doors), which the
             occupancy grid leaves out while the renderer still draws them.
+        spaces: the rooms the model states on this storey (``IfcSpace`` whose shape
+            starts at its floor), not part of the triangles.
     """
 
     vertices: np.ndarray
@@ -53,6 +83,7 @@ class BuildingModel:
     source_sha256: str = ""
     storey: str = ""
     passable_kinds: tuple[str, ...] = field(default=("IfcDoor", "door"))
+    spaces: tuple[Space, ...] = ()
 
     def __post_init__(self) -> None:
         v, f, e = self.vertices, self.faces, self.face_element
@@ -81,6 +112,44 @@ class BuildingModel:
         passable = np.array([el.kind in self.passable_kinds for el in self.elements], dtype=bool)
         return passable[self.face_element]
 
+    def element_kinds(self) -> np.ndarray:
+        """(E,) the normalised kind of every element (see :func:`normalised_kind`)."""
+        return np.array([normalised_kind(el.kind) for el in self.elements], dtype=object)
+
+    def without_kinds(self, kinds) -> BuildingModel:
+        """The model less every element whose kind is one of ``kinds`` (compared as :func:`normalised_kind`).
+
+        Raises:
+            ModelError: nothing would be left.
+        """
+        drop = {normalised_kind(kind) for kind in kinds}
+        keep_element = np.array([k not in drop for k in self.element_kinds()], dtype=bool)
+        if keep_element.all():
+            return self
+        keep_face = keep_element[self.face_element]
+        if not keep_face.any():
+            raise ModelError(f"model {self.source or '?'} has nothing but {sorted(drop)}")
+        new_index = np.cumsum(keep_element) - 1
+        return replace(
+            self,
+            faces=self.faces[keep_face],
+            face_element=new_index[self.face_element[keep_face]].astype(np.int32),
+            elements=tuple(el for el, keep in zip(self.elements, keep_element) if keep),
+        )
+
+    def with_element(self, element: Element, vertices: np.ndarray, faces: np.ndarray) -> BuildingModel:
+        """The model with one more element made of ``vertices`` (V, 3) and ``faces`` (F, 3)."""
+        offset = len(self.vertices)
+        return replace(
+            self,
+            vertices=np.concatenate([self.vertices, np.asarray(vertices, np.float64).reshape(-1, 3)]),
+            faces=np.concatenate([self.faces, np.asarray(faces, np.int64).reshape(-1, 3) + offset]).astype(np.int32),
+            face_element=np.concatenate(
+                [self.face_element, np.full(len(faces), len(self.elements), np.int32)]
+            ),
+            elements=self.elements + (element,),
+        )
+
     def summary(self) -> str:
         lo, hi = self.bounds
         return (
@@ -88,6 +157,16 @@ class BuildingModel:
             f"x {lo[0]:.2f}..{hi[0]:.2f} m, y {lo[1]:.2f}..{hi[1]:.2f} m, "
             f"z {lo[2]:.2f}..{hi[2]:.2f} m, floor at z={self.floor_z:.2f} m"
         )
+
+
+_IFC_CASE_SUFFIX = re.compile(r"(StandardCase|ElementedCase)$")
+
+
+def normalised_kind(kind: str) -> str:
+    """An element kind as configuration names it: lower case, no ``Ifc`` prefix, no
+    ``StandardCase`` suffix (``IfcWallStandardCase`` -> ``wall``, ``IfcFurnishingElement`` ->
+    ``furnishingelement``, ``furniture`` -> ``furniture``)."""
+    return _IFC_CASE_SUFFIX.sub("", kind).lower().removeprefix("ifc")
 
 
 def merge_parts(

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import re
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -267,13 +266,9 @@ def warp_device(name: str) -> wp.context.Device:
     return device
 
 
-_IFC_CASE_SUFFIX = re.compile(r"(StandardCase|ElementedCase)$")
-
-
 def face_kinds(model: BuildingModel) -> np.ndarray:
     """(F,) int32 kind index of every triangle; IfcWallStandardCase counts as IfcWall."""
-    names = [_IFC_CASE_SUFFIX.sub("", el.kind) for el in model.elements]
-    _, index = np.unique(np.array(names, dtype=object), return_inverse=True)
+    _, index = np.unique(model.element_kinds(), return_inverse=True)
     return index.astype(np.int32)[model.face_element]
 
 

@@ -19,6 +19,7 @@ from ._loaders import load_mesh  # noqa: E402
 # outside, obstacle, unreachable, clearance, drivable
 OCCUPANCY_COLOURS = ListedColormap(["#ffffff", "#303030", "#b0b0b0", "#c8d7e6", "#eef4fa"])
 OPENING_COLOURS = {"door": "#ff7f0e", "window": "#17becf"}  # kinds drawn over the plan
+SPACE_COLOUR = "#2ca02c"
 
 
 def _openings(db: MapDatabase) -> dict[str, np.ndarray]:
@@ -70,6 +71,19 @@ def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -
             ax_plan.add_collection(PolyCollection(tris, facecolors="none", edgecolors=OPENING_COLOURS[kind],
                                                   linewidths=0.6))
             ax_plan.plot([], [], color=OPENING_COLOURS[kind], label=kind + "s")
+    plan = db.meta.get("floor_plan") or {}
+    for used, style, label in ((True, "-", "IfcSpace (room)"), (False, ":", "IfcSpace not taken as a room")):
+        spaces = [s for s in plan.get("spaces", []) if s["used"] == used]
+        for space in spaces:
+            for ring in space["outline"]:
+                ring = np.asarray(ring)
+                ax_plan.plot(ring[:, 0], ring[:, 1], style, color=SPACE_COLOUR, lw=0.9)
+            if used and space["outline"]:
+                cx, cy = np.mean(np.asarray(space["outline"][0])[:-1], axis=0)
+                ax_plan.text(cx, cy, space["long_name"] or space["name"], color=SPACE_COLOUR, fontsize=6,
+                             ha="center", va="center", alpha=0.8)
+        if spaces:
+            ax_plan.plot([], [], style, color=SPACE_COLOUR, label=label)
     ax_plan.set_xlim(x0, x1)
     ax_plan.set_ylim(y0, y1)
     dot = max(0.5, 40.0 / np.sqrt(max(len(positions), 1)))
@@ -81,9 +95,10 @@ def show_map(db: MapDatabase, out: str | Path, *, template: int | None = None) -
     ax_plan.set_ylabel("y [m]")
     ax_plan.set_aspect("equal")
     ax_plan.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    source = f", inside from {plan['inside_from_text']}" if plan else ""
     ax_plan.set_title(
         f"{db.map_id}: {db.template_count} templates at {db.grid_m:g} m, "
-        f"{occ.drivable_area_m2:.0f} m² drivable\n(dark: obstacles, grey: unreachable floor, "
+        f"{occ.drivable_area_m2:.0f} m² drivable{source}\n(dark: obstacles, grey: unreachable floor, "
         f"light blue: within the robot's radius of obstacles)"
     )
     ax_pano.imshow(db.templates[template], cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
