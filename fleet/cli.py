@@ -132,7 +132,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     window = tuple(args.window) if args.window else None
     out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window,
-                   dataset=args.dataset, bits=args.bits)
+                   dataset=args.dataset, bits=args.bits, scene=args.scene)
     print(f"report: {out / 'report.json'}, tables: {out / 'tables.md'}, plot: {out / 'error_cdf.png'}")
     return 0
 
@@ -562,6 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="template storage on the device: 8 (uint8) or 2 (2-bit codes, a quarter of the memory)")
     ev.add_argument("--dataset", type=Path, default=None,
                     help="a recorded dataset folder (camera.toml, poses.csv, images) instead of rendered queries")
+    ev.add_argument("--scene", type=Path, default=None,
+                    help="render the queries from this mesh (in the maps' coordinates) instead of each map's "
+                         "model.glb: the building as it is now, e.g. with its furniture moved out")
     ev.set_defaults(func=cmd_eval)
 
     loc = commands.add_parser("localize", help="one photo -> pose on a map",

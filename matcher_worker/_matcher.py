@@ -23,6 +23,10 @@ if not logging.getLogger().isEnabledFor(logging.DEBUG):
     wp.config.log_level = wp.LOG_WARNING
 
 
+# A yaw this far from the best one is another view of the place, not the same peak.
+YAW_LOOKALIKE_SEPARATION_RAD = math.radians(20.0)
+
+
 @dataclass(frozen=True)
 class Hypothesis:
     """One candidate pose: a template's position and the yaw of its best shift."""
@@ -30,7 +34,7 @@ class Hypothesis:
     x: float
     y: float
     yaw: float
-    score: float  # in [0, 1]: mean template value under the query's edges / 255
+    score: float  # in [0, 1]: mean template value under the query's edges / the value of an edge (255 at 8 bits)
     template: int
     column: int  # the optical axis column of the best shift
 
@@ -44,9 +48,11 @@ class MatchResult:
     neighbouring shifts) and, if asked, between grid points (a quadratic through
     the 3 x 3 neighbouring templates' scores); ``covariance`` (3 x 3, x y yaw) is the spread of a
     softmax over that score surface plus the lattice's own quantization;
-    ``ambiguity`` is the second hypothesis's score over the best's (near 1:
-    another place looks the same; 0 when there is none, which for global search
-    by branch and bound means none within ``keep_ratio`` of the best).
+    ``ambiguity`` is the best rival's score over the best's (near 1: another place looks
+    the same): the second hypothesis, or in a global search the best template turned by at
+    least :data:`YAW_LOOKALIKE_SEPARATION_RAD`, whichever scores higher; 0 when there is
+    none, which for global search by branch and bound means no other place within
+    ``keep_ratio`` of the best).
     """
 
     status: str
@@ -175,14 +181,14 @@ class Matcher:
                 if any(math.hypot(xy[0] - h.x, xy[1] - h.y) < min_separation_m for h in kept):
                     continue
                 yaw = wrap_angle(float(column2yaw(int(column[p]), self.width)) - query.yaw_offset_rad)
-                kept.append(Hypothesis(float(xy[0]), float(xy[1]), yaw, float(best[p]) / (255.0 * query.size),
+                kept.append(Hypothesis(float(xy[0]), float(xy[1]), yaw, float(best[p]) / (self.store.full_value * query.size),
                                        t, int(column[p])))
                 if len(kept) == top_k:
                     break
             scored = len(self.positions) if windows[q] is None else hi - lo
             results[q] = MatchResult("ok", tuple(kept), templates_scored=scored,
                                      shifts_scored=self.width if windows[q] is None else self._shifts(query, windows[q])[1])
-        return self._refine(results, queries, exact_edges, refine_xy=refine_xy)
+        return self._refine(results, queries, exact_edges, refine_xy=refine_xy, windows=windows)
 
     def _shifts(self, query: EdgeQuery, window: SearchWindow | None) -> tuple[int, int]:
         if window is None:
@@ -208,7 +214,31 @@ class Matcher:
         return score(self.store.values, bits=self.store.bits, levels=self.store.levels, width=self.width, edges=edges,
                      pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full)
 
-    def _refine(self, results, queries, edges, *, refine_xy, span=2, temperature=0.01):
+    def _yaw_lookalikes(self, results, queries, edges, windows) -> dict[int, float]:
+        """Per global query, the best template's best score at a yaw at least
+        :data:`YAW_LOOKALIKE_SEPARATION_RAD` from its best one (one launch over every shift).
+
+        Hypotheses keep each template's best shift only, so a place that looks the same turned
+        round (a symmetric room, a corridor seen both ways) would otherwise never count as ambiguous.
+        A narrowed window holds no such yaw.
+        """
+        jobs = [q for q, r in enumerate(results) if r.status == "ok" and windows[q] is None]
+        if not jobs:
+            return {}
+        pair_query = np.array(jobs, np.int32)
+        pair_template = np.array([results[q].best.template for q in jobs], np.int32)
+        scores = self._exact(edges, pair_query, pair_template, np.zeros(len(jobs), np.int64),
+                             np.full(len(jobs), self.width), full=True)
+        separation = math.ceil(self.width * YAW_LOOKALIKE_SEPARATION_RAD / (2 * math.pi))
+        out = {}
+        for row, q in zip(scores, jobs):
+            distance = np.abs((np.arange(self.width) - results[q].best.column + self.width // 2) % self.width
+                              - self.width // 2)
+            far = row[:self.width][distance >= separation]
+            out[q] = float(far.max()) / (self.store.full_value * queries[q].size) if len(far) else 0.0
+        return out
+
+    def _refine(self, results, queries, edges, *, refine_xy, windows, span=2, temperature=0.01):
         """Sub-grid, sub-shift pose, covariance and ambiguity for every ``ok`` result (one launch)."""
         grid = self.db.grid_m
         jobs = []
@@ -219,6 +249,7 @@ class Matcher:
             jobs.append((q, near))
         if not jobs:
             return results
+        turned = self._yaw_lookalikes(results, queries, edges, windows)
         pair_query = np.concatenate([np.full(len(near), q, np.int32) for q, near in jobs])
         pair_template = np.concatenate([near for _, near in jobs]).astype(np.int32)
         first = np.array([(results[q].best.column - span) % self.width for q in pair_query])
@@ -226,7 +257,7 @@ class Matcher:
         step = 2 * math.pi / self.width
         offset = 0
         for q, near in jobs:
-            surface = scores[offset : offset + len(near)].astype(np.float64) / (255.0 * queries[q].size)
+            surface = scores[offset : offset + len(near)].astype(np.float64) / (self.store.full_value * queries[q].size)
             offset += len(near)
             best = results[q].best
             dxy = self.positions[near] - self.positions[best.template]
@@ -257,7 +288,8 @@ class Matcher:
             covariance = (samples - mean).T @ ((samples - mean) * w[:, None])
             covariance += np.diag([grid**2 / 12, grid**2 / 12, step**2 / 12])
             others = results[q].hypotheses[1:]
-            ambiguity = others[0].score / best.score if others and best.score > 0 else 0.0
+            rival = max(others[0].score if others else 0.0, turned.get(q, 0.0))
+            ambiguity = rival / best.score if best.score > 0 else 0.0
             results[q] = replace(results[q], pose=(float(x), float(y), yaw), covariance=covariance,
                                  ambiguity=float(ambiguity))
         return results

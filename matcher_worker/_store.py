@@ -144,6 +144,8 @@ class TemplateStore:
         bits: 8 or 2.
         levels: (4,) int32 value of each 2-bit code (unused at 8 bits).
         width: W, the panorama width in pixels.
+        full_value: what an edge pixel (255) is stored as: 255 at 8 bits, the top level
+            at 2 bits; a perfect match sums to ``full_value`` per query edge.
         bounds: the bound levels, coarse to fine; each level's groups and blocks
             nest in the previous level's.
     """
@@ -153,6 +155,7 @@ class TemplateStore:
     levels: wp.array
     width: int
     bounds: list[BoundLevel]
+    full_value: int = 255
 
     @property
     def device_bytes(self) -> int:
@@ -246,4 +249,5 @@ def upload(
         level.children = (np.searchsorted(pairs[:, 0], np.arange(len(level.member_start))), pairs[:, 1])
         level.children_on_device = tuple(wp.array(a.astype(np.int32), dtype=wp.int32, device=device)
                                          for a in level.children)
-    return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds)
+    return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds,
+                         full_value=int(value_of[255]))

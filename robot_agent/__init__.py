@@ -22,6 +22,7 @@ _EXPORTS = {
     "edge_image": "_query",
     "edge_query": "_query",
     "load_camera": "_query",
+    "check_mount_height": "_query",
     "pixels2query": "_query",
     "DelayedEkf": "_ekf",
     "EkfDiagnostics": "_ekf",

@@ -220,6 +220,10 @@ class RobotAgent:
         """A reply as a fix (or as the first pose); True if it was taken."""
         if reply.status != "ok" or reply.pose is None:
             return False
+        if reply.score is None:
+            # The wire format allows an ok reply without a score; without one it cannot be judged.
+            self.stats.fixes_rejected += 1
+            return False
         capture_s = reply.capture_time_ns / 1e9
         if self.ekf is None or self.ekf.lost:
             # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
@@ -230,7 +234,7 @@ class RobotAgent:
                 return False  # a poor match, or another place looks the same: wait for a clearer view
             self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
             return True
-        if reply.score is not None and reply.score < self.config.ekf.min_fix_score:
+        if reply.score < self.config.ekf.min_fix_score:
             self.ekf.refuse_fix()  # several in a row make the robot lost: it stops and searches globally
             self.stats.fixes_rejected += 1
             return False

@@ -94,6 +94,31 @@ CAMERA_KEYS = {
 CAMERA_OPTIONAL = {"pitch_deg": float, "yaw_offset_deg": float}
 
 
+MOUNT_HEIGHT_TOLERANCE_M = 0.02
+
+
+def check_mount_height(mount_height_m: float, db, *, source: str) -> None:
+    """Refuses a camera mounted more than 2 cm from the height the map ``db`` was rendered for.
+
+    Templates are panoramas at the map's camera height: 5 cm off moves the horizon's rows about
+    ``R * 0.05 / 3`` = 4.6 px at 3 m on the default cylinder, nearly the whole dilation radius,
+    so such a camera's edges land beside the template's everywhere.
+
+    Raises:
+        ValueError: naming ``source``, both heights and what to do.
+    """
+    expected = float(db.meta["camera"]["mount_height_m"])
+    off = float(mount_height_m) - expected
+    if abs(off) > MOUNT_HEIGHT_TOLERANCE_M:
+        shift = db.cylinder.radius * abs(off) / 3.0
+        raise ValueError(
+            f"{source}: the camera is mounted {mount_height_m:.3f} m above the floor, but map {db.map_id} was "
+            f"rendered for {expected:.3f} m ({abs(off) * 100:.0f} cm off: rows {shift:.1f} px apart at 3 m). "
+            f"Build the map for this camera ([camera] mount_height_m = {mount_height_m:g} in a -c preset) "
+            "or correct mount_height_m in the calibration."
+        )
+
+
 def load_camera(path) -> tuple[Camera, float]:
     """Reads a ``camera.toml`` calibration: ``(camera, mount height in metres)``.
 

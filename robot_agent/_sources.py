@@ -37,7 +37,7 @@ import numpy as np
 from fleet import net, wire
 from fleet.panorama import intrinsics
 
-from ._query import Camera, load_camera
+from ._query import Camera, check_mount_height, load_camera
 
 log = logging.getLogger(__name__)
 
@@ -516,7 +516,10 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
     if starts is not None and len(starts) != len(robot_ids):
         raise ValueError(f"{len(starts)} start poses for {len(robot_ids)} robots")
     db = open_map(map_dir)
-    camera = load_camera(camera_file)[0] if camera_file is not None else map_reference_camera(db)
+    camera = map_reference_camera(db)
+    if camera_file is not None:
+        camera, mount_height_m = load_camera(camera_file)
+        check_mount_height(mount_height_m, db, source=str(camera_file))
     client = LocalizationClient(robot_ids[0], fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
     pairs, writers = [], []
     try:

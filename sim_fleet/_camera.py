@@ -938,11 +938,13 @@ def reference_camera_matrix(width: int, height: int, hfov_deg: float) -> np.ndar
     return panorama.intrinsics(width, height, math.radians(hfov_deg))
 
 
-def map_camera(db, *, device: str = "cpu", options: SimCameraOptions | str | None = None, clutter=None):
+def map_camera(db, *, device: str = "cpu", options: SimCameraOptions | str | None = None, clutter=None,
+               scene=None):
     """The camera a map was built for and a :class:`SimCamera` of its model: ``(Camera, SimCamera)``.
 
     The camera is the map's reference camera without distortion, mounted at the map's
-    camera height; the simulated one renders the map's own ``model.glb`` with ``options``
+    camera height; the simulated one renders the map's own ``model.glb`` (or ``scene``, a mesh
+    file in the map's coordinates: the building as it is now, furniture moved) with ``options``
     (default: the :data:`DEFAULT_PRESET` preset) and ``clutter`` (a :class:`Clutter`, or
     ``(people, carts)`` to make one on the map's floor; default none).
     """
@@ -954,7 +956,7 @@ def map_camera(db, *, device: str = "cpu", options: SimCameraOptions | str | Non
     width, height = int(meta["width"]), int(meta["height"])
     matrix = reference_camera_matrix(width, height, float(meta["hfov_deg"]))
     floor_z = float(db.meta["model"]["floor_z_m"])
-    model = load_mesh(db.path / MODEL_FILE, floor_z=floor_z)
+    model = load_mesh(scene if scene is not None else db.path / MODEL_FILE, floor_z=floor_z)
     if isinstance(clutter, tuple):
         people, carts = clutter
         clutter = Clutter(db.occupancy, people=people, carts=carts, floor_z=floor_z)

@@ -46,9 +46,14 @@ def evaluate_map(
     device: str,
     window: tuple[float, float] | None = None,
     bits: int = 8,
+    scene: Path | None = None,
 ) -> dict:
-    """Runs the evaluation on one map; returns its numbers and the per-query rows."""
-    camera, sim = map_camera(db, device=device)
+    """Runs the evaluation on one map; returns its numbers and the per-query rows.
+
+    Frames are rendered from the map's own model, or from ``scene`` (a mesh in the map's
+    coordinates: what the building looks like now).
+    """
+    camera, sim = map_camera(db, device=device, scene=scene)
     rng = np.random.default_rng(seed)
     truth = sample_poses(db.occupancy, queries, rng)
     frames = sim.render(truth, seed=seed)
@@ -67,12 +72,13 @@ def evaluate_dataset(
     """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`)."""
     import cv2
 
-    from robot_agent import load_camera
+    from robot_agent import check_mount_height, load_camera
 
     from ._dataset import read_poses
 
     dataset = Path(dataset)
-    camera, _ = load_camera(dataset / "camera.toml")
+    camera, mount_height_m = load_camera(dataset / "camera.toml")
+    check_mount_height(mount_height_m, db, source=str(dataset / "camera.toml"))
     matcher = Matcher(db, device=device, bits=bits)
     rows = []
     for name, x, y, yaw in read_poses(dataset / "poses.csv"):
@@ -201,13 +207,14 @@ def localize(
     """``vgm localize``: one photo -> pose, score and top-K hypotheses on a map."""
     import cv2
 
-    from robot_agent import load_camera
+    from robot_agent import check_mount_height, load_camera
 
-    camera, _ = load_camera(camera_path)
+    camera, mount_height_m = load_camera(camera_path)
     frame = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
     if frame is None:
         raise ValueError(f"cannot read image {image_path}")
     db = open_map(map_dir)
+    check_mount_height(mount_height_m, db, source=str(camera_path))
     try:
         query = edge_query(frame, camera, db.cylinder)
     except TooFewEdges as error:
@@ -236,9 +243,11 @@ def main(
     window: tuple[float, float] | None = None,
     dataset: Path | None = None,
     bits: int = 8,
+    scene: Path | None = None,
 ) -> Path:
     """Evaluates each map (on rendered queries, or on a recorded ``dataset``) and writes
-    ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``."""
+    ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``. ``scene`` renders the
+    queries from that mesh instead of each map's own model."""
     if queries < 1:
         raise ValueError(f"--queries must be at least 1, got {queries}")
     dbs = [open_map(d) for d in map_dirs]
@@ -247,10 +256,10 @@ def main(
     if dataset is not None:
         reports = [evaluate_dataset(db, dataset, device=device, window=window, bits=bits) for db in dbs]
     else:
-        reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window, bits=bits)
-                   for db in dbs]
-    (out / "report.json").write_text(json.dumps({"seed": seed, "maps": {r["map_id"]: r for r in reports}},
-                                                indent=2) + "\n")
+        reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window, bits=bits,
+                                scene=scene) for db in dbs]
+    (out / "report.json").write_text(json.dumps({"seed": seed, "scene": str(scene) if scene else None,
+                                                 "maps": {r["map_id"]: r for r in reports}}, indent=2) + "\n")
     text = tables(reports)
     (out / "tables.md").write_text(text)
     plot_cdf(reports, out / "error_cdf.png")

@@ -122,3 +122,19 @@ def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
     assert agent.ekf is not None and searches[-1] >= 20.0  # the clear answer started the filter
     tracking = [t for t, is_global in sent if not is_global]
     assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking
+
+
+def test_an_ok_reply_without_a_score_is_refused_not_a_crash(small_map):
+    """The wire format allows ``ok`` without a score; the agent cannot judge such a fix, first or not."""
+    from fleet import wire
+    from robot_agent._agent import RobotAgent
+    from robot_agent._sources import map_reference_camera
+
+    config = load_config("test-small")
+    here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
+    unscored = wire.LocalizeReply("ok", "r", small_map.map_id, 1, 10**9, pose=here, score=None, ambiguity=0.0)
+    for start in (None, here):  # lost (a first pose) and tracking
+        agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
+                           initial_pose=start)
+        assert agent.apply_reply(unscored) is False
+        assert agent.stats.fixes_rejected == 1 and (agent.ekf is None) == (start is None)

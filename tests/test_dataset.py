@@ -77,3 +77,30 @@ def test_bad_dataset_inputs(small_map, dataset, tmp_path):  # noqa: F811
     result = vgm("localize", "--map", str(small_map), "--image", str(garbage), "--camera",
                  str(folder / "camera.toml"), "--window", "1,2,3", check=False)
     assert result.returncode == 2 and "x,y,yaw,m_d,m_theta" in result.stderr
+
+
+def test_a_camera_mounted_off_the_maps_height_is_refused(small_map, dataset, tmp_path):  # noqa: F811
+    """5 cm off the map's camera height moves the horizon by most of the dilation radius: refused
+    with both heights named, for a photo, a recorded dataset and a live camera; 1 cm is fine."""
+    folder, _ = dataset
+    text = (folder / "camera.toml").read_text()
+    assert "mount_height_m = 0.75" in text
+    for height, refused in ((0.80, True), (0.76, False)):
+        other = tmp_path / f"at-{height}"
+        other.mkdir()
+        for item in folder.iterdir():
+            (other / item.name).write_bytes(item.read_bytes())
+        (other / "camera.toml").write_text(text.replace("mount_height_m = 0.75", f"mount_height_m = {height}"))
+        photo = vgm("localize", "--map", str(small_map), "--image", str(other / "frame_0002.png"),
+                    "--camera", str(other / "camera.toml"), "--json", check=False)
+        recorded = vgm("-q", "eval", "--map", str(small_map), "--dataset", str(other), "--out", str(other / "out"),
+                       check=False)
+        for result in (photo, recorded):
+            assert (result.returncode == 2) == refused, result.stderr
+            if refused:
+                assert "0.800 m above the floor" in result.stderr and "rendered for 0.750 m" in result.stderr
+    from robot_agent._sources import run_agents
+
+    with pytest.raises(ValueError, match="rendered for 0.750 m"):
+        run_agents(None, small_map, source="camera", robot_ids=["c"], seconds=1.0, connect=[],
+                   camera_file=tmp_path / "at-0.8" / "camera.toml", video=str(folder / "frame_0000.png"))

@@ -112,13 +112,11 @@ def test_search_window_shift_range():
         SearchWindow(0, 0, 0.0, -1.0, 0.1)
 
 
-@pytest.fixture(scope="module")
-def box_map(tmp_path_factory, box_room):
-    """Templates of the test room on a 0.4 m grid, at the small camera's resolution."""
+def _box_map(tmp_path_factory, box_room, **map_overrides):
     from map_builder import PanoramaRenderer, build_occupancy, template_positions
     from map_builder._build import cylinder_of
 
-    config = load_config("test-small")
+    config = load_config("test-small", map=map_overrides)
     occupancy = build_occupancy(box_room, config.robot, config.occupancy)
     positions = template_positions(occupancy, 0.4)
     cylinder = cylinder_of(config)
@@ -130,6 +128,18 @@ def box_map(tmp_path_factory, box_room):
         writer.append(renderer.templates(positions))
         writer.commit({"map_id": "box", "grid_m": 0.4}, positions, occupancy)
     return open_map(path), renderer.edges(positions)
+
+
+@pytest.fixture(scope="module")
+def box_map(tmp_path_factory, box_room):
+    """Templates of the test room on a 0.4 m grid, at the small camera's resolution."""
+    return _box_map(tmp_path_factory, box_room)
+
+
+@pytest.fixture(scope="module")
+def box_map_wide_halo(tmp_path_factory, box_room):
+    """The same with Table I's 5 px dilation, whose many halo values pull the top 2-bit level below 255."""
+    return _box_map(tmp_path_factory, box_room, dilation_px=5)
 
 
 def _richest_column(edges, half_width=35):
@@ -172,6 +182,21 @@ def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, t
     assert len(xy) == 5 and np.min(np.linalg.norm(xy[1:] - xy[0], axis=1)) >= 0.5  # distinct
     assert ranked.best == full.best
     assert all(h.score >= 0.9 * full.best.score for h in full.hypotheses)
+
+
+@pytest.mark.parametrize("bits", [8, 2])
+def test_a_perfect_match_scores_one_at_either_storage(box_map_wide_halo, device, bits):
+    """2-bit templates store an edge as their top level, not 255: scores keep the 8-bit scale, so one
+    ``min_fix_score`` serves both."""
+    db, edges = box_map_wide_halo
+    column = _richest_column(edges[20])
+    query = _view_query(edges[20], column, 35)
+    matcher = Matcher(db, device=device, bits=bits)
+    assert (matcher.store.full_value < 255) == (bits == 2)
+    (result,) = matcher.match([query])
+    # At 2 bits the top level also holds values next to an edge: a neighbouring shift may tie.
+    assert result.best.template == 20 and abs(result.best.column - column) <= (bits == 2)
+    assert result.best.score == pytest.approx(1.0)
 
 
 def test_empty_window_and_bad_device(box_map):
@@ -263,3 +288,32 @@ def test_lattice_index_equals_a_scan_of_all_positions():
         scan = np.flatnonzero(np.all(np.abs(positions - positions[t]) <= 1.01 * grid, axis=1))
         np.testing.assert_array_equal(index.neighbours(t), scan)
     assert len(index.in_box(100.0, 100.0, 0.3)) == 0
+
+
+def test_a_place_that_looks_the_same_turned_round_is_ambiguous(tmp_path, device):
+    """Every template repeats itself after half a turn (a symmetric room): the best template at the
+    other yaw scores as well as the best one, so a global answer is ambiguous, even though every
+    other place scores far lower."""
+    rng = np.random.default_rng(5)
+    count, height, width = 9, 12, 66
+    cylinder = Cylinder(reference_radius=width / (2 * np.pi), width=width, radius=width / (2 * np.pi), height=height)
+    halves = rng.integers(0, 256, (count, height, width // 2), dtype=np.uint8)
+    positions = np.column_stack([np.arange(count) % 3 * 2.0, np.arange(count) // 3 * 2.0])
+    with MapWriter(tmp_path / "turned", cylinder, count) as writer:
+        writer.append(np.concatenate([halves, halves], axis=2))
+        writer.commit({"map_id": "turned", "grid_m": 2.0}, positions,
+                      Occupancy(np.zeros((4, 4), np.uint8), (0.0, 0.0), 0.05))
+    db = open_map(tmp_path / "turned")
+    # The query: template 4's own brightest pixels, in its first half.
+    rows, cols = np.nonzero(db.templates[4][:, : width // 2] > 200)
+    query = EdgeQuery(rows.astype(np.int16), (cols - width // 4).astype(np.int16), edge_fraction=0.05)
+    matcher = Matcher(db, device=device)
+    (found,) = matcher.match([query])
+    assert found.best.template == 4
+    others = [h.score for h in found.hypotheses[1:]]
+    assert not others or max(others) < 0.9 * found.best.score  # no other place looks alike
+    assert found.ambiguity == pytest.approx(1.0)
+    # A narrowed window around the best yaw holds no turned view.
+    yaw = float(column2yaw(found.best.column, width))
+    (narrowed,) = matcher.match([query], [SearchWindow(positions[4][0], positions[4][1], yaw, 0.5, 0.3)])
+    assert narrowed.best.template == 4 and narrowed.ambiguity < 0.9
