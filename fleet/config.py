@@ -120,7 +120,7 @@ class EkfConfig:
     delay_slots: int  # past states kept for late fixes (Autoware's extend_state_step)
     pose_smoothing_steps: int  # a fix is applied over this many steps, each with its noise times the steps
     gate_probability: float  # chi-square gate: fixes outside this probability mass are rejected
-    use_reply_covariance: bool  # the reply's covariance (when it has one) replaces the fixed VGM noise
+    use_reply_covariance: bool  # R widens to the reply's covariance where it exceeds the fixed VGM noise
     window_base_m: float  # m_bd of Eq. 20
     window_base_rad: float  # m_btheta of Eq. 20
     lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally

@@ -81,6 +81,25 @@ class EkfDiagnostics:
     warnings: list[str] = field(default_factory=list)
     ellipse_warnings: int = 0  # times the 95 % ellipse grew beyond the bound
     ellipse_semi_major_m: float = 0.0  # the latest 95 % ellipse's semi-major axis
+    # The latest accepted fix: (pose (3,), its measurement noise R (3, 3), capture time), for a
+    # consistency check against the truth (NEES) where a simulator knows it.
+    last_fix: tuple[np.ndarray, np.ndarray, float] | None = None
+
+
+def noise_at_least(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """The smallest (3, 3) matrix that is at least both ``covariance`` and ``floor`` along every direction
+    of the ``floor``'s metric: ``F^1/2 max(I, F^-1/2 C F^-1/2) F^1/2`` (eigenvalues clipped at 1).
+
+    Where the reply is tighter than the fixed noise, the fixed noise; where it is wider (a peak
+    smeared along a corridor), the reply's along that direction.
+    """
+    root = np.linalg.cholesky(floor)
+    inverse = np.linalg.inv(root)
+    whitened = inverse @ covariance @ inverse.T
+    values, vectors = np.linalg.eigh(0.5 * (whitened + whitened.T))
+    clipped = (vectors * np.maximum(values, 1.0)) @ vectors.T
+    out = root @ clipped @ root.T
+    return 0.5 * (out + out.T)
 
 
 class DelayedEkf:
@@ -289,8 +308,9 @@ class DelayedEkf:
     def update_pose(self, pose, capture_time_s: float, *, covariance=None) -> bool:
         """A VGM fix ``[x, y, theta]`` captured at ``capture_time_s``; True if accepted.
 
-        ``covariance`` (3, 3) is the reply's, used instead of the fixed noise when
-        ``use_reply_covariance`` is set.
+        ``covariance`` (3, 3) is the reply's: with ``use_reply_covariance`` the noise R is the
+        larger of it and Table IV's fixed noise (:func:`noise_at_least`), never below the latter:
+        the matcher's softmax covariance is far tighter than its fixes are right (issue 14).
         """
         pose = np.asarray(pose, np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)) or not math.isfinite(capture_time_s):
@@ -301,7 +321,7 @@ class DelayedEkf:
             covariance = np.asarray(covariance, np.float64)
             if covariance.shape == (3, 3) and np.all(np.isfinite(covariance)) and \
                     np.all(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)) > 0):
-                noise = 0.5 * (covariance + covariance.T)
+                noise = noise_at_least(0.5 * (covariance + covariance.T), noise)
         slot = self._slot(capture_time_s)
         if slot is None:
             self.diagnostics.rejected_too_old += 1
@@ -316,6 +336,7 @@ class DelayedEkf:
             self.diagnostics.rejected_in_a_row += 1
             return False
         self.diagnostics.accepted += 1
+        self.diagnostics.last_fix = (pose.copy(), noise, float(capture_time_s))
         self.diagnostics.rejected_in_a_row = 0
         self.diagnostics.steps_since_fix = 0
         steps = c.pose_smoothing_steps

@@ -162,6 +162,9 @@ class AcceleratedRobot:
         self.contacts = 0  # times the true centre left drivable space: the body touched an obstacle
         self.touching = False
         self.samples: list[Sample] = []
+        self.frame_truth: dict[int, np.ndarray] = {}  # capture tick -> true pose, for the fixes' NEES
+        self.fix_nees: list[float] = []  # per accepted fix: (fix - truth)' R^-1 (fix - truth), 3 dof
+        self._fixes_seen: tuple[int, int] | None = None
 
     @property
     def t(self) -> float:
@@ -185,7 +188,10 @@ class AcceleratedRobot:
         self.agent.on_odometry(t, reading)
         if self.ticks % self.frame_every == 0:
             frame = self.sim.render(self.truth[None], seed=self.seed * 7919 + self.ticks)[0]
+            self.frame_truth[self.ticks] = self.truth.copy()
+            self.frame_truth.pop(self.ticks - 60 * self.frame_every, None)  # a minute back is plenty
             self.agent.on_frame(t, frame)
+        self._record_fix_nees()
         if self.ticks % self.control_every:
             return None
         self.command = self.agent.control(t)
@@ -196,6 +202,24 @@ class AcceleratedRobot:
                         ekf is None or ekf.lost, self.touching)
         self.samples.append(sample)
         return sample
+
+    def _record_fix_nees(self) -> None:
+        """The NEES of a fix the filter took since the last tick, against the truth at its capture."""
+        ekf = self.agent.ekf
+        if ekf is None:
+            return
+        seen = (id(ekf), ekf.diagnostics.accepted)  # a lost robot's filter starts afresh
+        if seen == self._fixes_seen or ekf.diagnostics.last_fix is None:
+            self._fixes_seen = seen
+            return
+        self._fixes_seen = seen
+        pose, noise, capture_s = ekf.diagnostics.last_fix
+        truth = self.frame_truth.get(round(capture_s / self.dt))
+        if truth is None:
+            return
+        error = pose - truth
+        error[2] = (error[2] + math.pi) % (2 * math.pi) - math.pi
+        self.fix_nees.append(float(error @ np.linalg.solve(noise, error)))
 
     def close(self) -> None:
         if self.writer is not None:

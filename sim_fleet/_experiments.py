@@ -80,6 +80,7 @@ def geodesic_m(occupancy: Occupancy, source_xy) -> np.ndarray:
     return out
 
 
+CHI2_99_3DOF = 11.345  # the 99 % quantile of chi-square with 3 degrees of freedom
 OPEN_CLEARANCE_M = 0.6  # waypoints lie this far inside drivable space, preferably in its widely joined part
 OPEN_SHARE = 0.6  # ... unless keeping to that part shortens the A-C route below this share
 
@@ -292,6 +293,16 @@ def error_stats(xy: np.ndarray, yaw: np.ndarray) -> dict:
             "median_yaw_rad": float(np.median(yaw))}
 
 
+def nees_stats(nees: list[float]) -> dict:
+    """Mean and median NEES of the accepted fixes (about 3 for 3 degrees of freedom when R is honest),
+    and the share beyond the 99 % chi-square bound (1 % when it is)."""
+    if not nees:
+        return {"fixes": 0, "mean": None, "median": None, "beyond_99": None}
+    values = np.asarray(nees)
+    return {"fixes": len(values), "mean": float(values.mean()), "median": float(np.median(values)),
+            "beyond_99": float(np.mean(values > CHI2_99_3DOF))}
+
+
 def summary(robot: AcceleratedRobot, result: dict, wall_s: float) -> dict:
     """A drive's numbers: distance, time, cause, errors (fused and odometry-only) and counts."""
     e = errors(robot)
@@ -310,6 +321,7 @@ def summary(robot: AcceleratedRobot, result: dict, wall_s: float) -> dict:
         "fixes_rejected": stats.fixes_rejected,
         "rejected_by": None if d is None else {"gate": d.rejected_gate, "too_old": d.rejected_too_old,
                                                "score": d.rejected_score},
+        "fix_nees": nees_stats(robot.fix_nees),
         "match_ms_median": float(np.median(match_ms)) if match_ms else None, "wall_s": float(wall_s),
         "speedup": float(robot.t / wall_s) if wall_s > 0 else None,
     }
@@ -584,6 +596,13 @@ def navigation_tables(report: dict) -> str:
     for trial, route, dist, minutes, *e in PAPER_TABLE_VI:
         lines.append(f"| paper {trial} ({route}, {dist} m, {minutes} min) | fused (EKF) | "
                      + " | ".join(f"{v:.3f}" for v in e) + " |")
+    lines += ["", "Accepted fixes against the truth at their capture: NEES (fix - truth)' R^-1 (fix - truth), "
+              "about 3 (3 degrees of freedom) and 1 % beyond 11.34 when R is honest", "",
+              "| trial | fixes | mean NEES | median NEES | beyond the 99 % bound |", "|---|---:|---:|---:|---:|"]
+    for r in report["trials"]:
+        n = r.get("fix_nees") or {"fixes": 0, "mean": None, "median": None, "beyond_99": None}
+        beyond = "-" if n["beyond_99"] is None else f"{100 * n['beyond_99']:.0f} %"
+        lines.append(f"| {r['trial']} | {n['fixes']} | {_f(n['mean'], 2)} | {_f(n['median'], 2)} | {beyond} |")
     return "\n".join(lines) + "\n"
 
 

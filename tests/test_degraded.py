@@ -14,7 +14,9 @@ from fleet.config import load_config
 from robot_agent import allowed_speed
 from sim_fleet._accelerated import AcceleratedRobot
 
-OUTAGE = (8.0, 60.0)  # simulated seconds without any answer
+# Simulated seconds without any answer: with Table IV's fix noise a robot that stopped for its growing
+# covariance becomes lost about 50 s into the outage; then it asks globally every 3.5 s.
+OUTAGE = (8.0, 95.0)
 
 
 class Outage:

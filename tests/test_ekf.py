@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import chi2
 
 from fleet.config import load_config
-from robot_agent._ekf import DelayedEkf, allowed_speed, wrap_angle
+from robot_agent._ekf import DelayedEkf, allowed_speed, noise_at_least, wrap_angle
 from robot_agent._models import process_noise
 
 
@@ -230,3 +230,27 @@ def test_a_well_fixed_drive_raises_no_ellipse_warning():
     ekf = DelayedEkf(_config(), [0.0, 0.0, 0.0], time_s=0.0, pose_std=(0.1, 0.1, 0.05))
     _drive(ekf, seconds=10, delay_s=0.3, fix_std=0.05, rng=np.random.default_rng(4))
     assert ekf.diagnostics.ellipse_warnings == 0 and 0 < ekf.diagnostics.ellipse_semi_major_m < 1.0
+
+
+def test_fix_noise_is_never_below_table_iv_and_widens_with_the_reply():
+    """The reply's covariance (a softmax over neighbours: a few centimetres, a few mrad) cannot make R
+    tighter than Table IV's 0.2 m / 0.2 rad; where it is wider (a corridor's smeared peak) it widens R."""
+    floor = np.diag([0.2**2, 0.2**2, 0.2**2])
+    tight = np.diag([0.06**2, 0.05**2, 0.004**2])
+    np.testing.assert_allclose(noise_at_least(tight, floor), floor, atol=1e-12)
+    along = np.array([[0.5**2, 0.0, 0.0], [0.0, 0.03**2, 0.0], [0.0, 0.0, 0.01**2]])
+    rotation = np.eye(3)
+    rotation[:2, :2] = [[math.cos(0.6), -math.sin(0.6)], [math.sin(0.6), math.cos(0.6)]]
+    corridor = rotation @ along @ rotation.T
+    r = noise_at_least(corridor, floor)
+    for m in (floor, corridor):  # R >= both, in every direction
+        assert np.linalg.eigvalsh(r - m).min() > -1e-12
+    direction = rotation[:, 0]
+    assert direction @ r @ direction == pytest.approx(0.5**2)
+    # An accepted fix is then weighed by that R: a 0.15 m error barely moves a settled filter.
+    config = _config(use_reply_covariance=True)
+    ekf = DelayedEkf(config, (0.0, 0.0, 0.0), time_s=0.0, pose_std=(0.05, 0.05, 0.02))
+    ekf.step()
+    assert ekf.update_pose((0.15, 0.0, 0.0), ekf.time_s, covariance=tight)
+    np.testing.assert_allclose(ekf.diagnostics.last_fix[1], floor, atol=1e-12)
+    assert abs(ekf.pose[0]) < 0.03

@@ -123,6 +123,9 @@ def test_accelerated_navigation_fuses_better_than_odometry_and_writes_its_report
     assert on_disk["waypoints"]["A"] == [12.0, 10.0] and len(on_disk["trials"]) == 1
     table = (tmp_path / "tables.md").read_text()
     assert "Table VI" in table and "odometry only" in table and "paper trial 3" in table
+    # Every accepted fix against the truth at its capture, through its R.
+    nees = trial["fix_nees"]
+    assert nees["fixes"] >= 0.8 * trial["fixes_accepted"] and nees["mean"] > 0 and "mean NEES" in table
 
 
 def test_durability_ends_with_a_named_cause_and_its_counts(small_floor, tmp_path):
