@@ -18,6 +18,9 @@ Options:
   oriented+chance  both.
   rowweight   paper with each row weighted by how rarely templates have edges there (log 1 / p_row):
               the floor and ceiling junction bands every template shares count less.
+  vertical    only the near-vertical query edges, against the templates' near-vertical channel: floor
+              tiles, ceiling grids and lights project to slanted lines, wall corners and door frames
+              stay upright on a level camera.
 
 Prints the device and a table last: per option the share of passing frames with the right answer
 first, within the top 10, and the median x-y error; writes `report.json` to --out.
@@ -44,7 +47,7 @@ from robot_agent import TooFewEdges, edge_image, pixels2query  # noqa: E402
 from sim_fleet._camera import map_camera  # noqa: E402
 from sim_fleet._eval import sample_poses  # noqa: E402
 
-OPTIONS = ("paper", "chance", "oriented", "oriented+chance", "rowweight")
+OPTIONS = ("paper", "chance", "oriented", "oriented+chance", "rowweight", "vertical")
 VERTICAL_RATIO = 2.0  # |gx| > 2 |gy|: the edge runs within about 27 degrees of vertical
 YAW_TOLERANCE_RAD = math.radians(5.0)
 
@@ -87,11 +90,25 @@ def oriented_query(frame: np.ndarray, camera, cylinder, *, min_edge_fraction: fl
 
 
 class Spectra:
-    """Row spectra of templates for exhaustive correlation: ``S[t, k] = sum_i sum_o q_i(o) T[t, i, k + o]``."""
+    """Row spectra of templates for exhaustive correlation: ``S[t, k] = sum_i sum_o q_i(o) T[t, i, k + o]``.
 
-    def __init__(self, templates: np.ndarray, chunk: int = 128):
+    On numpy, or on a GPU through PyTorch when ``torch_device`` names one (the GPU machine's
+    image has PyTorch; a 0.4 m map's spectra, 5 GB a channel, fit there).
+    """
+
+    def __init__(self, templates: np.ndarray, chunk: int = 128, torch_device: str | None = None):
         n, self.height, self.width = templates.shape
-        # (frequency, template, row): one batched matrix-vector product per frequency sums the rows.
+        self.torch = None
+        if torch_device:
+            import torch
+
+            self.torch, self.device = torch, torch_device
+            # (frequency, template, row): one batched matrix-vector product per frequency sums the rows.
+            self.f = torch.empty((self.width // 2 + 1, n, self.height), dtype=torch.complex64, device=torch_device)
+            for first in range(0, n, chunk):
+                block = torch.as_tensor(np.asarray(templates[first : first + chunk], np.float32), device=torch_device)
+                self.f[:, first : first + len(block)] = torch.fft.rfft(block, dim=2).permute(2, 0, 1)
+            return
         self.f = np.empty((self.width // 2 + 1, n, self.height), np.complex64)
         for first in range(0, n, chunk):
             spectrum = np.fft.rfft(np.asarray(templates[first : first + chunk], np.float32), axis=2)
@@ -103,21 +120,30 @@ class Spectra:
         np.add.at(indicator, (query.rows.astype(np.int64), query.offsets.astype(np.int64) % self.width), 1.0)
         if row_weights is not None:
             indicator *= row_weights[:, None]
+        if self.torch is not None:
+            torch = self.torch
+            q = torch.conj(torch.fft.rfft(torch.as_tensor(indicator, device=self.device), dim=1))
+            summed = torch.matmul(self.f, q.T.unsqueeze(2))[..., 0]  # (F, N)
+            return torch.fft.irfft(summed.T, n=self.width, dim=1).double().cpu().numpy()
         q = np.conj(np.fft.rfft(indicator, axis=1)).astype(np.complex64)
         summed = np.matmul(self.f, q.T[:, :, None])[..., 0]  # (F, N)
         return np.fft.irfft(summed.T, n=self.width, axis=1)
 
 
-def evaluate(db, frames, poses, camera, *, options=OPTIONS) -> dict[str, list[dict]]:
+def row_means(templates: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """(N, H) float64 mean of each template row."""
+    return np.concatenate([np.asarray(templates[i : i + chunk], np.float64).mean(axis=2)
+                           for i in range(0, len(templates), chunk)])
+
+
+def evaluate(db, frames, poses, camera, *, options=OPTIONS, torch_device=None) -> dict[str, list[dict]]:
     """Per option and frame: the rank of the first right template, and the best answer's error."""
     templates = db.templates
     started = time.perf_counter()
-    full = Spectra(templates)
+    full = Spectra(templates, torch_device=torch_device)
     vertical, other = template_channels(templates)
-    channels = (Spectra(vertical), Spectra(other))
-    row_mean = np.asarray(templates, np.float32).mean(axis=2)  # (N, H)
-    row_mean_v = vertical.astype(np.float32).mean(axis=2)
-    row_mean_o = other.astype(np.float32).mean(axis=2)
+    channels = (Spectra(vertical, torch_device=torch_device), Spectra(other, torch_device=torch_device))
+    row_mean, row_mean_v, row_mean_o = (row_means(a) for a in (templates, vertical, other))  # (N, H) each
     # How often a template has an edge's halo in each row: rows every template shares weigh little.
     presence = (np.asarray(templates[:: max(1, len(templates) // 200)]) > 0).mean(axis=(0, 2))
     row_weights = np.log(1.0 / np.clip(presence, 1e-3, 0.999)).astype(np.float32)
@@ -144,6 +170,7 @@ def evaluate(db, frames, poses, camera, *, options=OPTIONS) -> dict[str, list[di
             "oriented": oriented / (255.0 * n),
             "oriented+chance": (oriented - o_expected[:, None]) / (255.0 * n - o_expected[:, None]),
             "rowweight": full.scores(whole, row_weights) / (255.0 * float(row_weights[whole.rows].sum())),
+            "vertical": channels[0].scores(upright) / (255.0 * max(upright.size, 1)),
         }
         distance = np.hypot(*(db.positions - pose[:2]).T)
         for name in options:
@@ -174,17 +201,22 @@ def main() -> int:
     parser.add_argument("--queries", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("out/score-options"))
+    parser.add_argument("--option", action="append", choices=OPTIONS, default=None, help="options (default all)")
+    parser.add_argument("--device", default="cpu", help="Warp device for the frames (default cpu)")
+    parser.add_argument("--torch", default=None, metavar="DEVICE",
+                        help="correlate with PyTorch on this device (e.g. cuda:0) instead of numpy")
     args = parser.parse_args()
     presets = args.preset or ["realistic"]
-    report = {"device": "cpu (numpy FFT)", "host": platform.node(), "queries": args.queries, "seed": args.seed,
-              "results": []}
+    report = {"device": f"frames on {args.device}, correlation " + (f"torch on {args.torch}" if args.torch else
+                                                                     "numpy on the CPU"),
+              "host": platform.node(), "queries": args.queries, "seed": args.seed, "results": []}
     for path in args.map:
         db = open_map(path)
         poses = sample_poses(db.occupancy, args.queries, np.random.default_rng(args.seed))
         for preset in presets:
-            camera, sim = map_camera(db, options=preset)
+            camera, sim = map_camera(db, options=preset, device=args.device)
             frames = sim.render(poses, seed=args.seed)
-            results = evaluate(db, frames, poses, camera)
+            results = evaluate(db, frames, poses, camera, options=tuple(args.option or OPTIONS), torch_device=args.torch)
             for name, rows in results.items():
                 report["results"].append({"map": db.map_id, "preset": preset, "option": name, **summarise(rows),
                                           "rows": rows})
