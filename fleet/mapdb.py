@@ -2,8 +2,11 @@
 
 Layout of ``maps/<map_id>/`` (format version :data:`FORMAT_VERSION`)::
 
-    meta.json       everything below described: version, model hash, camera,
-                    cylinder, grid, counts, build time and device, file sizes
+    meta.json       everything below described: version, model hash and storeys, camera,
+                    cylinder, grid, counts, build time and device, file sizes, and
+                    ``floor_plan``: where "inside" came from, its areas, and every
+                    IfcSpace of the storey with its verdict and outline (optional:
+                    maps built before it was recorded have none)
     templates.npy   (N, H, W) uint8 gradient-dilated edge panoramas, memory-mappable
     positions.npy   (N, 2) float64 template positions (x, y) in metres
     occupancy.npy   (rows, cols) uint8 occupancy codes (:class:`Occupancy`)
