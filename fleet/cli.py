@@ -49,9 +49,7 @@ def _point(text: str) -> tuple[float, float]:
 def cmd_map_build(args: argparse.Namespace) -> int:
     import map_builder
 
-    overrides: dict = {}
-    for section, key, value in args.set or []:
-        overrides.setdefault(section, {})[key] = value
+    overrides = _settings(args)
     if args.grid is not None:
         overrides.setdefault("map", {})["grid_m"] = args.grid
     config = _config(args, **overrides)
@@ -459,11 +457,16 @@ def _setting(text: str) -> tuple[str, str, object]:
     return section, key, parsed
 
 
-def _experiment_config(args: argparse.Namespace):
+def _settings(args: argparse.Namespace) -> dict:
+    """``--set`` values as configuration overrides: ``{section: {key: value}}``."""
     overrides: dict = {}
     for section, key, value in args.set or []:
         overrides.setdefault(section, {})[key] = value
-    return _config(args, **overrides)
+    return overrides
+
+
+def _experiment_config(args: argparse.Namespace):
+    return _config(args, **_settings(args))
 
 
 def cmd_navigate_eval(args: argparse.Namespace) -> int:

@@ -48,11 +48,16 @@ def default_map_id(model: BuildingModel, grid_m: float, seed: int | None = None)
     return f"{slug}-g{grid_m:g}"
 
 
-def load_source(model_path: str | Path | None, *, storey: str | float | None, seed: int) -> BuildingModel:
-    """The model to build from: a file, or the built-in generated floor."""
+def load_source(
+    model_path: str | Path | None, *, storey: str | float | None, seed: int
+) -> tuple[BuildingModel, tuple[tuple[str, float], ...] | None]:
+    """The model to build from (a file, or the built-in generated floor) and, for IFC, every storey of its file."""
     if model_path is None:
-        return generate_floor(seed=seed)
-    return load_model(model_path, storey=storey)
+        return generate_floor(seed=seed), None
+    if Path(model_path).suffix.lower() in IFC_SUFFIXES:
+        building = read_ifc(model_path)
+        return building.storey_model(storey), building.storeys
+    return load_model(model_path, storey=storey), None
 
 
 def complete_model(model: BuildingModel, plan: FloorPlan) -> BuildingModel:
@@ -123,13 +128,8 @@ def main(
         force: replace an existing map at ``out``.
     """
     started = time.perf_counter()
-    storeys = None
     with wp.ScopedTimer("load model", print=False) as timer:
-        if model_path is not None and Path(model_path).suffix.lower() in IFC_SUFFIXES:
-            building = read_ifc(model_path)
-            model, storeys = building.storey_model(storey), building.storeys
-        else:
-            model = load_source(model_path, storey=storey, seed=seed)
+        model, storeys = load_source(model_path, storey=storey, seed=seed)
     log.info("model %s: %s (%.1f s)", model.source, model.summary(), timer.elapsed / 1000)
     return build_map(config, model, out=out, device=device, seed=seed, start_xy=start_xy, force=force,
                      progress=progress, storeys=storeys, started=started)

@@ -104,7 +104,7 @@ def load_model(
 def list_storeys(path_or_file: str | os.PathLike[str] | ifcopenshell.file) -> list[tuple[str, float]]:
     """(name, elevation in metres) of every IfcBuildingStorey, lowest first."""
     ifc = path_or_file if _is_ifc_file(path_or_file) else _open_ifc(Path(path_or_file))
-    return [(name, z) for name, z, _ in _storeys(ifc)]
+    return _storeys(ifc)
 
 
 def load_ifc(path: str | os.PathLike[str], *, storey: str | float | None = None) -> BuildingModel:
@@ -199,7 +199,7 @@ def read_ifc(path: str | os.PathLike[str]) -> IfcBuilding:
     path = Path(path)
     started = time.perf_counter()
     ifc = _open_ifc(path)
-    storeys = tuple((name, z) for name, z, _ in _storeys(ifc))
+    storeys = tuple(_storeys(ifc))
     if not storeys:
         raise ModelError(f"IFC file {path} has no IfcBuildingStorey to load")
     parts, spaces = _ifc_parts(ifc, path)
@@ -257,8 +257,8 @@ def _open_ifc(path: Path) -> ifcopenshell.file:
         raise ModelError(f"cannot read IFC file {path}: {type(exc).__name__}: {exc}") from exc
 
 
-def _storeys(ifc: ifcopenshell.file) -> list[tuple[str, float, Any]]:
-    """(name, elevation in metres, entity) of every storey, lowest first."""
+def _storeys(ifc: ifcopenshell.file) -> list[tuple[str, float]]:
+    """(name, elevation in metres) of every storey, lowest first."""
     ifcopenshell = _import_ifcopenshell()
     unit = float(ifcopenshell.util.unit.calculate_unit_scale(ifc))
     out = []
@@ -276,7 +276,7 @@ def _storeys(ifc: ifcopenshell.file) -> list[tuple[str, float, Any]]:
         if z is None:
             log.warning("storey %r has neither placement nor elevation; taking z = 0", entity.Name)
             z = 0.0
-        out.append((entity.Name or "", z * unit, entity))
+        out.append((entity.Name or "", z * unit))
     out.sort(key=lambda item: item[1])
     return out
 

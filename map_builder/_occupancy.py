@@ -181,12 +181,12 @@ class _Raster:
         self.floor = self.draw(tris[on_floor])
         self.cover = self.draw(tris[(nz > 0.3) & (zmin >= z0 + robot.height_m)])
 
-        passable = model.passable_faces()
+        self.passable = passable = model.passable_faces()
         self.band_low, self.band_high = z0 + config.obstacle_min_height_m, z0 + robot.height_m
         self.solid_band = _band(model, model.faces[~passable], self.band_low, self.band_high)
         obstacle = self.draw(self.solid_band)
-        kinds = model.element_kinds()[model.face_element]
-        stairs = np.isin(kinds, STAIR_KINDS)
+        self.face_kinds = model.element_kinds()[model.face_element]
+        stairs = np.isin(self.face_kinds, STAIR_KINDS)
         obstacle |= self.draw(tris[stairs])  # the whole footprint: a flight up or a well down
         # Closing fills the inside of thin solids (a wall's two faces project to two lines).
         self.obstacle = cv2.morphologyEx(obstacle, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
@@ -299,11 +299,10 @@ def _bridge(raster: _Raster, inside: np.ndarray) -> np.ndarray:
 def _blocked_message(raster: _Raster, inside: np.ndarray, source: str) -> str:
     """Why nothing inside is free: which kinds of element cover it, biggest first."""
     model = raster.model
-    kinds = model.element_kinds()
     band_kinds = []
     # The band triangles lost their element on slicing: slice each kind on its own (error path only).
-    for kind in sorted(set(kinds)):
-        faces = np.flatnonzero((kinds[model.face_element] == kind) & ~model.passable_faces())
+    for kind in sorted(set(raster.face_kinds)):
+        faces = np.flatnonzero((raster.face_kinds == kind) & ~raster.passable)
         covered = raster.draw(_band(model, model.faces[faces], raster.band_low, raster.band_high)) > 0
         band_kinds.append((raster.area(covered & inside), kind))
     band_kinds.sort(reverse=True)

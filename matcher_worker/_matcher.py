@@ -234,7 +234,7 @@ class Matcher:
         for row, q in zip(scores, jobs):
             distance = np.abs((np.arange(self.width) - results[q].best.column + self.width // 2) % self.width
                               - self.width // 2)
-            far = row[:self.width][distance >= separation]
+            far = row[distance >= separation]
             out[q] = float(far.max()) / (self.store.full_value * queries[q].size) if len(far) else 0.0
         return out
 

@@ -217,8 +217,10 @@ class AcceleratedRobot:
         truth = self.frame_truth.get(round(capture_s / self.dt))
         if truth is None:
             return
+        from matcher_worker import wrap_angle
+
         error = pose - truth
-        error[2] = (error[2] + math.pi) % (2 * math.pi) - math.pi
+        error[2] = wrap_angle(float(error[2]))
         self.fix_nees.append(float(error @ np.linalg.solve(noise, error)))
 
     def close(self) -> None:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -26,12 +24,9 @@ from map_builder import (
 )
 from map_builder._build import cylinder_of
 from map_builder._occupancy import missing_floor_patch
+from test_build_cli import vgm
 
 CONFIG = load_config()
-
-
-def vgm(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True, timeout=600)
 
 
 def plan_of(model, **kwargs):
@@ -123,7 +118,7 @@ def test_revit_structural_export_maps_its_slab(bim_dir, tmp_path):
 
     out = tmp_path / "revit"
     run = vgm("-q", "-c", "test-small", "map", "build", "--model", str(bim_dir / "revit-example.ifc"),
-              "--storey", "Level 1", "--grid", "0.8", "--out", str(out), "--no-progress")
+              "--storey", "Level 1", "--grid", "0.8", "--out", str(out), "--no-progress", check=False)
     assert run.returncode == 0, run.stderr
     meta = open_map(out).meta
     assert meta["floor_plan"]["inside_from"] == "floor"
@@ -257,7 +252,7 @@ def test_every_storey_with_rooms_of_every_shared_model(bim_dir):
 @pytest.mark.slow
 def test_storey_all_builds_each_storey_with_rooms_and_says_what_it_skipped(bim_dir, tmp_path):
     run = vgm("-c", "test-small", "map", "build", "--model", str(bim_dir / "duplex.ifc"), "--storey", "all",
-              "--grid", "0.8", "--out", str(tmp_path), "--no-progress")
+              "--grid", "0.8", "--out", str(tmp_path), "--no-progress", check=False)
     assert run.returncode == 0, run.stderr
     assert "storey 'T/FDN': skipped: no rooms" in run.stdout
     assert "storey 'Roof': skipped: everything inside is blocked" in run.stdout
@@ -268,10 +263,10 @@ def test_storey_all_builds_each_storey_with_rooms_and_says_what_it_skipped(bim_d
     assert plan["inside_from"] == "spaces"
     assert [s["name"] for s in plan["spaces"] if s["used"]] and all(s["outline"] for s in plan["spaces"])
     assert [s["name"] for s in db.meta["model"]["storeys"]] == ["T/FDN", "Level 1", "Level 2", "Roof"]
-    info = vgm("map", "info", str(tmp_path / "duplex-level-2-g0.8"))
+    info = vgm("map", "info", str(tmp_path / "duplex-level-2-g0.8"), check=False)
     assert info.returncode == 0 and "inside     from the storey's IfcSpace footprints" in info.stdout
     assert "IfcSpace   10 of 10 taken as rooms" in info.stdout
-    show = vgm("map", "show", str(tmp_path / "duplex-level-2-g0.8"), "--out", str(tmp_path / "l2.png"))
+    show = vgm("map", "show", str(tmp_path / "duplex-level-2-g0.8"), "--out", str(tmp_path / "l2.png"), check=False)
     assert show.returncode == 0, show.stderr
     import matplotlib.image
 
@@ -280,5 +275,6 @@ def test_storey_all_builds_each_storey_with_rooms_and_says_what_it_skipped(bim_d
     green = (np.abs(picture[..., 0] - 0x2C / 255) < 0.05) & (np.abs(picture[..., 1] - 0xA0 / 255) < 0.05)
     assert green.sum() > 500
     # A mesh has one storey.
-    mesh = vgm("map", "build", "--model", str(tmp_path / "duplex-level-2-g0.8" / "model.glb"), "--storey", "all")
+    mesh = vgm("map", "build", "--model", str(tmp_path / "duplex-level-2-g0.8" / "model.glb"), "--storey", "all",
+               check=False)
     assert mesh.returncode != 0 and "needs an IFC model" in mesh.stderr
