@@ -41,7 +41,9 @@ from map_builder._build import cylinder_of  # noqa: E402
 from map_builder._floorgen import generate_floor  # noqa: E402
 from map_builder._occupancy import build_occupancy, template_positions  # noqa: E402
 from map_builder._render import PanoramaRenderer  # noqa: E402
+from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL  # noqa: E402
 from matcher_worker import Matcher  # noqa: E402
+from matcher_worker._store import orientation_channels  # noqa: E402
 
 
 def building_part(lattice: np.ndarray, count: int) -> np.ndarray:
@@ -51,12 +53,23 @@ def building_part(lattice: np.ndarray, count: int) -> np.ndarray:
     return lattice[order[:count]]
 
 
+def edge_orientation(edges: np.ndarray) -> np.ndarray:
+    """(H, W) int orientation of each pixel of a (H, W) edge panorama, as a camera's gradient would
+    say: near-vertical, other, or (corners, where the structure tensor is mixed) unknown."""
+    split = orientation_channels(255 * (edges[None] > 0).astype(np.uint8))[0].reshape(*edges.shape, 2) > 0
+    return np.select([split[..., 0] & ~split[..., 1], split[..., 1] & ~split[..., 0]], [VERTICAL, OTHER],
+                     ANY_ORIENTATION)
+
+
 def view_query(edges: np.ndarray, column: int, half_width: int) -> EdgeQuery:
     """The edges of a (H, W) edge panorama that a camera with its axis at ``column`` sees."""
     width = edges.shape[1]
     offsets = np.arange(-half_width, half_width + 1)
-    rows, idx = np.nonzero(edges[:, (column + offsets) % width])
-    return EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), edge_fraction=0.05)
+    columns = (column + offsets) % width
+    rows, idx = np.nonzero(edges[:, columns])
+    orientation = edge_orientation(edges)[rows, columns[idx]].astype(np.uint8)
+    return EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), edge_fraction=0.05,
+                     orientation=orientation)
 
 
 def main() -> int:
@@ -66,6 +79,7 @@ def main() -> int:
     parser.add_argument("--batches", default=None, help="batch sizes (default GPU 1,16,256; CPU 1,4)")
     parser.add_argument("--queries", type=int, default=None, help="queries for agreement and error (default GPU 64, CPU 8)")
     parser.add_argument("--bits", default="8,2", help="template storage forms to measure")
+    parser.add_argument("--scores", default="oriented,paper", help="similarities to measure (default both)")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
@@ -109,15 +123,15 @@ def main() -> int:
         n_edges = int(np.median([q.size for q in queries]))
         meta = {"map_id": f"floor-part-{count}", "grid_m": 0.1, "cylinder": vars(cylinder)}
         db = MapDatabase(Path("."), meta, positions.astype(np.float64), templates[:count], occupancy)
-        for bits in [int(b) for b in args.bits.split(",")]:
-            matcher = Matcher(db, device=args.device, bits=bits)
-            brute = Matcher(db, device=args.device, bits=bits, global_search="brute")
+        for bits, score in [(int(b), s) for b in args.bits.split(",") for s in args.scores.split(",")]:
+            matcher = Matcher(db, device=args.device, bits=bits, score=score)
+            brute = Matcher(db, device=args.device, bits=bits, global_search="brute", score=score)
             # Same run, same queries: does branch and bound find brute force's best, and how close is it?
             fast = matcher.match(queries)
             slow = brute.match(queries)
             agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
             xy_error = float(np.median([math.hypot(f.best.x - x, f.best.y - y) for f, (x, y) in zip(fast, truth_xy)]))
-            common = dict(templates=count, bits=bits, edges=n_edges, device_mb=matcher.device_bytes / 1e6,
+            common = dict(templates=count, bits=bits, score=score, edges=n_edges, device_mb=matcher.device_bytes / 1e6,
                           template_mb=matcher.store.template_bytes / 1e6, agree=agree, xy_error_m=xy_error)
             for b in batches:
                 # Batches of b consecutive queries, up to 8 of them, so that batch 1 is not one query's time.
@@ -137,18 +151,19 @@ def main() -> int:
                     rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / per_query))
                     t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
                     rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query))
-            print(f"{count} templates, {bits}-bit: bound = brute on {agree:.0%} of {len(queries)} queries, "
+            print(f"{count} templates, {bits}-bit, {score}: bound = brute on {agree:.0%} of {len(queries)} queries, "
                   f"median x-y error {xy_error:.3f} m", flush=True)
             del matcher, brute
     if args.json:
         args.json.write_text(json.dumps({"device": device.name, "rows": rows}, indent=2) + "\n")
     print()
     print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges")
-    print("| templates | storage | batch | search | ms per query | queries/s | bound = brute | x-y error [m] "
+    print("| templates | storage | score | batch | search | ms per query | queries/s | bound = brute | x-y error [m] "
           "| device MB (templates) |")
-    print("|---:|---|---:|---|---:|---:|---:|---:|---:|")
+    print("|---:|---|---|---:|---|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['batch']} | {r['search']} | "
+        print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['score']} | {r['batch']} | "
+              f"{r['search']} | "
               f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {r['agree']:.0%} | {r['xy_error_m']:.3f} | "
               f"{r['device_mb']:,.0f} ({r['template_mb']:,.0f}) |")
     return 0

@@ -48,7 +48,8 @@ def parse_variant(spec: str) -> tuple[str, SimCameraOptions]:
 
 def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window=(0.4, 0.3),
             global_search: bool = True, clutter: tuple[int, int] = (12, 3), moving: bool = True,
-            device: str = "cpu", strip: str | None = None, strip_frames: int = 4) -> list[dict]:
+            device: str = "cpu", strip: str | None = None, strip_frames: int = 4,
+            scores: tuple[str, ...] = ("oriented",)) -> list[dict]:
     """Renders the same random poses with each camera variant and matches them as ``vgm eval`` does.
 
     Per variant: the share of frames that pass the 2.5 % rule; the narrowed (``window``:
@@ -56,7 +57,7 @@ def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window
     frames that passed, and over the frames that passed with the first variant too
     ("common"); the render time. ``moving``: each frame has a random forward speed (0-1 m/s)
     and yaw rate (sd 0.4 rad/s) for motion blur; the clutter is at a different time in
-    every frame.
+    every frame. Each of ``scores`` (the matcher's similarity) matches the same frames.
     """
     from matcher_worker import Matcher
     from sim_fleet._eval import match_frame, sample_poses
@@ -67,15 +68,16 @@ def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window
     times = np.arange(queries) * 7.0
     floor_z = float(db.meta["model"]["floor_z_m"])
     movers = Clutter(db.occupancy, people=clutter[0], carts=clutter[1], seed=seed, floor_z=floor_z)
-    matcher = Matcher(db, device=device)
+    matchers = {score: Matcher(db, device=device, score=score) for score in scores}
     results, strips, reference = [], [], None
-    for spec in variants:
+    for spec, score in [(v, s) for v in variants for s in scores]:
+        matcher = matchers[score]
         name, options = parse_variant(spec)
         camera, sim = map_camera(db, device=device, options=options, clutter=movers)
         sim.render(poses[:1])  # compile and warm up
         started, cpu = time.perf_counter(), time.process_time()
         frames = sim.render_frames(poses, seed=seed, t=times, velocities=motion if moving else None)
-        entry = {"variant": name, "queries": queries,
+        entry = {"variant": name if len(scores) == 1 else f"{name} [{score}]", "queries": queries, "score": score,
                  "render_ms_per_frame": (time.perf_counter() - started) * 1e3 / queries,
                  "render_cpu_ms_per_frame": (time.process_time() - cpu) * 1e3 / queries,
                  "clutter_pixels": float(frames.clutter_mask().mean())}
@@ -87,7 +89,7 @@ def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window
             passed = np.array([r["status"] != "too_few_edges" for r in rows])
             score = np.array([r.get("score", np.nan) for r in rows])
             right = xy <= max(0.5, db.grid_m)  # NaN (no fix) is not right
-            if right.any():  # what the agent's ekf.min_fix_score sees of fixes that are right
+            if right.any():  # how right fixes score (the agent judges by p_right)
                 entry[f"{label}_right_score_p10"], entry[f"{label}_right_score_median"] = (
                     float(v) for v in np.percentile(score[right], [10, 50]))
             entry["pass"] = float(passed.mean())
@@ -105,7 +107,7 @@ def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window
         strips.append(frames.images[:strip_frames])
         print(format_row(entry), flush=True)
     if strip:
-        draw_strip(strips, variants, camera, strip)
+        draw_strip(strips[:: len(scores)], variants, camera, strip)
     return results
 
 
@@ -165,13 +167,16 @@ def main(argv=None) -> None:
     parser.add_argument("--strip", help="write a picture of the first frames and their edges here")
     parser.add_argument("--strip-frames", type=int, default=4, help="frames per variant in the picture (default 4)")
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--device", default="cpu", help="Warp device for rendering and matching (default cpu)")
+    parser.add_argument("--score", action="append", choices=("oriented", "paper"), default=None,
+                        help="the matcher's similarity (repeatable: each on the same frames; default oriented)")
     args = parser.parse_args(argv)
     print(HEADER)
     people, carts = (int(v) for v in args.clutter.split(","))
     results = compare(open_map(args.map), args.variant or ["plain", "realistic"], queries=args.queries,
                       seed=args.seed, window=tuple(args.window), global_search=not args.no_global,
                       clutter=(people, carts), moving=not args.still, strip=args.strip,
-                      strip_frames=args.strip_frames)
+                      strip_frames=args.strip_frames, device=args.device, scores=tuple(args.score or ["oriented"]))
     if args.json:
         with open(args.json, "w") as stream:
             json.dump(results, stream, indent=2)

@@ -20,6 +20,17 @@ def _config(args: argparse.Namespace, **overrides):
     return load_config(args.config, **{k: v for k, v in overrides.items() if v})
 
 
+def _score(args: argparse.Namespace) -> str:
+    """The matcher's similarity: ``--score``, else the configuration's ``[match] score``."""
+    return args.score or _config(args).match.score
+
+
+def score_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--score", choices=("oriented", "paper"), default=None,
+                        help="the matcher's similarity: oriented (edges in their orientation's channel) or paper "
+                             "(Eq. 17); default: the configuration's [match] score, oriented")
+
+
 def _storey(value: str | None) -> str | float | None:
     """``--storey 3.1`` means an elevation, ``--storey "Level 1"`` a name."""
     if value is None:
@@ -130,7 +141,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     window = tuple(args.window) if args.window else None
     out = evaluate(args.map, queries=args.queries, seed=args.seed, device=args.device, out=args.out, window=window,
-                   dataset=args.dataset, bits=args.bits, scene=args.scene)
+                   dataset=args.dataset, bits=args.bits, scene=args.scene, score=_score(args))
     print(f"report: {out / 'report.json'}, tables: {out / 'tables.md'}, plot: {out / 'error_cdf.png'}")
     return 0
 
@@ -138,7 +149,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_localize(args: argparse.Namespace) -> int:
     from sim_fleet import localize
 
-    answer = localize(args.map, args.image, args.camera, window=args.window, device=args.device, top_k=args.top_k)
+    answer = localize(args.map, args.image, args.camera, window=args.window, device=args.device, top_k=args.top_k,
+                      score=_score(args))
     if args.json:
         print(json.dumps(answer, indent=2))
     elif answer["status"] != "ok":
@@ -219,7 +231,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     return main(WorkerConfig(worker_id=args.id, maps=args.map, device=args.device, fleet=args.fleet,
                              connect=tuple(args.connect or ("tcp/127.0.0.1:7447",)),
-                             listen=tuple(args.listen or ()), bits=args.bits, zenoh_config=args.zenoh,
+                             listen=tuple(args.listen or ()), bits=args.bits, score=_score(args),
+                             zenoh_config=args.zenoh,
                              shard=args.shard,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
                              queue_bound=args.queue_bound, verify=not args.no_verify))
@@ -229,7 +242,8 @@ def cmd_pool(args: argparse.Namespace) -> int:
     from matcher_worker._pool import main
 
     return main(workers=args.workers, maps=[str(m) for m in args.map], device=args.device, fleet=args.fleet,
-                connect=args.connect or [], bits=args.bits, prefix=args.prefix, zenoh_config=args.zenoh)
+                connect=args.connect or [], bits=args.bits, score=_score(args), prefix=args.prefix,
+                zenoh_config=args.zenoh)
 
 
 def cmd_scheduler(args: argparse.Namespace) -> int:
@@ -443,7 +457,7 @@ def _waypoint(text: str) -> tuple[str, tuple[float, float]]:
 
 
 def _setting(text: str) -> tuple[str, str, object]:
-    """``--set ekf.min_fix_score=0.3``: a section, a key and a TOML value."""
+    """``--set ekf.min_p_right=0.7``: a section, a key and a TOML value."""
     import tomllib
 
     name, _, value = text.partition("=")
@@ -453,7 +467,7 @@ def _setting(text: str) -> tuple[str, str, object]:
     except tomllib.TOMLDecodeError:
         parsed = None
     if not section or not key or parsed is None:
-        raise argparse.ArgumentTypeError(f"expected SECTION.KEY=VALUE (e.g. ekf.min_fix_score=0.3), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected SECTION.KEY=VALUE (e.g. ekf.min_p_right=0.7), got {text!r}")
     return section, key, parsed
 
 
@@ -563,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="narrowed search around the true pose instead of global (metres, radians)")
     ev.add_argument("--bits", type=int, choices=(8, 2), default=8,
                     help="template storage on the device: 8 (uint8) or 2 (2-bit codes, a quarter of the memory)")
+    score_option(ev)
     ev.add_argument("--dataset", type=Path, default=None,
                     help="a recorded dataset folder (camera.toml, poses.csv, images) instead of rendered queries")
     ev.add_argument("--scene", type=Path, default=None,
@@ -579,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="narrowed search (Eq. 18); default global")
     loc.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     loc.add_argument("--top-k", type=int, default=5, help="hypotheses to list (default 5)")
+    score_option(loc)
     loc.add_argument("--json", action="store_true", help="machine-readable output")
     loc.set_defaults(func=cmd_localize)
 
@@ -599,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--id", required=True, help="worker id, unique in the fleet")
     worker.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     worker.add_argument("--bits", type=int, choices=(8, 2), default=8, help="template storage (default 8)")
+    score_option(worker)
     worker.add_argument("--max-batch", type=int, default=64, help="requests per launch at most (default 64)")
     worker.add_argument("--batch-window-ms", type=float, default=2.0,
                         help="how long to gather requests into one launch (default 2 ms)")
@@ -617,6 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
     pool.add_argument("--map", type=Path, action="append", required=True, help="map folder (repeatable)")
     pool.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
     pool.add_argument("--bits", type=int, choices=(8, 2), default=8, help="template storage (default 8)")
+    score_option(pool)
     pool.add_argument("--prefix", default="w", help="worker ids are PREFIX0, PREFIX1, ... (default w)")
     fleet_options(pool)
     pool.set_defaults(func=cmd_pool)

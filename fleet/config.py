@@ -94,6 +94,16 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class MatchConfig:
+    """How the matcher scores a query against a template (DESIGN.md, Matching)."""
+
+    score: str  # "oriented": each edge in its orientation's channel (default); "paper": Eq. 17 as published
+
+    def __post_init__(self) -> None:
+        _require(self.score in ("oriented", "paper"), "match.score", "must be 'oriented' or 'paper'")
+
+
+@dataclass(frozen=True)
 class OccupancyConfig:
     resolution_m: float  # cell size of the occupancy grid
     obstacle_min_height_m: float  # geometry below this height above the floor is floor, not obstacle
@@ -125,7 +135,8 @@ class EkfConfig:
     window_base_rad: float  # m_btheta of Eq. 20
     lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally
     lost_after_rejects: int  # this many rejected fixes in a row also mean lost
-    min_fix_score: float  # a narrowed reply scoring below this is refused: the window may be in the wrong place
+    min_p_right: float  # a fix whose p_right (the matcher's calibrated confidence) is below this is refused
+    min_start_p_right: float  # a first pose, or a lost robot's new one, needs at least this p_right
     lost_retry_max_s: float  # a lost robot's global searches that fail back off from 1 / request_hz up to this
 
     def __post_init__(self) -> None:
@@ -139,7 +150,8 @@ class EkfConfig:
         _require(0.5 < self.gate_probability < 1.0, "ekf.gate_probability", "must be in (0.5, 1)")
         _require(self.window_base_m >= 0 and self.window_base_rad >= 0, "ekf.window_base_*", "must not be negative")
         _require(self.lost_xy_std_m > 0 and self.lost_after_rejects >= 1, "ekf.lost_*", "must be positive")
-        _require(0.0 <= self.min_fix_score < 1.0, "ekf.min_fix_score", "must be in [0, 1)")
+        _require(0.0 <= self.min_p_right < 1.0, "ekf.min_p_right", "must be in [0, 1)")
+        _require(0.0 <= self.min_start_p_right < 1.0, "ekf.min_start_p_right", "must be in [0, 1)")
         _require(self.lost_retry_max_s >= 1.0 / self.request_hz, "ekf.lost_retry_max_s",
                  "must be at least one request period (1 / ekf.request_hz)")
 
@@ -170,6 +182,7 @@ class Config:
     robot: RobotConfig
     query: QueryConfig
     map: MapConfig
+    match: MatchConfig
     occupancy: OccupancyConfig
     ekf: EkfConfig
     sim: SimConfig

@@ -55,7 +55,8 @@ SCHEMAS: dict[str, dict] = {
     "vgm.LocalizeRequest": {"type": "object", "properties": {
         "timestamp": _TIME, "header": {"type": "object"},
         "rows": {"type": "string", "contentEncoding": "base64"},
-        "offsets": {"type": "string", "contentEncoding": "base64"}}},
+        "offsets": {"type": "string", "contentEncoding": "base64"},
+        "orientation": {"type": "string", "contentEncoding": "base64"}}},
     "vgm.LocalizeReply": {"type": "object", "properties": {"timestamp": _TIME, "header": {"type": "object"}}},
     "vgm.FusedPose": {"type": "object", "properties": {
         "timestamp": _TIME, "x": {"type": "number"}, "y": {"type": "number"}, "yaw": {"type": "number"},

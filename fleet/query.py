@@ -13,6 +13,11 @@ import numpy as np
 
 from fleet.panorama import TWO_PI
 
+# An edge pixel's orientation, which the matcher's default score matches channel by channel:
+# near-vertical in the image (door frames, wall corners: upright on a level camera), every other
+# direction, or not known (a client that sends none), which scores against either channel.
+VERTICAL, OTHER, ANY_ORIENTATION = 0, 1, 2
+
 
 @dataclass(frozen=True)
 class EdgeQuery:
@@ -24,16 +29,30 @@ class EdgeQuery:
             (right positive); the pair ``(rows[i], offsets[i])`` is unique.
         edge_fraction: edge pixels over image pixels, before projection.
         yaw_offset_rad: camera yaw relative to the robot's +x (the mount).
+        orientation: (N,) uint8 :data:`VERTICAL`, :data:`OTHER` or :data:`ANY_ORIENTATION` per
+            edge; None: not known for any.
     """
 
     rows: np.ndarray
     offsets: np.ndarray
     edge_fraction: float
     yaw_offset_rad: float = 0.0
+    orientation: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.rows.shape != self.offsets.shape or self.rows.ndim != 1:
             raise ValueError(f"rows and offsets must be equal 1-D arrays, got {self.rows.shape} and {self.offsets.shape}")
+        if self.orientation is not None:
+            if self.orientation.shape != self.rows.shape:
+                raise ValueError(f"orientation must be ({self.size},), got {self.orientation.shape}")
+            if self.size and int(np.max(self.orientation)) > ANY_ORIENTATION:
+                raise ValueError(f"orientation values must be 0, 1 or 2, got up to {int(np.max(self.orientation))}")
+
+    def orientations(self) -> np.ndarray:
+        """(N,) int32 orientation of every edge, :data:`ANY_ORIENTATION` where not known."""
+        if self.orientation is None:
+            return np.full(self.size, ANY_ORIENTATION, np.int32)
+        return self.orientation.astype(np.int32)
 
     @property
     def size(self) -> int:

@@ -27,7 +27,9 @@ p1, p2, k3]}``: the intrinsics the edges were undistorted with),
 (float, camera yaw on the robot), ``window`` (``null`` for a global search, or
 ``{"x", "y", "yaw", "m_d", "m_theta"}``: Eq. 18), ``top_k`` (int, 1..32).
 Arrays: ``rows`` and ``offsets``, both ``<i2`` of shape (n,): each edge pixel's
-panorama row and column offset from the optical axis on the map's cylinder.
+panorama row and column offset from the optical axis on the map's cylinder; optional
+``orientation``, ``|u1`` of shape (n,): 0 near-vertical in the image, 1 any other direction,
+2 not known (:mod:`fleet.query`). Without it every edge counts as 2.
 
 Localize reply (kind 2). Header fields, no arrays:
 
@@ -35,7 +37,9 @@ Localize reply (kind 2). Header fields, no arrays:
 ``robot_id``, ``map_id``, ``seq``, ``capture_time_ns`` (echoed), ``pose``
 (``{"x", "y", "yaw"}`` or ``null``), ``score`` (float in [0, 1] or ``null``),
 ``covariance`` (9 floats, row-major 3 x 3 over x, y, yaw, or ``null``),
-``ambiguity`` (float or ``null``), ``hypotheses`` (list of ``{"x", "y",
+``ambiguity`` (float or ``null``), ``p_right`` (float in [0, 1] or ``null``: the
+matcher's calibrated probability that the pose is within max(0.5 m, the map's grid) and
+5 degrees of the truth), ``hypotheses`` (list of ``{"x", "y",
 "yaw", "score"}``), ``worker_id`` (str or ``null``), ``timings_ms`` (object of
 named durations, e.g. ``queue``, ``match``, ``total``).
 
@@ -72,7 +76,7 @@ from typing import Any
 
 import numpy as np
 
-from fleet.query import EdgeQuery, SearchWindow
+from fleet.query import ANY_ORIENTATION, EdgeQuery, SearchWindow
 
 MAGIC = b"VGMW"
 VERSION = 1
@@ -128,9 +132,10 @@ class LocalizeRequest:
     window: SearchWindow | None = None
     deadline_ns: int = 0
     top_k: int = 5
+    orientation: np.ndarray | None = None
 
     def query(self) -> EdgeQuery:
-        return EdgeQuery(self.rows, self.offsets, self.edge_fraction, self.yaw_offset_rad)
+        return EdgeQuery(self.rows, self.offsets, self.edge_fraction, self.yaw_offset_rad, self.orientation)
 
 
 @dataclass(frozen=True)
@@ -147,6 +152,7 @@ class LocalizeReply:
     score: float | None = None
     covariance: np.ndarray | None = None
     ambiguity: float | None = None
+    p_right: float | None = None
     hypotheses: tuple[dict[str, float], ...] = ()
     worker_id: str | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -279,9 +285,11 @@ def encode_request(request: LocalizeRequest) -> bytes:
         "camera": request.camera, "edge_fraction": float(request.edge_fraction),
         "yaw_offset_rad": float(request.yaw_offset_rad), "window": window, "top_k": int(request.top_k),
     }
+    arrays = {"rows": np.asarray(request.rows, np.int16), "offsets": np.asarray(request.offsets, np.int16)}
+    if request.orientation is not None:
+        arrays["orientation"] = np.asarray(request.orientation, np.uint8)
     try:
-        return _frame(KIND_REQUEST, header, {"rows": np.asarray(request.rows, np.int16),
-                                             "offsets": np.asarray(request.offsets, np.int16)})
+        return _frame(KIND_REQUEST, header, arrays)
     except ValueError as error:  # json refuses NaN and infinities
         raise WireError(f"request cannot be encoded: {error}") from None
 
@@ -304,6 +312,13 @@ def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
         raise WireError(f"{rows.shape[0]} edges is over the {MAX_EDGES} limit")
     if rows.size and rows.min() < 0:
         raise WireError("array 'rows' holds negative rows")
+    orientation = arrays.get("orientation")
+    if orientation is not None:
+        if orientation.dtype != np.dtype("|u1") or orientation.shape != rows.shape:
+            raise WireError(f"array 'orientation' must be |u1 of shape {rows.shape}, got "
+                            f"{orientation.dtype.str} {orientation.shape}")
+        if orientation.size and int(orientation.max()) > ANY_ORIENTATION:
+            raise WireError(f"array 'orientation' holds {int(orientation.max())}; values are 0, 1 or 2")
     camera = _field(header, "camera", dict, required=False, default={})
     for key, value in camera.items():
         if key in ("id", "model"):
@@ -329,6 +344,7 @@ def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
         edge_fraction=edge_fraction, camera=camera,
         yaw_offset_rad=_field(header, "yaw_offset_rad", float, required=False, default=0.0),
         window=window, deadline_ns=_field(header, "deadline_ns", int, required=False, default=0), top_k=top_k,
+        orientation=orientation,
     )
 
 
@@ -355,6 +371,7 @@ def encode_reply(reply: LocalizeReply) -> bytes:
         "score": None if reply.score is None else float(reply.score),
         "covariance": None if reply.covariance is None else [float(v) for v in np.ravel(reply.covariance)],
         "ambiguity": None if reply.ambiguity is None else float(reply.ambiguity),
+        "p_right": None if reply.p_right is None else float(reply.p_right),
         "hypotheses": [{k: float(v) for k, v in h.items()} for h in reply.hypotheses],
         "worker_id": reply.worker_id, "timings_ms": {k: float(v) for k, v in reply.timings_ms.items()},
     }
@@ -395,6 +412,9 @@ def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
     hypotheses = tuple(_floats(h, ("x", "y", "yaw", "score"), "hypotheses")
                        for h in _field(header, "hypotheses", list, required=False, default=[]))
     timings = _field(header, "timings_ms", dict, required=False, default={})
+    p_right = _field(header, "p_right", float, required=False)
+    if p_right is not None and not 0.0 <= p_right <= 1.0:
+        raise WireError(f"field 'p_right' must be in [0, 1], got {p_right}")
     return LocalizeReply(
         status=status, reason=_field(header, "reason", str, required=False, default=""),
         robot_id=_field(header, "robot_id", str, required=False, default=""),
@@ -402,7 +422,7 @@ def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
         seq=_field(header, "seq", int, required=False, default=0),
         capture_time_ns=_field(header, "capture_time_ns", int, required=False, default=0),
         pose=pose, score=_field(header, "score", float, required=False),
-        covariance=covariance, ambiguity=_field(header, "ambiguity", float, required=False),
+        covariance=covariance, ambiguity=_field(header, "ambiguity", float, required=False), p_right=p_right,
         hypotheses=hypotheses, worker_id=_field(header, "worker_id", str, required=False),
         timings_ms={k: _field(timings, k, float) for k in timings},
     )

@@ -28,6 +28,7 @@ _EXPORTS = {
     "ModelError": "_model",
     "Space": "_model",
     "normalised_kind": "_model",
+    "separate_coincident_faces": "_model",
     "FloorPlan": "_occupancy",
     "build_floor_plan": "_occupancy",
     "PanoramaRenderer": "_render",

@@ -198,6 +198,42 @@ def merge_parts(
     )
 
 
+def separate_coincident_faces(model: BuildingModel, *, step_m: float = 0.0005, max_offset_m: float = 0.005
+                              ) -> BuildingModel:
+    """The model with each element's surface moved inward along its vertex normals, the more the
+    larger the element (``step_m`` per doubling of its area over the smallest one's, at most
+    ``max_offset_m``), so that coincident faces of two elements no longer coincide.
+
+    Where two elements share a plane (a column's face in a wall's, a covering on a slab), each
+    ray hits either at random: a shaded frame shows noise there, and an edge template a patch of
+    edges that every query edge matches (before this, the built-in floor's corridor pillars made
+    such patches in the rooms behind them, and those templates won global searches everywhere).
+    A camera sees one surface: here the smaller element in front, as a column, a door or a
+    covering is seen on the wall it sits in. Offsets of a few millimetres move nothing a
+    320 x 240 camera could resolve.
+    """
+    faces = model.faces.astype(np.int64)
+    count = len(model.elements)
+    # A vertex shared by two elements' faces would have to move two ways: give each its own copy.
+    corner_key = faces.ravel() * count + np.repeat(model.face_element.astype(np.int64), 3)
+    keys, new_index = np.unique(corner_key, return_inverse=True)
+    vertices = model.vertices[keys // count]
+    vertex_element = keys % count
+    new_faces = new_index.reshape(-1, 3)
+    v0, v1, v2 = (vertices[new_faces[:, i]] for i in range(3))
+    area_normal = np.cross(v1 - v0, v2 - v0)  # its length is twice the area: big faces weigh more
+    area = np.bincount(model.face_element, weights=0.5 * np.linalg.norm(area_normal, axis=1), minlength=count)
+    smallest = area[area > 0].min() if np.any(area > 0) else 1.0
+    offset = np.clip(step_m * np.log2(np.maximum(area, smallest) / smallest), 0.0, max_offset_m)
+    normal = np.zeros_like(vertices)
+    for i in range(3):
+        np.add.at(normal, new_faces[:, i], area_normal)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    moved = vertices - offset[vertex_element][:, None] * normal
+    return replace(model, vertices=moved, faces=new_faces.astype(np.int32))
+
+
 def face_planes(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F, 3) unit normals and (F,) plane offsets ``n . v0`` of the triangles."""
     v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))

@@ -20,7 +20,7 @@ import warp as wp
 from fleet import panorama
 from fleet.config import MapConfig
 
-from ._model import BuildingModel, face_planes
+from ._model import BuildingModel, face_planes, separate_coincident_faces
 
 log = logging.getLogger(__name__)
 
@@ -285,7 +285,9 @@ class RayCaster:
 
     The model is shifted to a local origin on upload so that float32 keeps
     millimetres in georeferenced coordinates; positions stay in model
-    coordinates at the interface.
+    coordinates at the interface. Coincident faces of two elements are moved
+    apart first (:func:`separate_coincident_faces`), so that templates and
+    simulated frames see the same element in front, without noise.
     """
 
     def __init__(self, model: BuildingModel, *, device: str = "cpu", max_range_m: float = 100.0):
@@ -293,12 +295,13 @@ class RayCaster:
         self.model = model
         self.max_range = float(max_range_m)
         self.origin = np.floor(model.vertices.min(axis=0))
-        local = model.vertices - self.origin
-        normal, offset = face_planes(local, model.faces.astype(np.int64))
+        separated = separate_coincident_faces(model)
+        local = separated.vertices - self.origin
+        normal, offset = face_planes(local, separated.faces.astype(np.int64))
         with wp.ScopedDevice(self.device):
             self.mesh = wp.Mesh(
                 points=wp.array(local.astype(np.float32), dtype=wp.vec3),
-                indices=wp.array(model.faces.astype(np.int32).ravel(), dtype=wp.int32),
+                indices=wp.array(separated.faces.astype(np.int32).ravel(), dtype=wp.int32),
             )
             self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3)
             self.face_offset = wp.array(offset.astype(np.float32), dtype=wp.float32)

@@ -12,7 +12,10 @@ search's bound levels (:mod:`._pyramid`) run through the same kernel: their
 
 Templates are stored either as one uint8 value per pixel or as 2-bit codes,
 four pixels per byte (the low bits hold the leftmost pixel), that a small
-table turns back into values.
+table turns back into values. A template of two orientation channels (the
+default score, :mod:`._store`) interleaves them: pixel ``c`` of channel ``o`` is
+stored value ``2 c + o`` of its row, and each query edge reads its own channel
+(an edge of unknown orientation the larger of the two).
 """
 
 from __future__ import annotations
@@ -21,14 +24,36 @@ import numpy as np
 import warp as wp
 
 
+ANY_ORIENTATION = wp.constant(2)  # fleet.query.ANY_ORIENTATION
+
+
 @wp.func
-def template_value(
-    templates: wp.array3d(dtype=wp.uint8), bits: int, levels: wp.array(dtype=wp.int32), t: int, row: int, column: int
+def stored_value(
+    templates: wp.array3d(dtype=wp.uint8), bits: int, levels: wp.array(dtype=wp.int32), t: int, row: int, i: int
 ) -> int:
     if bits == 8:
-        return int(templates[t, row, column])
-    packed = int(templates[t, row, column >> 2])
-    return levels[(packed >> ((column & 3) * 2)) & 3]
+        return int(templates[t, row, i])
+    packed = int(templates[t, row, i >> 2])
+    return levels[(packed >> ((i & 3) * 2)) & 3]
+
+
+@wp.func
+def template_value(
+    templates: wp.array3d(dtype=wp.uint8),
+    bits: int,
+    levels: wp.array(dtype=wp.int32),
+    channels: int,
+    t: int,
+    row: int,
+    column: int,
+    orientation: int,
+) -> int:
+    if channels == 1:
+        return stored_value(templates, bits, levels, t, row, column)
+    if orientation == ANY_ORIENTATION:
+        return wp.max(stored_value(templates, bits, levels, t, row, 2 * column),
+                      stored_value(templates, bits, levels, t, row, 2 * column + 1))
+    return stored_value(templates, bits, levels, t, row, 2 * column + orientation)
 
 
 @wp.kernel
@@ -36,10 +61,12 @@ def score_pairs(
     templates: wp.array3d(dtype=wp.uint8),
     bits: int,
     levels: wp.array(dtype=wp.int32),
+    channels: int,
     width: int,
     edge_rows: wp.array(dtype=wp.int32),
     edge_offsets: wp.array(dtype=wp.int32),
     edge_weights: wp.array(dtype=wp.int32),
+    edge_orientation: wp.array(dtype=wp.int32),
     edge_start: wp.array(dtype=wp.int32),
     pair_query: wp.array(dtype=wp.int32),
     pair_template: wp.array(dtype=wp.int32),
@@ -49,8 +76,8 @@ def score_pairs(
 ):
     """scores[p, s]: pair p's template at shift ``pair_first[p] + s``; -1 past the pair's count.
 
-    ``width`` is the number of columns (pixels, not bytes) of a template row; edge
-    offsets lie in (-width, width).
+    ``width`` is the number of columns (pixels, not bytes) of a template row, each of
+    ``channels`` values; edge offsets lie in (-width, width).
     """
     p, s = wp.tid()
     if s >= pair_count[p]:
@@ -63,7 +90,8 @@ def score_pairs(
     for e in range(edge_start[q], edge_start[q + 1]):
         # offsets lie in (-W, W): one added W keeps the index non-negative.
         column = (k + edge_offsets[e] + width) % width
-        total += edge_weights[e] * template_value(templates, bits, levels, t, edge_rows[e], column)
+        total += edge_weights[e] * template_value(templates, bits, levels, channels, t, edge_rows[e], column,
+                                                  edge_orientation[e])
     scores[p, s] = total
 
 
@@ -160,21 +188,25 @@ def pack_codes(
 def pool_shifts(
     values: wp.array3d(dtype=wp.uint8),
     value_of: wp.array(dtype=wp.int32),
+    channels: int,
     block: int,
     first: int,
     pooled: wp.array3d(dtype=wp.uint8),
 ):
-    """pooled[first + b, r, m] = max of value_of[values[b, r, c]] over c in [m block, m block + 2 block - 1) mod W.
+    """pooled[first + b, r, C m + o] = max of value_of[values[b, r, C c + o]] over c in
+    [m block, m block + 2 block - 1) mod W, for each of the C = ``channels`` channels o.
 
     ``value_of`` maps a stored value to the one the exact kernel scores (the
     identity, or a 2-bit code's level), so the pooled maximum bounds that score.
     """
-    b, r, m = wp.tid()
-    width = values.shape[2]
+    b, r, i = wp.tid()
+    width = values.shape[2] // channels
+    m = i // channels
+    o = i - m * channels
     top = int(0)
-    for i in range(2 * block - 1):
-        top = wp.max(top, value_of[int(values[b, r, (m * block + i) % width])])
-    pooled[first + b, r, m] = wp.uint8(top)
+    for k in range(2 * block - 1):
+        top = wp.max(top, value_of[int(values[b, r, ((m * block + k) % width) * channels + o])])
+    pooled[first + b, r, i] = wp.uint8(top)
 
 
 @wp.kernel
@@ -193,12 +225,22 @@ def group_max(
 
 
 def score_reference(
-    template: np.ndarray, rows: np.ndarray, offsets: np.ndarray, columns: np.ndarray, weights: np.ndarray | None = None
+    template: np.ndarray, rows: np.ndarray, offsets: np.ndarray, columns: np.ndarray, weights: np.ndarray | None = None,
+    orientation: np.ndarray | None = None,
 ) -> np.ndarray:
-    """numpy reference: (len(columns),) int64 scores of one (H, W) template at optical-axis ``columns``."""
+    """numpy reference: (len(columns),) int64 scores of one template at optical-axis ``columns``.
+
+    ``template`` is (H, W), or (H, W, 2) orientation channels that each edge's ``orientation``
+    (0, 1, or 2 for the larger) picks from.
+    """
     width = template.shape[1]
     cols = (np.asarray(columns)[:, None] + np.asarray(offsets, np.int64)[None, :]) % width
-    values = template[np.asarray(rows, np.int64)[None, :], cols].astype(np.int64)
+    if template.ndim == 3:
+        either = np.concatenate([template, template.max(axis=2, keepdims=True)], axis=2)  # (H, W, 3)
+        values = either[np.asarray(rows, np.int64)[None, :], cols,
+                        np.asarray(orientation, np.int64)[None, :]].astype(np.int64)
+    else:
+        values = template[np.asarray(rows, np.int64)[None, :], cols].astype(np.int64)
     if weights is not None:
         values = values * np.asarray(weights, np.int64)[None, :]
     return values.sum(axis=1)

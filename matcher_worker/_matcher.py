@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -13,6 +14,7 @@ from fleet.mapdb import MapDatabase
 from fleet.panorama import column2yaw
 from fleet.query import EdgeQuery, SearchWindow
 
+from ._confidence import ConfidenceModel, load_confidence, model_path
 from ._search import EdgeSet, global_search, score
 from ._store import LatticeIndex, template_store_bytes, upload
 
@@ -22,6 +24,10 @@ if not logging.getLogger().isEnabledFor(logging.DEBUG):
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
 
+
+# The similarities a Matcher can score with: "oriented" (each query edge against the templates'
+# channel of its orientation, the default) and "paper" (Eq. 17 as published, orientation unused).
+SCORES = ("oriented", "paper")
 
 # A yaw this far from the best one is another view of the place, not the same peak.
 YAW_LOOKALIKE_SEPARATION_RAD = math.radians(20.0)
@@ -34,7 +40,7 @@ class Hypothesis:
     x: float
     y: float
     yaw: float
-    score: float  # in [0, 1]: mean template value under the query's edges / the value of an edge (255 at 8 bits)
+    score: float  # in [0, 1]: mean template value under the query's edges (in their channels) / an edge's value
     template: int
     column: int  # the optical axis column of the best shift
 
@@ -52,7 +58,9 @@ class MatchResult:
     the same): the second hypothesis, or in a global search the best template turned by at
     least :data:`YAW_LOOKALIKE_SEPARATION_RAD`, whichever scores higher; 0 when there is
     none, which for global search by branch and bound means no other place within
-    ``keep_ratio`` of the best).
+    ``keep_ratio`` of the best); ``features`` the evidence of :data:`._confidence.FEATURES`
+    and ``p_right`` the probability, from the matcher's fitted confidence model, that the
+    pose is within max(0.5 m, grid) and 5 degrees of the truth (None without a model).
     """
 
     status: str
@@ -62,6 +70,8 @@ class MatchResult:
     pose: tuple[float, float, float] | None = None
     covariance: np.ndarray | None = None
     ambiguity: float | None = None
+    features: dict[str, float] | None = None
+    p_right: float | None = None
 
     @property
     def best(self) -> Hypothesis | None:
@@ -82,19 +92,37 @@ class Matcher:
         bits: 8 keeps the templates' uint8 values; 2 stores 2-bit codes (a quarter
             of the bytes; see :func:`two_bit_levels`).
         global_search: ``"bound"`` (branch and bound, same best pose) or ``"brute"``.
+        score: ``"oriented"`` splits the templates into a near-vertical and an other
+            orientation channel (:func:`orientation_channels`; twice the device memory) and
+            scores each query edge in its own; ``"paper"`` is Eq. 17 as published.
+        confidence: the model that turns a result's evidence into ``p_right``: a
+            :class:`ConfidenceModel`, a path to one, or None for the one shipped for ``score``
+            (``confidence-<score>.json``); ``False`` for none (``p_right`` stays None).
 
     Raises:
         ValueError: the device does not exist, the templates do not fit in its
             memory, or an option is unknown.
     """
 
-    def __init__(self, db: MapDatabase, *, device: str = "cpu", bits: int = 8, global_search: str = "bound"):
+    def __init__(self, db: MapDatabase, *, device: str = "cpu", bits: int = 8, global_search: str = "bound",
+                 score: str = "oriented", confidence: ConfidenceModel | str | None | bool = None):
         wp.init()
         present = [str(d) for d in wp.get_devices()]
         if device not in present:
             raise ValueError(f"Warp device {device!r} is not available here; devices: {', '.join(present)}")
         if global_search not in ("bound", "brute"):
             raise ValueError(f"global_search must be 'bound' or 'brute', got {global_search!r}")
+        if score not in SCORES:
+            raise ValueError(f"score must be one of {', '.join(SCORES)}, got {score!r}")
+        self.score = score
+        channels = 2 if score == "oriented" else 1
+        if confidence is None:
+            confidence = model_path(score) if model_path(score).exists() else False
+        if isinstance(confidence, (str, Path)):
+            confidence = load_confidence(confidence)
+        if confidence and confidence.score != score:
+            raise ValueError(f"the confidence model was fitted for the {confidence.score!r} score, not {score!r}")
+        self.confidence: ConfidenceModel | None = confidence or None
         self.device = wp.get_device(device)
         self.db = db
         self.width = db.cylinder.width
@@ -102,16 +130,16 @@ class Matcher:
         self.global_search = global_search
         self.lattice = LatticeIndex(self.positions, db.grid_m)
         count, height, width = db.templates.shape
-        need = template_store_bytes(count, height, width, bits=bits)
+        need = template_store_bytes(count, height, width, bits=bits, channels=channels)
         if self.device.is_cuda and need > 0.9 * self.device.free_memory:
             raise ValueError(
                 f"map {db.map_id} needs {need / 2**30:.2f} GiB on the device; {device} has "
                 f"{self.device.free_memory / 2**30:.2f} GiB free"
             )
-        self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits)
+        self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits, channels=channels)
         self.device_bytes = self.store.device_bytes
-        log.info("map %s on %s: %d templates at %d bits, %.1f MB with bound levels", db.map_id, self.device,
-                 count, bits, self.device_bytes / 1e6)
+        log.info("map %s on %s: %d templates at %d bits, %s score, %.1f MB with bound levels", db.map_id,
+                 self.device, count, bits, score, self.device_bytes / 1e6)
 
     def match(
         self,
@@ -156,12 +184,14 @@ class Matcher:
                 else:
                     narrowed.append((q, chosen, window))
         results = [MatchResult(status=s) for s in status]
-        exact_edges = EdgeSet.build([(q.rows, q.offsets, np.ones(q.size)) for q in queries], self.device)
+        exact_edges = EdgeSet.build([(q.rows, q.offsets, np.ones(q.size), q.orientations()) for q in queries],
+                                    self.device)
         parts = []
         if narrowed:
             parts.append(self._narrowed(queries, narrowed, exact_edges))
         if wide:
-            found = global_search(self.store, [(queries[q].rows, queries[q].offsets) for q in wide],
+            found = global_search(self.store, [(queries[q].rows, queries[q].offsets, queries[q].orientations())
+                                               for q in wide],
                                   keep_ratio=keep_ratio)
             parts.append((np.asarray(wide)[found.query], found.template, found.score, found.column))
         if not parts:
@@ -211,7 +241,8 @@ class Matcher:
         return pair_query, pair_template, best, (first + where) % self.width
 
     def _exact(self, edges, pair_query, pair_template, first, count, *, full=False):
-        return score(self.store.values, bits=self.store.bits, levels=self.store.levels, width=self.width, edges=edges,
+        return score(self.store.values, bits=self.store.bits, levels=self.store.levels, channels=self.store.channels,
+                     width=self.width, edges=edges,
                      pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full)
 
     def _yaw_lookalikes(self, results, queries, edges, windows) -> dict[int, float]:
@@ -290,6 +321,29 @@ class Matcher:
             others = results[q].hypotheses[1:]
             rival = max(others[0].score if others else 0.0, turned.get(q, 0.0))
             ambiguity = rival / best.score if best.score > 0 else 0.0
+            neighbours = np.delete(peak, int(np.flatnonzero(near == best.template)[0]))
+            features = {
+                "score": best.score,
+                "corrected": self._corrected(queries[q], best),
+                "ambiguity": float(ambiguity),
+                "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
+                "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
+                "log_edges": math.log(max(queries[q].size, 1)),
+                "global": float(windows[q] is None),
+            }
+            p_right = self.confidence.p_right(features) if self.confidence is not None else None
             results[q] = replace(results[q], pose=(float(x), float(y), yaw), covariance=covariance,
-                                 ambiguity=float(ambiguity))
+                                 ambiguity=float(ambiguity), features=features, p_right=p_right)
         return results
+
+    def _corrected(self, query: EdgeQuery, best: Hypothesis) -> float:
+        """The best score less what the query's edges would score at random places of their rows
+        (each in its channel) in the best template: ``(s - e) / (1 - e)``, 0 at chance, 1 if perfect."""
+        means = self.store.row_means[best.template][query.rows.astype(np.int64)]  # (n, C)
+        if self.store.channels == 1:
+            chance = means[:, 0]
+        else:
+            orientation = query.orientations()
+            chance = np.where(orientation == 2, means.max(axis=1), means[np.arange(query.size), np.minimum(orientation, 1)])
+        e = float(chance.sum()) / (self.store.full_value * query.size)
+        return (best.score - e) / (1.0 - e) if e < 1.0 else 0.0

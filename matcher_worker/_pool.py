@@ -18,9 +18,9 @@ log = logging.getLogger(__name__)
 
 
 def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, connect: list[str],
-                   bits: int, zenoh_config: str | None = None) -> list[str]:
+                   bits: int, score: str = "oriented", zenoh_config: str | None = None) -> list[str]:
     command = [sys.executable, "-m", "fleet.cli", "worker", "--id", worker_id, "--device", device,
-               "--fleet", fleet, "--bits", str(bits)]
+               "--fleet", fleet, "--bits", str(bits), "--score", score]
     if zenoh_config:
         command += ["--zenoh", str(zenoh_config)]
     for m in maps:
@@ -31,7 +31,7 @@ def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, 
 
 
 def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: list[str], bits: int = 8,
-         prefix: str = "w", restart_delay_s: float = 1.0, zenoh_config: str | None = None) -> int:
+         score: str = "oriented", prefix: str = "w", restart_delay_s: float = 1.0, zenoh_config: str | None = None) -> int:
     """Runs ``workers`` worker processes until SIGTERM or SIGINT, restarting any that exit."""
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
@@ -47,7 +47,7 @@ def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: lis
 
     def spawn(worker_id):
         return subprocess.Popen(worker_command(worker_id, maps, device=device, fleet=fleet, connect=connect,
-                                               bits=bits, zenoh_config=zenoh_config))
+                                               bits=bits, score=score, zenoh_config=zenoh_config))
 
     procs = {i: spawn(i) for i in ids}
     log.info("pool: %d workers (%s) on %s", workers, ", ".join(ids), device)

@@ -32,38 +32,43 @@ from ._store import TemplateStore
 
 @dataclass
 class EdgeSet:
-    """Several queries' (row, offset, weight) edges, concatenated, on a device."""
+    """Several queries' (row, offset, weight, orientation) edges, concatenated, on a device."""
 
     rows: wp.array
     offsets: wp.array
     weights: wp.array
+    orientation: wp.array
     start: wp.array
 
     @classmethod
-    def build(cls, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], device) -> "EdgeSet":
+    def build(cls, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], device) -> "EdgeSet":
         def cat(i):
             return np.concatenate([np.asarray(p[i], np.int32) for p in parts]) if parts else np.zeros(0, np.int32)
 
         start = np.cumsum([0] + [len(p[0]) for p in parts]).astype(np.int32)
-        return cls(*(wp.array(a, dtype=wp.int32, device=device) for a in (cat(0), cat(1), cat(2), start)))
+        return cls(*(wp.array(a, dtype=wp.int32, device=device) for a in (cat(0), cat(1), cat(2), cat(3), start)))
 
 
-def query_cells(rows: np.ndarray, offsets: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Edges merged per (row, ``block``-column cell of their offset): ``(rows, cells, counts)``."""
+def query_cells(rows: np.ndarray, offsets: np.ndarray, orientation: np.ndarray, block: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Edges merged per (row, ``block``-column cell of their offset, orientation):
+    ``(rows, cells, counts, orientation)``."""
     cells = np.floor_divide(np.asarray(offsets, np.int64), block)
-    keys, counts = np.unique(np.asarray(rows, np.int64) * 1_000_000 + (cells + 500_000), return_counts=True)
-    return keys // 1_000_000, keys % 1_000_000 - 500_000, counts
+    keys = (np.asarray(rows, np.int64) * 1_000_000 + (cells + 500_000)) * 4 + np.asarray(orientation, np.int64)
+    keys, counts = np.unique(keys, return_counts=True)
+    cell_keys, orientation = keys // 4, keys % 4
+    return cell_keys // 1_000_000, cell_keys % 1_000_000 - 500_000, counts, orientation
 
 
-def launch_scores(source: wp.array, *, bits: int, levels: wp.array, width: int, edges: EdgeSet,
+def launch_scores(source: wp.array, *, bits: int, levels: wp.array, channels: int, width: int, edges: EdgeSet,
                   pair_query: wp.array, pair_template: wp.array, pair_first: wp.array, pair_count: wp.array,
                   span: int) -> wp.array:
     """(pairs, span) int32 scores on the device, for pair arrays already there."""
     scores = wp.empty((pair_query.shape[0], span), dtype=wp.int32, device=source.device)
     if pair_query.shape[0]:
         wp.launch(score_pairs, dim=scores.shape, device=source.device, outputs=[scores], inputs=[
-            source, bits, levels, width, edges.rows, edges.offsets, edges.weights, edges.start,
-            pair_query, pair_template, pair_first, pair_count])
+            source, bits, levels, channels, width, edges.rows, edges.offsets, edges.weights, edges.orientation,
+            edges.start, pair_query, pair_template, pair_first, pair_count])
     return scores
 
 
@@ -72,6 +77,7 @@ def score(
     *,
     bits: int,
     levels: wp.array,
+    channels: int,
     width: int,
     edges: EdgeSet,
     pair_query: np.ndarray,
@@ -84,7 +90,7 @@ def score(
     device = source.device
     pairs = len(pair_query)
     span = int(np.max(pair_count)) if pairs else 1
-    scores = launch_scores(source, bits=bits, levels=levels, width=width, edges=edges, span=span,
+    scores = launch_scores(source, bits=bits, levels=levels, channels=channels, width=width, edges=edges, span=span,
                            **{name: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device) for name, a in
                               (("pair_query", pair_query), ("pair_template", pair_template),
                                ("pair_first", pair_first), ("pair_count", pair_count))})
@@ -147,17 +153,18 @@ class _Search:
     def __init__(self, store: TemplateStore, queries):
         self.store = store
         device = store.values.device
-        self.edges = [EdgeSet.build([query_cells(r, o, level.block) for r, o in queries], device)
+        self.edges = [EdgeSet.build([query_cells(r, o, a, level.block) for r, o, a in queries], device)
                       for level in store.bounds]
         self.cell_counts = [np.diff(e.start.numpy()) for e in self.edges]
-        self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r))) for r, o in queries], device)
-        self.edge_counts = np.array([len(r) for r, _ in queries])
+        self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r)), a) for r, o, a in queries], device)
+        self.edge_counts = np.array([len(r) for r, _, _ in queries])
         self.bound_reads = self.exact_reads = 0
 
     def bounds(self, l: int, query, group, first, count):
         """Level ``l`` bounds of each row's blocks ``first .. first + count``, flattened to rows."""
         level = self.store.bounds[l]
-        scores = score(level.pooled, bits=8, levels=self.store.levels, width=self.store.width // level.block,
+        scores = score(level.pooled, bits=8, levels=self.store.levels, channels=self.store.channels,
+                       width=self.store.width // level.block,
                        edges=self.edges[l], pair_query=query, pair_template=group, pair_first=first,
                        pair_count=count, full=True)
         self.bound_reads += int(np.sum(self.cell_counts[l][query] * count))
@@ -178,7 +185,8 @@ class _Search:
 
     def exact(self, query, template, first, count):
         store = self.store
-        best, where = score(store.values, bits=store.bits, levels=store.levels, width=store.width,
+        best, where = score(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
+                            width=store.width,
                             edges=self.exact_edges, pair_query=query, pair_template=template, pair_first=first,
                             pair_count=count)
         self.exact_reads += int(np.sum(self.edge_counts[query] * count))
@@ -187,12 +195,12 @@ class _Search:
 
 def global_search(
     store: TemplateStore,
-    queries: list[tuple[np.ndarray, np.ndarray]],
+    queries: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     *,
     keep_ratio: float = 0.9,
     seeds: int = 64,
 ) -> Candidates:
-    """Branch and bound over all templates and shifts for each ``(rows, offsets)`` query.
+    """Branch and bound over all templates and shifts for each ``(rows, offsets, orientation)`` query.
 
     Args:
         keep_ratio: blocks bounded below ``keep_ratio`` times the best exact score
@@ -210,7 +218,8 @@ def global_search(
     query = np.repeat(np.arange(nq), groups).astype(np.int32)
     group = np.tile(np.arange(groups), nq).astype(np.int32)
     pairs = [wp.array(a, dtype=wp.int32, device=device) for a in (query, group, np.zeros_like(query))]
-    top_scores = launch_scores(store.bounds[0].pooled, bits=8, levels=store.levels, width=blocks,
+    top_scores = launch_scores(store.bounds[0].pooled, bits=8, levels=store.levels, channels=store.channels,
+                               width=blocks,
                                edges=search.edges[0], pair_query=pairs[0], pair_template=pairs[1],
                                pair_first=pairs[2], pair_count=wp.full(len(query), blocks, dtype=wp.int32,
                                                                         device=device), span=blocks)
@@ -252,12 +261,14 @@ def global_search(
         pairs = children_pairs
         count = wp.full(total, ratio, dtype=wp.int32, device=device)
         if finer is not None:
-            scores = launch_scores(finer.pooled, bits=8, levels=store.levels, width=store.width // finer.block,
+            scores = launch_scores(finer.pooled, bits=8, levels=store.levels, channels=store.channels,
+                                   width=store.width // finer.block,
                                    edges=search.edges[l + 1], pair_query=pairs[0], pair_template=pairs[1],
                                    pair_first=pairs[2], pair_count=count, span=ratio)
             search.bound_reads += int(total * ratio * np.mean(search.cell_counts[l + 1]))
         else:
-            scores = launch_scores(store.values, bits=store.bits, levels=store.levels, width=store.width,
+            scores = launch_scores(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
+                                   width=store.width,
                                    edges=search.exact_edges, pair_query=pairs[0], pair_template=pairs[1],
                                    pair_first=pairs[2], pair_count=count, span=ratio)
             search.exact_reads += int(total * ratio * mean_edges)

@@ -9,6 +9,10 @@ block. A level may also take the maximum over a ``side`` x ``side`` group of
 neighbouring lattice templates, so one bound covers the whole group.
 
 Block sizes divide the panorama width so that blocks tile the circle exactly.
+
+With two orientation channels (:func:`orientation_channels`, the default score) every
+template, and every bound level, holds each pixel's value twice, once per channel,
+interleaved (:mod:`._kernels`); the bounds stay exact channel by channel.
 """
 
 from __future__ import annotations
@@ -72,6 +76,41 @@ def lattice_groups(positions: np.ndarray, grid_m: float, side: int = 2) -> tuple
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), members
 
 
+# A template pixel belongs to the near-vertical channel where the structure tensor of the dilated
+# edges says the nearest edge runs upright (the gradient's share across, jxx / (jxx + jyy), above
+# 0.35), to the other channel below 0.65: corners and junctions, in between, belong to both.
+VERTICAL_SHARE, OTHER_SHARE = 0.35, 0.65
+STRUCTURE_WINDOW_PX = 7
+
+
+def orientation_channels(templates: np.ndarray) -> np.ndarray:
+    """(N, H, W) dilated templates -> (N, H, 2 W) uint8: each pixel's value in its near-vertical
+    channel (even columns) and its other-orientation channel (odd columns), 0 in a channel it is not in.
+
+    Orientation comes from the structure tensor of the dilated edges (Sobel gradients summed over a
+    7 x 7 window), which says which way the nearest edge runs; the columns wrap around the seam.
+    Edges of a query are split alike by their image gradient (:mod:`robot_agent`), so a floor tile's
+    joint or a ceiling grid's line, slanted on the cylinder, no longer scores on a door frame.
+    """
+    import cv2  # only for this score: a worker with the paper's score runs without OpenCV
+
+    count, height, width = templates.shape
+    pad = STRUCTURE_WINDOW_PX // 2 + 1
+    window = (STRUCTURE_WINDOW_PX, STRUCTURE_WINDOW_PX)
+    out = np.empty((count, height, width, 2), np.uint8)
+    for i in range(count):
+        t = np.asarray(templates[i])
+        wrapped = np.pad(t, ((0, 0), (pad, pad)), mode="wrap").astype(np.float32)
+        gx = cv2.Sobel(wrapped, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(wrapped, cv2.CV_32F, 0, 1, ksize=3)
+        jxx = cv2.boxFilter(gx * gx, -1, window)[:, pad:-pad]
+        jyy = cv2.boxFilter(gy * gy, -1, window)[:, pad:-pad]
+        share = jxx / np.maximum(jxx + jyy, 1e-6)
+        out[i, :, :, 0] = np.where(share > VERTICAL_SHARE, t, 0)
+        out[i, :, :, 1] = np.where(share < OTHER_SHARE, t, 0)
+    return out.reshape(count, height, 2 * width)
+
+
 DEFAULT_LEVELS = ((2, 24), (2, 8), (1, 8))  # (lattice group side, shift block), coarse to fine
 
 
@@ -117,8 +156,9 @@ class BoundLevel:
     """Upper bounds of one level: a block of ``block`` shifts for a group of ``side`` x ``side`` templates.
 
     Attributes:
-        pooled: (G, H, W / block) uint8, the group's maximum over its members of
-            each row's largest value in columns ``[m block, m block + 2 block - 1)``.
+        pooled: (G, H, C W / block) uint8, the group's maximum over its members of
+            each row's largest value in columns ``[m block, m block + 2 block - 1)``, per
+            channel (interleaved as the templates are).
         member_start, members: the groups (see :func:`lattice_groups`), on the host.
         group_of: (N,) the group of each template.
         children: ``(start, ids)``: group g's groups at the next finer level (at the
@@ -140,10 +180,13 @@ class TemplateStore:
     """Templates and their bound levels on ``device``.
 
     Attributes:
-        values: (N, H, W) uint8, or (N, H, ceil(W / 4)) uint8 of 2-bit codes.
+        values: (N, H, C W) uint8, or (N, H, ceil(C W / 4)) uint8 of 2-bit codes.
         bits: 8 or 2.
         levels: (4,) int32 value of each 2-bit code (unused at 8 bits).
         width: W, the panorama width in pixels.
+        channels: C, 1 (the paper's score) or 2 (orientation channels).
+        row_means: (N, H, C) float32 on the host, each row's mean value per channel (as scored):
+            what an edge placed at random in that row scores, the chance level of a match.
         full_value: what an edge pixel (255) is stored as: 255 at 8 bits, the top level
             at 2 bits; a perfect match sums to ``full_value`` per query edge.
         bounds: the bound levels, coarse to fine; each level's groups and blocks
@@ -156,6 +199,8 @@ class TemplateStore:
     width: int
     bounds: list[BoundLevel]
     full_value: int = 255
+    channels: int = 1
+    row_means: np.ndarray | None = None
 
     @property
     def device_bytes(self) -> int:
@@ -176,10 +221,11 @@ def level_blocks(width: int, levels=DEFAULT_LEVELS) -> list[tuple[int, int]]:
     return out
 
 
-def template_store_bytes(count: int, height: int, width: int, *, bits: int, levels=DEFAULT_LEVELS) -> int:
+def template_store_bytes(count: int, height: int, width: int, *, bits: int, channels: int = 1,
+                         levels=DEFAULT_LEVELS) -> int:
     """Device bytes :func:`upload` will need at most (groups counted as one per template)."""
-    values = count * height * (width if bits == 8 else -(-width // 4))
-    return values + sum(count * height * (width // block) for _, block in level_blocks(width, levels))
+    values = count * height * (channels * width if bits == 8 else -(-channels * width // 4))
+    return values + sum(count * height * channels * (width // block) for _, block in level_blocks(width, levels))
 
 
 def upload(
@@ -189,15 +235,23 @@ def upload(
     *,
     device: wp.context.Device,
     bits: int = 8,
+    channels: int = 1,
     levels=DEFAULT_LEVELS,
 ) -> TemplateStore:
     """Copies ``templates`` (N, H, W) uint8 to ``device`` in the chosen form and builds the bound levels.
 
+    Args:
+        channels: 1 keeps the templates as they are (the paper's score); 2 splits them into
+            orientation channels (:func:`orientation_channels`) chunk by chunk on the host.
+
     Raises:
-        ValueError: ``bits`` is not 8 or 2, or a level's side does not divide the coarser one's.
+        ValueError: ``bits`` is not 8 or 2, ``channels`` not 1 or 2, or a level's side does
+            not divide the coarser one's.
     """
     if bits not in (8, 2):
         raise ValueError(f"template bits must be 8 or 2, got {bits}")
+    if channels not in (1, 2):
+        raise ValueError(f"template channels must be 1 or 2, got {channels}")
     sides = [side for side, _ in levels]
     if any(a % b for a, b in zip(sides, sides[1:])):
         raise ValueError(f"each level's group side must divide the coarser level's, got {sides}")
@@ -206,27 +260,35 @@ def upload(
         levels_of_code = np.array([0, 1, 2, 3], np.int32)
         value_of = np.arange(256, dtype=np.int32)
         code_of_value = np.zeros(256, np.int32)
-        values = wp.empty((count, height, width), dtype=wp.uint8, device=device)
+        values = wp.empty((count, height, channels * width), dtype=wp.uint8, device=device)
     else:
         sample = templates[np.linspace(0, count - 1, min(count, 64)).astype(int)]
         levels_of_code, code_of_value = two_bit_levels(np.bincount(np.asarray(sample).ravel(), minlength=256))
         value_of = levels_of_code[code_of_value]
-        values = wp.empty((count, height, -(-width // 4)), dtype=wp.uint8, device=device)
+        values = wp.empty((count, height, -(-channels * width // 4)), dtype=wp.uint8, device=device)
         log.info("2-bit template levels %s", levels_of_code.tolist())
     blocks = sorted({block for _, block in level_blocks(width, levels)})
-    per_template = {b: wp.empty((count, height, width // b), dtype=wp.uint8, device=device) for b in blocks}
+    per_template = {b: wp.empty((count, height, channels * (width // b)), dtype=wp.uint8, device=device)
+                    for b in blocks}
+    row_means = np.empty((count, height, channels), np.float32)
     value_of_d = wp.array(value_of, dtype=wp.int32, device=device)
     code_of_value_d = wp.array(code_of_value, dtype=wp.int32, device=device)
     for first in range(0, count, UPLOAD_CHUNK):
-        chunk = wp.array(np.ascontiguousarray(templates[first : first + UPLOAD_CHUNK]), dtype=wp.uint8, device=device)
-        n = chunk.shape[0]
+        host = np.ascontiguousarray(templates[first : first + UPLOAD_CHUNK])
+        if channels == 2:
+            host = orientation_channels(host)
+        chunk = wp.array(host, dtype=wp.uint8, device=device)
+        n, row = chunk.shape[0], chunk.shape[2]
+        for i in range(n):  # one template at a time: a chunk's int32 values would be gigabytes
+            scored = host[i] if bits == 8 else value_of[host[i]]
+            row_means[first + i] = scored.reshape(height, width, channels).mean(axis=1)
         if bits == 8:
-            wp.copy(values, chunk, dest_offset=first * height * width, count=n * height * width)
+            wp.copy(values, chunk, dest_offset=first * height * row, count=n * height * row)
         else:
             wp.launch(pack_codes, dim=(n, height, values.shape[2]), inputs=[chunk, code_of_value_d, first],
                       outputs=[values], device=device)
         for block, pooled in per_template.items():
-            wp.launch(pool_shifts, dim=(n, height, pooled.shape[2]), inputs=[chunk, value_of_d, block, first],
+            wp.launch(pool_shifts, dim=(n, height, pooled.shape[2]), inputs=[chunk, value_of_d, channels, block, first],
                       outputs=[pooled], device=device)
     bounds = []
     for side, block in level_blocks(width, levels):
@@ -238,7 +300,8 @@ def upload(
             member_start, members = np.arange(count + 1, dtype=np.int32), np.arange(count, dtype=np.int32)
             group_of = np.arange(count)
         else:
-            pooled = wp.empty((len(member_start) - 1, height, width // block), dtype=wp.uint8, device=device)
+            pooled = wp.empty((len(member_start) - 1, height, channels * (width // block)), dtype=wp.uint8,
+                              device=device)
             wp.launch(group_max, dim=pooled.shape, device=device, outputs=[pooled], inputs=[
                 per_template[block], wp.array(member_start, dtype=wp.int32, device=device),
                 wp.array(members, dtype=wp.int32, device=device)])
@@ -250,4 +313,4 @@ def upload(
         level.children_on_device = tuple(wp.array(a.astype(np.int32), dtype=wp.int32, device=device)
                                          for a in level.children)
     return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds,
-                         full_value=int(value_of[255]))
+                         full_value=int(value_of[255]), channels=channels, row_means=row_means)

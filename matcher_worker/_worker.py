@@ -53,6 +53,7 @@ class WorkerConfig:
     connect: tuple[str, ...] = (net.DEFAULT_ENDPOINT,)
     listen: tuple[str, ...] = ()
     bits: int = 8
+    score: str = "oriented"  # the Matcher's similarity: "oriented" or "paper"
     max_batch: int = 64
     batch_window_ms: float = 2.0
     queue_bound: int = 256
@@ -80,7 +81,7 @@ class Worker:
             self.disk_states[db.map_id] = (db, db.disk_state())
             if config.shard is not None:
                 db = db.shard(config.shard)
-            self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits)
+            self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits, score=config.score)
             log.info("worker %s holds map %s (%d templates)", config.worker_id, db.map_id, db.template_count)
         self.inbox: queue.Queue = queue.Queue(maxsize=config.queue_bound)
         self.backlog: deque = deque()  # (query, received, request) of global requests, oldest first
@@ -275,7 +276,7 @@ class Worker:
         return wire.LocalizeReply(
             status="ok", robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
             capture_time_ns=request.capture_time_ns, pose=result.pose, score=result.best.score,
-            covariance=result.covariance, ambiguity=result.ambiguity, hypotheses=hypotheses,
+            covariance=result.covariance, ambiguity=result.ambiguity, p_right=result.p_right, hypotheses=hypotheses,
             worker_id=self.config.worker_id, timings_ms=timings)
 
     # --- stats and stopping ----------------------------------------------------------------------

@@ -20,6 +20,7 @@ _EXPORTS = {
     "Camera": "_query",
     "TooFewEdges": "_query",
     "edge_image": "_query",
+    "edge_pixels": "_query",
     "edge_query": "_query",
     "load_camera": "_query",
     "check_mount_height": "_query",

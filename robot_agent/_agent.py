@@ -61,8 +61,7 @@ class RobotAgent:
     """
 
     def __init__(self, config: Config, db: MapDatabase, camera: Camera, send, *, robot_id: str,
-                 initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0,
-                 min_global_score: float = 0.0, max_global_ambiguity: float = 0.95):
+                 initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0):
         self.config, self.db, self.camera, self.send = config, db, camera, send
         self.robot_id = robot_id
         self.log = log_writer
@@ -81,8 +80,6 @@ class RobotAgent:
         self._no_path = ""  # the last route that could not be planned, said once
         self.goals: list[tuple[float, float]] = []
         self.velocity = np.zeros(3)
-        self.min_global_score = min_global_score
-        self.max_global_ambiguity = max_global_ambiguity
 
     # --- inputs ----------------------------------------------------------------------------------
 
@@ -117,7 +114,7 @@ class RobotAgent:
         c = self.camera
         request = wire.LocalizeRequest(
             robot_id=self.robot_id, map_id=self.db.map_id, seq=self.seq, capture_time_ns=t_ns,
-            rows=query.rows, offsets=query.offsets, edge_fraction=query.edge_fraction,
+            rows=query.rows, offsets=query.offsets, orientation=query.orientation, edge_fraction=query.edge_fraction,
             camera={"width": c.width, "height": c.height, "fx": float(c.matrix[0, 0]), "fy": float(c.matrix[1, 1]),
                     "cx": float(c.matrix[0, 2]), "cy": float(c.matrix[1, 2]),
                     "distortion": [float(v) for v in c.distortion]},
@@ -137,7 +134,9 @@ class RobotAgent:
                       "window": None if window is None else vars(window), "edge_fraction": query.edge_fraction}
             self.log.write("/vgm/request", t_ns, {"timestamp": logs.stamp(t_ns), "header": header,
                                                    "rows": logs.array_b64(query.rows),
-                                                   "offsets": logs.array_b64(query.offsets)})
+                                                   "offsets": logs.array_b64(query.offsets),
+                                                   **({} if query.orientation is None else
+                                                      {"orientation": logs.array_b64(query.orientation)})})
         self.send(request, self.replies.put)
 
     def set_goals(self, goals: list[tuple[float, float]]) -> None:
@@ -186,7 +185,7 @@ class RobotAgent:
         self.log.write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": float(x), "y": float(y),
                                            "yaw": float(yaw), "covariance": self.ekf.pose_covariance.ravel().tolist(),
                                            "accepted": d.accepted,
-                                           "rejected": d.rejected_gate + d.rejected_too_old + d.rejected_score,
+                                           "rejected": d.rejected_gate + d.rejected_too_old + d.rejected_unsure,
                                            "lost": bool(self.ekf.lost)})
         if truth is not None:
             self.log.write("/truth/pose", t, logs.pose_in_frame(t, *truth))
@@ -204,7 +203,8 @@ class RobotAgent:
             if self.log:
                 t = int(now_s * 1e9)  # when it was applied; the header keeps the capture time
                 header = {"status": reply.status, "reason": reply.reason, "seq": reply.seq, "pose": reply.pose,
-                          "score": reply.score, "ambiguity": reply.ambiguity, "worker_id": reply.worker_id,
+                          "score": reply.score, "ambiguity": reply.ambiguity, "p_right": reply.p_right,
+                          "worker_id": reply.worker_id,
                           "capture_time_ns": reply.capture_time_ns,
                           "covariance": None if reply.covariance is None else np.ravel(reply.covariance).tolist(),
                           "timings_ms": reply.timings_ms}
@@ -220,21 +220,20 @@ class RobotAgent:
         """A reply as a fix (or as the first pose); True if it was taken."""
         if reply.status != "ok" or reply.pose is None:
             return False
-        if reply.score is None:
-            # The wire format allows an ok reply without a score; without one it cannot be judged.
+        if reply.p_right is None:
+            # The wire format allows an ok reply without p_right (a matcher without a confidence
+            # model); without one it cannot be judged.
             self.stats.fixes_rejected += 1
             return False
         capture_s = reply.capture_time_ns / 1e9
         if self.ekf is None or self.ekf.lost:
             # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
-            # a global answer must be clear on its own, and then it starts the filter afresh.
-            least = self.min_global_score if self.ekf is None else max(self.min_global_score,
-                                                                       self.config.ekf.min_fix_score)
-            if reply.score < least or (reply.ambiguity or 0.0) > self.max_global_ambiguity:
+            # a global answer must be sure on its own, and then it starts the filter afresh.
+            if reply.p_right < self.config.ekf.min_start_p_right:
                 return False  # a poor match, or another place looks the same: wait for a clearer view
             self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
             return True
-        if reply.score < self.config.ekf.min_fix_score:
+        if reply.p_right < self.config.ekf.min_p_right:
             self.ekf.refuse_fix()  # several in a row make the robot lost: it stops and searches globally
             self.stats.fixes_rejected += 1
             return False

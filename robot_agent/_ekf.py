@@ -74,7 +74,7 @@ class EkfDiagnostics:
     accepted: int = 0
     rejected_gate: int = 0
     rejected_too_old: int = 0
-    rejected_score: int = 0
+    rejected_unsure: int = 0  # refused before the filter saw them: p_right below ekf.min_p_right
     rejected_in_a_row: int = 0
     steps_since_fix: int = 0
     last_mahalanobis2: float | None = None
@@ -345,8 +345,8 @@ class DelayedEkf:
         return True
 
     def refuse_fix(self) -> None:
-        """Counts a fix refused before the filter saw it (a low matching score)."""
-        self.diagnostics.rejected_score += 1
+        """Counts a fix refused before the filter saw it (its p_right below ekf.min_p_right)."""
+        self.diagnostics.rejected_unsure += 1
         self.diagnostics.rejected_in_a_row += 1
 
     def _slot(self, capture_time_s: float) -> int | None:

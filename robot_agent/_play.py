@@ -94,6 +94,7 @@ def _relocalize(client, requests: list[dict], applied_at: dict) -> list[tuple]:
             robot_id=client.robot_id, map_id=header["map_id"], seq=int(header["seq"]),
             capture_time_ns=int(header["capture_time_ns"]), rows=logs.b64_array(message["rows"]),
             offsets=logs.b64_array(message["offsets"]), edge_fraction=float(header["edge_fraction"]),
+            orientation=logs.b64_array(message["orientation"]) if "orientation" in message else None,
             window=None if window is None else SearchWindow(**window))
         reply = client.localize(request)
         t = applied_at.get(request.seq, request.capture_time_ns)

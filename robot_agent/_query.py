@@ -8,7 +8,11 @@ import cv2
 import numpy as np
 
 from fleet.panorama import Cylinder, pixels2cylinder
-from fleet.query import EdgeQuery
+from fleet.query import OTHER, VERTICAL, EdgeQuery
+
+# An edge is near-vertical when its image gradient runs across it: |gx| > 2 |gy|, within about
+# 27 degrees of upright. A level camera keeps vertical lines vertical on the map's cylinder.
+VERTICAL_GRADIENT_RATIO = 2.0
 
 
 class TooFewEdges(ValueError):
@@ -32,15 +36,37 @@ class Camera:
     yaw_offset_rad: float = 0.0
 
 
-def edge_image(image: np.ndarray, size: tuple[int, int], *, canny_low: float, canny_high: float) -> np.ndarray:
-    """(h, w) uint8 Canny edges (255) of a frame, converted to grayscale and resized to ``size`` (w, h)."""
+def _gray(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     if image.dtype != np.uint8:
         raise ValueError(f"camera frames must be uint8, got {image.dtype}")
     if (image.shape[1], image.shape[0]) != tuple(size):
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    return cv2.Canny(image, canny_low, canny_high)
+    return image
+
+
+def edge_image(image: np.ndarray, size: tuple[int, int], *, canny_low: float, canny_high: float) -> np.ndarray:
+    """(h, w) uint8 Canny edges (255) of a frame, converted to grayscale and resized to ``size`` (w, h)."""
+    return cv2.Canny(_gray(image, size), canny_low, canny_high)
+
+
+def edge_pixels(image: np.ndarray, size: tuple[int, int], *, canny_low: float, canny_high: float
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """A frame's Canny edge pixels and their orientations.
+
+    Returns:
+        ``pixels`` (N, 2) int ``(u, v)``, ``orientation`` (N,) uint8 (:data:`fleet.query.VERTICAL`
+        where the Sobel gradient has |gx| > 2 |gy|, else :data:`fleet.query.OTHER`), and the edge
+        pixels' share of the image.
+    """
+    gray = _gray(image, size)
+    edges = cv2.Canny(gray, canny_low, canny_high)
+    v, u = np.nonzero(edges)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)[v, u]
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)[v, u]
+    orientation = np.where(np.abs(gx) > VERTICAL_GRADIENT_RATIO * np.abs(gy), VERTICAL, OTHER).astype(np.uint8)
+    return np.column_stack([u, v]), orientation, len(u) / edges.size
 
 
 def edge_query(
@@ -62,28 +88,34 @@ def edge_query(
     Raises:
         TooFewEdges: below ``min_edge_fraction`` edge pixels (Table IV).
     """
-    edges = edge_image(image, (camera.width, camera.height), canny_low=canny_low, canny_high=canny_high)
-    v, u = np.nonzero(edges)
-    fraction = len(u) / edges.size
+    pixels, orientation, fraction = edge_pixels(image, (camera.width, camera.height), canny_low=canny_low,
+                                                canny_high=canny_high)
     if fraction < min_edge_fraction:
         raise TooFewEdges(fraction, min_edge_fraction)
-    return pixels2query(np.column_stack([u, v]), camera, cylinder, edge_fraction=fraction)
+    return pixels2query(pixels, camera, cylinder, edge_fraction=fraction, orientation=orientation)
 
 
-def pixels2query(pixels: np.ndarray, camera: Camera, cylinder: Cylinder, *, edge_fraction: float) -> EdgeQuery:
-    """(N, 2) distorted edge pixels ``(u, v)`` of ``camera`` -> deduplicated cylinder pixels."""
+def pixels2query(pixels: np.ndarray, camera: Camera, cylinder: Cylinder, *, edge_fraction: float,
+                 orientation: np.ndarray | None = None) -> EdgeQuery:
+    """(N, 2) distorted edge pixels ``(u, v)`` of ``camera`` -> deduplicated cylinder pixels.
+
+    ``orientation`` (N,), if given, goes with its pixels; where several land on one cylinder
+    pixel, the first one's (in image order) is kept.
+    """
     points = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     if np.any(camera.distortion):
         # undistortPoints returns normalized coordinates; P = K maps them back to pixels.
         points = cv2.undistortPoints(points[:, None, :], camera.matrix, camera.distortion, P=camera.matrix)[:, 0]
     rc = np.rint(pixels2cylinder(points, camera.matrix, cylinder, pitch_rad=camera.pitch_rad)).astype(np.int64)
-    rc = rc[(rc[:, 0] >= 0) & (rc[:, 0] < cylinder.height)]
-    rc = np.unique(rc, axis=0)
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < cylinder.height)
+    rc = rc[inside]
+    rc, first = np.unique(rc.reshape(-1, 2), axis=0, return_index=True)
     return EdgeQuery(
         rows=rc[:, 0].astype(np.int16),
         offsets=rc[:, 1].astype(np.int16),
         edge_fraction=float(edge_fraction),
         yaw_offset_rad=camera.yaw_offset_rad,
+        orientation=None if orientation is None else np.asarray(orientation, np.uint8)[inside][first],
     )
 
 

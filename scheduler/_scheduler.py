@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 import threading
@@ -438,6 +439,12 @@ class Scheduler:
             self.session = None
 
 
+def _same_place(a: wire.LocalizeReply, b: wire.LocalizeReply) -> bool:
+    """Two shards' poses of one place (a shard's edge seen from both sides): 0.5 m and 5 degrees."""
+    (xa, ya, ta), (xb, yb, tb) = a.pose, b.pose
+    return math.hypot(xa - xb, ya - yb) < 0.5 and abs((ta - tb + math.pi) % (2 * math.pi) - math.pi) < math.radians(5)
+
+
 def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:
     """One reply from the shards' replies to one request: the best-scoring ``ok`` one, with every
     shard's hypotheses ranked together; a failure only if no shard answered ``ok``."""
@@ -458,8 +465,17 @@ def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:
     others = [r.score for r in ok if r is not best]
     if others and best.score:
         ambiguity = max(ambiguity or 0.0, max(others) / best.score)
+    # Shards answer for disjoint places: at most one of their fixes is right. Their own p_right
+    # did not know of the others' claims; combine them as exclusive ones.
+    rivals = [r.p_right for r in ok if r is not best and r.p_right is not None and not _same_place(r, best)]
+    p_right = best.p_right
+    if p_right is not None and rivals:
+        none_right = np.prod([1.0 - q for q in rivals])
+        claims = p_right * none_right + sum(q * (1.0 - p_right) * none_right / (1.0 - q) for q in rivals if q < 1.0)
+        p_right = p_right * none_right / (claims + (1.0 - p_right) * none_right) if claims > 0 else 0.0
     timings = {k: max(r.timings_ms.get(k, 0.0) for r in ok) for k in best.timings_ms}
     return replace(best, hypotheses=tuple(distinct[: max(len(best.hypotheses), 1)]), ambiguity=ambiguity,
+                   p_right=p_right,
                    worker_id="+".join(r.worker_id or "?" for r in ok), timings_ms=timings)
 
 

@@ -73,11 +73,12 @@ class InProcessService:
     """
 
     def __init__(self, map_dir: Path, *, device: str = "cpu", latency_s: float = 0.3,
-                 global_latency_s: float = 1.5, worker_id: str = "in-process"):
+                 global_latency_s: float = 1.5, worker_id: str = "in-process", score: str = "oriented"):
         from matcher_worker._worker import Worker, WorkerConfig
 
         # The experiments opened the map already (sizes checked); hashing its templates again costs a full read.
-        self.worker = Worker(WorkerConfig(worker_id=worker_id, maps=[Path(map_dir)], device=device, verify=False))
+        self.worker = Worker(WorkerConfig(worker_id=worker_id, maps=[Path(map_dir)], device=device, verify=False,
+                                          score=score))
         self.latency_s, self.global_latency_s = float(latency_s), float(global_latency_s)
         self.pending: list[tuple[float, int, object, wire.LocalizeReply]] = []
         self.count = 0
@@ -142,7 +143,8 @@ class AcceleratedRobot:
 
         self.config, self.db = config, db
         self.camera, self.sim = camera if camera is not None else map_camera(db, device=device)
-        self.service = service or InProcessService(db.path, device=device, latency_s=config.sim.reply_latency_s,
+        self.service = service or InProcessService(db.path, device=device, score=config.match.score,
+                                                   latency_s=config.sim.reply_latency_s,
                                                    global_latency_s=config.sim.global_reply_latency_s)
         self.writer = logs.LogWriter(log_path) if log_path else None
         self.agent = RobotAgent(config, db, self.camera, self.service.send, robot_id=robot_id,

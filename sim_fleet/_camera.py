@@ -140,7 +140,7 @@ PRESETS = {
     # ceiling lights, and a webcam's auto exposure, noise and blur. Tuned on the built-in floor
     # (docs/benchmarks.md): at 320 x 240 more than half the frames pass the 2.5 % rule (plain: a
     # quarter), narrowed matching is as accurate as on plain frames, right fixes score ~0.05 lower
-    # (mind the agent's ekf.min_fix_score), and global search there mostly fails.
+    # (a score threshold cannot tell them from wrong ones: the agent judges fixes by p_right).
     "realistic": SimCameraOptions(
         ambient=0.2, sun=0.35, headlight=0.25,
         paint=0.06, grain=0.04, poster_density=0.5, poster_cell_m=2.0, skirting_m=0.08, skirting_albedo=0.32,

@@ -47,6 +47,7 @@ def evaluate_map(
     window: tuple[float, float] | None = None,
     bits: int = 8,
     scene: Path | None = None,
+    score: str = "oriented",
 ) -> dict:
     """Runs the evaluation on one map; returns its numbers and the per-query rows.
 
@@ -57,17 +58,18 @@ def evaluate_map(
     rng = np.random.default_rng(seed)
     truth = sample_poses(db.occupancy, queries, rng)
     frames = sim.render(truth, seed=seed)
-    matcher = Matcher(db, device=device, bits=bits)
+    matcher = Matcher(db, device=device, bits=bits, score=score)
     rows = []
     for i, (pose, frame) in enumerate(zip(truth, frames)):
         rows.append(match_frame(matcher, frame, camera, pose, window))
         if (i + 1) % max(1, queries // 10) == 0:
             log.info("%s: %d of %d queries", db.map_id, i + 1, queries)
-    return summarize(db, rows, device=device, bits=bits)
+    return summarize(db, rows, device=device, bits=bits, score=score)
 
 
 def evaluate_dataset(
-    db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None, bits: int = 8
+    db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None, bits: int = 8,
+    score: str = "oriented",
 ) -> dict:
     """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`)."""
     import cv2
@@ -79,7 +81,7 @@ def evaluate_dataset(
     dataset = Path(dataset)
     camera, mount_height_m = load_camera(dataset / "camera.toml")
     check_mount_height(mount_height_m, db, source=str(dataset / "camera.toml"))
-    matcher = Matcher(db, device=device, bits=bits)
+    matcher = Matcher(db, device=device, bits=bits, score=score)
     rows = []
     for name, x, y, yaw in read_poses(dataset / "poses.csv"):
         frame = cv2.imread(str(dataset / name), cv2.IMREAD_GRAYSCALE)
@@ -87,7 +89,7 @@ def evaluate_dataset(
             rows.append({"image": name, "x": x, "y": y, "yaw": yaw, "status": "unreadable_image"})
             continue
         rows.append({"image": name, **match_frame(matcher, frame, camera, np.array([x, y, yaw]), window)})
-    return summarize(db, rows, device=device, bits=bits)
+    return summarize(db, rows, device=device, bits=bits, score=score)
 
 
 def match_frame(
@@ -112,7 +114,7 @@ def match_frame(
     return row
 
 
-def summarize(db: MapDatabase, rows: list[dict], *, device: str, bits: int = 8) -> dict:
+def summarize(db: MapDatabase, rows: list[dict], *, device: str, bits: int = 8, score: str = "oriented") -> dict:
     matched = [r for r in rows if "xy_error_m" in r]
     xy = np.array([r["xy_error_m"] for r in matched])
     yaw = np.array([r["yaw_error_rad"] for r in matched])
@@ -128,6 +130,7 @@ def summarize(db: MapDatabase, rows: list[dict], *, device: str, bits: int = 8) 
         "templates": db.template_count,
         "db_mb": db.templates.nbytes / 1e6,
         "template_bits": bits,
+        "score": score,
         "device": device,
         "queries": n,
         "matched": len(matched),
@@ -203,6 +206,7 @@ def localize(
     window: tuple[float, float, float, float, float] | None = None,
     device: str = "cpu",
     top_k: int = 5,
+    score: str = "oriented",
 ) -> dict:
     """``vgm localize``: one photo -> pose, score and top-K hypotheses on a map."""
     import cv2
@@ -221,7 +225,7 @@ def localize(
         return {"status": "too_few_edges", "reason": str(error), "edge_fraction": error.fraction}
     search = SearchWindow(*window) if window is not None else None
     started = time.perf_counter()
-    (result,) = Matcher(db, device=device).match([query], [search], top_k=top_k)
+    (result,) = Matcher(db, device=device, score=score).match([query], [search], top_k=top_k)
     elapsed = time.perf_counter() - started
     answer = {"status": result.status, "map_id": db.map_id, "edges": query.size, "match_ms": elapsed * 1e3,
               "templates_scored": int(result.templates_scored), "shifts_scored": int(result.shifts_scored)}
@@ -244,6 +248,7 @@ def main(
     dataset: Path | None = None,
     bits: int = 8,
     scene: Path | None = None,
+    score: str = "oriented",
 ) -> Path:
     """Evaluates each map (on rendered queries, or on a recorded ``dataset``) and writes
     ``report.json``, ``tables.md`` and ``error_cdf.png`` to ``out``. ``scene`` renders the
@@ -254,10 +259,10 @@ def main(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if dataset is not None:
-        reports = [evaluate_dataset(db, dataset, device=device, window=window, bits=bits) for db in dbs]
+        reports = [evaluate_dataset(db, dataset, device=device, window=window, bits=bits, score=score) for db in dbs]
     else:
         reports = [evaluate_map(db, queries=queries, seed=seed, device=device, window=window, bits=bits,
-                                scene=scene) for db in dbs]
+                                scene=scene, score=score) for db in dbs]
     (out / "report.json").write_text(json.dumps({"seed": seed, "scene": str(scene) if scene else None,
                                                  "maps": {r["map_id"]: r for r in reports}}, indent=2) + "\n")
     text = tables(reports)

@@ -320,7 +320,7 @@ def summary(robot: AcceleratedRobot, result: dict, wall_s: float) -> dict:
         "skipped_frames": stats.skipped_frames, "fixes_accepted": stats.fixes_accepted,
         "fixes_rejected": stats.fixes_rejected,
         "rejected_by": None if d is None else {"gate": d.rejected_gate, "too_old": d.rejected_too_old,
-                                               "score": d.rejected_score},
+                                               "p_right": d.rejected_unsure},
         "fix_nees": nees_stats(robot.fix_nees),
         "match_ms_median": float(np.median(match_ms)) if match_ms else None, "wall_s": float(wall_s),
         "speedup": float(robot.t / wall_s) if wall_s > 0 else None,
@@ -435,7 +435,7 @@ def _setup(config: Config, map_dir: Path, waypoints, device: str, camera_preset:
     db = open_map(map_dir)
     points = pick_waypoints(db, waypoints)
     started = time.perf_counter()
-    service = InProcessService(db.path, device=device, latency_s=config.sim.reply_latency_s,
+    service = InProcessService(db.path, device=device, score=config.match.score, latency_s=config.sim.reply_latency_s,
                                global_latency_s=config.sim.global_reply_latency_s)
     camera = map_camera(db, device=device, options=camera_preset)
     print(f"map {db.map_id}: {db.template_count} templates at {db.grid_m:g} m, loaded in "

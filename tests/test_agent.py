@@ -108,7 +108,8 @@ def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
         sent.append((t, request.window is None))
         clear = t >= 20.0
         on_reply(wire.LocalizeReply("ok", request.robot_id, request.map_id, request.seq, request.capture_time_ns,
-                                    pose=here, score=0.9 if clear else 0.1, ambiguity=0.0 if clear else 0.99))
+                                    pose=here, score=0.9 if clear else 0.1, ambiguity=0.0 if clear else 0.99,
+                                    p_right=0.99 if clear else 0.05))
 
     agent = RobotAgent(config, small_map, camera, send, robot_id="lost", initial_pose=None)
     for k in range(1, 301):  # 30 s, frames at 1 Hz, the controller at 10 Hz
@@ -124,17 +125,41 @@ def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
     assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking
 
 
-def test_an_ok_reply_without_a_score_is_refused_not_a_crash(small_map):
-    """The wire format allows ``ok`` without a score; the agent cannot judge such a fix, first or not."""
+def test_an_ok_reply_without_p_right_is_refused_not_a_crash(small_map):
+    """The wire format allows ``ok`` without ``p_right``; the agent cannot judge such a fix, first or not."""
     from fleet import wire
     from robot_agent._agent import RobotAgent
     from robot_agent._sources import map_reference_camera
 
     config = load_config("test-small")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
-    unscored = wire.LocalizeReply("ok", "r", small_map.map_id, 1, 10**9, pose=here, score=None, ambiguity=0.0)
+    unscored = wire.LocalizeReply("ok", "r", small_map.map_id, 1, 10**9, pose=here, score=0.8, ambiguity=0.0)
     for start in (None, here):  # lost (a first pose) and tracking
         agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
                            initial_pose=start)
         assert agent.apply_reply(unscored) is False
         assert agent.stats.fixes_rejected == 1 and (agent.ekf is None) == (start is None)
+
+
+def test_fixes_are_taken_by_p_right_not_by_score(small_map):
+    """A high score with a low p_right is refused (it counts toward lost); a modest score the matcher
+    is sure of is taken; a first pose needs ekf.min_start_p_right."""
+    from fleet import wire
+    from robot_agent._agent import RobotAgent
+    from robot_agent._sources import map_reference_camera
+
+    config = load_config("test-small")
+    here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
+
+    def reply(score, p_right, seq=1):
+        return wire.LocalizeReply("ok", "r", small_map.map_id, seq, seq * 10**9, pose=here, score=score,
+                                  ambiguity=0.1, p_right=p_right)
+
+    agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
+                       initial_pose=here)
+    assert agent.apply_reply(reply(0.95, config.ekf.min_p_right - 0.01)) is False
+    assert agent.ekf.diagnostics.rejected_unsure == 1
+    assert agent.apply_reply(reply(0.3, 0.97, seq=2)) is True
+    lost = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r")
+    assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right - 0.01)) is False and lost.ekf is None
+    assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right, seq=2)) is True and lost.ekf is not None

@@ -96,5 +96,4 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     assert late and max(speed for _, speed in late) > 0.2  # and it drives on
     # Only a clear global answer restarts the filter. (Whether it is the right place is the global
     # matcher's accuracy: poor with this 64 x 48 test camera on a floor of twin rooms, see docs.)
-    assert outage.restarts and all(r.ambiguity is None or r.ambiguity <= robot.agent.max_global_ambiguity
-                                   for r in outage.restarts)
+    assert outage.restarts and all(r.p_right >= robot.config.ekf.min_start_p_right for r in outage.restarts)

@@ -35,35 +35,48 @@ def _random_query(rng, height, width, n):
 
 
 def _launch_scores(device, templates, queries, pair_query, pair_template, firsts, counts, *, bits=8, levels=(0, 1, 2, 3),
-                   width=None, weights=None):
+                   width=None, weights=None, channels=1):
     arr = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
-    width = width or templates.shape[2]
+    width = width or templates.shape[2] // channels
     weights = weights if weights is not None else [np.ones(q.size) for q in queries]
     edge_start = np.cumsum([0] + [q.size for q in queries])
     scores = wp.empty((len(pair_query), int(max(counts))), dtype=wp.int32, device=device)
     wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
-        wp.array(np.ascontiguousarray(templates), dtype=wp.uint8, device=device), bits, arr(levels), width,
+        wp.array(np.ascontiguousarray(templates), dtype=wp.uint8, device=device), bits, arr(levels), channels, width,
         arr(np.concatenate([q.rows for q in queries])), arr(np.concatenate([q.offsets for q in queries])),
-        arr(np.concatenate(weights)), arr(edge_start), arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
+        arr(np.concatenate(weights)), arr(np.concatenate([q.orientations() for q in queries])), arr(edge_start),
+        arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
     return scores
 
 
-def test_kernel_scores_equal_numpy_reference(tmp_path, device):
+def _oriented(rng, query):
+    """``query`` with random orientations: near-vertical, other, and unknown."""
+    return EdgeQuery(query.rows, query.offsets, query.edge_fraction,
+                     orientation=rng.integers(0, 3, query.size).astype(np.uint8))
+
+
+@pytest.mark.parametrize("channels", [1, 2])
+def test_kernel_scores_equal_numpy_reference(tmp_path, device, channels):
     rng = np.random.default_rng(11)
     db = _random_db(tmp_path, rng)
     h, w = db.cylinder.height, db.cylinder.width
-    queries = [_random_query(rng, h, w, n) for n in (1, 40, 300)]
+    queries = [_oriented(rng, _random_query(rng, h, w, n)) for n in (1, 40, 300)]
     weights = [rng.integers(1, 5, q.size) for q in queries]
+    # Two channels: each template pixel's pair of values, interleaved as the store keeps them.
+    split = rng.integers(0, 256, (db.template_count, h, w, 2), dtype=np.uint8)
+    templates = split.reshape(db.template_count, h, 2 * w) if channels == 2 else np.asarray(db.templates)
     pair_query = np.repeat(np.arange(3), db.template_count).astype(np.int32)
     pair_template = np.tile(np.arange(db.template_count), 3).astype(np.int32)
     # Each pair its own range: all W, 13 across the seam, a single shift.
     firsts = rng.choice([0, 60, 5], len(pair_query))
     counts = np.select([firsts == 0, firsts == 60], [w, 13], 1)
-    scores = _launch_scores(device, db.templates, queries, pair_query, pair_template, firsts, counts, weights=weights)
+    scores = _launch_scores(device, templates, queries, pair_query, pair_template, firsts, counts, weights=weights,
+                            channels=channels)
     got = scores.numpy()
     for p, (q, t) in enumerate(zip(pair_query, pair_template)):
         columns = (firsts[p] + np.arange(counts[p])) % w
-        expected = score_reference(db.templates[t], queries[q].rows, queries[q].offsets, columns, weights[q])
+        expected = score_reference(split[t] if channels == 2 else templates[t], queries[q].rows, queries[q].offsets,
+                                   columns, weights[q], orientation=queries[q].orientations())
         np.testing.assert_array_equal(got[p, : counts[p]], expected)
         assert np.all(got[p, counts[p]:] == -1)
     best = wp.empty(len(pair_query), dtype=wp.int32, device=device)
@@ -187,7 +200,7 @@ def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, t
 @pytest.mark.parametrize("bits", [8, 2])
 def test_a_perfect_match_scores_one_at_either_storage(box_map_wide_halo, device, bits):
     """2-bit templates store an edge as their top level, not 255: scores keep the 8-bit scale, so one
-    ``min_fix_score`` serves both."""
+    confidence model serves both."""
     db, edges = box_map_wide_halo
     column = _richest_column(edges[20])
     query = _view_query(edges[20], column, 35)
@@ -244,31 +257,42 @@ def test_refinement_stays_local_with_a_proper_covariance(box_map, box_room):
     assert checked >= 6
 
 
+@pytest.mark.parametrize("score", ["oriented", "paper"])
 @pytest.mark.parametrize("bits", [8, 2])
-def test_bound_search_finds_the_brute_force_maximum(box_map, device, bits):
-    """Branch and bound returns brute force's best score, reading far fewer template values."""
+def test_bound_search_finds_the_brute_force_maximum(box_map, device, bits, score):
+    """Branch and bound returns brute force's best score, reading far fewer template values,
+    for both scores (edges of known and of unknown orientation alike)."""
+    from matcher_worker._store import orientation_channels
+
     db, edges = box_map
     rng = np.random.default_rng(3)
-    bound = Matcher(db, device=device, bits=bits)
-    brute = Matcher(db, device=device, bits=bits, global_search="brute")
+    bound = Matcher(db, device=device, bits=bits, score=score)
+    brute = Matcher(db, device=device, bits=bits, global_search="brute", score=score)
     queries = []
     for template in rng.choice(db.template_count, 6, replace=False):
         neighbour = edges[min(template + 1, db.template_count - 1)]  # seen a grid step away
-        queries.append(_view_query(neighbour, int(rng.integers(db.cylinder.width)), 35))
+        queries.append(_oriented(rng, _view_query(neighbour, int(rng.integers(db.cylinder.width)), 35)))
     queries = [q for q in queries if q.size]
     values = np.asarray(db.templates)
     if bits == 2:
         levels, code_of_value = two_bit_levels(np.bincount(values[:64].ravel(), minlength=256))
         values = levels[code_of_value[values]]
+    if score == "oriented":  # (N, H, W, 2): the channels, of the values as stored
+        values = orientation_channels(np.asarray(db.templates)).reshape(*db.templates.shape, 2)
+        if bits == 2:
+            values = levels[code_of_value[values]]
+    full = bound.store.full_value
     for query, fast, slow in zip(queries, bound.match(queries, keep_ratio=1.0), brute.match(queries)):
         assert fast.best.score == slow.best.score  # a tie may pick another template or shift of that score
-        at_fast = score_reference(values[fast.best.template], query.rows, query.offsets, [fast.best.column])[0]
-        assert at_fast == round(slow.best.score * 255 * query.size)
-    found = global_search(bound.store, [(q.rows, q.offsets) for q in queries], keep_ratio=1.0)
+        at_fast = score_reference(values[fast.best.template], query.rows, query.offsets, [fast.best.column],
+                                  orientation=query.orientations())[0]
+        assert at_fast == round(slow.best.score * full * query.size)
+    found = global_search(bound.store, [(q.rows, q.offsets, q.orientations()) for q in queries], keep_ratio=1.0)
     brute_reads = db.template_count * db.cylinder.width * sum(q.size for q in queries)
     assert found.exact_reads + found.bound_reads < brute_reads / 4  # the bounds did prune
     h, w = db.cylinder.height, db.cylinder.width
-    assert bound.store.template_bytes == db.template_count * h * (w if bits == 8 else -(-w // 4))
+    c = 2 if score == "oriented" else 1
+    assert bound.store.template_bytes == db.template_count * h * (c * w if bits == 8 else -(-c * w // 4))
 
 
 def test_lattice_index_equals_a_scan_of_all_positions():

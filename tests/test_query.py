@@ -36,6 +36,24 @@ def test_vertical_edges_land_at_their_azimuth():
     assert query.rows.min() >= 0 and query.rows.max() < CYL.height
 
 
+def test_edges_carry_their_orientation():
+    """Borders of upright bars are near-vertical edges; of lying bars and of a slanted line, not."""
+    from fleet.query import OTHER, VERTICAL
+
+    image = np.zeros((240, 320), np.uint8)
+    image[20:220, 40:60] = 200  # an upright bar: two vertical borders (and short top and bottom ones)
+    image[100:120, 120:300] = 200  # a lying bar
+    cv2.line(image, (80, 230), (300, 150), 255, 3)  # slanted about 20 degrees
+    query = edge_query(image, PLAIN, CYL, min_edge_fraction=0.0)
+    azimuth = lambda u: CYL.radius * np.arctan((u - K[0, 2]) / K[0, 0])  # noqa: E731
+    upright = np.abs(query.offsets - azimuth(39.5)) <= 1.5
+    upright &= (query.rows > 40) & (query.rows < 200)
+    lying = (query.offsets > azimuth(130)) & (query.offsets < azimuth(290)) & (np.abs(query.rows - 110) < 40)
+    assert upright.sum() > 100 and lying.sum() > 200
+    assert np.mean(query.orientation[upright] == VERTICAL) > 0.95
+    assert np.mean(query.orientation[lying] == OTHER) > 0.9
+
+
 def test_resizes_frames_of_another_size():
     image = np.zeros((480, 640), np.uint8)
     image[:, ::80] = 255

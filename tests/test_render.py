@@ -134,3 +134,57 @@ def test_templates_on_cpu_threads_equal_single_batch(box_room):
     np.testing.assert_array_equal(batch, single)
     assert batch.dtype == np.uint8 and batch.shape == (5, 48, 350)
     assert len(np.unique(batch)) > 3  # the gradient, not a binary mask
+
+
+def _room_with_embedded_column():
+    """A 6 x 4 x 3 m room whose 0.4 m column sits in the south wall, its face in the wall's face (y = 0)."""
+    import trimesh
+
+    from map_builder import Element
+    from map_builder._model import merge_parts
+
+    parts = []
+    for name, kind, extents, centre in [
+        ("floor", "floor", (6.4, 4.4, 0.2), (3.0, 2.0, -0.1)),
+        ("ceiling", "ceiling", (6.4, 4.4, 0.2), (3.0, 2.0, 3.1)),
+        ("south", "wall", (6.4, 0.2, 3.0), (3.0, -0.1, 1.5)),
+        ("north", "wall", (6.4, 0.2, 3.0), (3.0, 4.1, 1.5)),
+        ("west", "wall", (0.2, 4.0, 3.0), (-0.1, 2.0, 1.5)),
+        ("east", "wall", (0.2, 4.0, 3.0), (6.1, 2.0, 1.5)),
+        ("column", "pillar", (0.4, 0.15, 3.0), (3.0, -0.075, 1.5)),  # y -0.15 .. 0: inside the wall
+    ]:
+        mesh = trimesh.creation.box(extents=extents)
+        mesh.apply_translation(centre)
+        parts.append((Element(name, kind), mesh.vertices, mesh.faces))
+    return merge_parts(parts, source="test:embedded-column", source_sha256="0" * 64)
+
+
+def test_coincident_faces_of_two_kinds_render_as_one_surface_not_noise(device):
+    """A column's face in a wall's face: each ray used to hit either at random, a patch of edge noise
+    (the built-in floor's pillars made such patches, and those templates won every global search).
+    Now the smaller element is in front: its outline is an edge, its inside is quiet."""
+    from map_builder import separate_coincident_faces
+
+    model = _room_with_embedded_column()
+    config = load_config()
+    cylinder = pano.Cylinder.from_camera(320, 240, math.radians(70))
+    renderer = PanoramaRenderer(model, cylinder, camera_height_m=0.75, config=config.map, device=device)
+    edges = renderer.edges(np.array([[3.0, 0.6]]))[0]  # 0.6 m in front of the column
+    centre = int(round(pano.azimuth2column(-math.pi / 2, cylinder.width)))
+    half = int(round(cylinder.width * math.atan(0.2 / 0.6) / (2 * math.pi)))  # the column's half width
+    band = edges[60:180]  # the column's face fills these rows; the floor and ceiling junctions lie outside
+    inside = band[:, centre - half + 3 : centre + half - 2]
+    assert inside.mean() < 0.002, f"{inside.mean():.3f} of the column's inside are edges"
+    for side in (centre - half, centre + half):
+        assert band[:, side - 2 : side + 3].any(axis=1).mean() > 0.95  # its outline, on every row
+
+    separated = separate_coincident_faces(model)
+    np.testing.assert_array_equal(separated.face_element, model.face_element)
+    assert np.abs(separated.vertices - model.vertices[np.unique(model.faces.ravel())].mean(axis=0)).max() < 100
+    column = model.elements.index(next(e for e in model.elements if e.name == "column"))
+    wall = model.elements.index(next(e for e in model.elements if e.name == "south"))
+    front = {}
+    for element in (column, wall):
+        corners = separated.faces[separated.face_element == element].ravel()
+        front[element] = separated.vertices[corners, 1].max()  # the face toward the room
+    assert 0 < front[column] - front[wall] <= 0.005  # the column in front, by millimetres

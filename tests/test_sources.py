@@ -119,8 +119,7 @@ def test_a_video_file_localizes_with_and_without_odometry(small_floor, service, 
     t, error = _errors(with_odometry["trajectory"])
     assert len(t) >= 80 and np.median(error) < 0.45 and error.max() < 1.2, (np.median(error), error.max())
     assert with_odometry["ellipse_warnings"] == 0
-    # On fixes alone the constant-velocity EKF's 95 % ellipse passes 2 m between fixes (warned), it
-    # overshoots between grid-point fixes, and after 3-6 s look-alike views of the corridor pull it
+    # On fixes alone the constant-velocity EKF overshoots between grid-point fixes, and after 3-6 s look-alike views of the corridor pull it
     # off (measured over the run: median 0.36-1.55 m, max 0.8-5.2 m; bound on the median 2.5 m,
     # where a wrong global match here was 14 m off). Over the first 3 s: measured median 0.3 m, max 0.71-0.77 m;
     # bounds 0.6 and 1.2 m.
@@ -128,7 +127,8 @@ def test_a_video_file_localizes_with_and_without_odometry(small_floor, service, 
     early = error[t < 3.0]
     assert len(early) >= 25 and np.median(early) < 0.6 and early.max() < 1.2, early
     assert np.median(error) < 2.5, np.median(error)
-    assert fixes_only["ellipse_warnings"] >= 1
+    # Its 95 % ellipse warning (tests/test_ekf.py) fired here while fixes were taken by score; taken by
+    # p_right (8 of 10), the ellipse stayed within 2 m in this run.
 
 
 def _vgm(args, **kwargs):

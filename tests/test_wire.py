@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fleet import wire
-from fleet.query import SearchWindow
+from fleet.query import ANY_ORIENTATION, SearchWindow
 
 CAMERA = {"id": "c922", "width": 320, "height": 240, "fx": 228.5, "fy": 228.5, "cx": 159.5, "cy": 119.5,
           "distortion": [0.1, -0.05, 0.0, 0.0, 0.0]}
@@ -52,6 +52,26 @@ def test_request_round_trip():
     np.testing.assert_array_equal(raw, request.offsets)
     assert wire.decode_request(wire.encode_request(_request(window=None))).window is None
     assert wire.peek_request(frame)["map_id"] == "builtin-floor-s0-g0.2"
+    # Without an orientation array (a client that has none) every edge is of unknown orientation.
+    assert back.orientation is None and np.all(query.orientations() == ANY_ORIENTATION)
+
+
+def test_request_orientation_round_trip_and_checks():
+    orientation = np.random.default_rng(1).integers(0, 3, 500).astype(np.uint8)
+    frame = wire.encode_request(_request(orientation=orientation))
+    back = wire.decode_request(frame)
+    np.testing.assert_array_equal(back.orientation, orientation)
+    np.testing.assert_array_equal(back.query().orientations(), orientation)
+    header, payload = _header_of(frame)
+    bad = orientation.copy()
+    bad[7] = 3
+    spec = header["arrays"]["orientation"]
+    corrupt = payload[: spec["offset"]] + bad.tobytes() + payload[spec["offset"] + 500:]
+    with pytest.raises(wire.WireError, match="values are 0, 1 or 2"):
+        wire.decode_request(_frame(header, corrupt))
+    header["arrays"]["orientation"]["shape"] = [499]
+    with pytest.raises(wire.WireError, match="orientation"):
+        wire.decode_request(_frame(header, payload))
 
 
 def test_reply_round_trip():
