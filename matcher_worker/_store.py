@@ -279,9 +279,11 @@ def upload(
             host = orientation_channels(host)
         chunk = wp.array(host, dtype=wp.uint8, device=device)
         n, row = chunk.shape[0], chunk.shape[2]
-        for i in range(n):  # one template at a time: a chunk's int32 values would be gigabytes
-            scored = host[i] if bits == 8 else value_of[host[i]]
-            row_means[first + i] = scored.reshape(height, width, channels).mean(axis=1)
+        if bits == 8:
+            row_means[first : first + n] = host.reshape(n, height, width, channels).sum(axis=2, dtype=np.float32) / width
+        else:
+            for i in range(n):  # one template at a time: a chunk's int32 levels would be gigabytes
+                row_means[first + i] = value_of[host[i]].reshape(height, width, channels).mean(axis=1)
         if bits == 8:
             wp.copy(values, chunk, dest_offset=first * height * row, count=n * height * row)
         else:

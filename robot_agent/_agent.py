@@ -36,6 +36,9 @@ NARROWED_DEADLINE_S = 2.0  # a request's deadline on the wall clock (the service
 GLOBAL_DEADLINE_S = 8.0
 
 
+LOST_TURN_RAD_S = 0.3  # a lost robot turns in place this fast: a new view every second or so
+
+
 @dataclass
 class AgentStats:
     requests: int = 0
@@ -170,6 +173,11 @@ class RobotAgent:
             if self.log:
                 t = int(time_s * 1e9)
                 self.log.write("/nav/goal", t, logs.pose_in_frame(t, *self.goals[0], 0.0))
+        if self.ekf.lost:
+            # Lost, it must not drive; but standing still it would see the same view, often a bare
+            # wall that gives no fix, forever. Turning in place (safe for a round base) shows it others.
+            self.velocity = np.array([0.0, 0.0, LOST_TURN_RAD_S])
+            return self.velocity
         speed = allowed_speed(self.ekf, self.limits.max_speed)
         self.velocity = self.planner.command(pose, self.velocity, self.route, speed_limit=speed)
         return self.velocity
@@ -229,10 +237,17 @@ class RobotAgent:
         if self.ekf is None or self.ekf.lost:
             # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
             # a global answer must be sure on its own, and then it starts the filter afresh.
-            if reply.p_right < self.config.ekf.min_start_p_right:
-                return False  # a poor match, or another place looks the same: wait for a clearer view
-            self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
-            return True
+            if reply.p_right >= self.config.ekf.min_start_p_right:
+                self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
+                return True
+            # A lost robot's estimate is often still near (it got lost by a stretch of unsure fixes):
+            # a fix the matcher believes, within lost_xy_std_m of it and through the gate, brings it back.
+            if self.ekf is not None and reply.p_right >= self.config.ekf.min_p_right and \
+                    math.hypot(*(np.asarray(reply.pose[:2]) - self.ekf.pose[:2])) <= self.config.ekf.lost_xy_std_m:
+                if self.ekf.update_pose(reply.pose, capture_s, covariance=reply.covariance):
+                    self.stats.fixes_accepted += 1
+                    return True
+            return False  # a poor match, or another place looks the same: wait for a clearer view
         if reply.p_right < self.config.ekf.min_p_right:
             self.ekf.refuse_fix()  # several in a row make the robot lost: it stops and searches globally
             self.stats.fixes_rejected += 1

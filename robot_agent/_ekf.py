@@ -345,9 +345,14 @@ class DelayedEkf:
         return True
 
     def refuse_fix(self) -> None:
-        """Counts a fix refused before the filter saw it (its p_right below ekf.min_p_right)."""
+        """Counts a fix refused before the filter saw it (its p_right below ekf.min_p_right).
+
+        Not toward ``lost_after_rejects``: an unsure fix says nothing about the estimate (a gate
+        rejection contradicts it). A run of them lets the covariance grow until the robot is lost
+        by ``lost_xy_std_m`` instead; before this, five unsure fixes in a row made robots lost
+        whose estimate was 0.1-0.3 m from the truth.
+        """
         self.diagnostics.rejected_unsure += 1
-        self.diagnostics.rejected_in_a_row += 1
 
     def _slot(self, capture_time_s: float) -> int | None:
         delay = int(round((self.time_s - capture_time_s) / self.dt))

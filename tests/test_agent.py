@@ -163,3 +163,21 @@ def test_fixes_are_taken_by_p_right_not_by_score(small_map):
     lost = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r")
     assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right - 0.01)) is False and lost.ekf is None
     assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right, seq=2)) is True and lost.ekf is not None
+
+
+def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
+    """Lost, it must not drive, but standing still before a bare wall it would never see anything to
+    localize on: it turns in place, and drives on (by its planner) once it has a pose again."""
+    from robot_agent._agent import LOST_TURN_RAD_S, RobotAgent
+    from robot_agent._sources import map_reference_camera
+
+    config = load_config("test-small")
+    here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
+    agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
+                       initial_pose=here)
+    far = small_map.positions[np.argmax(np.linalg.norm(small_map.positions - here[:2], axis=1))]
+    agent.set_goals([tuple(map(float, far))])
+    assert np.linalg.norm(agent.control(0.1)[:2]) > 0  # localized: it drives toward the goal
+    agent.ekf.diagnostics.rejected_in_a_row = config.ekf.lost_after_rejects
+    assert agent.ekf.lost
+    np.testing.assert_allclose(agent.control(0.2), [0.0, 0.0, LOST_TURN_RAD_S])

@@ -6,6 +6,7 @@ service answers again it relocalizes and drives on.
 """
 
 import heapq
+import math
 
 import numpy as np
 
@@ -27,14 +28,17 @@ class Outage:
         self.robot, self.service, self.timeout_s = robot, robot.service, timeout_s
         self.global_after_outage = 0
         self.silent_globals: list[float] = []  # capture times of the global requests left unanswered
-        self.restarts: list[wire.LocalizeReply] = []  # the fixes a lost robot started again from
+        # The fixes a lost robot started again from, each with how far it was from the lost estimate.
+        self.restarts: list[tuple[wire.LocalizeReply, float]] = []
         agent, apply = robot.agent, robot.agent.apply_reply
 
         def apply_and_record(reply):
             was_lost = agent.ekf is None or agent.ekf.lost
+            before = None if agent.ekf is None else agent.ekf.pose[:2].copy()
             taken = apply(reply)
             if was_lost and taken:
-                self.restarts.append(reply)
+                off = math.inf if before is None else float(np.hypot(*(np.asarray(reply.pose[:2]) - before)))
+                self.restarts.append((reply, off))
             return taken
 
         agent.apply_reply = apply_and_record
@@ -83,7 +87,7 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     assert lost, "the robot never became lost without fixes"
     first_lost = lost[0].t
     stopped = [speed for s, speed, _ in silent if s.t > first_lost + 1.0]
-    assert stopped and max(stopped) < 0.05  # lost: it stands still
+    assert stopped and max(stopped) < 0.05  # lost: it does not drive (it turns in place)
     # No answer is no reason to wait longer: it asks again a request period after each timeout.
     gaps = np.diff(outage.silent_globals)
     assert len(gaps) >= 5 and gaps.max() < 1.0 / config.ekf.request_hz + 2.5 + 1.0, gaps
@@ -96,4 +100,8 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     assert late and max(speed for _, speed in late) > 0.2  # and it drives on
     # Only a clear global answer restarts the filter. (Whether it is the right place is the global
     # matcher's accuracy: poor with this 64 x 48 test camera on a floor of twin rooms, see docs.)
-    assert outage.restarts and all(r.p_right >= robot.config.ekf.min_start_p_right for r in outage.restarts)
+    # A sure one anywhere, or a believed one near the lost estimate (which then passed the gate).
+    ekf = robot.config.ekf
+    assert outage.restarts and all(r.p_right >= ekf.min_start_p_right or
+                                   (r.p_right >= ekf.min_p_right and off <= ekf.lost_xy_std_m)
+                                   for r, off in outage.restarts)
