@@ -14,7 +14,8 @@ Options:
               template's mean value on the row: 0 for edges at random places, 1 for a perfect match.
   oriented    each query edge scored in its orientation's channel: near-vertical edges (image gradient
               |gx| > 2 |gy|) against the template's near-vertical edges, the rest against the rest
-              (template orientation from the structure tensor of its dilated edges).
+              (template orientation from the structure tensor of its dilated edges): the matcher's
+              own split (robot_agent.edge_pixels, matcher_worker orientation_channels).
   oriented+chance  both.
   rowweight   paper with each row weighted by how rarely templates have edges there (log 1 / p_row):
               the floor and ceiling junction bands every template shares count less.
@@ -38,55 +39,40 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
 from fleet.panorama import column2yaw  # noqa: E402
-from robot_agent import TooFewEdges, edge_image, pixels2query  # noqa: E402
+from fleet.query import VERTICAL  # noqa: E402
+from matcher_worker._store import orientation_channels  # noqa: E402
+from robot_agent import TooFewEdges, edge_pixels, pixels2query  # noqa: E402
 from sim_fleet._camera import map_camera  # noqa: E402
 from sim_fleet._eval import sample_poses  # noqa: E402
 
 OPTIONS = ("paper", "chance", "oriented", "oriented+chance", "rowweight", "vertical")
-VERTICAL_RATIO = 2.0  # |gx| > 2 |gy|: the edge runs within about 27 degrees of vertical
 YAW_TOLERANCE_RAD = math.radians(5.0)
 
 
 def template_channels(templates: np.ndarray, chunk: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """(N, H, W) dilated templates -> their near-vertical and other-orientation parts, each (N, H, W) uint8.
-
-    The structure tensor of the dilated edges (Sobel gradients, a 7 x 7 box) says which way the
-    nearest edge runs; pixels of mixed orientation (corners, junctions) go into both channels.
-    """
+    """(N, H, W) dilated templates -> their near-vertical and other-orientation parts, each (N, H, W)
+    uint8: the matcher's own split (:func:`matcher_worker._store.orientation_channels`), chunk by chunk."""
     vertical = np.zeros_like(templates)
     other = np.zeros_like(templates)
     for first in range(0, len(templates), chunk):
-        for i, t in enumerate(np.asarray(templates[first : first + chunk])):
-            f = t.astype(np.float32)
-            gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3)
-            gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
-            jxx = cv2.boxFilter(gx * gx, -1, (7, 7))
-            jyy = cv2.boxFilter(gy * gy, -1, (7, 7))
-            share = jxx / np.maximum(jxx + jyy, 1e-6)  # near 1: the gradient runs across, the edge up
-            vertical[first + i] = np.where(share > 0.35, t, 0)
-            other[first + i] = np.where(share < 0.65, t, 0)
+        part = np.asarray(templates[first : first + chunk])
+        split = orientation_channels(part).reshape(*part.shape, 2)
+        vertical[first : first + len(part)], other[first : first + len(part)] = split[..., 0], split[..., 1]
     return vertical, other
 
 
 def oriented_query(frame: np.ndarray, camera, cylinder, *, min_edge_fraction: float = 0.025):
-    """The robot's edge query split by orientation: (all, near-vertical, other) EdgeQuery."""
-    edges = edge_image(frame, (camera.width, camera.height), canny_low=50.0, canny_high=110.0)
-    v, u = np.nonzero(edges)
-    fraction = len(u) / edges.size
+    """The robot's edge query split by orientation (:func:`robot_agent.edge_pixels`): (all, near-vertical, other)."""
+    pixels, orientation, fraction = edge_pixels(frame, (camera.width, camera.height), canny_low=50.0, canny_high=110.0)
     if fraction < min_edge_fraction:
         raise TooFewEdges(fraction, min_edge_fraction)
-    gray = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)[v, u]
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)[v, u]
-    upright = np.abs(gx) > VERTICAL_RATIO * np.abs(gy)
-    pixels = np.column_stack([u, v])
+    upright = orientation == VERTICAL
     make = lambda keep: pixels2query(pixels[keep], camera, cylinder, edge_fraction=fraction)  # noqa: E731
-    return make(np.ones(len(u), bool)), make(upright), make(~upright)
+    return make(np.ones(len(pixels), bool)), make(upright), make(~upright)
 
 
 class Spectra:

@@ -12,7 +12,7 @@ import warp as wp
 
 from fleet.mapdb import MapDatabase
 from fleet.panorama import column2yaw
-from fleet.query import EdgeQuery, SearchWindow
+from fleet.query import ANY_ORIENTATION, OTHER, EdgeQuery, SearchWindow
 
 from ._confidence import ConfidenceModel, load_confidence, model_path
 from ._search import EdgeSet, global_search, score
@@ -344,6 +344,7 @@ class Matcher:
             chance = means[:, 0]
         else:
             orientation = query.orientations()
-            chance = np.where(orientation == 2, means.max(axis=1), means[np.arange(query.size), np.minimum(orientation, 1)])
+            own = means[np.arange(query.size), np.minimum(orientation, OTHER)]  # ANY's index is clipped, then replaced
+            chance = np.where(orientation == ANY_ORIENTATION, means.max(axis=1), own)
         e = float(chance.sum()) / (self.store.full_value * query.size)
         return (best.score - e) / (1.0 - e) if e < 1.0 else 0.0

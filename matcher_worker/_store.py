@@ -281,12 +281,10 @@ def upload(
         n, row = chunk.shape[0], chunk.shape[2]
         if bits == 8:
             row_means[first : first + n] = host.reshape(n, height, width, channels).sum(axis=2, dtype=np.float32) / width
+            wp.copy(values, chunk, dest_offset=first * height * row, count=n * height * row)
         else:
             for i in range(n):  # one template at a time: a chunk's int32 levels would be gigabytes
                 row_means[first + i] = value_of[host[i]].reshape(height, width, channels).mean(axis=1)
-        if bits == 8:
-            wp.copy(values, chunk, dest_offset=first * height * row, count=n * height * row)
-        else:
             wp.launch(pack_codes, dim=(n, height, values.shape[2]), inputs=[chunk, code_of_value_d, first],
                       outputs=[values], device=device)
         for block, pooled in per_template.items():

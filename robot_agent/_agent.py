@@ -242,14 +242,12 @@ class RobotAgent:
                 return True
             # A lost robot's estimate is often still near (it got lost by a stretch of unsure fixes):
             # a fix the matcher believes, within lost_xy_std_m of it and through the gate, brings it back.
-            if self.ekf is not None and reply.p_right >= self.config.ekf.min_p_right and \
-                    math.hypot(*(np.asarray(reply.pose[:2]) - self.ekf.pose[:2])) <= self.config.ekf.lost_xy_std_m:
-                if self.ekf.update_pose(reply.pose, capture_s, covariance=reply.covariance):
-                    self.stats.fixes_accepted += 1
-                    return True
-            return False  # a poor match, or another place looks the same: wait for a clearer view
-        if reply.p_right < self.config.ekf.min_p_right:
-            self.ekf.refuse_fix()  # several in a row make the robot lost: it stops and searches globally
+            near = self.ekf is not None and reply.p_right >= self.config.ekf.min_p_right and \
+                math.hypot(*(np.asarray(reply.pose[:2]) - self.ekf.pose[:2])) <= self.config.ekf.lost_xy_std_m
+            if not near:
+                return False  # a poor match, or another place looks the same: wait for a clearer view
+        elif reply.p_right < self.config.ekf.min_p_right:
+            self.ekf.refuse_fix()  # unsure: no fix this time (a long run of them lets the covariance grow)
             self.stats.fixes_rejected += 1
             return False
         accepted = self.ekf.update_pose(reply.pose, capture_s, covariance=reply.covariance)
