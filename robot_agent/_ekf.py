@@ -85,6 +85,10 @@ class EkfDiagnostics:
     # consistency check against the truth (NEES) where a simulator knows it.
     last_fix: tuple[np.ndarray, np.ndarray, float] | None = None
 
+    def rejections(self) -> dict[str, int]:
+        """Refused fixes by reason, as run summaries report them."""
+        return {"gate": self.rejected_gate, "too_old": self.rejected_too_old, "p_right": self.rejected_unsure}
+
 
 def noise_at_least(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
     """The smallest (3, 3) matrix that is at least both ``covariance`` and ``floor`` along every direction

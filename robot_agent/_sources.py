@@ -470,6 +470,7 @@ def _summary(agent, source: Source, errors: list[float], track: np.ndarray, seco
         "requests": agent.stats.requests, "replies": agent.stats.replies,
         "skipped_frames": agent.stats.skipped_frames, "fixes_accepted": agent.stats.fixes_accepted,
         "fixes_rejected": agent.stats.fixes_rejected,
+        "rejected_by": None if ekf is None else ekf.diagnostics.rejections(),
         "ellipse_warnings": 0 if ekf is None else ekf.diagnostics.ellipse_warnings,
         "final_pose": None if ekf is None else ekf.pose.tolist(), "lost": None if ekf is None else bool(ekf.lost),
         "goals_left": len(agent.goals), "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),

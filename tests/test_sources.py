@@ -161,12 +161,16 @@ def test_vgm_sim_and_a_zenoh_agent_as_processes(small_floor, service, tmp_path):
     assert world.returncode == 0, world_err
     (summary,) = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     world_summary = json.loads(world_out.strip().splitlines()[-1])
-    # Measured over the agent's 8 s: 7-8 frames, ~390 odometry samples, 80 commands; with the plain
-    # simulated look 8 requests all ok, median error 0.15 m; with the realistic look (clutter, exposure)
-    # 0-2 frames skipped for too few edges, 5-7 requests all ok, 4-5 fixes taken, median 0.37-0.96 m.
+    # Measured over the agent's 8 s: 7-8 frames, ~390 odometry samples, 80 commands, 7-8 requests all
+    # ok. How many fixes are taken depends on which frames the corridor gives: 2-8 (the rest refused
+    # for p_right, none by the gate or for age), median error 0.10-0.22 m.
     assert summary["frames"] >= 6 and summary["odometry"] >= 300 and summary["commands"] >= 60, summary
     assert summary["requests"] + summary["skipped_frames"] >= 6, summary
-    assert summary["replies"].get("ok", 0) >= 4 and summary["fixes_accepted"] >= 3, summary
+    ok = summary["replies"].get("ok", 0)
+    assert ok >= 4 and summary["fixes_accepted"] >= 1, summary
+    # Every ok reply is judged, and each refusal has its reason.
+    assert summary["fixes_accepted"] + summary["fixes_rejected"] == ok, summary
+    assert sum(summary["rejected_by"].values()) == summary["fixes_rejected"], summary
     assert summary["bad_messages"] >= 3 and summary["bad_reasons"].get("malformed camera_frame", 0) >= 3, summary
     assert summary["median_xy_error_m"] < 1.5, summary
     robot0, robot1 = world_summary["robots"]
