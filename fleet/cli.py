@@ -430,6 +430,9 @@ def cmd_play(args: argparse.Namespace) -> int:
     if rrd is not None:
         line += f"; rerun recording {rrd} (open with: rerun {rrd})"
     print(line)
+    for c in result["commits"]:
+        print(f"  at {c['t_s']:.1f} s the search committed to ({c['x']:.2f}, {c['y']:.2f}, {c['yaw']:.2f} rad) "
+              f"after {c['searched_s']:.1f} s: share {c['share']:.3f} held {c['frames']} frames")
     return 0
 
 
@@ -454,6 +457,16 @@ def _waypoint(text: str) -> tuple[str, tuple[float, float]]:
     if not name.strip() or not xy:
         raise argparse.ArgumentTypeError(f"expected NAME=X,Y (e.g. A=3.5,12), got {text!r}")
     return name.strip(), _point(xy)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def _setting(text: str) -> tuple[str, str, object]:
@@ -490,6 +503,16 @@ def cmd_navigate_eval(args: argparse.Namespace) -> int:
                   waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
                   logs=args.logs, camera_preset=args.camera)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
+    return 0
+
+
+def cmd_relocalize_eval(args: argparse.Namespace) -> int:
+    from sim_fleet._relocalize import relocalize_eval, table
+
+    report = relocalize_eval(_experiment_config(args), args.map, args.out, trials=args.trials, seconds=args.seconds,
+                             seed=args.seed, kidnap=args.kidnap, device=args.device, camera_preset=args.camera)
+    print(table(report))
+    print(f"report: {args.out / 'report.json'}, picture: {args.out / report['cdf']}")
     return 0
 
 
@@ -810,11 +833,12 @@ def build_parser() -> argparse.ArgumentParser:
     fleet_options(play)
     play.set_defaults(func=cmd_play)
 
-    def experiment_options(p, default_out: str):
+    def experiment_options(p, default_out: str, *, waypoints: bool = True):
         p.add_argument("--map", type=Path, required=True, help="map folder (its model renders the camera)")
         p.add_argument("--out", type=Path, default=Path(default_out), help=f"results folder (default {default_out})")
-        p.add_argument("--waypoint", type=_waypoint, action="append", default=None, metavar="NAME=X,Y",
-                       help="place waypoint A, B or C (repeatable; default: picked on the map, far apart)")
+        if waypoints:
+            p.add_argument("--waypoint", type=_waypoint, action="append", default=None, metavar="NAME=X,Y",
+                           help="place waypoint A, B or C (repeatable; default: picked on the map, far apart)")
         p.add_argument("--seed", type=int, default=0, help="trial N uses seed + N (odometry, camera noise)")
         p.add_argument("--device", default="cpu", help="Warp device of the matcher and camera (default cpu)")
         p.add_argument("--set", type=_setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
@@ -833,6 +857,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated time cap per trial (default: the route at 0.2 m/s plus 2 minutes)")
     nav.add_argument("--logs", action="store_true", help="also write each trial's MCAP log")
     nav.set_defaults(func=cmd_navigate_eval)
+
+    rel = commands.add_parser("relocalize-eval", help="global localization from an unknown start (or a kidnapping)",
+                              description="Seeded trials in accelerated time: a robot at a random drivable pose, "
+                                          "not told where, searches by hypotheses until it commits to a place; "
+                                          "report.json (success_rate, wrong_commit_rate, median_time_to_commit_s) "
+                                          "and a CDF plot of the time to commit.")
+    experiment_options(rel, "out/relocalize-eval", waypoints=False)  # --seed also draws the starts
+    rel.add_argument("--trials", type=_positive_int, default=50, help="trials, each its own start (default 50)")
+    rel.add_argument("--seconds", type=float, default=30.0, help="simulated time a trial may take (default 30)")
+    rel.add_argument("--kidnap", action="store_true",
+                     help="start tracking at a known pose, then carry the robot 10 m or more away")
+    rel.set_defaults(func=cmd_relocalize_eval)
 
     dur = commands.add_parser("durability", help="the paper's durability test (Table VII)",
                               description="Loop a route (there and back) in accelerated time until the robot is "

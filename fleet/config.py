@@ -135,8 +135,8 @@ class EkfConfig:
     window_base_rad: float  # m_btheta of Eq. 20
     lost_xy_std_m: float  # beyond this position std the robot is lost: stop, search globally
     lost_after_rejects: int  # this many rejected fixes in a row also mean lost
+    lost_after_refused: int  # ... and this many fixes in a row refused for their p_right or by the gate
     min_p_right: float  # a fix whose p_right (the matcher's calibrated confidence) is below this is refused
-    min_start_p_right: float  # a first pose, or a lost robot's new one, needs at least this p_right
     lost_retry_max_s: float  # a lost robot's global searches that fail back off from 1 / request_hz up to this
 
     def __post_init__(self) -> None:
@@ -149,11 +149,39 @@ class EkfConfig:
         _require(self.pose_smoothing_steps >= 1, "ekf.pose_smoothing_steps", "must be at least 1")
         _require(0.5 < self.gate_probability < 1.0, "ekf.gate_probability", "must be in (0.5, 1)")
         _require(self.window_base_m >= 0 and self.window_base_rad >= 0, "ekf.window_base_*", "must not be negative")
-        _require(self.lost_xy_std_m > 0 and self.lost_after_rejects >= 1, "ekf.lost_*", "must be positive")
+        _require(self.lost_xy_std_m > 0 and min(self.lost_after_rejects, self.lost_after_refused) >= 1, "ekf.lost_*",
+                 "must be positive")
         _require(0.0 <= self.min_p_right < 1.0, "ekf.min_p_right", "must be in [0, 1)")
-        _require(0.0 <= self.min_start_p_right < 1.0, "ekf.min_start_p_right", "must be in [0, 1)")
         _require(self.lost_retry_max_s >= 1.0 / self.request_hz, "ekf.lost_retry_max_s",
                  "must be at least one request period (1 / ekf.request_hz)")
+
+
+@dataclass(frozen=True)
+class RelocalizeConfig:
+    """Global localization by hypotheses (not in the paper): a robot without a pose keeps the global
+    search's best places, tests each with narrowed requests as it moves, and commits to one."""
+
+    top_k: int  # places asked of a global search, and kept at most
+    null_weight: float  # share of belief that the truth is none of the places, at each (re)seeding
+    prior_right: float  # the share of right fixes p_right was calibrated on: its odds are the neutral evidence
+    commit_share: float  # a place's share of the weight that commits to it ...
+    commit_frames: int  # ... held over this many frames in a row
+    same_place_m: float  # places this near the leader count toward its share (neighbouring templates)
+    reseed_s: float  # without a commit this long, a new global search adds places
+    place_xy_std_m: float  # a new place's position uncertainty
+    place_yaw_std_rad: float
+    turn_rad_s: float  # the exploratory motion: a full turn in place at this rate ...
+    explore_m: float  # ... then this far straight along the freest direction under every live place
+    explore_speed: float  # m/s
+
+    def __post_init__(self) -> None:
+        _require(1 <= self.top_k <= 32, "relocalize.top_k", "must be in 1..32 (the wire's limit)")
+        _require(0.0 < self.null_weight < 1.0 and 0.0 < self.prior_right < 1.0, "relocalize.null_weight/prior_right",
+                 "must be in (0, 1)")
+        _require(0.5 < self.commit_share < 1.0 and self.commit_frames >= 1, "relocalize.commit_*",
+                 "share in (0.5, 1), frames at least 1")
+        _require(min(self.reseed_s, self.same_place_m, self.place_xy_std_m, self.place_yaw_std_rad, self.turn_rad_s,
+                     self.explore_speed) > 0 and self.explore_m >= 0, "relocalize.*", "must be positive")
 
 
 @dataclass(frozen=True)
@@ -185,6 +213,7 @@ class Config:
     match: MatchConfig
     occupancy: OccupancyConfig
     ekf: EkfConfig
+    relocalize: RelocalizeConfig
     sim: SimConfig
 
     def replace(self, **sections: dict[str, Any]) -> "Config":

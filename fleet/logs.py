@@ -15,6 +15,8 @@ topic                      schema                     what
 ``/robot/fused``           ``vgm.FusedPose``          fused pose with its 3 x 3 covariance and the gate's verdicts
 ``/tf``                    ``foxglove.FrameTransform``  ``map`` -> ``base_link``
 ``/nav/goal``              ``foxglove.PoseInFrame``   the navigation goal
+``/vgm/hypotheses``        ``vgm.Hypotheses``         a searching robot's places and their weights, per frame
+``/vgm/commit``            ``vgm.Commit``             where a search settled, and why (share, frames, tests)
 ``/truth/pose``            ``foxglove.PoseInFrame``   ground truth, when a simulator knows it
 =========================  =========================  ==============================================
 
@@ -62,6 +64,16 @@ SCHEMAS: dict[str, dict] = {
         "timestamp": _TIME, "x": {"type": "number"}, "y": {"type": "number"}, "yaw": {"type": "number"},
         "covariance": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
         "accepted": {"type": "integer"}, "rejected": {"type": "integer"}, "lost": {"type": "boolean"}}},
+    "vgm.Hypotheses": {"type": "object", "properties": {
+        "timestamp": _TIME, "none": {"type": "number"},
+        "places": {"type": "array", "items": {"type": "object", "properties": {
+            "id": {"type": "integer"}, "x": {"type": "number"}, "y": {"type": "number"}, "yaw": {"type": "number"},
+            "weight": {"type": "number"}, "tests": {"type": "integer"}, "fixes": {"type": "integer"}}}}}},
+    "vgm.Commit": {"type": "object", "properties": {
+        "timestamp": _TIME, "t_s": {"type": "number"}, "x": {"type": "number"}, "y": {"type": "number"},
+        "yaw": {"type": "number"}, "share": {"type": "number"}, "frames": {"type": "integer"},
+        "tests": {"type": "integer"}, "fixes": {"type": "integer"}, "places_left": {"type": "integer"},
+        "searched_s": {"type": "number"}, "runner_up": {"type": ["object", "null"]}}},
 }
 
 TOPICS: dict[str, str] = {
@@ -74,6 +86,8 @@ TOPICS: dict[str, str] = {
     "/tf": "foxglove.FrameTransform",
     "/nav/goal": "foxglove.PoseInFrame",
     "/truth/pose": "foxglove.PoseInFrame",
+    "/vgm/hypotheses": "vgm.Hypotheses",
+    "/vgm/commit": "vgm.Commit",
 }
 
 

@@ -19,6 +19,9 @@ entity                              archetype            what
 ``world/<id>/fix``                  Points3D             the latest reply's pose, coloured by verdict
 ``world/<id>/fixes/accepted``       Points3D static      every fix the EKF took
 ``world/<id>/fixes/rejected``       Points3D static      every fix the EKF refused
+``world/<id>/hypotheses``           Points3D, Arrows3D   a searching robot's places (``/vgm/hypotheses``): one
+                                                         colour per place, fading and shrinking with its weight
+``world/<id>/commit``               Points3D             where a search committed (``/vgm/commit``)
 ``match/<id>/fig6``                 EncodedImage (PNG)   Fig. 6: the query's edges over the matched template
 ``match/<id>/log``                  TextLog              seq, status, score, template, verdict of each reply
 ``camera/<id>``                     EncodedImage (JPEG)  the camera frame of each request
@@ -44,7 +47,8 @@ that template and shift (on the demo's logs it equals every ok reply's score).
 A fix's verdict comes from the ``accepted`` / ``rejected`` counters of ``/robot/fused``
 around the reply's log time: ``accepted``, ``rejected``, ``initial`` (the first pose, taken
 without the gate), ``failed`` (no pose: a status other than ``ok``) or ``unknown`` (the log ends
-before a fused pose tells).
+before a fused pose tells); a reply to a search's request (its header's ``purpose`` is
+``global`` or ``place``) is ``search``: it weighs places, it is no fix.
 """
 
 from __future__ import annotations
@@ -120,6 +124,8 @@ class RobotLog:
         replies: ``(log time, header)`` in log order.
         camera: ``(log time, JPEG bytes)`` of each logged frame.
         goals: ``(log time, x, y)`` of each navigation goal.
+        hypotheses: ``(log time, places)`` of a search, each place a dict ``id, x, y, yaw, weight``.
+        commits: ``(log time, message)`` of each ``/vgm/commit``.
     """
 
     robot_id: str
@@ -135,6 +141,8 @@ class RobotLog:
     replies: list[tuple[int, dict]] = field(default_factory=list)
     camera: list[tuple[int, bytes]] = field(default_factory=list)
     goals: list[tuple[int, float, float]] = field(default_factory=list)
+    hypotheses: list[tuple[int, list[dict]]] = field(default_factory=list)
+    commits: list[tuple[int, dict]] = field(default_factory=list)
 
     @property
     def empty(self) -> bool:
@@ -159,7 +167,7 @@ def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> Robo
     robot = RobotLog(robot_id or path.stem, path)
     truth, fused, cov, counts, lost, poses = [], [], [], [], [], []
     topics = ["/truth/pose", "/robot/fused", "/robot/pose", "/vgm/request", "/vgm/reply", "/camera/image",
-              "/nav/goal"]
+              "/nav/goal", "/vgm/hypotheses", "/vgm/commit"]
     for topic, _, t, message in logs.read_log(path, topics=topics):
         try:
             if topic == "/truth/pose":
@@ -183,6 +191,11 @@ def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> Robo
             elif topic == "/nav/goal":
                 x, y, _ = _planar(message)
                 robot.goals.append((t, x, y))
+            elif topic == "/vgm/hypotheses":
+                robot.hypotheses.append((t, [{k: float(p[k]) for k in ("id", "x", "y", "yaw", "weight")}
+                                             for p in message["places"]]))
+            elif topic == "/vgm/commit":
+                robot.commits.append((t, {k: message[k] for k in ("x", "y", "yaw", "share", "frames", "searched_s")}))
         except (KeyError, TypeError, ValueError) as error:
             log.warning("%s: skipped a malformed %s message at %d ns (%r)", path, topic, t, error)
     if truth:
@@ -313,11 +326,15 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 
 def fix_verdicts(robot: RobotLog) -> list[str]:
-    """Per reply of ``robot.replies``: ``accepted``, ``rejected``, ``initial``, ``failed`` or ``unknown``
-    (see the module doc)."""
+    """Per reply of ``robot.replies``: ``accepted``, ``rejected``, ``initial``, ``failed``, ``unknown``
+    or ``search`` (see the module doc)."""
     verdicts = []
     t = robot.fused_t
     for time_ns, header in robot.replies:
+        request = robot.requests.get(header.get("seq")) if header.get("seq") is not None else None
+        if request is not None and request[1].get("purpose", "track") != "track":
+            verdicts.append("search")
+            continue
         if _reply_pose(header) is None:
             verdicts.append("failed")
             continue
@@ -435,6 +452,7 @@ def log_robot(rec, robot: RobotLog, *, color: Sequence[int], db: MapDatabase | N
         rec.log(f"{base}/goals", rr.Points3D(_xyz(goals, 0.08), radii=0.15, colors=color,
                                              labels=[f"goal {i + 1}" for i in range(len(goals))]), static=True)
     counts.update(_log_replies(rec, robot, base, rid, color, db=db, absolute=absolute, options=options))
+    counts.update(_log_search(rec, robot, base, rid, absolute=absolute))
     if options.camera and robot.camera:
         for t, jpeg in robot.camera:
             _set_time(rec, t, absolute)
@@ -500,6 +518,47 @@ def _log_replies(rec, robot: RobotLog, base: str, rid: str, color, *, db: MapDat
                          columns=rr.Scalars.columns(scalars=scores))
     return {"replies": len(robot.replies), "accepted": len(taken["accepted"]), "rejected": len(taken["rejected"]),
             "fig6": images, "requests": len(robot.requests)}
+
+
+def _clear_places(rec, base: str) -> None:
+    import rerun as rr
+
+    for part in ("places", "headings"):
+        rec.log(f"{base}/hypotheses/{part}", rr.Clear(recursive=False))
+
+
+def _log_search(rec, robot: RobotLog, base: str, rid: str, *, absolute: bool) -> dict[str, int]:
+    """A search's places at each frame, and its commits (the places cleared there)."""
+    import rerun as rr
+
+    events = [(t, 0, places) for t, places in robot.hypotheses] + [(t, 1, c) for t, c in robot.commits]
+    for t, kind, payload in sorted(events, key=lambda e: (e[0], e[1])):
+        _set_time(rec, t, absolute)
+        if kind == 1:
+            _clear_places(rec, base)
+            rec.log(f"{base}/commit", rr.Points3D(_xyz([(payload["x"], payload["y"])], 0.09), radii=0.25,
+                                                  colors=(255, 255, 255), labels="committed"))
+            rec.log(f"match/{rid}/log", rr.TextLog(
+                f"committed to ({payload['x']:.2f}, {payload['y']:.2f}, {payload['yaw']:+.3f}) after "
+                f"{payload['searched_s']:.1f} s: share {payload['share']:.3f} held {payload['frames']} frames"))
+            continue
+        if not payload:
+            _clear_places(rec, base)
+            continue
+        xy = np.array([(p["x"], p["y"]) for p in payload])
+        yaw = np.array([p["yaw"] for p in payload])
+        weight = np.clip([p["weight"] for p in payload], 0.0, 1.0)
+        # One colour per place (by its id), fading toward grey as its weight falls.
+        hue = PALETTE[np.array([int(p["id"]) for p in payload]) % len(PALETTE)].astype(float)
+        fade = (0.25 + 0.75 * np.sqrt(weight))[:, None]
+        colors = (hue * fade + 90.0 * (1.0 - fade)).astype(np.uint8)
+        labels = [f"{int(p['id'])}: {p['weight']:.2f}" for p in payload]
+        rec.log(f"{base}/hypotheses/places", rr.Points3D(_xyz(xy, 0.08), radii=0.08 + 0.3 * weight, colors=colors,
+                                                         labels=labels))
+        rec.log(f"{base}/hypotheses/headings", rr.Arrows3D(
+            origins=_xyz(xy, 0.08), vectors=_xyz(0.6 * np.stack([np.cos(yaw), np.sin(yaw)], axis=1), 0.0),
+            colors=colors, radii=0.025))
+    return {"hypotheses": len(robot.hypotheses), "commits": len(robot.commits)}
 
 
 def blueprint(robot_ids: Sequence[str], *, with_map: bool = True, camera: bool = True):

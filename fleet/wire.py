@@ -40,7 +40,8 @@ Localize reply (kind 2). Header fields, no arrays:
 ``ambiguity`` (float or ``null``), ``p_right`` (float in [0, 1] or ``null``: the
 matcher's calibrated probability that the pose is within max(0.5 m, the map's grid) and
 5 degrees of the truth), ``hypotheses`` (list of ``{"x", "y",
-"yaw", "score"}``), ``worker_id`` (str or ``null``), ``timings_ms`` (object of
+"yaw", "score"}`` and an optional ``p_right``, best first: the distinct places of a global
+search, each with its own confidence; the same place turned round counts as another), ``worker_id`` (str or ``null``), ``timings_ms`` (object of
 named durations, e.g. ``queue``, ``match``, ``total``).
 
 Robot streams (kinds 3-6, published, not queried; keys ``vgm/<fleet>/robot/<robot_id>/...``
@@ -394,6 +395,16 @@ def peek_reply_status(data: bytes | bytearray | memoryview) -> str:
     return status
 
 
+def _hypothesis(obj) -> dict[str, float]:
+    hypothesis = _floats(obj, ("x", "y", "yaw", "score"), "hypotheses")
+    p_right = _field(obj, "p_right", float, required=False)
+    if p_right is not None:
+        if not 0.0 <= p_right <= 1.0:
+            raise WireError(f"a hypothesis's 'p_right' must be in [0, 1], got {p_right}")
+        hypothesis["p_right"] = p_right
+    return hypothesis
+
+
 def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
     """The reply in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_REPLY)
@@ -409,8 +420,7 @@ def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
         if len(covariance) != 9:
             raise WireError(f"field 'covariance' must hold 9 numbers, got {len(covariance)}")
         covariance = np.array(covariance, np.float64).reshape(3, 3)
-    hypotheses = tuple(_floats(h, ("x", "y", "yaw", "score"), "hypotheses")
-                       for h in _field(header, "hypotheses", list, required=False, default=[]))
+    hypotheses = tuple(_hypothesis(h) for h in _field(header, "hypotheses", list, required=False, default=[]))
     timings = _field(header, "timings_ms", dict, required=False, default={})
     p_right = _field(header, "p_right", float, required=False)
     if p_right is not None and not 0.0 <= p_right <= 1.0:

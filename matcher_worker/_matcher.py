@@ -43,6 +43,7 @@ class Hypothesis:
     score: float  # in [0, 1]: mean template value under the query's edges (in their channels) / an edge's value
     template: int
     column: int  # the optical axis column of the best shift
+    p_right: float | None = None  # a global search's hypotheses each have one; a narrowed one's best only
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,8 @@ class Matcher:
         if wide:
             found = global_search(self.store, [(queries[q].rows, queries[q].offsets, queries[q].orientations())
                                                for q in wide],
-                                  keep_ratio=keep_ratio)
+                                  keep_ratio=keep_ratio, top_k=top_k, positions=self.positions,
+                                  min_separation_m=min_separation_m)
             parts.append((np.asarray(wide)[found.query], found.template, found.score, found.column))
         if not parts:
             return results
@@ -218,7 +220,7 @@ class Matcher:
             scored = len(self.positions) if windows[q] is None else hi - lo
             results[q] = MatchResult("ok", tuple(kept), templates_scored=scored,
                                      shifts_scored=self.width if windows[q] is None else self._shifts(query, windows[q])[1])
-        return self._refine(results, queries, exact_edges, refine_xy=refine_xy, windows=windows)
+        return self._refine(results, queries, exact_edges, refine_xy=refine_xy, windows=windows, top_k=top_k)
 
     def _shifts(self, query: EdgeQuery, window: SearchWindow | None) -> tuple[int, int]:
         if window is None:
@@ -245,96 +247,126 @@ class Matcher:
                      width=self.width, edges=edges,
                      pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full)
 
-    def _yaw_lookalikes(self, results, queries, edges, windows) -> dict[int, float]:
-        """Per global query, the best template's best score at a yaw at least
-        :data:`YAW_LOOKALIKE_SEPARATION_RAD` from its best one (one launch over every shift).
+    def _turned(self, results, queries, edges, windows, top_k) -> dict[tuple[int, int], float]:
+        """Per global query: its best place turned round joins the hypotheses (when it ranks in the
+        ``top_k``), and per hypothesis ``(q, h)`` the best score of its template at a yaw at least
+        :data:`YAW_LOOKALIKE_SEPARATION_RAD` from its own (one launch over every shift).
 
         Hypotheses keep each template's best shift only, so a place that looks the same turned
-        round (a symmetric room, a corridor seen both ways) would otherwise never count as ambiguous.
-        A narrowed window holds no such yaw.
+        round (a symmetric room, a corridor seen both ways) would otherwise never be a hypothesis,
+        nor count as ambiguous. A narrowed window holds no such yaw.
         """
         jobs = [q for q, r in enumerate(results) if r.status == "ok" and windows[q] is None]
         if not jobs:
             return {}
-        pair_query = np.array(jobs, np.int32)
-        pair_template = np.array([results[q].best.template for q in jobs], np.int32)
-        scores = self._exact(edges, pair_query, pair_template, np.zeros(len(jobs), np.int64),
-                             np.full(len(jobs), self.width), full=True)
+        pairs = [(q, h.template) for q in jobs for h in results[q].hypotheses]
+        rows = self._exact(edges, np.array([q for q, _ in pairs], np.int32), np.array([t for _, t in pairs], np.int32),
+                           np.zeros(len(pairs), np.int64), np.full(len(pairs), self.width), full=True)
+        row_of = {pair: row for pair, row in zip(pairs, rows)}
         separation = math.ceil(self.width * YAW_LOOKALIKE_SEPARATION_RAD / (2 * math.pi))
+        full = self.store.full_value
+
+        def far(row, column):
+            distance = np.abs((np.arange(self.width) - column + self.width // 2) % self.width - self.width // 2)
+            return np.where(distance >= separation, row, -1)
+
         out = {}
-        for row, q in zip(scores, jobs):
-            distance = np.abs((np.arange(self.width) - results[q].best.column + self.width // 2) % self.width
-                              - self.width // 2)
-            far = row[distance >= separation]
-            out[q] = float(far.max()) / (self.store.full_value * queries[q].size) if len(far) else 0.0
+        for q in jobs:
+            query, kept = queries[q], list(results[q].hypotheses)
+            best = kept[0]
+            away = far(row_of[(q, best.template)], best.column)
+            column = int(np.argmax(away))
+            twin = Hypothesis(best.x, best.y, wrap_angle(float(column2yaw(column, self.width)) - query.yaw_offset_rad),
+                              float(away[column]) / (full * query.size), best.template, column)
+            if away[column] >= 0 and (len(kept) < top_k or twin.score > kept[-1].score):
+                kept = sorted(kept + [twin], key=lambda h: -h.score)[:top_k]
+                results[q] = replace(results[q], hypotheses=tuple(kept))
+            for h, hypothesis in enumerate(kept):
+                turned = far(row_of[(q, hypothesis.template)], hypothesis.column)
+                out[(q, h)] = max(float(turned.max()), 0.0) / (full * query.size)
         return out
 
-    def _refine(self, results, queries, edges, *, refine_xy, windows, span=2, temperature=0.01):
-        """Sub-grid, sub-shift pose, covariance and ambiguity for every ``ok`` result (one launch)."""
-        grid = self.db.grid_m
-        jobs = []
+    def _refine(self, results, queries, edges, *, refine_xy, windows, top_k, span=2, temperature=0.01):
+        """Sub-grid, sub-shift pose, covariance, ambiguity and ``p_right`` for every ``ok`` result
+        (one launch): for its best hypothesis, and in a global search for each of its hypotheses."""
+        turned = self._turned(results, queries, edges, windows, top_k)
+        jobs = []  # (query, hypothesis, the template's lattice neighbours)
         for q, result in enumerate(results):
             if result.status != "ok":
                 continue
-            near = self.lattice.neighbours(result.best.template)
-            jobs.append((q, near))
+            for h in range(len(result.hypotheses) if windows[q] is None else 1):
+                jobs.append((q, h, self.lattice.neighbours(result.hypotheses[h].template)))
         if not jobs:
             return results
-        turned = self._yaw_lookalikes(results, queries, edges, windows)
-        pair_query = np.concatenate([np.full(len(near), q, np.int32) for q, near in jobs])
-        pair_template = np.concatenate([near for _, near in jobs]).astype(np.int32)
-        first = np.array([(results[q].best.column - span) % self.width for q in pair_query])
+        pair_query = np.concatenate([np.full(len(near), q, np.int32) for q, _, near in jobs])
+        pair_template = np.concatenate([near for _, _, near in jobs]).astype(np.int32)
+        first = np.concatenate([np.full(len(near), (results[q].hypotheses[h].column - span) % self.width)
+                                for q, h, near in jobs])
         scores = self._exact(edges, pair_query, pair_template, first, np.full(len(first), 2 * span + 1), full=True)
-        step = 2 * math.pi / self.width
         offset = 0
-        for q, near in jobs:
+        refined: dict[int, list[Hypothesis]] = {}
+        for q, h, near in jobs:
             surface = scores[offset : offset + len(near)].astype(np.float64) / (self.store.full_value * queries[q].size)
             offset += len(near)
-            best = results[q].best
-            dxy = self.positions[near] - self.positions[best.template]
-            centre_row = surface[int(np.flatnonzero(near == best.template)[0])]
-            # Sub-shift: the parabola through the best shift and its two neighbours.
-            left, mid, right = centre_row[span - 1 : span + 2]
-            curvature = left - 2.0 * mid + right
-            delta = float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
-            # Sub-grid: a quadratic through the neighbours' best scores, when it has a maximum nearby.
-            peak = surface.max(axis=1)
-            shift_xy = np.zeros(2)
-            if refine_xy and len(near) >= 6:
-                u, v = dxy[:, 0] / grid, dxy[:, 1] / grid
-                design = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
-                a = np.linalg.lstsq(design, peak, rcond=None)[0]
-                hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
-                if np.all(np.linalg.eigvalsh(hessian) < 0):
-                    shift_xy = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
-            x, y = self.positions[best.template] + shift_xy
-            yaw = wrap_angle(best.yaw - delta * step)  # columns grow clockwise
-            # Covariance: a softmax over the surface, plus the lattice's and the shifts' quantization.
-            weight = np.exp((surface - surface.max()) / temperature)
-            weight /= weight.sum()
-            shifts = (np.arange(2 * span + 1) - span) * -step
-            samples = np.column_stack([np.repeat(dxy, 2 * span + 1, axis=0), np.tile(shifts, len(near))])
-            w = weight.ravel()
-            mean = w @ samples
-            covariance = (samples - mean).T @ ((samples - mean) * w[:, None])
-            covariance += np.diag([grid**2 / 12, grid**2 / 12, step**2 / 12])
-            others = results[q].hypotheses[1:]
-            rival = max(others[0].score if others else 0.0, turned.get(q, 0.0))
-            ambiguity = rival / best.score if best.score > 0 else 0.0
-            neighbours = np.delete(peak, int(np.flatnonzero(near == best.template)[0]))
-            features = {
-                "score": best.score,
-                "corrected": self._corrected(queries[q], best),
-                "ambiguity": float(ambiguity),
-                "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
-                "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
-                "log_edges": math.log(max(queries[q].size, 1)),
-                "global": float(windows[q] is None),
-            }
+            hypotheses = results[q].hypotheses
+            rival = max([o.score for i, o in enumerate(hypotheses) if i != h] + [turned.get((q, h), 0.0)])
+            pose, covariance, ambiguity, features = self._peak(queries[q], hypotheses[h], near, surface, rival,
+                                                               refine_xy=refine_xy, span=span, temperature=temperature,
+                                                               narrowed=windows[q] is not None)
             p_right = self.confidence.p_right(features) if self.confidence is not None else None
-            results[q] = replace(results[q], pose=(float(x), float(y), yaw), covariance=covariance,
-                                 ambiguity=float(ambiguity), features=features, p_right=p_right)
+            refined.setdefault(q, list(hypotheses))[h] = replace(hypotheses[h], p_right=p_right)
+            if h == 0:
+                results[q] = replace(results[q], pose=pose, covariance=covariance, ambiguity=ambiguity,
+                                     features=features, p_right=p_right)
+        for q, hypotheses in refined.items():
+            results[q] = replace(results[q], hypotheses=tuple(hypotheses))
         return results
+
+    def _peak(self, query: EdgeQuery, best: Hypothesis, near: np.ndarray, surface: np.ndarray, rival: float, *,
+              refine_xy: bool, span: int, temperature: float, narrowed: bool):
+        """One hypothesis's pose, covariance, ambiguity and confidence features from ``surface``
+        ((len(near), 2 span + 1): the scores of its lattice neighbours ``near`` around its shift)."""
+        grid = self.db.grid_m
+        step = 2 * math.pi / self.width
+        dxy = self.positions[near] - self.positions[best.template]
+        centre = int(np.flatnonzero(near == best.template)[0])
+        # Sub-shift: the parabola through the best shift and its two neighbours.
+        left, mid, right = surface[centre, span - 1 : span + 2]
+        curvature = left - 2.0 * mid + right
+        delta = float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+        # Sub-grid: a quadratic through the neighbours' best scores, when it has a maximum nearby.
+        peak = surface.max(axis=1)
+        shift_xy = np.zeros(2)
+        if refine_xy and len(near) >= 6:
+            u, v = dxy[:, 0] / grid, dxy[:, 1] / grid
+            design = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+            a = np.linalg.lstsq(design, peak, rcond=None)[0]
+            hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
+            if np.all(np.linalg.eigvalsh(hessian) < 0):
+                shift_xy = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
+        x, y = self.positions[best.template] + shift_xy
+        yaw = wrap_angle(best.yaw - delta * step)  # columns grow clockwise
+        # Covariance: a softmax over the surface, plus the lattice's and the shifts' quantization.
+        weight = np.exp((surface - surface.max()) / temperature)
+        weight /= weight.sum()
+        shifts = (np.arange(2 * span + 1) - span) * -step
+        samples = np.column_stack([np.repeat(dxy, 2 * span + 1, axis=0), np.tile(shifts, len(near))])
+        w = weight.ravel()
+        mean = w @ samples
+        covariance = (samples - mean).T @ ((samples - mean) * w[:, None])
+        covariance += np.diag([grid**2 / 12, grid**2 / 12, step**2 / 12])
+        ambiguity = rival / best.score if best.score > 0 else 0.0
+        neighbours = np.delete(peak, centre)
+        features = {
+            "score": best.score,
+            "corrected": self._corrected(query, best),
+            "ambiguity": float(ambiguity),
+            "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
+            "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
+            "log_edges": math.log(max(query.size, 1)),
+            "global": float(not narrowed),
+        }
+        return (float(x), float(y), yaw), covariance, float(ambiguity), features
 
     def _corrected(self, query: EdgeQuery, best: Hypothesis) -> float:
         """The best score less what the query's edges would score at random places of their rows

@@ -16,7 +16,8 @@ reads. Branch and bound gets the same maximum from far fewer:
 
 A block whose upper bound is below the best exact score found cannot hold the
 maximum, so the best pose equals brute force's (ties aside); every hypothesis
-scoring at least ``keep_ratio`` times the best is scored exactly, too.
+scoring at least ``keep_ratio`` times the best is scored exactly, too, and so are
+the ``top_k`` best distinct places when asked for.
 """
 
 from __future__ import annotations
@@ -193,12 +194,35 @@ class _Search:
         return query, template, (first + where) % store.width, best.astype(np.int64)
 
 
+def distinct_kth(query: np.ndarray, template: np.ndarray, score: np.ndarray, positions: np.ndarray,
+                 min_separation_m: float, k: int, queries: int) -> np.ndarray:
+    """(queries,) per query the score of the ``k``-th place picked greedily, best first, among
+    ``(query, template, score)`` rows, each at least ``min_separation_m`` from those picked
+    before (0 where fewer than ``k`` are distinct): the hypotheses' own rule (:meth:`Matcher.match`)."""
+    kth = np.zeros(queries, np.int64)
+    order = np.lexsort((-score, query))
+    bounds = np.searchsorted(query[order], np.arange(queries + 1))
+    for q in range(queries):
+        picked: list[np.ndarray] = []
+        for row in order[bounds[q]:bounds[q + 1]]:
+            xy = positions[template[row]]
+            if all(np.hypot(*(xy - p)) >= min_separation_m for p in picked):
+                picked.append(xy)
+                if len(picked) == k:
+                    kth[q] = score[row]
+                    break
+    return kth
+
+
 def global_search(
     store: TemplateStore,
     queries: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     *,
     keep_ratio: float = 0.9,
     seeds: int = 64,
+    top_k: int = 1,
+    positions: np.ndarray | None = None,
+    min_separation_m: float = 0.5,
 ) -> Candidates:
     """Branch and bound over all templates and shifts for each ``(rows, offsets, orientation)`` query.
 
@@ -207,9 +231,15 @@ def global_search(
             are dropped; 1 keeps only what can hold the maximum.
         seeds: per query and level, the highest-bounded blocks followed down to
             exact scores for the first lower bound.
+        top_k, positions, min_separation_m: with ``positions`` ((N, 2) template x-y), the
+            threshold also goes down to the ``top_k``-th distinct place among the seeds'
+            exact scores (:func:`distinct_kth`), so the ``top_k`` best distinct places are
+            scored exactly even below ``keep_ratio`` of the best.
     """
     if not 0 < keep_ratio <= 1:
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
+    if top_k < 1:
+        raise ValueError(f"top_k must be at least 1, got {top_k}")
     search = _Search(store, queries)
     device = store.values.device
     nq, levels = len(queries), len(store.bounds)
@@ -235,6 +265,9 @@ def global_search(
     lower = np.zeros(nq, np.int64)
     np.maximum.at(lower, seeded[0], seeded[3])
     threshold = np.floor(keep_ratio * lower).astype(np.int64)
+    if positions is not None and top_k > 1:
+        q, t, s, _ = _best_per_template(seeded[0], seeded[1], seeded[3], seeded[2])
+        threshold = np.minimum(threshold, distinct_kth(q, t, s, positions, min_separation_m, top_k, nq))
 
     # Branch and bound on the device: each level keeps the blocks whose bound reaches the
     # threshold and writes out their children; only a count comes back per level.

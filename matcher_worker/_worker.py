@@ -271,7 +271,8 @@ class Worker:
                       "empty_query": "the request holds no edge pixels"}.get(result.status, result.status)
             return wire.error_reply(result.status, reason, request, worker_id=self.config.worker_id,
                                     timings_ms=timings)
-        hypotheses = tuple({"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score}
+        hypotheses = tuple({"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score,
+                            **({} if h.p_right is None else {"p_right": h.p_right})}
                            for h in result.hypotheses[: request.top_k])
         return wire.LocalizeReply(
             status="ok", robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,

@@ -1,11 +1,14 @@
 """``RobotAgent``: one robot's loop, driven by whoever owns the clock (a simulator, a real robot, a log).
 
 Odometry (50 Hz) steps and corrects the EKF. A frame, once a second, becomes an
-edge query and a request: narrowed by Eq. 20 around the fused pose, or global
-while the robot has no pose or is lost. Replies arrive on Zenoh's threads and
-wait in a queue; the owner's next call applies them as fixes at their capture
-time. The control step plans with A* and DWA and scales the speed by the
-uncertainty (zero while lost). Everything goes to the MCAP log.
+edge query and a request narrowed by Eq. 20 around the fused pose. A robot
+without a pose (at start, or lost) searches instead (:mod:`._hypotheses`): a
+global request gives it the top places, each frame tests each of them with a
+narrowed request while it turns and moves a little, and once one place holds
+the belief the filter starts there. Replies arrive on Zenoh's threads and wait
+in a queue; the owner's next call applies them at their capture time. The
+control step plans with A* and DWA and scales the speed by the uncertainty (the
+exploratory motion while searching). Everything goes to the MCAP log.
 
 Time is the owner's clock in seconds; capture times go on the wire in ns.
 """
@@ -27,6 +30,7 @@ from fleet.config import Config
 from fleet.mapdb import MapDatabase
 
 from ._ekf import DelayedEkf, allowed_speed
+from ._hypotheses import Exploration, Places
 from ._navigation import DwaPlanner, Limits, NoPath, astar
 from ._query import Camera, TooFewEdges, edge_query
 
@@ -35,8 +39,6 @@ log = logging.getLogger(__name__)
 NARROWED_DEADLINE_S = 2.0  # a request's deadline on the wall clock (the service answers deadline_exceeded)
 GLOBAL_DEADLINE_S = 8.0
 
-
-LOST_TURN_RAD_S = 0.3  # a lost robot turns in place this fast: a new view every second or so
 
 
 @dataclass
@@ -47,6 +49,7 @@ class AgentStats:
     skipped_frames: int = 0
     fixes_accepted: int = 0
     fixes_rejected: int = 0
+    commits: list[dict] = field(default_factory=list)  # each time a search settled on a place: when, where, why
 
 
 class RobotAgent:
@@ -70,10 +73,14 @@ class RobotAgent:
         self.log = log_writer
         self.ekf = None if initial_pose is None else DelayedEkf(config.ekf, initial_pose, time_s=time_s,
                                                                 pose_std=(0.2, 0.2, 0.1))
-        self.replies: queue.Queue = queue.Queue()
-        self.in_flight = False
-        self.in_flight_global = False
-        self.global_wait_s = 1.0 / config.ekf.request_hz  # grows while global searches fail (lost_retry_max_s)
+        self.replies: queue.Queue = queue.Queue()  # (what the request was for, its reply)
+        self.waiting: dict[int, tuple] = {}  # seq -> ("track",) | ("global",) | ("place", place id), unanswered
+        self.global_wait_s = 1.0 / config.ekf.request_hz  # grows while global searches give no place
+        self.last_global_s = -math.inf
+        self.places: Places | None = None  # while searching: the hypotheses
+        self.exploration: Exploration | None = None
+        self.search_started_s: float | None = None
+        self.last_odometry_s: float | None = None
         self.seq = 0
         self.last_request_s = -math.inf
         self.stats = AgentStats()
@@ -84,11 +91,25 @@ class RobotAgent:
         self.goals: list[tuple[float, float]] = []
         self.velocity = np.zeros(3)
 
+    @property
+    def searching(self) -> bool:
+        """No pose to trust (none yet, or lost): it searches by hypotheses."""
+        return self.ekf is None or self.ekf.lost
+
+    @property
+    def in_flight(self) -> bool:
+        return bool(self.waiting)
+
     # --- inputs ----------------------------------------------------------------------------------
 
     def on_odometry(self, time_s: float, twist) -> None:
         """Body velocity measured at ``time_s``; also applies the replies that came in."""
         self._apply_replies(time_s)
+        dt = 0.0 if self.last_odometry_s is None else time_s - self.last_odometry_s
+        self.last_odometry_s = time_s
+        if self.searching and self.places is not None:
+            self.places.predict(twist, dt)
+            self.exploration.moved(twist, dt)
         if self.ekf is None:
             return
         self.ekf.advance_to(time_s)
@@ -99,21 +120,45 @@ class RobotAgent:
                                         "omega": float(twist[2])})
 
     def on_frame(self, time_s: float, frame: np.ndarray) -> None:
-        """A camera frame captured at ``time_s``: a request if one is due and none is in flight."""
-        searching = self.ekf is None or self.ekf.lost
-        wait = self.global_wait_s if searching else 1.0 / self.config.ekf.request_hz
-        if self.in_flight or time_s - self.last_request_s < wait - 1e-9:
+        """A camera frame captured at ``time_s``: requests if they are due and none is in flight."""
+        if self.in_flight or time_s - self.last_request_s < 1.0 / self.config.ekf.request_hz - 1e-9:
             return
+        if self.searching and self.places is None:
+            self._start_search(time_s)
         q = self.config.query
         try:
             query = edge_query(frame, self.camera, self.db.cylinder, canny_low=q.canny_low, canny_high=q.canny_high,
                                min_edge_fraction=q.min_edge_fraction)
         except TooFewEdges:
             self.stats.skipped_frames += 1
+            if not self.searching:
+                self.ekf.saw_nothing()
             self.last_request_s = time_s  # try again in a second, as the paper does
             return
-        window = None if self.ekf is None or self.ekf.lost else self.ekf.search_window()
+        self.last_request_s = time_s
         t_ns = int(time_s * 1e9)
+        if self.log:
+            jpeg = cv2.imencode(".jpg", frame)[1].tobytes()
+            self.log.write("/camera/image", t_ns, {"timestamp": logs.stamp(t_ns), "frame_id": "camera",
+                                                    "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
+        if not self.searching:
+            self._request(query, t_ns, self.ekf.search_window(), ("track",))
+        elif self.places.needs_global(time_s):
+            if time_s - self.last_global_s >= self.global_wait_s - 1e-9:
+                self.last_global_s = time_s
+                self.places.frame_sent(self.seq)
+                self._request(query, t_ns, None, ("global",), top_k=self.config.relocalize.top_k)
+            elif self.places.places:
+                self._test_places(query, t_ns)
+        else:
+            self._test_places(query, t_ns)
+
+    def _test_places(self, query, t_ns: int) -> None:
+        for place, window in self.places.windows():
+            self.places.sent(place, self.seq)
+            self._request(query, t_ns, window, ("place", place.id))
+
+    def _request(self, query, t_ns: int, window, purpose: tuple, *, top_k: int = 5) -> None:
         c = self.camera
         request = wire.LocalizeRequest(
             robot_id=self.robot_id, map_id=self.db.map_id, seq=self.seq, capture_time_ns=t_ns,
@@ -121,26 +166,22 @@ class RobotAgent:
             camera={"width": c.width, "height": c.height, "fx": float(c.matrix[0, 0]), "fy": float(c.matrix[1, 1]),
                     "cx": float(c.matrix[0, 2]), "cy": float(c.matrix[1, 2]),
                     "distortion": [float(v) for v in c.distortion]},
-            yaw_offset_rad=query.yaw_offset_rad, window=window,
+            yaw_offset_rad=query.yaw_offset_rad, window=window, top_k=top_k,
             # A global search reads every template: seconds on a CPU worker, not the narrowed ~10 ms.
             deadline_ns=time.time_ns() + int((NARROWED_DEADLINE_S if window is not None else GLOBAL_DEADLINE_S) * 1e9))
+        self.waiting[request.seq] = purpose
         self.seq += 1
-        self.in_flight, self.in_flight_global = True, window is None
-        self.last_request_s = time_s
         self.stats.requests += 1
         self.stats.global_requests += window is None
         if self.log:
-            jpeg = cv2.imencode(".jpg", frame)[1].tobytes()
-            self.log.write("/camera/image", t_ns, {"timestamp": logs.stamp(t_ns), "frame_id": "camera",
-                                                    "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
-            header = {"seq": request.seq, "map_id": request.map_id, "capture_time_ns": t_ns,
+            header = {"seq": request.seq, "map_id": request.map_id, "capture_time_ns": t_ns, "purpose": purpose[0],
                       "window": None if window is None else vars(window), "edge_fraction": query.edge_fraction}
             self.log.write("/vgm/request", t_ns, {"timestamp": logs.stamp(t_ns), "header": header,
                                                    "rows": logs.array_b64(query.rows),
                                                    "offsets": logs.array_b64(query.offsets),
                                                    **({} if query.orientation is None else
                                                       {"orientation": logs.array_b64(query.orientation)})})
-        self.send(request, self.replies.put)
+        self.send(request, lambda reply, seq=request.seq: self.replies.put((seq, reply)))
 
     def set_goals(self, goals: list[tuple[float, float]]) -> None:
         self.goals = list(goals)
@@ -151,7 +192,12 @@ class RobotAgent:
     def control(self, time_s: float) -> np.ndarray:
         """The body velocity to command now (zeros while the robot has no trustworthy pose)."""
         self._apply_replies(time_s)
-        if self.ekf is None or not self.goals:
+        if self.searching:
+            # Standing still it would see the same view, often one that cannot tell the places
+            # apart, forever: it turns in place and moves a little where every place says it is free.
+            self.velocity = self.exploration.command(self.places) if self.places is not None else np.zeros(3)
+            return self.velocity
+        if not self.goals:
             self.velocity = self.planner.brake(self.velocity)
             return self.velocity
         pose = self.ekf.pose
@@ -173,11 +219,6 @@ class RobotAgent:
             if self.log:
                 t = int(time_s * 1e9)
                 self.log.write("/nav/goal", t, logs.pose_in_frame(t, *self.goals[0], 0.0))
-        if self.ekf.lost:
-            # Lost, it must not drive; but standing still it would see the same view, often a bare
-            # wall that gives no fix, forever. Turning in place (safe for a round base) shows it others.
-            self.velocity = np.array([0.0, 0.0, LOST_TURN_RAD_S])
-            return self.velocity
         speed = allowed_speed(self.ekf, self.limits.max_speed)
         self.velocity = self.planner.command(pose, self.velocity, self.route, speed_limit=speed)
         return self.velocity
@@ -203,10 +244,10 @@ class RobotAgent:
     def _apply_replies(self, now_s: float) -> None:
         while True:
             try:
-                reply = self.replies.get_nowait()
+                seq, reply = self.replies.get_nowait()
             except queue.Empty:
                 return
-            self.in_flight = False
+            purpose = self.waiting.pop(seq, ("track",))
             self.stats.replies[reply.status] = self.stats.replies.get(reply.status, 0) + 1
             if self.log:
                 t = int(now_s * 1e9)  # when it was applied; the header keeps the capture time
@@ -217,16 +258,82 @@ class RobotAgent:
                           "covariance": None if reply.covariance is None else np.ravel(reply.covariance).tolist(),
                           "timings_ms": reply.timings_ms}
                 self.log.write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": header})
-            taken = self.apply_reply(reply)
-            if self.in_flight_global and reply.status == "ok":
-                # An answer too unclear to start from: the robot stands still, so the same view would
-                # give the same answer; wait twice as long before the next (ekf.lost_retry_max_s).
-                self.global_wait_s = 1.0 / self.config.ekf.request_hz if taken else \
-                    min(2.0 * self.global_wait_s, self.config.ekf.lost_retry_max_s)
+            if purpose[0] == "track":
+                if not self.searching:
+                    self.apply_reply(reply)
+            elif self.places is None:
+                continue  # a search that ended meanwhile
+            elif purpose[0] == "global":
+                self._seed(reply, seq, now_s)
+            else:
+                self.places.judge(purpose[1], seq, reply.status, reply.pose, reply.p_right, reply.covariance)
+                if not any(p[0] == "place" for p in self.waiting.values()):
+                    self._end_frame(now_s)
+
+    # --- searching by hypotheses -----------------------------------------------------------------
+
+    def _start_search(self, time_s: float) -> None:
+        self.places = Places(self.config.relocalize, self.config.ekf, self.db.occupancy)
+        self.exploration = Exploration(self.config.relocalize)
+        self.search_started_s = time_s
+        self.global_wait_s = 1.0 / self.config.ekf.request_hz
+        if self.ekf is not None:
+            # Lost: its own estimate is often still near; it joins the global search's places.
+            self._keep = (self.ekf.pose.copy(), self.ekf.pose_covariance.copy())
+        else:
+            self._keep = None
+        log.info("%s: searching for its place (%s)", self.robot_id, "lost" if self.ekf is not None else "no pose")
+
+    def _seed(self, reply: wire.LocalizeReply, seq: int, now_s: float) -> None:
+        hypotheses = reply.hypotheses if reply.status == "ok" else ()
+        added = self.places.seed(hypotheses, now_s, seq=seq, keep=self._keep)
+        self._keep = None
+        # An answer with no new place: the robot turns, so the next view differs, but wait longer
+        # each time (ekf.lost_retry_max_s) not to fill the workers with global searches (seconds
+        # each on a CPU) that starve the others' tracking. No answer (an error, a deadline) is no
+        # reason to wait longer.
+        if reply.status == "ok" and not added:
+            self.global_wait_s = min(2.0 * self.global_wait_s, self.config.ekf.lost_retry_max_s)
+        else:
+            self.global_wait_s = 1.0 / self.config.ekf.request_hz
+        self._log_places(now_s)
+
+    def _end_frame(self, now_s: float) -> None:
+        place = self.places.end_frame()
+        self._log_places(now_s)
+        if place is None:
+            return
+        ranked = self.places.shares()
+        why = {"t_s": round(now_s, 3), "x": float(place.pose[0]), "y": float(place.pose[1]),
+               "yaw": float(place.pose[2]), "share": round(self.places.share_near(place), 4),
+               "frames": self.places.streak,
+               "tests": place.tests, "fixes": place.fixes, "places_left": len(ranked),
+               "died": self.places.deaths, "none": round(self.places.none_weight, 4),
+               "searched_s": round(now_s - self.search_started_s, 3),
+               "runner_up": None if len(ranked) < 2 else {"x": float(ranked[1][0].pose[0]),
+                                                          "y": float(ranked[1][0].pose[1]),
+                                                          "share": round(ranked[1][1], 4)}}
+        std = np.sqrt(np.maximum(np.diag(place.covariance), [0.05**2, 0.05**2, 0.02**2]))
+        self.ekf = DelayedEkf(self.config.ekf, place.pose, time_s=now_s, pose_std=tuple(std))
+        self.places = self.exploration = None
+        self.route = None
+        self.stats.commits.append(why)
+        log.info("%s: committed to (%.2f, %.2f, %.2f) after %.1f s: share %.3f for %d frames, %d tests, "
+                 "%d places left", self.robot_id, why["x"], why["y"], why["yaw"], why["searched_s"], why["share"],
+                 why["frames"], why["tests"], why["places_left"])
+        if self.log:
+            t = int(now_s * 1e9)
+            self.log.write("/vgm/commit", t, {"timestamp": logs.stamp(t), **why})
+
+    def _log_places(self, now_s: float) -> None:
+        if self.log and self.places is not None:
+            t = int(now_s * 1e9)
+            self.log.write("/vgm/hypotheses", t, {"timestamp": logs.stamp(t), "none": self.places.none_weight,
+                                                   "places": self.places.summary()})
 
     def apply_reply(self, reply: wire.LocalizeReply) -> bool:
-        """A reply as a fix (or as the first pose); True if it was taken."""
-        if reply.status != "ok" or reply.pose is None:
+        """A tracking reply as a fix; True if it was taken. (A searching robot judges its places instead.)"""
+        if reply.status != "ok" or reply.pose is None or self.searching:
             return False
         if reply.p_right is None:
             # The wire format allows an ok reply without p_right (a matcher without a confidence
@@ -234,19 +341,7 @@ class RobotAgent:
             self.stats.fixes_rejected += 1
             return False
         capture_s = reply.capture_time_ns / 1e9
-        if self.ekf is None or self.ekf.lost:
-            # A first pose, or a lost robot's: its covariance would let any fix through the gate, so
-            # a global answer must be sure on its own, and then it starts the filter afresh.
-            if reply.p_right >= self.config.ekf.min_start_p_right:
-                self.ekf = DelayedEkf(self.config.ekf, reply.pose, time_s=capture_s, pose_std=(0.3, 0.3, 0.1))
-                return True
-            # A lost robot's estimate is often still near (it got lost by a stretch of unsure fixes):
-            # a fix the matcher believes, within lost_xy_std_m of it and through the gate, brings it back.
-            near = self.ekf is not None and reply.p_right >= self.config.ekf.min_p_right and \
-                math.hypot(*(np.asarray(reply.pose[:2]) - self.ekf.pose[:2])) <= self.config.ekf.lost_xy_std_m
-            if not near:
-                return False  # a poor match, or another place looks the same: wait for a clearer view
-        elif reply.p_right < self.config.ekf.min_p_right:
+        if reply.p_right < self.config.ekf.min_p_right:
             self.ekf.refuse_fix()  # unsure: no fix this time (a long run of them lets the covariance grow)
             self.stats.fixes_rejected += 1
             return False

@@ -76,6 +76,7 @@ class EkfDiagnostics:
     rejected_too_old: int = 0
     rejected_unsure: int = 0  # refused before the filter saw them: p_right below ekf.min_p_right
     rejected_in_a_row: int = 0
+    refused_in_a_row: int = 0  # fixes refused for p_right or by the gate since the last accepted one
     steps_since_fix: int = 0
     last_mahalanobis2: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -211,7 +212,8 @@ class DelayedEkf:
     def lost(self) -> bool:
         """Too uncertain, or too many fixes refused in a row, to trust the pose."""
         return (self.xy_std > self.config.lost_xy_std_m
-                or self.diagnostics.rejected_in_a_row >= self.config.lost_after_rejects)
+                or self.diagnostics.rejected_in_a_row >= self.config.lost_after_rejects
+                or self.diagnostics.refused_in_a_row >= self.config.lost_after_refused)
 
     def covariance_ellipse(self, probability: float = ELLIPSE_PROBABILITY) -> tuple[float, float, float]:
         """The x-y confidence ellipse of the current pose: ``(semi-major m, semi-minor m, angle rad)``,
@@ -338,10 +340,12 @@ class DelayedEkf:
         if distance2 > self.gate:
             self.diagnostics.rejected_gate += 1
             self.diagnostics.rejected_in_a_row += 1
+            self.diagnostics.refused_in_a_row += 1
             return False
         self.diagnostics.accepted += 1
         self.diagnostics.last_fix = (pose.copy(), noise, float(capture_time_s))
         self.diagnostics.rejected_in_a_row = 0
+        self.diagnostics.refused_in_a_row = 0
         self.diagnostics.steps_since_fix = 0
         steps = c.pose_smoothing_steps
         self.queue.append(_QueuedFix(pose, float(capture_time_s), noise * steps, steps))
@@ -351,12 +355,20 @@ class DelayedEkf:
     def refuse_fix(self) -> None:
         """Counts a fix refused before the filter saw it (its p_right below ekf.min_p_right).
 
-        Not toward ``lost_after_rejects``: an unsure fix says nothing about the estimate (a gate
-        rejection contradicts it). A run of them lets the covariance grow until the robot is lost
-        by ``lost_xy_std_m`` instead; before this, five unsure fixes in a row made robots lost
-        whose estimate was 0.1-0.3 m from the truth.
+        Not toward ``lost_after_rejects``: one unsure fix says little about the estimate (a gate
+        rejection contradicts it); five in a row made robots lost whose estimate was 0.1-0.3 m from
+        the truth. A longer run (``lost_after_refused``: the matcher believes nothing around the
+        estimate for that long, or refuses the rest by the gate) does: a robot carried elsewhere
+        sees only unsure fixes around where it was, and would otherwise wait for its covariance to
+        grow past ``lost_xy_std_m``.
         """
+        self.diagnostics.refused_in_a_row += 1
         self.diagnostics.rejected_unsure += 1
+
+    def saw_nothing(self) -> None:
+        """A frame with too few edges to ask about: no fix, and toward ``lost_after_refused`` as
+        an unsure one (a robot that sees a bare wall for that long turns round to search)."""
+        self.diagnostics.refused_in_a_row += 1
 
     def _slot(self, capture_time_s: float) -> int | None:
         delay = int(round((self.time_s - capture_time_s) / self.dt))

@@ -1,9 +1,11 @@
 """``vgm play``: a recorded log through the EKF again, for the same fused trajectory every time.
 
 The log's odometry steps and corrects a fresh filter, and its recorded replies
-are applied as fixes when they were applied in the run (their log time), at
-their capture time. The start is the run's first fused pose. When the log holds
-ground truth, the error of the replayed trajectory against it is reported.
+to tracking requests are applied as fixes when they were applied in the run (their
+log time), at their capture time. The start is the run's first fused pose; where the
+run's search by hypotheses committed to a place (``/vgm/commit``), the filter starts
+again there, as the run's did. When the log holds ground truth, the error of the
+replayed trajectory against it is reported.
 """
 
 from __future__ import annotations
@@ -27,10 +29,16 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1, relocalize=None)
             edges and windows) are sent to a live scheduler again, and its replies replace the
             recorded ones, applied when the recorded ones were.
     """
-    events, truth, requests, applied_at = [], [], [], {}
+    events, truth, requests, applied_at, purposes, commits = [], [], [], {}, {}, []
     start = None
-    topics = ["/odom", "/vgm/reply", "/truth/pose", "/robot/fused", "/vgm/request"]
+    topics = ["/odom", "/vgm/reply", "/truth/pose", "/robot/fused", "/vgm/request", "/vgm/commit"]
     for topic, _, t, message in logs.read_log(path, topics=topics):
+        if topic == "/vgm/reply" and purposes.get(message["header"].get("seq"), "track") != "track":
+            continue  # a search's global request or a test of one of its places, not a fix
+        if topic == "/vgm/commit":
+            commits.append({k: message[k] for k in ("t_s", "x", "y", "yaw", "share", "frames", "searched_s")})
+            events.append((t, 2, np.array([message["x"], message["y"], message["yaw"]])))
+            continue
         if topic == "/robot/fused" and start is None:
             start = (t, np.array([message["x"], message["y"], message["yaw"]]))
         elif topic == "/odom":
@@ -40,7 +48,9 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1, relocalize=None)
             if relocalize is None:
                 events.append((t, 1, message["header"]))
         elif topic == "/vgm/request":
-            requests.append(message)
+            purposes[message["header"].get("seq")] = message["header"].get("purpose", "track")
+            if purposes[message["header"].get("seq")] == "track":
+                requests.append(message)
         elif topic == "/truth/pose":
             p = message["pose"]["position"]
             truth.append((t, p["x"], p["y"], logs.yaw_of(message)))
@@ -57,7 +67,9 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1, relocalize=None)
         if t < start[0] / 1e9:
             continue
         ekf.advance_to(t)
-        if kind == 0:
+        if kind == 2:
+            ekf = DelayedEkf(config.ekf, payload, time_s=t, pose_std=(0.2, 0.2, 0.1))
+        elif kind == 0:
             ekf.update_twist(payload)
         elif payload.get("status") == "ok" and payload.get("pose") is not None:
             cov = None if payload.get("covariance") is None else np.reshape(payload["covariance"], (3, 3))
@@ -70,7 +82,7 @@ def replay(config: Config, path: Path, *, every_s: float = 0.1, relocalize=None)
             next_sample += every_s
     trajectory = np.array(trajectory).reshape(-1, 4)
     result = {"messages": len(events), "fixes_accepted": accepted, "fixes_rejected": rejected,
-              "trajectory": trajectory}
+              "commits": commits, "trajectory": trajectory}
     if truth and len(trajectory):
         truth = np.array(truth)
         nearest = np.clip(np.searchsorted(truth[:, 0] / 1e9, trajectory[:, 0]), 0, len(truth) - 1)

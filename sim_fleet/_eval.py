@@ -233,7 +233,9 @@ def localize(
         x, y, yaw = result.pose
         answer.update(x=x, y=y, yaw=yaw, score=result.best.score, ambiguity=result.ambiguity,
                       covariance=np.asarray(result.covariance).tolist(),
-                      hypotheses=[{"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score} for h in result.hypotheses])
+                      p_right=result.p_right,
+                      hypotheses=[{"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score, "p_right": h.p_right}
+                                  for h in result.hypotheses])
     return answer
 
 

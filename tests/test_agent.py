@@ -1,5 +1,6 @@
 """A simulated robot through a real scheduler and worker: fixes, EKF, navigation, its MCAP log, playback."""
 
+import math
 import subprocess
 import sys
 
@@ -90,9 +91,11 @@ def test_a_fleet_of_simulated_robots_share_one_process(small_map, service_one, t
     assert cv2.imread(str(picture)) is not None
 
 
-def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
-    """Global answers too unclear to start from double the wait (1, 2, 4, 8, 8 s: ekf.lost_retry_max_s);
-    a clear one starts the filter, and tracking asks every second again."""
+def test_a_robot_without_a_pose_searches_by_hypotheses_and_commits_to_the_place_that_holds(small_map):
+    """Global answers with no place double the wait (1, 2, 4 s: ekf.lost_retry_max_s); then a global
+    answer gives two look-alike places, each frame tests both with a narrowed request, the one whose
+    fixes the matcher believes takes the belief, and after relocalize.commit_frames frames the filter
+    starts there and tracking asks once a second."""
     from fleet import wire
     from robot_agent._agent import RobotAgent
     from sim_fleet._camera import map_camera
@@ -100,28 +103,40 @@ def test_a_lost_robot_waits_longer_after_each_unclear_global_answer(small_map):
     config = load_config("test-small")
     camera, sim = map_camera(small_map, device="cpu")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
-    frame = sim.render(np.array([here]), seed=1)[0]  # it stands still: the same view
-    sent = []  # (time, global?)
+    twin = (*map(float, small_map.positions[0]), 0.3)
+    frame = sim.render(np.array([here]), seed=1)[0]
+    sent = []  # (time, window)
 
     def send(request, on_reply):
         t = request.capture_time_ns / 1e9
-        sent.append((t, request.window is None))
-        clear = t >= 20.0
-        on_reply(wire.LocalizeReply("ok", request.robot_id, request.map_id, request.seq, request.capture_time_ns,
-                                    pose=here, score=0.9 if clear else 0.1, ambiguity=0.0 if clear else 0.99,
-                                    p_right=0.99 if clear else 0.05))
+        sent.append((t, request.window))
+        common = dict(robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
+                      capture_time_ns=request.capture_time_ns, score=0.5, ambiguity=0.9)
+        if request.window is None:  # the global search: no place before 7 s, then the two look-alikes
+            places = () if t < 7.0 else tuple({"x": p[0], "y": p[1], "yaw": p[2], "score": 0.5, "p_right": 0.4}
+                                                for p in (here, twin))
+            on_reply(wire.LocalizeReply("ok", pose=here, p_right=0.4, hypotheses=places, **common))
+            return
+        w = request.window
+        at_here = math.hypot(w.x - here[0], w.y - here[1]) < 1.0
+        on_reply(wire.LocalizeReply("ok", pose=(w.x, w.y, w.yaw), p_right=0.9 if at_here else 0.05, **common))
 
     agent = RobotAgent(config, small_map, camera, send, robot_id="lost", initial_pose=None)
-    for k in range(1, 301):  # 30 s, frames at 1 Hz, the controller at 10 Hz
+    for k in range(1, 201):  # 20 s, frames at 1 Hz, odometry and the controller at 10 Hz
         t = k * 0.1
-        agent.on_odometry(t, np.zeros(3))
+        agent.on_odometry(t, np.zeros(3))  # a robot held in place: the test follows the belief only
         if k % 10 == 0:
             agent.on_frame(t, frame)
         agent.control(t)
-    searches = [t for t, is_global in sent if is_global]
-    assert np.allclose(np.diff(searches)[:4], [2.0, 4.0, 8.0, 8.0], atol=0.15), searches  # after 1, 3, 7, 15 s
-    assert agent.ekf is not None and searches[-1] >= 20.0  # the clear answer started the filter
-    tracking = [t for t, is_global in sent if not is_global]
+    searches = [t for t, window in sent if window is None]
+    assert np.allclose(searches, [1.0, 3.0, 7.0], atol=0.15), searches
+    (commit,) = agent.stats.commits
+    assert math.hypot(commit["x"] - here[0], commit["y"] - here[1]) < 0.3 and commit["share"] >= 0.95
+    assert commit["frames"] == config.relocalize.commit_frames and commit["runner_up"] is not None
+    assert agent.ekf is not None and not agent.searching
+    tested = [t for t, window in sent if window is not None and t <= commit["t_s"]]
+    assert len(tested) == 2 * config.relocalize.commit_frames  # both places, every frame, until the commit
+    tracking = [t for t, window in sent if window is not None and t > commit["t_s"]]
     assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking
 
 
@@ -134,16 +149,23 @@ def test_an_ok_reply_without_p_right_is_refused_not_a_crash(small_map):
     config = load_config("test-small")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
     unscored = wire.LocalizeReply("ok", "r", small_map.map_id, 1, 10**9, pose=here, score=0.8, ambiguity=0.0)
-    for start in (None, here):  # lost (a first pose) and tracking
-        agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
-                           initial_pose=start)
-        assert agent.apply_reply(unscored) is False
-        assert agent.stats.fixes_rejected == 1 and (agent.ekf is None) == (start is None)
+    agent = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r",
+                       initial_pose=here)
+    assert agent.apply_reply(unscored) is False and agent.stats.fixes_rejected == 1
+    # Searching, such a reply about one of its places is no evidence either way.
+    from robot_agent._hypotheses import Places
+
+    places = Places(config.relocalize, config.ekf, small_map.occupancy)
+    places.seed([{"x": here[0], "y": here[1], "yaw": here[2], "score": 0.8, "p_right": 0.5}], 0.0)
+    (place,), before = places.places, places.places[0].weight
+    places.sent(place, 1)
+    places.judge(place.id, 1, "ok", here, None)
+    assert place.weight == before and place.tests == 0
 
 
 def test_fixes_are_taken_by_p_right_not_by_score(small_map):
-    """A high score with a low p_right is refused (it counts toward lost); a modest score the matcher
-    is sure of is taken; a first pose needs ekf.min_start_p_right."""
+    """A high score with a low p_right is refused; a modest score the matcher is sure of is taken;
+    a robot without a pose takes no single fix as its start."""
     from fleet import wire
     from robot_agent._agent import RobotAgent
     from robot_agent._sources import map_reference_camera
@@ -160,16 +182,17 @@ def test_fixes_are_taken_by_p_right_not_by_score(small_map):
     assert agent.apply_reply(reply(0.95, config.ekf.min_p_right - 0.01)) is False
     assert agent.ekf.diagnostics.rejected_unsure == 1
     assert agent.apply_reply(reply(0.3, 0.97, seq=2)) is True
-    lost = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r")
-    assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right - 0.01)) is False and lost.ekf is None
-    assert lost.apply_reply(reply(0.9, config.ekf.min_start_p_right, seq=2)) is True and lost.ekf is not None
+    # Without a pose no single reply starts the filter, however sure: its places must settle it.
+    searching = RobotAgent(config, small_map, map_reference_camera(small_map), lambda *a: None, robot_id="r")
+    assert searching.apply_reply(reply(0.9, 0.999)) is False and searching.ekf is None
 
 
 def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
-    """Lost, it must not drive, but standing still before a bare wall it would never see anything to
-    localize on: it turns in place, and drives on (by its planner) once it has a pose again."""
-    from robot_agent._agent import LOST_TURN_RAD_S, RobotAgent
+    """Lost, it must not drive to its goal, but standing still before a bare wall it would never see
+    anything to localize on: it searches, turning in place first."""
+    from robot_agent._agent import RobotAgent
     from robot_agent._sources import map_reference_camera
+    from sim_fleet._camera import map_camera
 
     config = load_config("test-small")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
@@ -179,5 +202,7 @@ def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
     agent.set_goals([tuple(map(float, far))])
     assert np.linalg.norm(agent.control(0.1)[:2]) > 0  # localized: it drives toward the goal
     agent.ekf.diagnostics.rejected_in_a_row = config.ekf.lost_after_rejects
-    assert agent.ekf.lost
-    np.testing.assert_allclose(agent.control(0.2), [0.0, 0.0, LOST_TURN_RAD_S])
+    assert agent.ekf.lost and agent.searching
+    agent.on_frame(1.0, map_camera(small_map)[1].render(np.array([here]), seed=1)[0])
+    np.testing.assert_allclose(agent.control(1.1), [0.0, 0.0, config.relocalize.turn_rad_s])
+    assert agent.in_flight  # its global search

@@ -1,12 +1,12 @@
 """Degraded mode: the service goes silent for a while and comes back (accelerated time, in process).
 
 With no replies the agent goes on with odometry alone; its covariance grows, its
-allowed speed falls, it stops once it is lost, and it asks globally; when the
-service answers again it relocalizes and drives on.
+allowed speed falls, it stops once it is lost and searches (its own estimate one of
+its places, a global request every ``relocalize.reseed_s``); when the service answers
+again it commits to a place and drives on.
 """
 
 import heapq
-import math
 
 import numpy as np
 
@@ -16,7 +16,8 @@ from robot_agent import allowed_speed
 from sim_fleet._accelerated import AcceleratedRobot
 
 # Simulated seconds without any answer: with Table IV's fix noise a robot that stopped for its growing
-# covariance becomes lost about 50 s into the outage; then it asks globally every 3.5 s.
+# covariance becomes lost a few seconds into the outage (its unanswered requests count as refused
+# fixes, ekf.lost_after_refused); then it searches.
 OUTAGE = (8.0, 95.0)
 
 
@@ -28,20 +29,6 @@ class Outage:
         self.robot, self.service, self.timeout_s = robot, robot.service, timeout_s
         self.global_after_outage = 0
         self.silent_globals: list[float] = []  # capture times of the global requests left unanswered
-        # The fixes a lost robot started again from, each with how far it was from the lost estimate.
-        self.restarts: list[tuple[wire.LocalizeReply, float]] = []
-        agent, apply = robot.agent, robot.agent.apply_reply
-
-        def apply_and_record(reply):
-            was_lost = agent.ekf is None or agent.ekf.lost
-            before = None if agent.ekf is None else agent.ekf.pose[:2].copy()
-            taken = apply(reply)
-            if was_lost and taken:
-                off = math.inf if before is None else float(np.hypot(*(np.asarray(reply.pose[:2]) - before)))
-                self.restarts.append((reply, off))
-            return taken
-
-        agent.apply_reply = apply_and_record
 
     def send(self, request: wire.LocalizeRequest, on_reply) -> None:
         t = request.capture_time_ns / 1e9
@@ -88,9 +75,10 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     first_lost = lost[0].t
     stopped = [speed for s, speed, _ in silent if s.t > first_lost + 1.0]
     assert stopped and max(stopped) < 0.05  # lost: it does not drive (it turns in place)
-    # No answer is no reason to wait longer: it asks again a request period after each timeout.
+    # No answer is no reason to wait longer than the search's own cadence: its kept estimate is a
+    # place to test, and a new global search is due every reseed_s (plus the timeout and a frame).
     gaps = np.diff(outage.silent_globals)
-    assert len(gaps) >= 5 and gaps.max() < 1.0 / config.ekf.request_hz + 2.5 + 1.0, gaps
+    assert len(gaps) >= 3 and gaps.max() <= config.relocalize.reseed_s + 2.5 + 2.0 / config.ekf.request_hz, gaps
     after = during(OUTAGE[1], OUTAGE[1] + 40.0)
     assert outage.global_after_outage >= 1  # lost: it searched globally once service returned
     found = [s for s, _, _ in after if not s.lost]
@@ -98,10 +86,7 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     relocalized = found[0].t
     late = [(s, speed) for s, speed, _ in after if s.t > relocalized + 5.0 and not s.lost]
     assert late and max(speed for _, speed in late) > 0.2  # and it drives on
-    # Only a clear global answer restarts the filter. (Whether it is the right place is the global
-    # matcher's accuracy: poor with this 64 x 48 test camera on a floor of twin rooms, see docs.)
-    # A sure one anywhere, or a believed one near the lost estimate (which then passed the gate).
-    ekf = robot.config.ekf
-    assert outage.restarts and all(r.p_right >= ekf.min_start_p_right or
-                                   (r.p_right >= ekf.min_p_right and off <= ekf.lost_xy_std_m)
-                                   for r, off in outage.restarts)
+    # Only a place that held the belief restarts the filter. (Whether it is the right place is the
+    # search's accuracy: poorer with this 64 x 48 test camera than at 320 x 240, see docs.)
+    commits = [c for c in robot.agent.stats.commits if c["t_s"] >= OUTAGE[1]]
+    assert commits and all(c["share"] >= config.relocalize.commit_share for c in commits)

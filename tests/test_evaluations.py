@@ -16,10 +16,10 @@ from sim_fleet._odometry import WheelOdometry
 # Drift strong enough that a short run on the small map shows it; the default is a gentler base.
 DRIFTY = {"odometry_scale_std": 0.1, "odometry_yaw_bias_std": 0.05}
 CORRIDOR = {"A": (12.0, 10.0), "C": (32.0, 10.0)}  # the built-in floor's main corridor
-# On the 64 x 48 test camera the global search a lost robot falls back on is unreliable (a wrong
-# "clear" answer restarts the filter metres away); the navigation test is about the harness and the
-# fusion of narrowed fixes, so there the robot never counts itself lost.
-NEVER_LOST = {"lost_after_rejects": 1000, "lost_xy_std_m": 50.0}
+# On the 64 x 48 test camera the search a lost robot falls back on is unreliable (its places can
+# settle on a look-alike metres away); the navigation test is about the harness and the fusion of
+# narrowed fixes, so there the robot never counts itself lost.
+NEVER_LOST = {"lost_after_rejects": 1000, "lost_after_refused": 1000, "lost_xy_std_m": 50.0}
 
 
 def dead_reckoning_errors(config, seed: int, *, seconds: float = 60.0, dt: float = 0.02) -> np.ndarray:

@@ -39,6 +39,11 @@ def _write_every_topic(path):
                                               "rows": logs.array_b64(rows), "offsets": logs.array_b64(-rows)})
                 log.write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": {"status": "ok", "seq": i}})
         log.write("/nav/goal", t0, logs.pose_in_frame(t0, 5.0, 2.0, 0.0))
+        log.write("/vgm/hypotheses", t0, {"timestamp": logs.stamp(t0), "none": 0.2, "places": [
+            {"id": 0, "x": 1.0, "y": 2.0, "yaw": 0.5, "weight": 0.8, "tests": 1, "fixes": 1}]})
+        log.write("/vgm/commit", t0, {"timestamp": logs.stamp(t0), "t_s": 1.0, "x": 1.0, "y": 2.0, "yaw": 0.5,
+                                      "share": 0.97, "frames": 3, "tests": 3, "fixes": 3, "places_left": 2,
+                                      "searched_s": 9.0, "runner_up": None})
         return dict(log.counts)
 
 

@@ -1,5 +1,6 @@
 """Scoring kernels against the numpy reference, and the Matcher on rendered templates."""
 
+import itertools
 import math
 
 import numpy as np
@@ -189,12 +190,15 @@ def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, t
         assert math.isclose(result.best.yaw, (yaw + math.pi) % (2 * math.pi) - math.pi, abs_tol=1e-9)
     assert full.templates_scored == db.template_count and full.shifts_scored == db.cylinder.width
     assert narrowed.templates_scored < 40 and narrowed.shifts_scored < 30
-    # Brute force ranks every template; the bound search only those within keep_ratio of the best.
+    # Brute force ranks every template; the bound search scores the top_k distinct places exactly too.
     (ranked,) = Matcher(db, device=device, global_search="brute").match([query])
-    xy = np.array([[h.x, h.y] for h in ranked.hypotheses])
-    assert len(xy) == 5 and np.min(np.linalg.norm(xy[1:] - xy[0], axis=1)) >= 0.5  # distinct
+    assert len(ranked.hypotheses) == 5
+    for a, b in itertools.combinations(ranked.hypotheses, 2):  # distinct places (or one place turned round)
+        assert a.template == b.template or math.hypot(a.x - b.x, a.y - b.y) >= 0.5
     assert ranked.best == full.best
-    assert all(h.score >= 0.9 * full.best.score for h in full.hypotheses)
+    assert [(h.template, h.column) for h in full.hypotheses] == [(h.template, h.column) for h in ranked.hypotheses]
+    assert all(h.score == pytest.approx(r.score) for h, r in zip(full.hypotheses, ranked.hypotheses))
+    assert all(h.p_right is not None for h in full.hypotheses) and full.p_right == full.best.p_right
 
 
 @pytest.mark.parametrize("bits", [8, 2])
@@ -334,8 +338,12 @@ def test_a_place_that_looks_the_same_turned_round_is_ambiguous(tmp_path, device)
     matcher = Matcher(db, device=device)
     (found,) = matcher.match([query])
     assert found.best.template == 4
-    others = [h.score for h in found.hypotheses[1:]]
-    assert not others or max(others) < 0.9 * found.best.score  # no other place looks alike
+    # The same place turned half round is the second hypothesis; no other place looks alike.
+    twin = found.hypotheses[1]
+    assert twin.template == 4 and twin.score == pytest.approx(found.best.score)
+    assert abs((twin.column - found.best.column) % width - width // 2) <= 1
+    others = [h.score for h in found.hypotheses[2:]]
+    assert not others or max(others) < 0.9 * found.best.score
     assert found.ambiguity == pytest.approx(1.0)
     # A narrowed window around the best yaw holds no turned view.
     yaw = float(column2yaw(found.best.column, width))

@@ -2,6 +2,7 @@
 
 import json
 import struct
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -77,12 +78,16 @@ def test_request_orientation_round_trip_and_checks():
 def test_reply_round_trip():
     reply = wire.LocalizeReply(status="ok", robot_id="r1", map_id="m", seq=3, capture_time_ns=9, pose=(1.0, 2.0, -0.5),
                                score=0.81, covariance=np.diag([0.01, 0.02, 0.003]), ambiguity=0.4,
-                               hypotheses=({"x": 1.0, "y": 2.0, "yaw": -0.5, "score": 0.81},), worker_id="w0",
+                               hypotheses=({"x": 1.0, "y": 2.0, "yaw": -0.5, "score": 0.81, "p_right": 0.7},
+                                           {"x": 1.0, "y": 2.0, "yaw": 2.6, "score": 0.78}), worker_id="w0",
                                timings_ms={"queue": 0.5, "match": 2.25})
     back = wire.decode_reply(wire.encode_reply(reply))
     assert back.pose == reply.pose and back.score == reply.score and back.worker_id == "w0"
     np.testing.assert_array_equal(back.covariance, reply.covariance)
     assert back.hypotheses == reply.hypotheses and back.timings_ms == reply.timings_ms
+    wrong = replace(reply, hypotheses=({"x": 1.0, "y": 2.0, "yaw": -0.5, "score": 0.81, "p_right": 1.5},))
+    with pytest.raises(wire.WireError, match="hypothesis's 'p_right' must be in"):
+        wire.decode_reply(wire.encode_reply(wrong))
     failure = wire.decode_reply(wire.encode_reply(wire.error_reply("no_worker", "no worker holds map m", _request())))
     assert failure.status == "no_worker" and failure.pose is None and failure.seq == 41
     with pytest.raises(ValueError, match="unknown status"):
