@@ -5,7 +5,8 @@
 The same simulated frames (random drivable poses, the ``--preset`` camera, clutter, motion
 blur as ``bench/sim_camera.py``) go through a global search three ways: branch and bound
 asked for the best place only (``top_k`` 1: the cost of a single-shot fix), branch and bound
-asked for ``--k`` places, and brute force asked for ``--k``. A place is right within
+asked for ``--k`` places (which it scores exactly down to the K-th distinct place's seed or
+``top_k_ratio`` of the best, whichever is higher), and brute force asked for ``--k``. A place is right within
 max(0.5 m, the grid) and 5 degrees of the truth. Prints the table: how often brute force
 has the right place in its K, how often branch and bound has it too on those frames, where
 the right place ranks, and the time per query of each search.
@@ -64,9 +65,12 @@ def compare(db, *, frames: int = 60, k: int = 8, seed: int = 0, preset: str = "r
                                  (f"brute, K = {k}", brute, k)):
         started = time.perf_counter()
         results = [matcher.match([q], top_k=top_k)[0] for q in queries]
-        runs[name] = {"ms_per_query": (time.perf_counter() - started) * 1e3 / max(len(queries), 1),
-                      "ranks": [right_rank(r.hypotheses, t, radius) for r, t in zip(results, truths)],
-                      "best": [r.best.template if r.best else None for r in results]}
+        ranks = [right_rank(r.hypotheses, t, radius) for r, t in zip(results, truths)]
+        runs[name] = {"ms_per_query": (time.perf_counter() - started) * 1e3 / max(len(queries), 1), "ranks": ranks,
+                      "best": [r.best.template if r.best else None for r in results],
+                      # How far below the best the right place scores: what a threshold must reach down to.
+                      "right_over_best": [r.hypotheses[k].score / r.best.score for r, k in zip(results, ranks)
+                                          if k is not None and r.best.score > 0]}
     bound_k, brute_k = runs[f"bound, K = {k}"], runs[f"brute, K = {k}"]
     in_brute = [i for i, r in enumerate(brute_k["ranks"]) if r is not None]
     kept = [i for i in in_brute if bound_k["ranks"][i] is not None]
@@ -77,6 +81,8 @@ def compare(db, *, frames: int = 60, k: int = 8, seed: int = 0, preset: str = "r
             "same_best": float(np.mean([a == b for a, b in zip(bound_k["best"], runs["bound, K = 1"]["best"])])),
             "right_first": float(np.mean([r == 0 for r in brute_k["ranks"]])) if queries else None,
             "rank_histogram": np.bincount([r for r in brute_k["ranks"] if r is not None], minlength=k).tolist(),
+            "right_over_best_min": min(brute_k["right_over_best"], default=None),
+            "right_over_best": brute_k["right_over_best"],
             "ms_per_query": {name: run["ms_per_query"] for name, run in runs.items()}}
 
 
@@ -93,7 +99,8 @@ def table(result: dict) -> str:
         f"{result['brute_has_right']} | {result['bound_keeps_it']} "
         f"({100 * (result['recall'] or 0):.0f} %) | {100 * result['same_best']:.0f} % | "
         f"{ms['bound, K = 1']:.0f} | {ms[f'bound, K = {k}']:.0f} | {ms[f'brute, K = {k}']:.0f} |",
-        f"rank of the right place in brute force's {k} (0 = first): {result['rank_histogram']}",
+        f"rank of the right place in brute force's {k} (0 = first): {result['rank_histogram']}; its score over "
+        f"the best's, lowest: {result['right_over_best_min'] or float('nan'):.3f}",
     ])
 
 

@@ -223,6 +223,7 @@ def global_search(
     top_k: int = 1,
     positions: np.ndarray | None = None,
     min_separation_m: float = 0.5,
+    top_k_ratio: float = 0.85,
 ) -> Candidates:
     """Branch and bound over all templates and shifts for each ``(rows, offsets, orientation)`` query.
 
@@ -231,10 +232,12 @@ def global_search(
             are dropped; 1 keeps only what can hold the maximum.
         seeds: per query and level, the highest-bounded blocks followed down to
             exact scores for the first lower bound.
-        top_k, positions, min_separation_m: with ``positions`` ((N, 2) template x-y), the
-            threshold also goes down to the ``top_k``-th distinct place among the seeds'
-            exact scores (:func:`distinct_kth`), so the ``top_k`` best distinct places are
-            scored exactly even below ``keep_ratio`` of the best.
+        top_k, positions, min_separation_m, top_k_ratio: with ``positions`` ((N, 2) template
+            x-y), the threshold also goes down to the ``top_k``-th distinct place among the
+            seeds' exact scores (:func:`distinct_kth`), but not below ``top_k_ratio`` of the
+            best: the ``top_k`` best distinct places above that are scored exactly. (All the way
+            down it cost twice a single-place search on the built-in floor, 0.85 a fifth more;
+            ``bench/top_k.py`` measures how often the right place lies below.)
     """
     if not 0 < keep_ratio <= 1:
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
@@ -267,7 +270,8 @@ def global_search(
     threshold = np.floor(keep_ratio * lower).astype(np.int64)
     if positions is not None and top_k > 1:
         q, t, s, _ = _best_per_template(seeded[0], seeded[1], seeded[3], seeded[2])
-        threshold = np.minimum(threshold, distinct_kth(q, t, s, positions, min_separation_m, top_k, nq))
+        kth = distinct_kth(q, t, s, positions, min_separation_m, top_k, nq)
+        threshold = np.minimum(threshold, np.maximum(kth, np.floor(top_k_ratio * lower).astype(np.int64)))
 
     # Branch and bound on the device: each level keeps the blocks whose bound reaches the
     # threshold and writes out their children; only a count comes back per level.

@@ -195,9 +195,12 @@ def test_global_and_narrowed_search_find_the_template_and_yaw(box_map, device, t
     assert len(ranked.hypotheses) == 5
     for a, b in itertools.combinations(ranked.hypotheses, 2):  # distinct places (or one place turned round)
         assert a.template == b.template or math.hypot(a.x - b.x, a.y - b.y) >= 0.5
-    assert ranked.best == full.best
-    assert [(h.template, h.column) for h in full.hypotheses] == [(h.template, h.column) for h in ranked.hypotheses]
-    assert all(h.score == pytest.approx(r.score) for h, r in zip(full.hypotheses, ranked.hypotheses))
+    assert (ranked.best.template, ranked.best.column, ranked.best.score) == \
+        (full.best.template, full.best.column, full.best.score)
+    # Exactly down to top_k_ratio (0.85) of the best; below it the bound search may miss a place (and
+    # so its rival, the ambiguity and p_right may differ from brute force's).
+    above = [(h.template, h.column) for h in ranked.hypotheses if h.score >= 0.85 * ranked.best.score]
+    assert [(h.template, h.column) for h in full.hypotheses][: len(above)] == above
     assert all(h.p_right is not None for h in full.hypotheses) and full.p_right == full.best.p_right
 
 

@@ -86,3 +86,43 @@ def test_a_search_is_logged_replayed_and_drawn(small_floor, tmp_path):
 
     entities = {chunk.entity_path for chunk in RrdReader(rrd).stream().collect().stream()}
     assert {"/world/searcher/hypotheses/places", "/world/searcher/commit"} <= entities, entities
+
+
+def test_the_top_k_places_hold_the_right_one_where_brute_force_does(small_floor):
+    """Global search's K = 8 distinct places (branch and bound) against brute force's, on the same
+    rendered frames: where brute force ranks the right place in its 8, so does the bound search
+    (measured here: all 14 of 23 frames; at 320 x 240, docs/benchmarks.md "Top-K places")."""
+    import math
+
+    import numpy as np
+
+    from matcher_worker import Matcher, right_radius_m
+    from robot_agent import TooFewEdges, edge_query
+    from sim_fleet._camera import map_camera
+    from sim_fleet._relocalize import random_poses
+
+    def right_rank(result, truth):
+        for rank, h in enumerate(result.hypotheses):
+            turn = abs((h.yaw - truth[2] + math.pi) % (2 * math.pi) - math.pi)
+            if math.hypot(h.x - truth[0], h.y - truth[1]) <= right_radius_m(small_floor.grid_m) and \
+                    turn <= math.radians(5):
+                return rank
+        return None
+
+    camera, sim = map_camera(small_floor, options="plain")
+    poses = random_poses(small_floor.occupancy, 24, np.random.default_rng(2))
+    queries, truths = [], []
+    for image, pose in zip(sim.render(poses, seed=3), poses):
+        try:
+            queries.append(edge_query(image, camera, small_floor.cylinder))
+            truths.append(pose)
+        except TooFewEdges:
+            pass
+    bound = Matcher(small_floor).match(queries, top_k=8)
+    brute = Matcher(small_floor, global_search="brute").match(queries, top_k=8)
+    ranked = [i for i, (r, t) in enumerate(zip(brute, truths)) if right_rank(r, t) is not None]
+    assert len(ranked) >= 5, (len(queries), len(ranked))
+    kept = [i for i in ranked if right_rank(bound[i], truths[i]) is not None]
+    assert len(kept) >= 0.95 * len(ranked), (kept, ranked)
+    for b, r in zip(bound, brute):  # the same best place, and at most 8 distinct ones
+        assert (b.best.template, b.best.column) == (r.best.template, r.best.column) and len(b.hypotheses) <= 8
