@@ -80,6 +80,7 @@ class RobotAgent:
         self.places: Places | None = None  # while searching: the hypotheses
         self.exploration: Exploration | None = None
         self.search_started_s: float | None = None
+        self._keep_estimate = False  # lost: its estimate joins the places of its first global answer
         self.last_odometry_s: float | None = None
         self.seq = 0
         self.last_request_s = -math.inf
@@ -277,17 +278,16 @@ class RobotAgent:
         self.exploration = Exploration(self.config.relocalize)
         self.search_started_s = time_s
         self.global_wait_s = 1.0 / self.config.ekf.request_hz
-        if self.ekf is not None:
-            # Lost: its own estimate is often still near; it joins the global search's places.
-            self._keep = (self.ekf.pose.copy(), self.ekf.pose_covariance.copy())
-        else:
-            self._keep = None
+        # Lost: its own estimate is often still near; it joins the global search's places.
+        self._keep_estimate = self.ekf is not None
         log.info("%s: searching for its place (%s)", self.robot_id, "lost" if self.ekf is not None else "no pose")
 
     def _seed(self, reply: wire.LocalizeReply, seq: int, now_s: float) -> None:
         hypotheses = reply.hypotheses if reply.status == "ok" else ()
-        added = self.places.seed(hypotheses, now_s, seq=seq, keep=self._keep)
-        self._keep = None
+        # The lost filter went on with the odometry: its pose is now's, as the places are.
+        keep = (self.ekf.pose.copy(), self.ekf.pose_covariance.copy()) if self._keep_estimate else None
+        added = self.places.seed(hypotheses, now_s, seq=seq, keep=keep)
+        self._keep_estimate = False
         # An answer with no new place: the robot turns, so the next view differs, but wait longer
         # each time (ekf.lost_retry_max_s) not to fill the workers with global searches (seconds
         # each on a CPU) that starve the others' tracking. No answer (an error, a deadline) is no

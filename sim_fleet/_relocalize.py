@@ -74,7 +74,8 @@ def _trial(robot, *, seconds: float, kidnap_to=None) -> dict:
         outcome.update(committed=True, right=xy <= RIGHT_PLACE_M and yaw <= RIGHT_PLACE_RAD,
                        time_to_commit_s=robot.t - start_s, commit_error_m=xy, commit_error_rad=yaw)
     outcome.update(commits=agent.stats.commits[commits_before:], requests=agent.stats.requests,
-                   global_requests=agent.stats.global_requests, collisions=int(robot.collisions),
+                   global_requests=agent.stats.global_requests, skipped_frames=agent.stats.skipped_frames,
+                   collisions=int(robot.collisions),
                    distance_m=float(robot.distance_m))
     return outcome
 
@@ -132,6 +133,9 @@ def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 5
         "trials": len(rows),
         "success_rate": float(np.mean([r["right"] for r in rows])),
         "wrong_commit_rate": float(np.mean([r["committed"] and not r["right"] for r in rows])),
+        # Starts where no frame passed the 2.5 % edge rule at any heading of its turns (a small room
+        # of bare walls): nothing to search with, the camera's limit rather than the search's.
+        "blind_trials": int(sum(r["requests"] == 0 for r in rows)),
         "median_time_to_commit_s": float(np.median(times)) if times else None,
         "wall_s": time.perf_counter() - started,
         "rows": rows,
@@ -177,8 +181,8 @@ def table(report: dict) -> str:
         f"{report['experiment']}: {report['map_id']} ({report['templates']} templates, {report['grid_m']:g} m), "
         f"{report['camera_preset']} camera, {report['trials']} trials of {report['seconds']:g} s, device "
         f"{report['device']}",
-        "| trials | right commit | wrong commit | median time to a right commit [s] |",
-        "|---:|---:|---:|---:|",
+        "| trials | right commit | wrong commit | blind (no frame with edges) | median time to a right commit [s] |",
+        "|---:|---:|---:|---:|---:|",
         f"| {report['trials']} | {100 * report['success_rate']:.0f} % | {100 * report['wrong_commit_rate']:.0f} % | "
-        f"{'-' if t is None else f'{t:.1f}'} |",
+        f"{report['blind_trials']} | {'-' if t is None else f'{t:.1f}'} |",
     ])

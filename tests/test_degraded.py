@@ -7,6 +7,7 @@ again it commits to a place and drives on.
 """
 
 import heapq
+import math
 
 import numpy as np
 
@@ -80,13 +81,16 @@ def test_without_replies_the_robot_slows_stops_and_relocalizes_when_service_retu
     gaps = np.diff(outage.silent_globals)
     assert len(gaps) >= 3 and gaps.max() <= config.relocalize.reseed_s + 2.5 + 2.0 / config.ekf.request_hz, gaps
     after = during(OUTAGE[1], OUTAGE[1] + 40.0)
-    assert outage.global_after_outage >= 1  # lost: it searched globally once service returned
     found = [s for s, _, _ in after if not s.lost]
     assert found, "the robot did not relocalize after the outage"
     relocalized = found[0].t
     late = [(s, speed) for s, speed, _ in after if s.t > relocalized + 5.0 and not s.lost]
     assert late and max(speed for _, speed in late) > 0.2  # and it drives on
-    # Only a place that held the belief restarts the filter. (Whether it is the right place is the
-    # search's accuracy: poorer with this 64 x 48 test camera than at 320 x 240, see docs.)
+    # Only a place that held the belief restarts the filter: here its own estimate, kept as a place
+    # through the outage (the robot only turned in place), or one of a global search's once the
+    # service answered. (Whether it is the right place is the search's accuracy: poorer with this
+    # 64 x 48 test camera than at 320 x 240, see docs.)
     commits = [c for c in robot.agent.stats.commits if c["t_s"] >= OUTAGE[1]]
     assert commits and all(c["share"] >= config.relocalize.commit_share for c in commits)
+    truth = min(after, key=lambda a: abs(a[0].t - commits[0]["t_s"]))[0].truth
+    assert math.hypot(commits[0]["x"] - truth[0], commits[0]["y"] - truth[1]) < 3.0 or outage.global_after_outage >= 1
