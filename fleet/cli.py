@@ -510,7 +510,8 @@ def cmd_relocalize_eval(args: argparse.Namespace) -> int:
     from sim_fleet._relocalize import relocalize_eval, table
 
     report = relocalize_eval(_experiment_config(args), args.map, args.out, trials=args.trials, seconds=args.seconds,
-                             seed=args.seed, kidnap=args.kidnap, device=args.device, camera_preset=args.camera)
+                             seed=args.seed, kidnap=args.kidnap, kidnap_m=args.kidnap_m, device=args.device,
+                             camera_preset=args.camera)
     print(table(report))
     print(f"report: {args.out / 'report.json'}, picture: {args.out / report['cdf']}")
     return 0
@@ -867,7 +868,8 @@ def build_parser() -> argparse.ArgumentParser:
     rel.add_argument("--trials", type=_positive_int, default=50, help="trials, each its own start (default 50)")
     rel.add_argument("--seconds", type=float, default=30.0, help="simulated time a trial may take (default 30)")
     rel.add_argument("--kidnap", action="store_true",
-                     help="start tracking at a known pose, then carry the robot 10 m or more away")
+                     help="start tracking at a known pose, then carry the robot --kidnap-m or more away")
+    rel.add_argument("--kidnap-m", type=float, default=10.0, help="how far a kidnapping carries it (default 10)")
     rel.set_defaults(func=cmd_relocalize_eval)
 
     dur = commands.add_parser("durability", help="the paper's durability test (Table VII)",

@@ -9,7 +9,7 @@ place and short moves. A trial succeeds when the robot commits to the right plac
 ``seconds``; a commit anywhere else is a wrong one.
 
 With ``kidnap``, the robot starts tracking at its known pose and is carried
-:data:`KIDNAP_M` or more away (to a random drivable pose) after :data:`KIDNAP_AFTER_S`;
+``kidnap_m`` (:data:`KIDNAP_M`) or more away (to a random drivable pose) after :data:`KIDNAP_AFTER_S`;
 it succeeds when its fused pose is back within :data:`RIGHT_PLACE_M` of the truth and it
 is no longer searching, within ``seconds`` of the kidnapping.
 """
@@ -81,8 +81,8 @@ def _trial(robot, *, seconds: float, kidnap_to=None) -> dict:
 
 
 def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 50, seconds: float = 30.0,
-                    seed: int = 0, kidnap: bool = False, device: str = "cpu", camera_preset: str | None = None,
-                    progress: bool = True) -> dict:
+                    seed: int = 0, kidnap: bool = False, kidnap_m: float = KIDNAP_M, device: str = "cpu",
+                    camera_preset: str | None = None, progress: bool = True) -> dict:
     """``trials`` seeded trials; writes ``report.json`` (``trials``, ``success_rate``,
     ``wrong_commit_rate``, ``median_time_to_commit_s``, per-trial rows) and
     ``time-to-commit-cdf.png`` to ``out``; returns the report."""
@@ -105,9 +105,10 @@ def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 5
         kidnap_to = None
         if kidnap:
             far = random_poses(db.occupancy, 200, rng)
-            far = far[np.hypot(*(far[:, :2] - start[:2]).T) >= KIDNAP_M]
+            far = far[np.hypot(*(far[:, :2] - start[:2]).T) >= kidnap_m]
             if not len(far):
-                raise ValueError(f"the map has no drivable pose {KIDNAP_M} m from {start[:2]}")
+                raise ValueError(f"the map has no drivable pose {kidnap_m:g} m from ({start[0]:.2f}, {start[1]:.2f}); "
+                                 f"a smaller map needs a shorter kidnapping (--kidnap-m)")
             kidnap_to = far[0]
         robot = AcceleratedRobot(config, db, start=tuple(start), seed=seed + number, service=service, camera=camera,
                                  known_start=kidnap, robot_id=f"relocalize-{number}")
@@ -128,7 +129,7 @@ def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 5
         "experiment": "recovery from a kidnapping" if kidnap else "global localization from an unknown start",
         "map_id": db.map_id, "map": str(db.path), "grid_m": db.grid_m, "templates": db.template_count,
         "device": device, "camera_preset": camera_preset or "realistic", "seconds": seconds, "seed": seed,
-        "right_place_m": RIGHT_PLACE_M, "right_place_deg": math.degrees(RIGHT_PLACE_RAD),
+        "kidnap_m": kidnap_m if kidnap else None, "right_place_m": RIGHT_PLACE_M, "right_place_deg": math.degrees(RIGHT_PLACE_RAD),
         "config": {"relocalize": vars(config.relocalize)},
         "trials": len(rows),
         "success_rate": float(np.mean([r["right"] for r in rows])),

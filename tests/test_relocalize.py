@@ -126,3 +126,23 @@ def test_the_top_k_places_hold_the_right_one_where_brute_force_does(small_floor)
     assert len(kept) >= 0.95 * len(ranked), (kept, ranked)
     for b, r in zip(bound, brute):  # the same best place, and at most 8 distinct ones
         assert (b.best.template, b.best.column) == (r.best.template, r.best.column) and len(b.hypotheses) <= 8
+
+
+def test_kidnapped_robots_are_carried_far_and_a_too_far_kidnapping_is_a_clear_error(small_floor, tmp_path):
+    import math
+
+    out = tmp_path / "kidnap"
+    done = subprocess.run([sys.executable, "-m", "fleet.cli", "-c", "test-small", "relocalize-eval", "--kidnap",
+                           "--map", str(small_floor.path), "--trials", "2", "--seconds", "20", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["experiment"] == "recovery from a kidnapping" and report["kidnap_m"] == 10.0
+    for row in report["rows"]:
+        (x0, y0, _), (x1, y1, _) = row["start"], row["kidnapped_to"]
+        assert math.hypot(x1 - x0, y1 - y0) >= 10.0
+        assert row["requests"] > 0  # it tracked, then searched or kept asking
+    far = subprocess.run([sys.executable, "-m", "fleet.cli", "relocalize-eval", "--kidnap", "--kidnap-m", "500",
+                          "--map", str(small_floor.path), "--trials", "1", "--out", str(tmp_path / "far")],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert far.returncode != 0 and "no drivable pose 500 m" in far.stderr and "--kidnap-m" in far.stderr
