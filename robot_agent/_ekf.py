@@ -91,6 +91,18 @@ class EkfDiagnostics:
         return {"gate": self.rejected_gate, "too_old": self.rejected_too_old, "p_right": self.rejected_unsure}
 
 
+def fix_noise(config: EkfConfig, covariance=None) -> np.ndarray:
+    """(3, 3) measurement noise R of a VGM fix: Table IV's fixed noise, widened by the reply's
+    ``covariance`` (3, 3, or None) where it is wider, with ``use_reply_covariance`` (:func:`noise_at_least`)."""
+    noise = np.diag([config.vgm_xy_std_m**2, config.vgm_xy_std_m**2, config.vgm_yaw_std_rad**2])
+    if covariance is not None and config.use_reply_covariance:
+        covariance = np.asarray(covariance, np.float64)
+        if covariance.shape == (3, 3) and np.all(np.isfinite(covariance)) and \
+                np.all(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)) > 0):
+            noise = noise_at_least(0.5 * (covariance + covariance.T), noise)
+    return noise
+
+
 def noise_at_least(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
     """The smallest (3, 3) matrix that is at least both ``covariance`` and ``floor`` along every direction
     of the ``floor``'s metric: ``F^1/2 max(I, F^-1/2 C F^-1/2) F^1/2`` (eigenvalues clipped at 1).
@@ -322,12 +334,7 @@ class DelayedEkf:
         if pose.shape != (3,) or not np.all(np.isfinite(pose)) or not math.isfinite(capture_time_s):
             raise ValueError(f"fix must be 3 finite numbers with a finite time, got {pose} at {capture_time_s}")
         c = self.config
-        noise = np.diag([c.vgm_xy_std_m**2, c.vgm_xy_std_m**2, c.vgm_yaw_std_rad**2])
-        if covariance is not None and c.use_reply_covariance:
-            covariance = np.asarray(covariance, np.float64)
-            if covariance.shape == (3, 3) and np.all(np.isfinite(covariance)) and \
-                    np.all(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)) > 0):
-                noise = noise_at_least(0.5 * (covariance + covariance.T), noise)
+        noise = fix_noise(c, covariance)
         slot = self._slot(capture_time_s)
         if slot is None:
             self.diagnostics.rejected_too_old += 1

@@ -28,15 +28,12 @@ from fleet.config import EkfConfig, RelocalizeConfig
 from fleet.mapdb import Occupancy
 from fleet.query import SearchWindow
 
-from ._ekf import noise_at_least
+from ._ekf import fix_noise
+from ._ekf import wrap_angle as wrap
 
 LIKELIHOOD_RANGE = (1e-3, 1e3)  # one reply moves a place's odds by at most this much
 EMPTY_WINDOW_LIKELIHOOD = 0.05  # no template near the place: the map says nobody stands there
 MERGE_M, MERGE_RAD = 0.5, math.radians(20.0)  # a new place this near an old one is the same
-
-
-def wrap(angle):
-    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
 
 
 def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -44,6 +41,15 @@ def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
     return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap(b[2] - a[2]))])
+
+
+def moved_pose(pose: np.ndarray, twist, dt: float) -> np.ndarray:
+    """(3,) ``pose`` after the body ``twist`` (vx, vy, omega) for ``dt`` (one Euler step, yaw wrapped)."""
+    vx, vy, omega = (float(v) for v in twist)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    moved = pose + np.array([vx * c - vy * s, vx * s + vy * c, omega]) * dt
+    moved[2] = float(wrap(moved[2]))
+    return moved
 
 
 def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -155,16 +161,14 @@ class Places:
         grows with the odometry noise of Table IV; places off drivable space die."""
         if dt <= 0:
             return
-        vx, vy, omega = (float(v) for v in twist)
-        c, s = math.cos(self.odometry[2]), math.sin(self.odometry[2])
-        self.odometry = self.odometry + np.array([vx * c - vy * s, vx * s + vy * c, omega]) * dt
+        self.odometry = moved_pose(self.odometry, twist, dt)
         if not self.places:
             return
+        vx, vy, omega = (float(v) for v in twist)
         q = (self.ekf.odometry_velocity_std * 0.1) ** 2 * dt  # the odometry's drift per second, not its jitter
         for p in self.places:
-            c, s = math.cos(p.pose[2]), math.sin(p.pose[2])
-            p.pose = p.pose + np.array([vx * c - vy * s, vx * s + vy * c, omega]) * dt
-            p.pose[2] = float(wrap(p.pose[2]))
+            c, s = math.cos(p.pose[2]), math.sin(p.pose[2])  # the Jacobian's, before the move
+            p.pose = moved_pose(p.pose, twist, dt)
             jacobian = np.array([[1, 0, (-vx * s - vy * c) * dt], [0, 1, (vx * c - vy * s) * dt], [0, 0, 1]])
             speed = math.hypot(vx, vy) + abs(omega)
             p.covariance = jacobian @ p.covariance @ jacobian.T + np.eye(3) * q * min(speed, 1.0)
@@ -211,12 +215,7 @@ class Places:
 
     def _correct(self, place: Place, captured: np.ndarray, fix: np.ndarray, covariance) -> None:
         """A Kalman update of the place's pose at the capture, carried to now by the motion since."""
-        e = self.ekf
-        noise = np.diag([e.vgm_xy_std_m**2, e.vgm_xy_std_m**2, e.vgm_yaw_std_rad**2])
-        if covariance is not None and e.use_reply_covariance:
-            covariance = np.asarray(covariance, np.float64)
-            if covariance.shape == (3, 3) and np.all(np.linalg.eigvalsh(0.5 * (covariance + covariance.T)) > 0):
-                noise = noise_at_least(0.5 * (covariance + covariance.T), noise)
+        noise = fix_noise(self.ekf, covariance)
         since = relative_pose(captured, place.pose)
         residual = fix - captured
         residual[2] = float(wrap(residual[2]))
