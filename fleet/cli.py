@@ -449,7 +449,8 @@ def cmd_loadtest(args: argparse.Namespace) -> int:
     return main(args.map, robots=args.robots, rate_hz=args.rate, duration_s=args.duration, workers=args.workers,
                 device=args.device, out=args.out, connect=connect, fleet=args.fleet, frames=args.frames,
                 deadline_s=args.deadline_ms / 1e3, global_search=args.global_search, schedulers=args.schedulers,
-                generators=args.generators)
+                generators=args.generators, hostile=args.hostile, hostile_rate_hz=args.hostile_rate,
+                frames_file=args.frames_file, save_frames_to=args.save_frames)
 
 
 def _waypoint(text: str) -> tuple[str, tuple[float, float]]:
@@ -773,7 +774,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     load = commands.add_parser("loadtest", help="N robots at 1 Hz through the scheduler: latency, losses",
                                description="Replay rendered frames from N robots at a rate through a scheduler and "
-                                           "workers; exits 1 if any request got no reply.")
+                                           "workers; exits 1 if any request got no reply. SIGINT/SIGTERM end the "
+                                           "load early with a report of what was sent (exit 130/143).")
     load.add_argument("--map", type=Path, required=True, help="map folder")
     load.add_argument("--robots", type=int, default=100, help="robots (default 100)")
     load.add_argument("--rate", type=float, default=1.0, help="requests per second per robot (default 1)")
@@ -786,6 +788,13 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument("--frames", type=int, default=64, help="distinct frames rendered and replayed (default 64)")
     load.add_argument("--deadline-ms", type=float, default=1000.0, help="each request's deadline (default 1000)")
     load.add_argument("--global-search", action="store_true", help="global requests instead of narrowed ones")
+    load.add_argument("--hostile", type=int, default=0,
+                      help="of the robots, how many send only hostile messages (vgm fuzz's mutations; default 0)")
+    load.add_argument("--hostile-rate", type=float, default=50.0,
+                      help="messages per second per hostile robot (default 50)")
+    load.add_argument("--save-frames", type=Path, help="also write the rendered frames' edge sets to this .npz")
+    load.add_argument("--frames-file", type=Path,
+                      help="replay the edge sets of --save-frames instead of rendering (where OpenCV is not)")
     load.add_argument("--out", type=Path, default=Path("out/loadtest"), help="results folder (default out/loadtest)")
     fleet_options(load, connect_help="use the scheduler at this endpoint instead of starting one with workers")
     load.set_defaults(func=cmd_loadtest, fleet="loadtest")
@@ -793,7 +802,8 @@ def build_parser() -> argparse.ArgumentParser:
     soak = commands.add_parser("soak", help="the system under load while workers and schedulers are killed",
                                description="Router, 2 schedulers, 2 workers and simulated robots; kill -9 a worker "
                                            "every S seconds and a scheduler once; exits 1 if a request got no "
-                                           "answer or a process crashed.")
+                                           "answer or a process crashed. SIGINT/SIGTERM end it early with a "
+                                           "report of the seconds simulated (exit 130/143).")
     soak.add_argument("--map", type=Path, required=True, help="map folder the workers load (its model renders)")
     soak.add_argument("--robots", type=int, default=20, help="simulated robots (default 20)")
     soak.add_argument("--duration", type=float, default=120.0, help="seconds (default 120)")

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 from fleet import net, wire
+
+log = logging.getLogger(__name__)
 
 
 # How long past its deadline a request's answer is still waited for: the service's own
@@ -64,6 +67,21 @@ class SchedulerDirectory:
         self._subscriber.undeclare()
 
 
+def read_reply(data: bytes, request: wire.LocalizeRequest | None, source: str = "") -> wire.LocalizeReply:
+    """The reply in ``data``, or a ``bad_reply`` one saying why it cannot be used: unreadable, or
+    the answer to another request than ``request`` (when the reply echoes one). Never raises."""
+    try:
+        reply = wire.decode_reply(data)
+    except Exception as error:  # WireError; anything else would be a decoder bug, and must not stop the robot
+        log.warning("unreadable reply from %s: %s", source or "the service", error)
+        return wire.error_reply("bad_reply", f"unreadable reply: {error}"[: wire.MAX_REASON_CHARS], request)
+    if request is not None and reply.robot_id and (reply.robot_id, reply.seq) != (request.robot_id, request.seq):
+        log.warning("reply from %s is for %s #%d, not %s #%d", source or "the service", reply.robot_id, reply.seq,
+                    request.robot_id, request.seq)
+        return wire.error_reply("bad_reply", f"the reply answers {reply.robot_id} #{reply.seq}", request)
+    return reply
+
+
 class LocalizationClient:
     """Sends localize requests to the scheduler of ``fleet`` and waits for the reply.
 
@@ -111,7 +129,10 @@ class LocalizationClient:
         waited for until then instead), and the answer is waited for :data:`REPLY_MARGIN_S`
         longer, so that the service's own ``deadline_exceeded`` arrives.
         A get that ends without a reply while time is left (its scheduler went away) is sent
-        once more to the scheduler that serves the robot now.
+        once more to the scheduler that serves the robot now. A reply that cannot be read, or
+        that answers another request (its echoed robot or seq differ), is handed on as
+        ``bad_reply`` with the reason, and logged; ``on_reply`` raising is logged, never passed
+        into Zenoh.
         """
         import zenoh
 
@@ -130,10 +151,7 @@ class LocalizationClient:
 
             def on_sample(reply) -> None:
                 if reply.ok is not None and not got:
-                    try:
-                        got.append(wire.decode_reply(reply.ok.payload.to_bytes()))
-                    except wire.WireError as error:
-                        got.append(wire.LocalizeReply("bad_request", reason=f"unreadable reply: {error}"))
+                    got.append(read_reply(reply.ok.payload.to_bytes(), echo, key))
 
             def on_done() -> None:
                 left = ends - time.perf_counter()
@@ -145,7 +163,10 @@ class LocalizationClient:
                     return
                 answer = got[0] if got else wire.error_reply("no_reply", f"no reply within {timeout_s:g} s", echo)
                 answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3
-                on_reply(answer)
+                try:
+                    on_reply(answer)
+                except Exception:
+                    log.exception("robot %s: the reply handler failed on a %s reply", self.robot_id, answer.status)
 
             self.session.get(key, payload=payload, handler=zenoh.handlers.Callback(on_sample, on_done, indirect=False),
                              timeout=max(ends - time.perf_counter(), 0.001))

@@ -88,7 +88,7 @@ class SearchWindow:
         half = self.m_theta * width / TWO_PI
         if 2 * half + 1 >= width:
             return 0, width
-        centre = -self.yaw * width / TWO_PI
+        centre = -(self.yaw % TWO_PI) * width / TWO_PI  # wrapped first: any finite yaw has a column
         first = math.ceil(centre - half - 1e-9)
         last = math.floor(centre + half + 1e-9)
         return first % width, last - first + 1

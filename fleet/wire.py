@@ -62,6 +62,15 @@ agent's EKF), ``pose`` (``{"x", "y", "yaw"}``), ``covariance`` (9 floats as in t
 ``null``). No arrays.
 A stream message that breaks these rules is logged and dropped by its receiver; nothing answers it.
 
+Every field is typed and bounded, and every decoder returns a message or raises
+:class:`WireError` for any bytes at all. The header's JSON nests at most
+:data:`MAX_JSON_DEPTH` levels and holds no key twice; integers fit int64 and times are not
+negative; numbers are finite and physical: coordinates within :data:`MAX_COORDINATE_M`, angles
+within :data:`MAX_ANGLE_RAD` (a receiver wraps them), speeds within :data:`MAX_SPEED_M_S` and
+:data:`MAX_TURN_RAD_S`; a covariance is symmetric and positive semi-definite. Arrays are
+little-endian integers or floats, at most :data:`MAX_ARRAY_DIMS`-D, inside the payload and not
+overlapping. Unknown header fields are ignored (a newer sender may add some).
+
 A frame that breaks any rule here raises :class:`WireError`, whose message is the
 ``reason`` of the ``bad_request`` reply that answers it.
 """
@@ -87,8 +96,24 @@ PREFIX = struct.Struct("<4sHHI")
 
 MAX_MESSAGE_BYTES = 1 << 20  # a full 320 x 240 edge image is 0.3 MB
 MAX_HEADER_BYTES = 64 << 10
+MAX_JSON_DEPTH = 8  # the deepest real header nests 3 (request: arrays -> rows -> shape)
 MAX_EDGES = 200_000
 MAX_TOP_K = 32
+MAX_FRAME_SIDE = 8192
+MAX_HYPOTHESES = 2 * MAX_TOP_K  # a sharded reply ranks several shards' places together
+MAX_ARRAYS = 8
+MAX_ARRAY_DIMS = 4
+MAX_TIMINGS = 32
+# Physically meaningful ranges: a building is well within 100 km, a real pose's yaw within a few
+# turns (the receiver wraps it), a ground robot under 100 m/s. Beyond them a number is a fault
+# or an attack, and refusing it here keeps every later float operation finite.
+MAX_COORDINATE_M = 1e5
+MAX_ANGLE_RAD = 100.0
+MAX_SPEED_M_S = 100.0
+MAX_TURN_RAD_S = 100.0
+MAX_REASON_CHARS = 1000
+MAX_WORKER_ID_CHARS = 200  # a sharded reply names every worker that answered, joined by "+"
+INT64_LIMIT = 1 << 63  # integers in [-2**63, 2**63): what every other language's int64 holds
 
 STATUSES = (
     "ok",
@@ -101,11 +126,16 @@ STATUSES = (
     "no_worker",
     "unknown_map",
     "deadline_exceeded",
-    "worker_failed",
+    "worker_failed",  # the worker holding the request went away (died or never answered)
+    "internal_error",  # the service failed on this one request (a bug); its log has the details
     "no_reply",  # never sent: what a client reports when nothing came back (the request was lost)
+    "bad_reply",  # never sent: what a client reports when the reply could not be read
 )
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_WORKER_IDS = re.compile(r"^[A-Za-z0-9_.\-+?]{1,200}$")
+_DTYPE = re.compile(r"^(\|[iu]1|<[iuf][248])$")
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 def is_valid_name(text: str) -> bool:
@@ -188,6 +218,8 @@ def _frame(kind: int, header: dict, arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def _unframe(data: bytes | bytearray | memoryview, kind: int) -> tuple[dict, dict[str, np.ndarray]]:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"a message is bytes, got {type(data).__name__}")
     data = bytes(data)
     if len(data) > MAX_MESSAGE_BYTES:
         raise WireError(f"message of {len(data)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
@@ -202,73 +234,197 @@ def _unframe(data: bytes | bytearray | memoryview, kind: int) -> tuple[dict, dic
         raise WireError(f"message kind {got_kind}, expected {kind}")
     if header_len > MAX_HEADER_BYTES or PREFIX.size + header_len > len(data):
         raise WireError(f"header length {header_len} does not fit the {len(data)}-byte message")
-    try:
-        header = json.loads(data[PREFIX.size : PREFIX.size + header_len].decode("utf-8"),
-                            parse_constant=_reject_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise WireError(f"header is not JSON: {error}") from None
-    if not isinstance(header, dict):
-        raise WireError("header is not a JSON object")
+    header = _parse_header(data[PREFIX.size : PREFIX.size + header_len])
     payload = memoryview(data)[PREFIX.size + header_len :]
-    arrays = {}
     described = header.pop("arrays", {})
     if not isinstance(described, dict):
         raise WireError("header 'arrays' is not an object")
+    if len(described) > MAX_ARRAYS:
+        raise WireError(f"{len(described)} arrays is over the {MAX_ARRAYS} limit")
+    arrays, spans = {}, []
     for name, spec in described.items():
-        try:
-            dtype = np.dtype(spec["dtype"])
-            shape = tuple(int(s) for s in spec["shape"])
-            offset = int(spec["offset"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise WireError(f"array {name!r} is badly described: {error}") from None
-        if dtype.byteorder == ">" or dtype.kind not in "iuf" or any(s < 0 for s in shape) or offset < 0:
-            raise WireError(f"array {name!r}: unsupported dtype {spec['dtype']!r}, shape {shape} or offset {offset}")
-        nbytes = dtype.itemsize * math.prod(shape)
+        dtype, shape, offset = _array_spec(name, spec)
+        count = math.prod(shape)
+        nbytes = dtype.itemsize * count
         if offset + nbytes > len(payload):
             raise WireError(f"array {name!r} needs bytes {offset}..{offset + nbytes}; the payload has {len(payload)}")
-        arrays[name] = np.frombuffer(payload, dtype, math.prod(shape), offset).reshape(shape)
+        if nbytes:
+            spans.append((offset, offset + nbytes, name))
+        arrays[name] = np.frombuffer(payload, dtype, count, offset).reshape(shape)
+    spans.sort()
+    for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
+        if start < end:
+            raise WireError(f"arrays {first!r} and {second!r} overlap in the payload")
     return header, arrays
+
+
+def _parse_header(text: bytes) -> dict:
+    """The header's JSON object, checked for depth, duplicate keys and number ranges before use."""
+    # Python's parser recurses per level: 60 KB of "[[[[" would raise RecursionError. Count the
+    # nesting first, with strings blanked out (brackets inside them do not nest).
+    if text.count(b"[") + text.count(b"{") > MAX_JSON_DEPTH:
+        levels = np.frombuffer(_JSON_STRING.sub(b'""', text), np.uint8)
+        steps = np.isin(levels, (ord("["), ord("{"))).astype(np.int32) - np.isin(levels, (ord("]"), ord("}")))
+        if steps.size and int(np.cumsum(steps).max()) > MAX_JSON_DEPTH:
+            raise WireError(f"header nests deeper than {MAX_JSON_DEPTH} levels")
+    try:
+        header = json.loads(text.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int,
+                            parse_float=_parse_float, object_pairs_hook=_unique_keys)
+    except WireError:
+        raise
+    except (ValueError, RecursionError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise WireError(f"header is not JSON: {str(error)[:200]}") from None
+    if not isinstance(header, dict):
+        raise WireError("header is not a JSON object")
+    return header
 
 
 def _reject_constant(name: str):
     raise WireError(f"header holds {name}: numbers must be finite")
 
 
+def _parse_int(text: str) -> int:
+    if len(text) > 20:  # also spares int() the quadratic work of a 5000-digit literal
+        raise WireError(f"integer {text[:24]}... does not fit 64 bits")
+    value = int(text)
+    if not -INT64_LIMIT <= value < INT64_LIMIT:
+        raise WireError(f"integer {text} does not fit 64 bits")
+    return value
+
+
+def _parse_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise WireError(f"number {text[:40]} overflows a double")
+    return value
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    header = dict(pairs)
+    if len(header) != len(pairs):
+        seen: set[str] = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise WireError(f"key {twice[:40]!r} appears twice in one object")
+    return header
+
+
+def _array_spec(name: str, spec) -> tuple[np.dtype, tuple[int, ...], int]:
+    if not isinstance(spec, dict):
+        raise WireError(f"array {name[:40]!r} is badly described: not an object")
+    dtype, shape, offset = spec.get("dtype"), spec.get("shape"), spec.get("offset")
+    if not isinstance(dtype, str) or not _DTYPE.match(dtype):
+        raise WireError(f"array {name[:40]!r}: dtype must be little-endian integers or floats "
+                        f"(e.g. '<i2', '|u1', '<f4'), got {str(dtype)[:40]!r}")
+    # No dimension can be longer than a message has bytes (a (0, 2**62, 2**62) array holds no
+    # bytes, yet numpy cannot make it).
+    if (not isinstance(shape, list) or len(shape) > MAX_ARRAY_DIMS
+            or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_MESSAGE_BYTES for s in shape)):
+        raise WireError(f"array {name[:40]!r}: shape must be a list of at most {MAX_ARRAY_DIMS} "
+                        f"integers in 0..{MAX_MESSAGE_BYTES}, got {str(shape)[:60]}")
+    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
+        raise WireError(f"array {name[:40]!r}: offset must be a non-negative integer, got {str(offset)[:40]}")
+    return np.dtype(dtype), tuple(shape), offset
+
+
 # --- field checks --------------------------------------------------------------------------------
 
 
-def _field(header: dict, name: str, kind, *, required: bool = True, default=None):
-    if name not in header or header[name] is None:
-        if required:
-            raise WireError(f"field {name!r} is missing")
+def _present(obj: dict, name: str, required: bool) -> bool:
+    if name in obj and obj[name] is not None:
+        return True
+    if required:
+        raise WireError(f"field {name!r} is missing")
+    return False
+
+
+def _number(obj: dict, name: str, *, low: float, high: float, required: bool = True, default=None,
+            where: str = "") -> float | None:
+    """A finite number in [low, high]."""
+    if not _present(obj, name, required):
         return default
-    value = header[name]
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise WireError(f"field {name!r} must be a number, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise WireError(f"field {name!r} must be finite, got {value}")
-        return float(value)
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise WireError(f"field {name!r} must be an integer, got {type(value).__name__}")
-        return value
-    if not isinstance(value, kind):
-        raise WireError(f"field {name!r} must be {kind.__name__}, got {type(value).__name__}")
+    value = obj[name]
+    label = f"{where}.{name}" if where else name
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise WireError(f"field {label!r} must be a number, got {type(value).__name__}")
+    if not low <= value <= high:  # also False for NaN
+        raise WireError(f"field {label!r} must be in [{low:g}, {high:g}], got {value:g}")
+    return float(value)
+
+
+def _integer(obj: dict, name: str, *, low: int = 0, high: int = INT64_LIMIT - 1, required: bool = True,
+             default=None) -> int | None:
+    if not _present(obj, name, required):
+        return default
+    value = obj[name]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise WireError(f"field {name!r} must be an integer, got {type(value).__name__}")
+    if not low <= value <= high:
+        raise WireError(f"field {name!r} must be in {low}..{high}, got {value}")
+    return value
+
+
+def _text(obj: dict, name: str, *, max_chars: int, required: bool = True, default=None) -> str | None:
+    if not _present(obj, name, required):
+        return default
+    value = obj[name]
+    if not isinstance(value, str):
+        raise WireError(f"field {name!r} must be a string, got {type(value).__name__}")
+    if len(value) > max_chars:
+        raise WireError(f"field {name!r} is {len(value)} characters, over {max_chars}")
+    return value
+
+
+def _object(obj: dict, name: str, *, required: bool = True) -> dict | None:
+    if not _present(obj, name, required):
+        return None
+    if not isinstance(obj[name], dict):
+        raise WireError(f"field {name!r} must be an object, got {type(obj[name]).__name__}")
+    return obj[name]
+
+
+def _list(obj: dict, name: str, *, max_items: int, required: bool = True) -> list | None:
+    if not _present(obj, name, required):
+        return None
+    value = obj[name]
+    if not isinstance(value, list):
+        raise WireError(f"field {name!r} must be a list, got {type(value).__name__}")
+    if len(value) > max_items:
+        raise WireError(f"field {name!r} holds {len(value)} items, over {max_items}")
     return value
 
 
 def _name(header: dict, name: str) -> str:
-    value = _field(header, name, str)
+    value = _text(header, name, max_chars=64)
     if not is_valid_name(value):
         raise WireError(f"field {name!r} must be 1-64 characters of A-Z a-z 0-9 _ . -, got {value[:80]!r}")
     return value
 
 
-def _floats(obj: dict, names: tuple[str, ...], where: str) -> dict[str, float]:
+def _pose(obj: dict, where: str) -> tuple[float, float, float]:
+    """``{"x", "y", "yaw"}``: a position on the map and a heading."""
     if not isinstance(obj, dict):
         raise WireError(f"field {where!r} must be an object")
-    return {n: _field(obj, n, float) for n in names}
+    x = _number(obj, "x", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
+    y = _number(obj, "y", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
+    return x, y, _number(obj, "yaw", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, where=where)
+
+
+def _covariance(header: dict) -> np.ndarray | None:
+    """9 numbers: a symmetric positive semi-definite 3 x 3 matrix over x, y, yaw, or None."""
+    values = _list(header, "covariance", max_items=9, required=False)
+    if values is None:
+        return None
+    if len(values) != 9 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
+        raise WireError(f"field 'covariance' must hold 9 numbers, got {str(values)[:80]}")
+    matrix = np.array(values, np.float64).reshape(3, 3)
+    scale = float(np.abs(matrix).max())
+    if not scale < 1e12:
+        raise WireError(f"field 'covariance' holds {scale:g}: no fix is that uncertain")
+    if not np.allclose(matrix, matrix.T, rtol=1e-6, atol=1e-12):
+        raise WireError("field 'covariance' is not symmetric")
+    if float(np.linalg.eigvalsh(matrix).min()) < -1e-9 * max(scale, 1e-12):
+        raise WireError("field 'covariance' is not positive semi-definite")
+    return matrix
 
 
 # --- requests ------------------------------------------------------------------------------------
@@ -295,12 +451,56 @@ def encode_request(request: LocalizeRequest) -> bytes:
         raise WireError(f"request cannot be encoded: {error}") from None
 
 
+def _camera(header: dict) -> dict[str, Any]:
+    """The request's camera intrinsics, each field typed and bounded."""
+    camera = _object(header, "camera", required=False)
+    if camera is None:
+        return {}
+    if len(camera) > 16:
+        raise WireError(f"field 'camera' holds {len(camera)} fields, over 16")
+    for key in ("id", "model"):
+        _text(camera, key, max_chars=64, required=False)
+    for key in ("width", "height"):
+        _integer(camera, key, low=1, high=MAX_FRAME_SIDE, required=False)
+    for key in ("fx", "fy"):
+        _number(camera, key, low=1e-6, high=1e6, required=False, where="camera")
+    _list(camera, "distortion", max_items=14, required=False)
+    for key, value in camera.items():
+        if key in ("id", "model", "width", "height", "fx", "fy"):
+            continue
+        values = value if isinstance(value, list) else [value]
+        if len(values) > 14 or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= 1e6
+                                   for v in values):
+            raise WireError(f"camera field {key[:40]!r} must be at most 14 numbers within 1e6, got {str(value)[:80]}")
+    return camera
+
+
+def _window(header: dict) -> SearchWindow | None:
+    window = _object(header, "window", required=False)
+    if window is None:
+        return None
+    x, y, yaw = _pose(window, "window")
+    m_d = _number(window, "m_d", low=0.0, high=MAX_COORDINATE_M, where="window")
+    m_theta = _number(window, "m_theta", low=0.0, high=MAX_ANGLE_RAD, where="window")
+    return SearchWindow(x, y, yaw, m_d, m_theta)
+
+
+def _request_fields(header: dict) -> dict[str, Any]:
+    """Every header field of a request, checked: the keyword arguments of :class:`LocalizeRequest`."""
+    return dict(
+        robot_id=_name(header, "robot_id"), map_id=_name(header, "map_id"), seq=_integer(header, "seq"),
+        capture_time_ns=_integer(header, "capture_time_ns"),
+        deadline_ns=_integer(header, "deadline_ns", required=False, default=0),
+        edge_fraction=_number(header, "edge_fraction", low=0.0, high=1.0), camera=_camera(header),
+        yaw_offset_rad=_number(header, "yaw_offset_rad", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, required=False,
+                               default=0.0),
+        window=_window(header), top_k=_integer(header, "top_k", low=1, high=MAX_TOP_K, required=False, default=5))
+
+
 def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
     """The request in ``data``; :class:`WireError` with the reason when it breaks the protocol."""
     header, arrays = _unframe(data, KIND_REQUEST)
-    seq = _field(header, "seq", int)
-    if seq < 0:
-        raise WireError(f"field 'seq' must not be negative, got {seq}")
+    fields = _request_fields(header)
     for name in ("rows", "offsets"):
         if name not in arrays:
             raise WireError(f"array {name!r} is missing")
@@ -320,54 +520,61 @@ def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
                             f"{orientation.dtype.str} {orientation.shape}")
         if orientation.size and int(orientation.max()) > ANY_ORIENTATION:
             raise WireError(f"array 'orientation' holds {int(orientation.max())}; values are 0, 1 or 2")
-    camera = _field(header, "camera", dict, required=False, default={})
-    for key, value in camera.items():
-        if key in ("id", "model"):
-            continue
-        values = value if isinstance(value, list) else [value]
-        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values):
-            raise WireError(f"camera field {key!r} must be finite numbers, got {value!r}")
-    window = _field(header, "window", dict, required=False)
-    if window is not None:
-        w = _floats(window, ("x", "y", "yaw", "m_d", "m_theta"), "window")
-        if w["m_d"] < 0 or w["m_theta"] < 0:
-            raise WireError(f"window m_d and m_theta must not be negative, got {w['m_d']}, {w['m_theta']}")
-        window = SearchWindow(**w)
-    edge_fraction = _field(header, "edge_fraction", float)
-    if not 0.0 <= edge_fraction <= 1.0:
-        raise WireError(f"field 'edge_fraction' must be in [0, 1], got {edge_fraction}")
-    top_k = _field(header, "top_k", int, required=False, default=5)
-    if not 1 <= top_k <= MAX_TOP_K:
-        raise WireError(f"field 'top_k' must be in 1..{MAX_TOP_K}, got {top_k}")
-    return LocalizeRequest(
-        robot_id=_name(header, "robot_id"), map_id=_name(header, "map_id"), seq=seq,
-        capture_time_ns=_field(header, "capture_time_ns", int), rows=rows, offsets=offsets,
-        edge_fraction=edge_fraction, camera=camera,
-        yaw_offset_rad=_field(header, "yaw_offset_rad", float, required=False, default=0.0),
-        window=window, deadline_ns=_field(header, "deadline_ns", int, required=False, default=0), top_k=top_k,
-        orientation=orientation,
-    )
+    return LocalizeRequest(**fields, rows=rows, offsets=offsets, orientation=orientation)
 
 
 def peek_request(data: bytes | bytearray | memoryview) -> dict:
-    """The request header without checking or copying the arrays: what the scheduler routes on.
+    """The request's header fields, checked, without checking or copying the arrays: what the
+    scheduler routes on (the keyword arguments of :class:`LocalizeRequest` but the arrays; the
+    window as a :class:`SearchWindow` or None), and ``edges``, the length of ``rows`` as described.
 
     Raises:
         WireError: the frame or header is malformed.
     """
-    header, _ = _unframe(data, KIND_REQUEST)
-    _name(header, "map_id")
-    return header
+    header, arrays = _unframe(data, KIND_REQUEST)
+    rows = arrays.get("rows")
+    return {**_request_fields(header), "edges": int(rows.shape[0]) if rows is not None and rows.ndim == 1 else 0}
+
+
+# --- forwarding ----------------------------------------------------------------------------------
+# A scheduler forwards a request's frame unchanged, with a Zenoh attachment of 8 bytes: the Unix
+# time in ns (int64, little-endian) after which it no longer waits for the worker's answer (its
+# attempt's end, earlier than the request's deadline when it keeps time for a retry). The worker
+# admits and drops work by it.
+
+_GIVE_UP = struct.Struct("<q")
+# Admission by expected wait, the same rule at the scheduler and the worker: a request is taken
+# when its expected wait and match fit in this share of the time its requester still waits; the
+# rest is for the replies' way back and the estimate's error. Every reply of a worker carries its
+# load in ``timings_ms`` (:data:`LOAD_TIMINGS`): the expected wait of a narrowed and of a global
+# request arriving now, and the planned matching time of 1,000 edges of each.
+ADMIT_SHARE = 0.8
+LOAD_TIMINGS = ("wait_narrowed", "wait_global", "narrowed_per_kedge", "global_per_kedge")
+
+
+def encode_give_up(give_up_ns: int) -> bytes:
+    """The attachment that tells a worker when its answer stops being waited for."""
+    return _GIVE_UP.pack(int(give_up_ns))
+
+
+def decode_give_up(data: bytes) -> int:
+    """The give-up time in ``data`` (Unix ns, > 0); :class:`WireError` if it is not one."""
+    if len(data) != _GIVE_UP.size:
+        raise WireError(f"a give-up attachment is {_GIVE_UP.size} bytes, got {len(data)}")
+    (value,) = _GIVE_UP.unpack(data)
+    if value <= 0:
+        raise WireError(f"a give-up time must be positive, got {value}")
+    return value
 
 
 # --- replies -------------------------------------------------------------------------------------
 
 
 def encode_reply(reply: LocalizeReply) -> bytes:
-    """The frame of ``reply``."""
+    """The frame of ``reply`` (a reason over :data:`MAX_REASON_CHARS` is cut to fit)."""
     header = {
-        "status": reply.status, "reason": reply.reason, "robot_id": reply.robot_id, "map_id": reply.map_id,
-        "seq": int(reply.seq), "capture_time_ns": int(reply.capture_time_ns),
+        "status": reply.status, "reason": reply.reason[:MAX_REASON_CHARS], "robot_id": reply.robot_id,
+        "map_id": reply.map_id, "seq": int(reply.seq), "capture_time_ns": int(reply.capture_time_ns),
         "pose": None if reply.pose is None else dict(zip(("x", "y", "yaw"), map(float, reply.pose))),
         "score": None if reply.score is None else float(reply.score),
         "covariance": None if reply.covariance is None else [float(v) for v in np.ravel(reply.covariance)],
@@ -382,6 +589,13 @@ def encode_reply(reply: LocalizeReply) -> bytes:
         raise WireError(f"reply cannot be encoded: {error}") from None
 
 
+def _status(header: dict) -> str:
+    status = _text(header, "status", max_chars=64)
+    if status not in STATUSES:
+        raise WireError(f"unknown status {status[:40]!r}")
+    return status
+
+
 def peek_reply_status(data: bytes | bytearray | memoryview) -> str:
     """The reply's status without checking the rest: what the scheduler counts.
 
@@ -389,18 +603,14 @@ def peek_reply_status(data: bytes | bytearray | memoryview) -> str:
         WireError: the frame is malformed or the status unknown.
     """
     header, _ = _unframe(data, KIND_REPLY)
-    status = _field(header, "status", str)
-    if status not in STATUSES:
-        raise WireError(f"unknown status {status!r}")
-    return status
+    return _status(header)
 
 
 def _hypothesis(obj) -> dict[str, float]:
-    hypothesis = _floats(obj, ("x", "y", "yaw", "score"), "hypotheses")
-    p_right = _field(obj, "p_right", float, required=False)
+    x, y, yaw = _pose(obj, "hypotheses")
+    hypothesis = {"x": x, "y": y, "yaw": yaw, "score": _number(obj, "score", low=0.0, high=1.0, where="hypotheses")}
+    p_right = _number(obj, "p_right", low=0.0, high=1.0, required=False, where="hypotheses")
     if p_right is not None:
-        if not 0.0 <= p_right <= 1.0:
-            raise WireError(f"a hypothesis's 'p_right' must be in [0, 1], got {p_right}")
         hypothesis["p_right"] = p_right
     return hypothesis
 
@@ -408,33 +618,33 @@ def _hypothesis(obj) -> dict[str, float]:
 def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
     """The reply in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_REPLY)
-    status = _field(header, "status", str)
-    if status not in STATUSES:
-        raise WireError(f"unknown status {status!r}")
-    pose = _field(header, "pose", dict, required=False)
+    status = _status(header)
+    pose = _object(header, "pose", required=False)
     if pose is not None:
-        p = _floats(pose, ("x", "y", "yaw"), "pose")
-        pose = (p["x"], p["y"], p["yaw"])
-    covariance = _field(header, "covariance", list, required=False)
-    if covariance is not None:
-        if len(covariance) != 9:
-            raise WireError(f"field 'covariance' must hold 9 numbers, got {len(covariance)}")
-        covariance = np.array(covariance, np.float64).reshape(3, 3)
-    hypotheses = tuple(_hypothesis(h) for h in _field(header, "hypotheses", list, required=False, default=[]))
-    timings = _field(header, "timings_ms", dict, required=False, default={})
-    p_right = _field(header, "p_right", float, required=False)
-    if p_right is not None and not 0.0 <= p_right <= 1.0:
-        raise WireError(f"field 'p_right' must be in [0, 1], got {p_right}")
+        pose = _pose(pose, "pose")
+    hypotheses = tuple(_hypothesis(h) for h in _list(header, "hypotheses", max_items=MAX_HYPOTHESES,
+                                                      required=False) or [])
+    timings = _object(header, "timings_ms", required=False) or {}
+    if len(timings) > MAX_TIMINGS:
+        raise WireError(f"field 'timings_ms' holds {len(timings)} entries, over {MAX_TIMINGS}")
+    worker_id = _text(header, "worker_id", max_chars=MAX_WORKER_ID_CHARS, required=False)
+    if worker_id is not None and not _WORKER_IDS.match(worker_id):
+        raise WireError(f"field 'worker_id' must be worker names joined by '+', got {worker_id[:80]!r}")
+    robot_id = _text(header, "robot_id", max_chars=64, required=False, default="")
+    map_id = _text(header, "map_id", max_chars=64, required=False, default="")
+    for name, value in (("robot_id", robot_id), ("map_id", map_id)):
+        if value and not is_valid_name(value):
+            raise WireError(f"field {name!r} must be empty or a valid name, got {value[:80]!r}")
     return LocalizeReply(
-        status=status, reason=_field(header, "reason", str, required=False, default=""),
-        robot_id=_field(header, "robot_id", str, required=False, default=""),
-        map_id=_field(header, "map_id", str, required=False, default=""),
-        seq=_field(header, "seq", int, required=False, default=0),
-        capture_time_ns=_field(header, "capture_time_ns", int, required=False, default=0),
-        pose=pose, score=_field(header, "score", float, required=False),
-        covariance=covariance, ambiguity=_field(header, "ambiguity", float, required=False), p_right=p_right,
-        hypotheses=hypotheses, worker_id=_field(header, "worker_id", str, required=False),
-        timings_ms={k: _field(timings, k, float) for k in timings},
+        status=status, reason=_text(header, "reason", max_chars=MAX_REASON_CHARS, required=False, default=""),
+        robot_id=robot_id, map_id=map_id, seq=_integer(header, "seq", required=False, default=0),
+        capture_time_ns=_integer(header, "capture_time_ns", required=False, default=0),
+        pose=pose, score=_number(header, "score", low=0.0, high=1.0, required=False),
+        covariance=_covariance(header),
+        ambiguity=_number(header, "ambiguity", low=0.0, high=1e6, required=False),
+        p_right=_number(header, "p_right", low=0.0, high=1.0, required=False),
+        hypotheses=hypotheses, worker_id=worker_id,
+        timings_ms={str(k)[:64]: _number(timings, k, low=-1e12, high=1e12, where="timings_ms") for k in timings},
     )
 
 
@@ -447,7 +657,6 @@ KIND_ODOMETRY = 4
 KIND_VELOCITY_COMMAND = 5
 KIND_POSE = 6
 FRAME_ENCODINGS = ("gray8", "jpeg")
-MAX_FRAME_SIDE = 8192
 
 
 @dataclass(frozen=True)
@@ -501,11 +710,8 @@ def _stamp_header(message) -> dict:
 
 
 def _stamp_fields(header: dict) -> dict:
-    seq = _field(header, "seq", int, required=False, default=0)
-    time_ns = _field(header, "time_ns", int)
-    if seq < 0 or time_ns < 0:
-        raise WireError(f"fields 'seq' and 'time_ns' must not be negative, got {seq}, {time_ns}")
-    return {"robot_id": _name(header, "robot_id"), "seq": seq, "time_ns": time_ns}
+    return {"robot_id": _name(header, "robot_id"), "seq": _integer(header, "seq", required=False, default=0),
+            "time_ns": _integer(header, "time_ns")}
 
 
 def _encode(kind: int, header: dict, arrays: dict[str, np.ndarray], what: str) -> bytes:
@@ -525,12 +731,11 @@ def encode_camera_frame(frame: CameraFrame) -> bytes:
 def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
     """The camera image in ``data``; :class:`WireError` when it breaks the protocol."""
     header, arrays = _unframe(data, KIND_CAMERA_FRAME)
-    encoding = _field(header, "encoding", str)
+    encoding = _text(header, "encoding", max_chars=16)
     if encoding not in FRAME_ENCODINGS:
         raise WireError(f"field 'encoding' must be one of {', '.join(FRAME_ENCODINGS)}, got {encoding[:40]!r}")
-    width, height = _field(header, "width", int), _field(header, "height", int)
-    if not (1 <= width <= MAX_FRAME_SIDE and 1 <= height <= MAX_FRAME_SIDE):
-        raise WireError(f"frame size {width} x {height} is outside 1..{MAX_FRAME_SIDE} px")
+    width = _integer(header, "width", low=1, high=MAX_FRAME_SIDE)
+    height = _integer(header, "height", low=1, high=MAX_FRAME_SIDE)
     image = arrays.get("image")
     if image is None:
         raise WireError("array 'image' is missing")
@@ -544,8 +749,10 @@ def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
 
 
 def _twist(header: dict) -> tuple[float, float, float]:
-    t = _floats(_field(header, "twist", dict), ("vx", "vy", "omega"), "twist")
-    return (t["vx"], t["vy"], t["omega"])
+    twist = _object(header, "twist")
+    speed = dict(low=-MAX_SPEED_M_S, high=MAX_SPEED_M_S, where="twist")
+    return (_number(twist, "vx", **speed), _number(twist, "vy", **speed),
+            _number(twist, "omega", low=-MAX_TURN_RAD_S, high=MAX_TURN_RAD_S, where="twist"))
 
 
 def _encode_twist(kind: int, message, what: str) -> bytes:
@@ -586,14 +793,8 @@ def encode_pose(pose: PoseStamped) -> bytes:
 def decode_pose(data: bytes | bytearray | memoryview) -> PoseStamped:
     """The stamped pose in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_POSE)
-    source = _field(header, "source", str)
+    source = _text(header, "source", max_chars=16)
     if source not in ("truth", "fused"):
         raise WireError(f"field 'source' must be 'truth' or 'fused', got {source[:40]!r}")
-    p = _floats(_field(header, "pose", dict), ("x", "y", "yaw"), "pose")
-    covariance = _field(header, "covariance", list, required=False)
-    if covariance is not None:
-        if len(covariance) != 9 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in covariance):
-            raise WireError("field 'covariance' must hold 9 numbers")
-        covariance = np.array(covariance, np.float64).reshape(3, 3)
-    return PoseStamped(**_stamp_fields(header), pose=(p["x"], p["y"], p["yaw"]), source=source,
-                       covariance=covariance)
+    return PoseStamped(**_stamp_fields(header), pose=_pose(_object(header, "pose"), "pose"), source=source,
+                       covariance=_covariance(header))

@@ -112,7 +112,8 @@ class Places:
         were added.
 
         The new places share ``null_weight`` of the belief that the truth is none of those
-        held (and "none" keeps the rest), in proportion to their ``p_right``.
+        held (and "none" keeps the rest), in proportion to their ``p_right``. A place off
+        drivable space (a stale estimate, or a reply that makes no sense on this map) is not added.
         """
         c = self.config
         motion = self.since(seq) if seq is not None else np.zeros(3)
@@ -124,8 +125,10 @@ class Places:
             covariance = np.diag([c.place_xy_std_m**2, c.place_xy_std_m**2, c.place_yaw_std_rad**2])
             new.append((pose, covariance, float(h.get("p_right") or 0.0)))
         added = []
-        for pose, covariance, p in new:
-            if len(self.places) + len(added) >= c.top_k + 1 or self._held(pose, added):
+        drivable = self.occupancy.code_at(np.array([pose[:2] for pose, _, _ in new]).reshape(-1, 2)) == \
+            Occupancy.DRIVABLE
+        for (pose, covariance, p), on_map in zip(new, drivable):
+            if not on_map or len(self.places) + len(added) >= c.top_k + 1 or self._held(pose, added):
                 continue
             added.append(Place(self.next_id, pose, covariance, p + 0.02))  # +: no place starts at zero
             self.next_id += 1

@@ -6,16 +6,27 @@ so workers that started first are seen too) and asked once for the maps they
 hold. A request is forwarded with a non-blocking ``get`` whose callbacks relay
 the worker's reply; the scheduler never waits on its queryable thread.
 
-For each request: ``bad_request`` if its header is malformed, ``rate_limited`` if
-its robot is over its share (a token bucket of ``robot_rate_hz`` with
-``robot_burst``, and at most ``robot_in_flight`` at once: a robot that floods
-cannot take the workers' queues from the others), ``no_worker`` if no
+For each request: ``rate_limited`` if the robot it came from (its key's last part)
+is over its share (a token bucket of ``robot_rate_hz`` with ``robot_burst``, and
+at most ``robot_in_flight`` at once: a robot that floods, with valid requests or
+with garbage, cannot take the workers' queues or the scheduler's time from the
+others), ``bad_request`` if its header is malformed (every field checked,
+:func:`fleet.wire.peek_request`), ``no_worker`` if no
 live worker holds its map, ``overloaded`` at once if every such worker already
 has ``worker_queue_bound`` requests in flight, else forwarded within its
-deadline. When the worker's answer does not come (it died, or timed out), the
-request is retried once on another worker if the deadline allows, and
-otherwise answered ``worker_failed`` or ``deadline_exceeded``. Every request gets
-exactly one reply.
+deadline. Admission is by expected wait: every reply of a worker carries its load
+(its queue as time to wait, and its matching time per edge), and a request the
+chosen worker would not match before the deadline is answered ``overloaded``
+here, within a millisecond. The forward carries the time the scheduler gives up
+on it (:func:`fleet.wire.encode_give_up`), and a worker that could not answer by
+then says ``overloaded`` at once too. When another worker could take the request, the first
+attempt keeps half the time left for a retry there: after an ``overloaded``
+answer, or no answer at all (the worker died, or hung). Without another worker the
+first attempt has all of it. Failing that the request is answered
+``overloaded``, ``deadline_exceeded`` (time ran out), or ``worker_failed`` (its
+worker went away). Every request gets exactly one reply: a handler never raises
+into Zenoh, and an unexpected error is answered ``internal_error`` and logged with
+the robot's id.
 
 Several schedulers may serve one fleet (each with its own ``scheduler_id``): each
 announces itself with a liveliness token and answers on its own key as well as the
@@ -52,6 +63,7 @@ class SchedulerConfig:
     listen: tuple[str, ...] = (net.DEFAULT_ENDPOINT,)
     connect: tuple[str, ...] = ()
     default_deadline_ms: float = 2000.0
+    max_deadline_ms: float = 60_000.0  # a deadline further ahead is held to this (a skewed clock, or an attack)
     attempt_timeout_ms: float | None = None  # the first worker's share of a deadline; default half of it
     worker_queue_bound: int = 64
     # Per robot; far above the paper's 1 Hz, so that only a misbehaving robot meets them.
@@ -62,7 +74,8 @@ class SchedulerConfig:
     scheduler_id: str = field(default_factory=lambda: default_scheduler_id())
 
     def __post_init__(self) -> None:
-        for name in ("default_deadline_ms", "worker_queue_bound", "robot_rate_hz", "robot_burst", "robot_in_flight"):
+        for name in ("default_deadline_ms", "max_deadline_ms", "worker_queue_bound", "robot_rate_hz", "robot_burst",
+                     "robot_in_flight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"scheduler {name} must be a positive number, got {value!r}")
@@ -88,6 +101,21 @@ class _WorkerState:
     served: int = 0
     failed: int = 0
     stats: dict = field(default_factory=dict)
+    load: dict = field(default_factory=dict)  # the load its latest reply carried (fleet.wire.LOAD_TIMINGS)
+    load_at: float = 0.0  # time.monotonic() of that reply
+    since: dict = field(default_factory=lambda: {"narrowed": 0, "global": 0})  # edges sent it since
+
+    def expected_s(self, kind: str, edges: int, now: float) -> float | None:
+        """Seconds a request of ``kind`` and ``edges`` would wait and match on this worker, from its
+        last reported load (which drains as time passes) and what was sent it since; None when that
+        report is over a second old."""
+        if not self.load or now - self.load_at > 1.0:
+            return None
+        per_edge = {k: self.load[f"{k}_per_kedge"] / 1e6 for k in ("narrowed", "global")}
+        ahead = self.since["narrowed"] * per_edge["narrowed"]
+        if kind == "global":
+            ahead += self.since["global"] * per_edge["global"]
+        return max(0.0, self.load[f"wait_{kind}"] / 1e3 - (now - self.load_at)) + ahead + edges * per_edge[kind]
 
 
 @dataclass
@@ -126,7 +154,8 @@ class Scheduler:
         self.workers: dict[str, _WorkerState] = {}
         self.lock = threading.Lock()
         self.counts = {"requests": 0, "ok": 0, "bad_request": 0, "no_worker": 0, "overloaded": 0, "rate_limited": 0,
-                       "retries": 0, "worker_failed": 0, "deadline_exceeded": 0, "other": 0}
+                       "retries": 0, "worker_failed": 0, "deadline_exceeded": 0, "internal_error": 0, "other": 0,
+                       "overloaded_early": 0}
         self.robots: dict[str, _RobotShare] = {}
         self.latencies_ms: deque[float] = deque(maxlen=5000)
         self.routing_us: deque[float] = deque(maxlen=5000)
@@ -155,15 +184,18 @@ class Scheduler:
     # --- discovery -------------------------------------------------------------------------------
 
     def _on_alive(self, sample) -> None:
-        worker_id = net.worker_of(sample.key_expr)
-        if str(sample.kind).endswith("DELETE"):
-            with self.lock:
-                self.workers.pop(worker_id, None)
-            log.info("worker %s left", worker_id)
-            return
-        # Ask for its maps off this thread: a get must not block a callback.
-        self.session.get(net.worker_key(self.config.fleet, worker_id, "info"),
-                         handler=self._info_handler(worker_id), timeout=5.0)
+        try:
+            worker_id = net.worker_of(sample.key_expr)
+            if str(sample.kind).endswith("DELETE"):
+                with self.lock:
+                    self.workers.pop(worker_id, None)
+                log.info("worker %s left", worker_id)
+                return
+            # Ask for its maps off this thread: a get must not block a callback.
+            self.session.get(net.worker_key(self.config.fleet, worker_id, "info"),
+                             handler=self._info_handler(worker_id), timeout=5.0)
+        except Exception:  # a closing session, a key that is not a worker's: nothing to route to
+            log.warning("liveliness sample %s not understood", sample.key_expr, exc_info=True)
 
     def _info_handler(self, worker_id: str):
         import zenoh
@@ -175,7 +207,7 @@ class Scheduler:
                 info = json.loads(reply.ok.payload.to_bytes())
                 maps = set(info["maps"])
                 shards = {m: (tuple(b) if b is not None else None) for m, b in info.get("shards", {}).items()}
-            except (ValueError, KeyError, TypeError):
+            except Exception:  # anything a broken or hostile worker sends
                 log.warning("worker %s sent unreadable info", worker_id)
                 return
             with self.lock:
@@ -188,42 +220,66 @@ class Scheduler:
     def _on_stats(self, sample) -> None:
         try:
             stats = json.loads(sample.payload.to_bytes())
-        except ValueError:
+            worker_id = net.worker_of(sample.key_expr)
+        except Exception:  # RecursionError too: stats are read for display only
+            return
+        if not isinstance(stats, dict):
             return
         with self.lock:
-            state = self.workers.get(net.worker_of(sample.key_expr))
+            state = self.workers.get(worker_id)
             if state is not None:
                 state.stats = stats
 
     # --- routing ---------------------------------------------------------------------------------
 
     def _on_request(self, query) -> None:
+        """Zenoh's thread: one reply for every query, whatever happens while routing it."""
         started = time.perf_counter()
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         self.counts["requests"] += 1
         try:
-            header = wire.peek_request(payload)
-        except wire.WireError as error:
-            self._answer_now(query, wire.error_reply("bad_request", str(error)))
-            return
-        budget = self.config.default_deadline_ms / 1e3
-        deadline_ns = header.get("deadline_ns")
-        if isinstance(deadline_ns, int) and deadline_ns > 0:
-            budget = (deadline_ns - time.time_ns()) / 1e9
-        echo = {k: header.get(k) for k in ("robot_id", "map_id", "seq", "capture_time_ns")
-                if isinstance(header.get(k), (str, int))}
-        if budget <= 0:
-            self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed", **echo))
-            return
-        robot = self._admit(str(header.get("robot_id")))
+            self._route(query, started)
+        except Exception as error:
+            log.exception("scheduler %s: request of robot %s failed while routing", self.config.scheduler_id,
+                          str(query.key_expr).rsplit("/", 1)[-1])  # the key names the robot
+            self._answer_now(query, wire.LocalizeReply("internal_error", reason=f"scheduler "
+                                                       f"{self.config.scheduler_id}: {type(error).__name__}: {error}"))
+
+    def _route(self, query, started: float) -> None:
+        # Every message counts against the share of the robot whose key it came on, a malformed one
+        # too: a robot that floods garbage pays for it in its own requests, not in the others'.
+        c = self.config
+        robot = self._admit(str(query.key_expr).rsplit("/", 1)[-1])
         if robot is None:
-            c = self.config
             self._answer_now(query, wire.LocalizeReply(
                 "rate_limited", reason=f"over {c.robot_rate_hz:g} requests/s (burst {c.robot_burst}) or "
-                                       f"{c.robot_in_flight} in flight for this robot", **echo))
+                                       f"{c.robot_in_flight} in flight for this robot"))
             return
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                header = wire.peek_request(payload)
+            except wire.WireError as error:
+                self._release(robot)
+                self._answer_now(query, wire.error_reply("bad_request", str(error)))
+                return
+            budget = c.default_deadline_ms / 1e3
+            if header["deadline_ns"]:
+                budget = min((header["deadline_ns"] - time.time_ns()) / 1e9, c.max_deadline_ms / 1e3)
+            echo = {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")}
+            if budget <= 0:
+                self._release(robot)
+                self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed",
+                                                           **echo))
+                return
+            self._forward(query, payload, header, budget, echo, robot, started)
+        except BaseException:
+            self._release(robot)
+            raise
+
+    def _forward(self, query, payload: bytes, header: dict, budget: float, echo: dict, robot: _RobotShare,
+                 started: float) -> None:
         pending = _Pending(query, payload, header["map_id"], time.monotonic() + budget, started, echo, robot=robot)
-        shards, reason = self._plan(pending.map_id, header.get("window"))
+        shards, reason = self._plan(pending.map_id, header["window"])
         if shards is None:
             self._release(robot)
             self._answer_now(query, wire.LocalizeReply("no_worker", reason=reason, **echo))
@@ -242,7 +298,25 @@ class Scheduler:
                       "overloaded": "every worker holding the map is at its queue bound"}[status]
             self._answer_now(query, wire.LocalizeReply(status, reason=reason, **echo))
             return
+        kind = "narrowed" if header["window"] is not None else "global"
+        if len(chosen) == 1:
+            # Admission by the worker's own load, as it would decide itself: refused here, the robot
+            # hears it within a millisecond and the worker spends nothing on it.
+            worker, now = chosen[0][0], time.monotonic()
+            with self.lock:
+                expected = worker.expected_s(kind, header["edges"], now)
+            if expected is not None and expected > wire.ADMIT_SHARE * budget:
+                with self.lock:
+                    worker.in_flight -= 1
+                self._release(robot)
+                self.counts["overloaded_early"] += 1
+                self._answer_now(query, wire.LocalizeReply(
+                    "overloaded", reason=f"worker {worker.worker_id} expects {expected * 1e3:.0f} ms to wait and "
+                    f"match; the requester waits {budget * 1e3:.0f} ms", **echo))
+                return
         for part, (worker, _) in zip(pending.parts, chosen):
+            with self.lock:
+                worker.since[kind] += header["edges"]
             self._send(pending, part, worker)
         self.routing_us.append((time.perf_counter() - started) * 1e6)
 
@@ -276,20 +350,21 @@ class Scheduler:
             if any(w.shards.get(map_id) is None for w in holders):
                 return [None], ""
             shards = sorted({w.shards[map_id] for w in holders})
-        if isinstance(window, dict):
-            try:
-                x, y, d = float(window["x"]), float(window["y"]), float(window["m_d"])
-            except (KeyError, TypeError, ValueError):
-                return [shards[0]], ""  # the worker answers bad_request with the details
+        if window is not None:
+            x, y, d = window.x, window.y, window.m_d
             shards = [b for b in shards if b[0] - d <= x <= b[2] + d and b[1] - d <= y <= b[3] + d]
             if not shards:
                 return None, f"no shard of map {map_id!r} covers the window around ({x:g}, {y:g})"
         return shards, ""
 
+    def _holders(self, map_id: str, shard, exclude) -> list[_WorkerState]:
+        """Live workers that hold ``shard`` of ``map_id`` (the whole map when None), but ``exclude``; under the lock."""
+        return [w for w in self.workers.values() if map_id in w.maps and w.worker_id not in exclude
+                and (shard is None and w.shards.get(map_id) is None or w.shards.get(map_id) == shard)]
+
     def _pick(self, map_id: str, shard, exclude: list[str]) -> tuple[_WorkerState | None, str | None]:
         with self.lock:
-            holders = [w for w in self.workers.values() if map_id in w.maps and w.worker_id not in exclude
-                       and (shard is None and w.shards.get(map_id) is None or w.shards.get(map_id) == shard)]
+            holders = self._holders(map_id, shard, exclude)
             if not holders:
                 return None, "no_worker"
             free = [w for w in holders if w.in_flight < self.config.worker_queue_bound]
@@ -300,17 +375,23 @@ class Scheduler:
             return best, None
 
     def _send(self, pending: _Pending, part: _Part, worker: _WorkerState) -> None:
-        """Forwards ``pending`` to ``worker`` for ``part``; retries once elsewhere if no answer comes."""
+        """Forwards ``pending`` to ``worker`` for ``part``; tries once more elsewhere if it answers
+        ``overloaded`` or not at all and another worker could."""
         import zenoh
 
         part.tried.append(worker.worker_id)
         left = pending.deadline - time.monotonic()
-        # Keep time for one retry on another worker unless this is the retry. A worker that dies
-        # ends its gets at once (its session closes); the timeout is for one that hangs.
+        # Keep time for one retry where another worker could take it. A worker that dies ends its
+        # gets at once (its session closes); the timeout is for one that hangs.
         timeout = left
         if len(part.tried) == 1:
-            cap = self.config.attempt_timeout_ms
-            timeout = min(left, cap / 1e3) if cap is not None else left / 2
+            with self.lock:
+                others = bool(self._holders(pending.map_id, part.shard, part.tried))
+            if others:
+                cap = self.config.attempt_timeout_ms
+                timeout = min(left, cap / 1e3) if cap is not None else left / 2
+        timeout = max(timeout, 0.001)
+        sent = time.monotonic()
         got = []
 
         def on_reply(reply) -> None:
@@ -318,13 +399,28 @@ class Scheduler:
                 got.append(reply.ok.payload.to_bytes())
 
         def on_done() -> None:
+            try:
+                finish()
+            except Exception:  # the request must still get its reply
+                log.exception("scheduler %s: request of robot %s failed after its forward",
+                              self.config.scheduler_id, pending.echo.get("robot_id"))
+                part.reply = wire.encode_reply(wire.LocalizeReply("internal_error", reason="scheduler failed after "
+                                                                  "the worker's answer", **pending.echo))
+                self._part_done(pending, part)
+
+        def finish() -> None:
+            reply = _readable(got[0]) if got else None
+            overloaded = reply is not None and reply.status == "overloaded"
             with self.lock:
                 worker.in_flight = max(0, worker.in_flight - 1)
                 if got:
                     worker.served += 1
                 else:
                     worker.failed += 1
-            if not got and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
+                if reply is not None and all(k in reply.timings_ms for k in wire.LOAD_TIMINGS):
+                    worker.load = {k: reply.timings_ms[k] for k in wire.LOAD_TIMINGS}
+                    worker.load_at, worker.since = time.monotonic(), {"narrowed": 0, "global": 0}
+            if (not got or overloaded) and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
                     self.counts["retries"] += 1
@@ -334,16 +430,19 @@ class Scheduler:
                 part.reply = got[0]
             else:
                 late = time.monotonic() >= pending.deadline - 0.005
+                hung = time.monotonic() - sent >= timeout - 0.005
+                status = "deadline_exceeded" if late else "overloaded" if hung else "worker_failed"
+                why = ("did not answer within its share of the deadline" if hung else "went away before answering")
                 part.reply = wire.encode_reply(wire.LocalizeReply(
-                    "deadline_exceeded" if late else "worker_failed",
-                    reason=f"no answer from worker(s) {', '.join(part.tried)}", **pending.echo))
+                    status, reason=f"worker(s) {', '.join(part.tried)}: {why}", **pending.echo))
             if not self._hand_off(self._part_done, pending, part):
                 self._part_done(pending, part)  # closing: nothing else is left to wait for
 
+        give_up_ns = time.time_ns() + int(timeout * 1e9)
         try:
             self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
-                             handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-                             timeout=max(timeout, 0.001))
+                             attachment=wire.encode_give_up(give_up_ns),
+                             handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout)
         except Exception as error:  # a closing session: the request still gets its one reply
             with self.lock:
                 worker.in_flight = max(0, worker.in_flight - 1)
@@ -437,6 +536,13 @@ class Scheduler:
             except Exception as error:  # e.g. the router went first; nothing is left to lose
                 log.warning("scheduler session did not close cleanly: %s", error)
             self.session = None
+
+
+def _readable(payload: bytes) -> wire.LocalizeReply | None:
+    try:
+        return wire.decode_reply(payload)
+    except wire.WireError:
+        return None
 
 
 def _same_place(a: wire.LocalizeReply, b: wire.LocalizeReply) -> bool:

@@ -10,6 +10,7 @@ Layout (read by ``vgm eval --dataset``, written by :func:`write_dataset`)::
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 from pathlib import Path
@@ -25,22 +26,80 @@ from ._camera import SimCamera
 
 def read_poses(path: Path) -> list[tuple[str, float, float, float]]:
     """Rows of ``poses.csv`` as ``(image, x, y, yaw)``; a malformed row is a ValueError naming its line."""
+    return [row[1:] for row in _pose_rows(path)]
+
+
+def _pose_rows(path: Path) -> list[tuple[int, str, float, float, float]]:
+    """:func:`read_poses`'s rows with the line of ``path`` each came from first."""
     rows = []
     with open(path, newline="") as stream:
         reader = csv.DictReader(stream)
         if reader.fieldnames is None or not {"image", "x", "y", "yaw"} <= set(reader.fieldnames):
             raise ValueError(f"{path}: the header must name image,x,y,yaw")
-        for line, row in enumerate(reader, start=2):
+        for row in reader:
+            line = reader.line_num
             try:
                 values = tuple(float(row[k]) for k in ("x", "y", "yaw"))
             except (TypeError, ValueError):
                 raise ValueError(f"{path}:{line}: x, y and yaw must be numbers, got {row}") from None
             if not all(math.isfinite(v) for v in values) or not row["image"]:
                 raise ValueError(f"{path}:{line}: needs an image name and finite x, y, yaw")
-            rows.append((row["image"], *values))
+            rows.append((line, row["image"], *values))
     if not rows:
         raise ValueError(f"{path}: no poses")
     return rows
+
+
+def checked_poses(folder: Path) -> list[tuple[str, int, float, float, float]]:
+    """``folder``'s poses as ``(image, poses.csv line, x, y, yaw)``, once every image they name is
+    there and starts like an image OpenCV reads, so that a bad frame stops an evaluation before any
+    matching rather than after hundreds of frames.
+
+    Cheap: a stat and OpenCV's look at each file's first bytes, no decoding (a file that starts like
+    an image but is truncated fails later, in :func:`read_frame`). A missing image is a
+    FileNotFoundError, one that cannot be opened or is not an image a ValueError, each naming the
+    file and its line.
+    """
+    folder = Path(folder)
+    poses = folder / "poses.csv"
+    rows = _pose_rows(poses)
+    for line, name, *_ in rows:
+        image = folder / name
+        if not image.is_file():
+            missing = sum(not (folder / r[1]).is_file() for r in rows)
+            raise FileNotFoundError(f"{poses}:{line}: image {image} is missing"
+                                    + (f"; {missing} of its {len(rows)} images are" if missing > 1 else ""))
+        try:
+            image.open("rb").close()
+        except OSError as error:
+            raise ValueError(f"{poses}:{line}: image {image} cannot be read: {error.strerror}") from None
+        with _quiet_opencv():
+            readable = cv2.haveImageReader(str(image))  # reads the first bytes only
+        if not readable:
+            raise ValueError(f"{poses}:{line}: {image} is not an image (no format OpenCV reads)")
+    return [(name, line, x, y, yaw) for line, name, x, y, yaw in rows]
+
+
+def read_frame(folder: Path, name: str, line: int) -> np.ndarray:
+    """Image ``name`` of dataset ``folder`` in grey, without OpenCV's own warnings; a ValueError naming
+    it and its poses.csv ``line`` when it cannot be decoded."""
+    image = Path(folder) / name
+    with _quiet_opencv():
+        frame = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)
+    if frame is None:
+        raise ValueError(f"{Path(folder) / 'poses.csv'}:{line}: {image} cannot be decoded (truncated or corrupt?)")
+    return frame
+
+
+@contextlib.contextmanager
+def _quiet_opencv():
+    """OpenCV's log silenced for a while: the errors above say what its warnings would."""
+    previous = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(previous)
 
 
 def distort(image: np.ndarray, camera: Camera, source_matrix: np.ndarray) -> np.ndarray:

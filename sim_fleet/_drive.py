@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,10 +38,13 @@ class RobotSpec:
 
 
 def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds: float, connect, fleet: str,
-             device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, progress=None) -> list[dict]:
+             device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, progress=None,
+             stop: threading.Event | None = None) -> list[dict]:
     """Drives ``robots`` for ``seconds``; returns one summary per robot (error against the truth, counts).
 
-    ``progress(t, agents, truths)``, if given, is called about once a second.
+    ``progress(t, agents, truths)``, if given, is called about once a second. ``stop``, once set
+    (by SIGINT, say: :func:`sim_fleet._stopping.stop_on_signals`), ends the drive at the next
+    odometry step; each summary's ``seconds`` is the simulated time actually driven.
     """
     from robot_agent._agent import RobotAgent
 
@@ -67,7 +71,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     t = next_control = next_frame = 0.0
     next_progress = 1.0
     try:
-        while t < seconds:
+        while t < seconds and not (stop is not None and stop.is_set()):
             t += odom_dt
             blocked = bodies.step(commands, odom_dt)
             truths = bodies.poses
@@ -99,7 +103,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     for spec, agent, err, truth, hits in zip(robots, agents, errors, bodies.poses, bodies.collisions):
         e = np.array(err) if err else np.array([math.nan])
         summaries.append({
-            "robot_id": spec.robot_id, "seconds": seconds, "requests": agent.stats.requests,
+            "robot_id": spec.robot_id, "seconds": round(t, 3), "requests": agent.stats.requests,
             "global_requests": agent.stats.global_requests,
             "replies": agent.stats.replies, "skipped_frames": agent.stats.skipped_frames,
             "fixes_accepted": agent.stats.fixes_accepted, "fixes_rejected": agent.stats.fixes_rejected,

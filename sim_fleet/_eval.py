@@ -71,23 +71,23 @@ def evaluate_dataset(
     db: MapDatabase, dataset: Path, *, device: str, window: tuple[float, float] | None = None, bits: int = 8,
     score: str = "oriented",
 ) -> dict:
-    """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`)."""
-    import cv2
+    """Runs the evaluation on a recorded dataset folder (see :mod:`sim_fleet._dataset`).
 
+    Every image poses.csv names is checked first: a missing one or one that is not an image stops
+    it before any matching, with the file and its line (:func:`sim_fleet._dataset.checked_poses`).
+    """
     from robot_agent import check_mount_height, load_camera
 
-    from ._dataset import read_poses
+    from ._dataset import checked_poses, read_frame
 
     dataset = Path(dataset)
     camera, mount_height_m = load_camera(dataset / "camera.toml")
     check_mount_height(mount_height_m, db, source=str(dataset / "camera.toml"))
+    poses = checked_poses(dataset)
     matcher = Matcher(db, device=device, bits=bits, score=score)
     rows = []
-    for name, x, y, yaw in read_poses(dataset / "poses.csv"):
-        frame = cv2.imread(str(dataset / name), cv2.IMREAD_GRAYSCALE)
-        if frame is None:
-            rows.append({"image": name, "x": x, "y": y, "yaw": yaw, "status": "unreadable_image"})
-            continue
+    for name, line, x, y, yaw in poses:
+        frame = read_frame(dataset, name, line)
         rows.append({"image": name, **match_frame(matcher, frame, camera, np.array([x, y, yaw]), window)})
     return summarize(db, rows, device=device, bits=bits, score=score)
 

@@ -15,11 +15,9 @@ the robot's own A*.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -32,6 +30,7 @@ from fleet.config import Config
 from fleet.mapdb import MapDatabase, Occupancy, open_map
 
 from ._accelerated import CONTROL_HZ, AcceleratedRobot, InProcessService
+from ._stopping import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -180,23 +179,8 @@ def drive(robot: AcceleratedRobot, legs: list[tuple[str, tuple[float, float]]], 
     ``distance_cap``, ``wall_cap``, or ``interrupted`` by SIGINT or SIGTERM), the legs reached and the time
     each was reached.
     """
-    with _interruptible() as interrupted:
+    with stop_on_signals() as interrupted:
         return _drive(robot, legs, rules, loop, progress, interrupted)
-
-
-@contextlib.contextmanager
-def _interruptible():
-    """A flag that SIGINT and SIGTERM set (in the main thread), so a long drive ends with its report."""
-    flag = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield flag
-        return
-    previous = {sig: signal.signal(sig, lambda *_: flag.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield flag
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def _drive(robot, legs, rules: StopRules, loop: bool, progress, interrupted: threading.Event) -> dict:

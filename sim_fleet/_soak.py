@@ -9,6 +9,11 @@ them (:func:`sim_fleet._drive.simulate`). Meanwhile a worker is killed with
 *lost* requests (the robot got nothing back at all: ``no_reply``), processes
 that died without being killed, localization error against the truth and
 collisions. A soak passes when nothing is lost and nothing crashed.
+
+SIGINT or SIGTERM ends the soak early: the robots stop first, then the service's
+processes (started in their own process group, so a terminal's Ctrl-C reaches only
+the soak, which then stops them in order), and the report of what was simulated is
+written, marked ``interrupted``.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from fleet.config import Config
 from fleet.mapdb import open_map
 
 from ._loadtest import free_endpoint, serves
+from ._stopping import stop_on_signals
 
 TIMELINE_EVERY_S = 10.0
 
@@ -67,7 +73,9 @@ class Processes:
 
     def start(self, name: str) -> None:
         with self.lock:
-            self.procs[name] = subprocess.Popen(self.commands[name])
+            # Its own process group: a Ctrl-C at the terminal goes to the soak alone, which stops the
+            # robots before their service (see main); otherwise every process would die at once.
+            self.procs[name] = subprocess.Popen(self.commands[name], process_group=0)
             self.down.discard(name)
 
     def kill(self, name: str, now_s: float) -> None:
@@ -117,8 +125,9 @@ def service_processes(map_dir: Path, *, device: str, fleet: str = "soak") -> Pro
     return Processes(endpoint, fleet, commands)
 
 
-def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int = 2, timeout_s: float = 120) -> None:
-    """Until every scheduler's stats list every worker with its maps."""
+def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int = 2, timeout_s: float = 120,
+                      stop: threading.Event | None = None) -> None:
+    """Until every scheduler's stats list every worker with its maps (or until ``stop`` is set)."""
     session = net.open_session(connect=(processes.endpoint,))
     seen: dict[str, dict] = {}
 
@@ -130,7 +139,7 @@ def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
-            if serves(seen, workers=workers, schedulers=schedulers):
+            if serves(seen, workers=workers, schedulers=schedulers) or (stop is not None and stop.is_set()):
                 return
             processes.check()
             time.sleep(0.2)
@@ -171,7 +180,11 @@ class ChaosSchedule:
 
 def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos: Chaos, out: Path,
          device: str = "cpu", seed: int = 0) -> int:
-    """Runs the soak; writes ``report.json``; returns 1 if a request was lost or a process crashed."""
+    """Runs the soak; writes ``report.json``; returns 1 if a request was lost or a process crashed.
+
+    SIGINT or SIGTERM stops the robots, then the processes, and writes the report of the simulated
+    time so far (``interrupted``); the return is then the signal's shell code, 130 or 143.
+    """
     from ._demo import routes
     from ._drive import simulate
 
@@ -181,44 +194,53 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     # Enough goals to keep every robot driving for the whole soak.
     specs = routes(db, robots, goals=max(3, int(duration_s / 10)), seed=seed)
     processes = service_processes(db.path, device=device)
-    for name in processes.commands:
-        processes.start(name)
-    schedule = ChaosSchedule(processes, chaos, duration_s)
-    try:
-        print(f"soak: router, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
-        wait_until_served(processes)
+    with stop_on_signals() as stop:
+        for name in processes.commands:
+            processes.start(name)
+        schedule = ChaosSchedule(processes, chaos, duration_s)
+        try:
+            print(f"soak: router, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
+            wait_until_served(processes, stop=stop)
 
-        # Cumulative counts every TIMELINE_EVERY_S simulated seconds, from the start.
-        timeline: list[dict] = [{"t_s": 0.0, "wall_s": 0.0, "sent": 0, "answers": {}, "median_error_m": None}]
+            # Cumulative counts every TIMELINE_EVERY_S simulated seconds, from the start.
+            timeline: list[dict] = [{"t_s": 0.0, "wall_s": 0.0, "sent": 0, "answers": {}, "median_error_m": None}]
 
-        def progress(t, agents, truths):
-            schedule.tick(t)
+            def progress(t, agents, truths):
+                schedule.tick(t)
+                processes.check()
+                replies: dict[str, int] = {}
+                for a in agents:
+                    for status, n in a.stats.replies.items():
+                        replies[status] = replies.get(status, 0) + n
+                errors = [math.hypot(*(a.ekf.pose[:2] - p[:2])) for a, p in zip(agents, truths) if a.ekf is not None]
+                sent = sum(a.stats.requests for a in agents)
+                if t + 1e-6 >= TIMELINE_EVERY_S * len(timeline):
+                    timeline.append({"t_s": round(t, 1), "wall_s": round(time.monotonic() - wall_start, 1),
+                                     "sent": sent, "answers": dict(replies),
+                                     "median_error_m": round(float(np.median(errors)), 3) if errors else None})
+                print(f"\r  {t:5.0f} / {duration_s:.0f} s  {sent} requests  "
+                      f"{replies.get('ok', 0)} ok  {replies.get('no_reply', 0)} lost  kills {len(processes.killed)}  "
+                      f"crashes {len(processes.crashes)}  median error "
+                      f"{np.median(errors) if errors else math.nan:.2f} m ", end="", flush=True)
+
+            wall_start, cpu_start = time.monotonic(), os.times()
+            # On a signal the simulation returns early with what it drove; only then do the processes stop.
+            summaries = simulate(config, db.path, specs, seconds=duration_s, connect=[processes.endpoint],
+                                 fleet=processes.fleet, device=device, seed=seed, progress=progress, stop=stop)
+            wall_s, cpu = time.monotonic() - wall_start, os.times()
+            print()
             processes.check()
-            replies: dict[str, int] = {}
-            for a in agents:
-                for status, n in a.stats.replies.items():
-                    replies[status] = replies.get(status, 0) + n
-            errors = [math.hypot(*(a.ekf.pose[:2] - p[:2])) for a, p in zip(agents, truths) if a.ekf is not None]
-            sent = sum(a.stats.requests for a in agents)
-            if t + 1e-6 >= TIMELINE_EVERY_S * len(timeline):
-                timeline.append({"t_s": round(t, 1), "wall_s": round(time.monotonic() - wall_start, 1),
-                                 "sent": sent, "answers": dict(replies),
-                                 "median_error_m": round(float(np.median(errors)), 3) if errors else None})
-            print(f"\r  {t:5.0f} / {duration_s:.0f} s  {sent} requests  "
-                  f"{replies.get('ok', 0)} ok  {replies.get('no_reply', 0)} lost  kills {len(processes.killed)}  "
-                  f"crashes {len(processes.crashes)}  median error {np.median(errors) if errors else math.nan:.2f} m ",
-                  end="", flush=True)
-
-        wall_start, cpu_start = time.monotonic(), os.times()
-        summaries = simulate(config, db.path, specs, seconds=duration_s, connect=[processes.endpoint],
-                             fleet=processes.fleet, device=device, seed=seed, progress=progress)
-        wall_s, cpu = time.monotonic() - wall_start, os.times()
-        print()
-        processes.check()
-    finally:
-        schedule.finish()
-        processes.stop()
-    report = summarize(summaries, processes, robots=robots, duration_s=duration_s, chaos=chaos)
+        finally:
+            schedule.finish()
+            processes.stop()
+    interrupted = stop.is_set()
+    simulated_s = summaries[0]["seconds"] if summaries else 0.0
+    report = summarize(summaries, processes, robots=robots, duration_s=simulated_s, chaos=chaos)
+    report.update(requested_duration_s=duration_s, interrupted=interrupted)
+    if interrupted and simulated_s > timeline[-1]["t_s"]:  # the plot then runs to where the robots stopped
+        lost = {"no_reply": report["lost"]} if report["lost"] else {}
+        timeline.append({"t_s": round(simulated_s, 1), "wall_s": round(wall_s, 1), "sent": report["sent"],
+                         "answers": report["answered_by_status"] | lost, "median_error_m": None})
     report["wall_s"] = round(wall_s, 1)
     report["timeline"] = timeline
     report["cpu_s"] = {"robots": round(cpu.user + cpu.system - cpu_start.user - cpu_start.system, 1),
@@ -226,10 +248,14 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "robots.json").write_text(json.dumps(summaries, indent=2) + "\n")
     plot_timeline(report, out / "soak.png")
+    if interrupted:
+        print(f"interrupted after {simulated_s:.0f} of {duration_s:.0f} simulated s; the report covers those")
     print(f"{report['sent']} requests: {report['answered_by_status']}; lost {report['lost']}; "
           f"kills {len(report['kills'])}; crashes {report['crashes']}; collisions {report['collisions']}; "
           f"x-y error median {report['localization_error']['median_m']:.2f} m")
     print(f"report: {out / 'report.json'}, per robot: {out / 'robots.json'}, timeline: {out / 'soak.png'}")
+    if interrupted:
+        return stop.exit_code
     return 1 if report["lost"] or report["crashes"] else 0
 
 

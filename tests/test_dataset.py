@@ -104,3 +104,43 @@ def test_a_camera_mounted_off_the_maps_height_is_refused(small_map, dataset, tmp
     with pytest.raises(ValueError, match="rendered for 0.750 m"):
         run_agents(None, small_map, source="camera", robot_ids=["c"], seconds=1.0, connect=[],
                    camera_file=tmp_path / "at-0.8" / "camera.toml", video=str(folder / "frame_0000.png"))
+
+
+def test_a_missing_or_broken_frame_stops_the_dataset_eval_before_any_matching(small_map, dataset, tmp_path,
+                                                                              monkeypatch):  # noqa: F811
+    """The last frame missing, or one that is not an image: an error naming it and its poses.csv line
+    before the first frame is matched (not a table of 0 matched frames), without OpenCV's warnings."""
+    from sim_fleet import _eval
+
+    folder, _ = dataset
+    db = open_map(small_map)
+
+    def copy(name):
+        other = tmp_path / name
+        other.mkdir()
+        for item in folder.iterdir():
+            (other / item.name).write_bytes(item.read_bytes())
+        return other
+
+    missing, broken = copy("missing"), copy("broken")
+    (missing / "frame_0004.png").unlink()
+    (broken / "frame_0001.png").write_bytes(b"not an image at all")
+    expected = {missing: (FileNotFoundError, "poses.csv:6: image", "frame_0004.png is missing"),
+                broken: (ValueError, "poses.csv:3:", "frame_0001.png is not an image")}
+
+    def no_matching(*args, **kwargs):
+        raise AssertionError("a frame was matched before the check")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(_eval, "match_frame", no_matching)
+        for other, (kind, where, what) in expected.items():
+            with pytest.raises(kind) as raised:
+                _eval.evaluate_dataset(db, other, device="cpu")
+            assert where in str(raised.value) and what in str(raised.value) and str(other) in str(raised.value)
+    for other, (_, where, what) in expected.items():
+        result = vgm("-q", "eval", "--map", str(small_map), "--dataset", str(other), "--out", str(other / "out"),
+                     check=False)
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert "ERROR" in result.stderr and where in result.stderr and what in result.stderr, result.stderr
+        assert "WARN" not in result.stderr and "Table II" not in result.stdout, result.stderr
+        assert not (other / "out" / "report.json").exists()

@@ -26,3 +26,74 @@ def test_short_soak_loses_nothing_while_a_worker_and_a_scheduler_die(small_floor
     assert ok >= 0.5 * report["answered"], report["answered_by_status"]
     assert set(report["answered_by_status"]) <= {"ok", "deadline_exceeded", "worker_failed", "empty_window",
                                                   "too_few_edges", "overloaded"}, report["answered_by_status"]
+
+
+def test_a_soak_stopped_by_ctrl_c_stops_its_robots_then_its_processes_and_reports(small_floor, tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the soak's whole process group) a few seconds into a 120 s soak:
+    the robots stop first, so nothing counts as lost and no process as crashed (they run in their own
+    group and do not see it), the report covers the seconds simulated, and the exit code is 130."""
+    import os
+    import signal
+    import time
+
+    from zenoh_procs import Output, descendants, left_running
+
+    out = tmp_path / "soak"
+    proc = subprocess.Popen(VGM + ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "3",
+                                   "--duration", "120", "--kill-worker-every", "0", "--out", str(out)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    output = Output(proc)
+    children = []
+    try:
+        assert output.wait_for(" requests ", timeout=180), output.text  # the first progress line
+        time.sleep(3.0)
+        children = descendants(proc.pid)
+        assert len(children) >= 5, children  # router, 2 schedulers, 2 workers
+        stopped = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        code = proc.wait(timeout=30)
+        assert time.monotonic() - stopped < 30
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        leftovers = left_running(children)
+    output.thread.join(timeout=10)
+    assert code == 130, output.text
+    report = json.loads((out / "report.json").read_text())
+    assert report["interrupted"] is True and report["requested_duration_s"] == 120
+    assert 1 < report["duration_s"] < 60 and report["sent"] > 0, report
+    assert report["lost"] == 0 and report["crashes"] == 0, report
+    robots = json.loads((out / "robots.json").read_text())
+    assert {r["seconds"] for r in robots} == {report["duration_s"]}
+    assert report["timeline"][-1]["t_s"] == round(report["duration_s"], 1) and (out / "soak.png").is_file()
+    assert not leftovers, f"still running after the soak ended: {leftovers}"
+
+
+def test_stop_on_signals_turns_sigint_and_sigterm_into_a_flag():
+    """In the main thread a signal sets the flag (and says which) instead of raising; the previous
+    handlers come back after. Off the main thread it is a plain flag."""
+    import os
+    import signal
+    import threading
+
+    from sim_fleet._stopping import stop_on_signals
+
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with stop_on_signals() as stop:
+            assert not stop.is_set() and stop.exit_code == 0
+            os.kill(os.getpid(), sig)
+            assert stop.wait(5.0) and stop.signum == sig and stop.exit_code == 128 + sig
+            os.kill(os.getpid(), signal.SIGINT)  # a second one changes nothing
+            assert stop.signum == sig
+        assert {s: signal.getsignal(s) for s in before} == before
+    flags = []
+
+    def off_main():
+        with stop_on_signals() as flag:
+            flags.append(flag)
+
+    thread = threading.Thread(target=off_main)
+    thread.start()
+    thread.join()
+    assert not flags[0].is_set() and {s: signal.getsignal(s) for s in before} == before

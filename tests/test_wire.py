@@ -86,7 +86,7 @@ def test_reply_round_trip():
     np.testing.assert_array_equal(back.covariance, reply.covariance)
     assert back.hypotheses == reply.hypotheses and back.timings_ms == reply.timings_ms
     wrong = replace(reply, hypotheses=({"x": 1.0, "y": 2.0, "yaw": -0.5, "score": 0.81, "p_right": 1.5},))
-    with pytest.raises(wire.WireError, match="hypothesis's 'p_right' must be in"):
+    with pytest.raises(wire.WireError, match="'hypotheses.p_right' must be in"):
         wire.decode_reply(wire.encode_reply(wrong))
     failure = wire.decode_reply(wire.encode_reply(wire.error_reply("no_worker", "no worker holds map m", _request())))
     assert failure.status == "no_worker" and failure.pose is None and failure.seq == 41
@@ -113,17 +113,17 @@ def _corrupt(change):
     (b"x" * (wire.MAX_MESSAGE_BYTES + 1), "over the"),
     (_corrupt(lambda h: h.pop("robot_id")), "'robot_id' is missing"),
     (_corrupt(lambda h: h.update(robot_id="../../etc")), "robot_id"),
-    (_corrupt(lambda h: h.update(seq=-1)), "'seq' must not be negative"),
+    (_corrupt(lambda h: h.update(seq=-1)), "'seq' must be in 0.."),
     (_corrupt(lambda h: h.update(seq="41")), "'seq' must be an integer"),
     (_corrupt(lambda h: h.update(edge_fraction=1.5)), "edge_fraction"),
     (_corrupt(lambda h: h.update(top_k=0)), "top_k"),
-    (_corrupt(lambda h: h["window"].update(m_d=-0.3)), "must not be negative"),
+    (_corrupt(lambda h: h["window"].update(m_d=-0.3)), "'window.m_d' must be in"),
     (_corrupt(lambda h: h["window"].pop("yaw")), "'yaw' is missing"),
-    (_corrupt(lambda h: h["camera"].update(fx="wide")), "camera field 'fx'"),
+    (_corrupt(lambda h: h["camera"].update(fx="wide")), "'camera.fx' must be a number"),
     (_corrupt(lambda h: h["arrays"].pop("rows")), "'rows' is missing"),
     (_corrupt(lambda h: h["arrays"]["rows"].update(shape=[499])), "differ in length"),
     (_corrupt(lambda h: h["arrays"]["rows"].update(offset=10**6)), "needs bytes"),
-    (_corrupt(lambda h: h["arrays"]["rows"].update(dtype=">i2")), "unsupported dtype"),
+    (_corrupt(lambda h: h["arrays"]["rows"].update(dtype=">i2")), "dtype must be little-endian"),
     (_corrupt(lambda h: h["arrays"]["rows"].update(dtype="<f4", shape=[250])), "must be 1-D <i2"),
 ])
 def test_bad_requests_are_refused_with_a_reason(frame, reason):

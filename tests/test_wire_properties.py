@@ -30,7 +30,7 @@ DECODERS = {
 FAST = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 names = st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True)
-finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+finite = st.floats(-wire.MAX_COORDINATE_M, wire.MAX_COORDINATE_M, allow_nan=False, allow_infinity=False)
 nasty_floats = st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.just(1e308))
 json_values = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70), nasty_floats, st.text(max_size=20)),

@@ -2,9 +2,11 @@
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -73,3 +75,71 @@ def one_worker_service(map_path, fleet):
         yield endpoint, fleet
     finally:
         stop(procs)
+
+
+class Output:
+    """``proc``'s stdout (stderr too, if sent there) read by a thread as it comes, so that a test can
+    act once the command has printed something."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.chunks: list[bytes] = []
+        self.changed = threading.Condition()
+        self.thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
+        self.thread.start()
+
+    def _read(self, stream) -> None:
+        for chunk in iter(lambda: stream.read1(4096), b""):
+            with self.changed:
+                self.chunks.append(chunk)
+                self.changed.notify_all()
+        with self.changed:
+            self.chunks.append(b"")  # the end
+            self.changed.notify_all()
+
+    @property
+    def text(self) -> str:
+        with self.changed:
+            return b"".join(self.chunks).decode(errors="replace")
+
+    def wait_for(self, text: str, timeout: float) -> bool:
+        """True once ``text`` has been printed; False at the end of the output or after ``timeout`` seconds."""
+        with self.changed:
+            return self.changed.wait_for(lambda: text in self.text or (self.chunks and self.chunks[-1] == b""),
+                                         timeout) and text in self.text
+
+
+def descendants(pid: int) -> list[int]:
+    """The pids of ``pid``'s children, theirs and so on (read from /proc: Linux)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def running(pid: int) -> bool:
+    """True while ``pid`` is a live process (a zombie is not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def left_running(pids, grace_s: float = 5.0) -> list[int]:
+    """Those of ``pids`` still running after up to ``grace_s`` seconds (a helper such as
+    multiprocessing's resource tracker ends by itself once its parent is gone); they are killed."""
+    deadline = time.monotonic() + grace_s
+    while any(running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [p for p in pids if running(p)]
+    for pid in alive:
+        os.kill(pid, signal.SIGKILL)
+    return alive
