@@ -91,4 +91,6 @@ class SearchWindow:
         centre = -(self.yaw % TWO_PI) * width / TWO_PI  # wrapped first: any finite yaw has a column
         first = math.ceil(centre - half - 1e-9)
         last = math.floor(centre + half + 1e-9)
+        if last < first:  # narrower than a column (m_theta near 0): the nearest column, not none
+            first = last = round(centre)
         return first % width, last - first + 1

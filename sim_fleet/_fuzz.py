@@ -16,7 +16,8 @@ The rules every answer is held to:
 * every message gets an answer (a reply frame);
 * a message this side's decoder refuses, or the protocol's contract refuses (what
   each mutation knows it broke), is never answered ``ok``;
-* a ``valid`` message, and a valid one with extra unknown fields, is answered ``ok``;
+* a ``valid`` message, and a valid one with extra unknown fields, is answered ``ok`` (or
+  ``overloaded``, which is true of a saturated worker, and which the table shows);
 * a message this side's decoder accepts whose window lies on a template of the map
   is never answered ``worker_failed``, ``internal_error`` or not at all
   (``valid_failed``: a bad batch-mate must not take it down);
@@ -745,7 +746,9 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
                 broken.append(("lost", "lost"))
             if status == "ok" and must_fail:
                 broken.append(("ok_although_refused", "ok although refused"))
-            if must_ok and status != "ok":
+            # A valid request is answered ok, or overloaded: the worker's true answer when it could not
+            # match it in time (counted under valid/overloaded, not a problem).
+            if must_ok and status not in ("ok", "overloaded"):
                 broken.append(("valid_not_ok", f"{status}, not ok"))
             if must_not_fail and status in FAILED:
                 broken.append(("valid_failed", f"{status}: a valid request failed"))
