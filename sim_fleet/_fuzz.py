@@ -13,7 +13,7 @@ shape, offset, overlapping arrays).
 
 The rules every answer is held to:
 
-* every message gets an answer (a reply frame);
+* every message gets an answer (a reply frame that this side's decoder reads);
 * a message this side's decoder refuses, or the protocol's contract refuses (what
   each mutation knows it broke), is never answered ``ok``;
 * a ``valid`` message, and a valid one with extra unknown fields, is answered ``ok`` (or
@@ -737,8 +737,8 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
 
         def on_done(got=got, kind=kind, what=what, must_fail=must_fail, must_ok=must_ok, must_not_fail=must_not_fail):
             broken = []
-            try:
-                status = wire.peek_reply_status(got[0]) if got else "lost"
+            try:  # the whole reply: the service must never send one its own clients refuse
+                status = wire.decode_reply(got[0]).status if got else "lost"
             except Exception as error:
                 status = "unreadable"
                 broken.append(("unreadable_reply", f"unreadable reply: {str(error)[:80]}"))

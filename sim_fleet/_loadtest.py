@@ -206,7 +206,7 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
     the requests out then drain as at the normal end, and the sending time is the time actually sent."""
     import zenoh
 
-    from fleet.client import SchedulerDirectory
+    from fleet.client import SchedulerDirectory, read_reply
 
     directory = SchedulerDirectory(session, fleet)
     time.sleep(0.2)  # the liveliness history
@@ -247,11 +247,8 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
         got: list = []
 
         def on_reply(reply, got=got):
-            if reply.ok is not None and not got:
-                try:
-                    got.append(wire.decode_reply(reply.ok.payload.to_bytes()))
-                except wire.WireError:
-                    got.append(None)
+            if reply.ok is not None and not got:  # an unreadable one counts as bad_reply, not as lost
+                got.append(read_reply(reply.ok.payload.to_bytes(), None))
 
         def on_done(sent=sent, got=got, robot=robot, truth=frame.truth, mutation=mutation):
             reply = got[0] if got else None
