@@ -705,9 +705,10 @@ def _on_a_template(request, db: MapDatabase) -> bool:
 
 
 def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0, in_flight: int = 64,
-             timeout_s: float = 10.0, progress: bool = False, only: str | None = None) -> dict:
+             timeout_s: float = 10.0, progress: bool = False, only: str | None = None, stop=None) -> dict:
     """Sends ``count`` messages (kinds drawn by :data:`WEIGHTS`, seeded) with at most ``in_flight``
-    outstanding (``only``: every message of that kind); the report."""
+    outstanding (``only``: every message of that kind); the report. ``stop`` (an event), once set,
+    ends the sending early; the report covers the messages sent."""
     import zenoh
 
     rng = np.random.default_rng(seed)
@@ -718,6 +719,9 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
     answered = [0]
     started = time.perf_counter()
     for i in range(count):
+        if stop is not None and stop.is_set():
+            count = i
+            break
         kind = only or MUTATIONS[int(rng.choice(len(MUTATIONS), p=WEIGHTS))]
         payload, what, contract_refuses = mutate_described(kind, valid_request(db, rng, i), rng)
         decoded, error = decode_here(payload)
@@ -1002,23 +1006,30 @@ def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: 
     """Starts a scheduler and a worker, fuzzes them, checks they survived, then fuzzes a client
     with hostile replies; prints the tables and returns 1 on any problem."""
     from ._loadtest import Service
+    from ._stopping import stop_on_signals
 
     db = open_map(map_dir)
-    with Service([db.path], workers=1, device=device, fleet="fuzz") as service:
-        report = run_fuzz(service.session, "fuzz", db, count=count, seed=seed, progress=True)
+    # SIGINT or SIGTERM ends the sending; the answers still out come back, the service stops in
+    # order, and the report of what was sent is written, marked interrupted.
+    with stop_on_signals() as stop, Service([db.path], workers=1, device=device, fleet="fuzz") as service:
+        report = run_fuzz(service.session, "fuzz", db, count=count, seed=seed, progress=True, stop=stop)
         alive = {f"pid {p.pid}": p.poll() is None for p in service.procs}
-        check = run_fuzz(service.session, "fuzz", db, count=20, seed=seed + 1, only="valid")
-        replies = run_reply_fuzz(service.session, "fuzz", db, count=max(200, count // 20), seed=seed)
+        check = run_fuzz(service.session, "fuzz", db, count=0 if stop.is_set() else 20, seed=seed + 1, only="valid")
+        replies = run_reply_fuzz(service.session, "fuzz", db, count=0 if stop.is_set() else max(200, count // 20),
+                                 seed=seed)
+    report["interrupted"] = stop.is_set()
     report["processes_alive_after"] = alive
     report["valid_after"] = check["per_mutation_and_status"].get("valid/ok", 0)
     report["replies_to_clients"] = replies
-    failed = report["problems"] or replies["problems"] or not all(alive.values()) or report["valid_after"] < 20
+    failed = report["problems"] or replies["problems"] or not all(alive.values()) or (
+        report["valid_after"] < 20 and not stop.is_set())
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     print(table(report))
     print()
-    print(f"{count:,} messages in {report['seconds']:.0f} s ({report['per_second']:.0f}/s): lost {report['lost']}; "
+    print(f"{report['messages']:,} messages in {report['seconds']:.0f} s ({report['per_second']:.0f}/s): "
+          f"{'interrupted; ' if stop.is_set() else ''}lost {report['lost']}; "
           f"problems {report['problems']} {report['problems_per_rule']}; valid requests failed "
           f"{report['valid_failed']}; escaped this side's decoder {sum(report['escaped_here'].values())}; "
           f"processes alive {all(alive.values())}; valid requests after it: {report['valid_after']} ok")
@@ -1031,4 +1042,6 @@ def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: 
           f"{replies['problems_per_rule']}")
     for rule, shown in replies["examples_per_rule"].items():
         print(f"  {rule}: " + " | ".join(shown[:3]))
+    if stop.is_set():
+        return stop.exit_code
     return 1 if failed else 0
