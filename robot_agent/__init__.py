@@ -3,8 +3,9 @@
 Camera frame -> edge query (:func:`edge_query`); the EKF that fuses 50 Hz odometry
 with late 1 Hz VGM fixes by augmented state (:class:`DelayedEkf`, models in casadi),
 with the search window of Eq. 20 and the speed the uncertainty allows; the places a
-robot without a pose keeps until motion settles which is right (``_hypotheses``). Next:
-the request loop, A* + DWA navigation and MCAP logging (``_agent``).
+robot without a pose keeps until motion settles which is right (``_hypotheses``); the
+request loop, A* + DWA navigation and MCAP logging (``_agent``), and the sources a robot's
+frames and odometry come from (``_sources``).
 
 Public API::
 
