@@ -125,7 +125,12 @@ class _Part:
     shard: tuple | None
     tried: list[str] = field(default_factory=list)
     reply: bytes | None = None
+    status: str = "other"  # the reply's, read once where it is made ("other": unreadable)
     done: bool = False
+
+    def answer(self, reply: wire.LocalizeReply) -> None:
+        """A reply the scheduler makes itself for this part."""
+        self.reply, self.status = wire.encode_reply(reply), reply.status
 
 
 @dataclass
@@ -404,8 +409,8 @@ class Scheduler:
             except Exception:  # the request must still get its reply
                 log.exception("scheduler %s: request of robot %s failed after its forward",
                               self.config.scheduler_id, pending.echo.get("robot_id"))
-                part.reply = wire.encode_reply(wire.LocalizeReply("internal_error", reason="scheduler failed after "
-                                                                  "the worker's answer", **pending.echo))
+                part.answer(wire.LocalizeReply("internal_error", reason="scheduler failed after the worker's answer",
+                                               **pending.echo))
                 self._part_done(pending, part)
 
         def finish() -> None:
@@ -427,14 +432,14 @@ class Scheduler:
                     if self._hand_off(self._send, pending, part, retry):
                         return  # else closing: answer as things stand
             if got:
-                part.reply = got[0]
+                part.reply, part.status = got[0], reply.status if reply is not None else "other"
             else:
                 late = time.monotonic() >= pending.deadline - 0.005
                 hung = time.monotonic() - sent >= timeout - 0.005
                 status = "deadline_exceeded" if late else "overloaded" if hung else "worker_failed"
                 why = ("did not answer within its share of the deadline" if hung else "went away before answering")
-                part.reply = wire.encode_reply(wire.LocalizeReply(
-                    status, reason=f"worker(s) {', '.join(part.tried)}: {why}", **pending.echo))
+                part.answer(wire.LocalizeReply(status, reason=f"worker(s) {', '.join(part.tried)}: {why}",
+                                               **pending.echo))
             if not self._hand_off(self._part_done, pending, part):
                 self._part_done(pending, part)  # closing: nothing else is left to wait for
 
@@ -446,8 +451,7 @@ class Scheduler:
         except Exception as error:  # a closing session: the request still gets its one reply
             with self.lock:
                 worker.in_flight = max(0, worker.in_flight - 1)
-            part.reply = wire.encode_reply(wire.LocalizeReply("worker_failed", reason=f"cannot forward: {error}",
-                                                              **pending.echo))
+            part.answer(wire.LocalizeReply("worker_failed", reason=f"cannot forward: {error}", **pending.echo))
             self._part_done(pending, part)
 
     def _hand_off(self, fn, *args) -> bool:
@@ -464,22 +468,19 @@ class Scheduler:
             if not all(p.done for p in pending.parts):
                 return
         if len(pending.parts) == 1:
-            self._relay(pending, pending.parts[0].reply)
+            self._relay(pending, pending.parts[0].reply, pending.parts[0].status)
         else:
-            self._relay(pending, wire.encode_reply(merge_replies([p.reply for p in pending.parts])))
+            merged = merge_replies([p.reply for p in pending.parts])
+            self._relay(pending, wire.encode_reply(merged), merged.status)
 
-    def _relay(self, pending: _Pending, payload: bytes) -> None:
-        """Answers the robot's query with ``payload``, once."""
+    def _relay(self, pending: _Pending, payload: bytes, status: str) -> None:
+        """Answers the robot's query with ``payload`` (a reply of ``status``), once."""
         with self.lock:
             if pending.answered:
                 return
             pending.answered = True
             if pending.robot is not None:
                 pending.robot.in_flight -= 1
-        try:
-            status = wire.peek_reply_status(payload)
-        except wire.WireError:
-            status = "other"
         self.counts[status if status in self.counts else "other"] += 1
         self.latencies_ms.append((time.perf_counter() - pending.received) * 1e3)
         try:

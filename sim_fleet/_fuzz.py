@@ -684,12 +684,6 @@ def decode_here(payload: bytes, decoder=None) -> tuple[object | None, str | None
         return None, type(error).__name__
 
 
-def refused_here(payload: bytes) -> bool:
-    """True when this side's decoder refuses ``payload`` (so the service must not answer ``ok``);
-    something other than ``WireError`` escaping it counts as refused."""
-    return decode_here(payload)[0] is None
-
-
 def _on_a_template(request, db: MapDatabase) -> bool:
     """True when ``request`` is for ``db``, narrowed to a window that holds one of its templates."""
     window = getattr(request, "window", None)

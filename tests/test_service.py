@@ -491,31 +491,18 @@ def test_vgm_loadtest_stopped_by_a_signal_writes_its_partial_report(small_map, t
     """SIGINT (or SIGTERM) in a 60 s load: the load stops and drains, then the scheduler and worker,
     and report.json says interrupted with what was sent; the exit code is 128 + the signal's number.
     Two generator processes: the parent stops them too and still reports what they sent."""
-    from zenoh_procs import Output, descendants, left_running
+    from zenoh_procs import interrupted
 
     out = tmp_path / "load"
-    proc = subprocess.Popen(VGM + ["loadtest", "--map", str(small_map.path), "--robots", "10", "--duration", "60",
-                                   "--frames", "8", "--generators", str(generators), "--out", str(out)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    output = Output(proc)
-    children = []
-    try:
-        assert output.wait_for("sending", timeout=180), output.text
-        time.sleep(3.0)
-        children = descendants(proc.pid)
-        assert len(children) >= 2, children  # the scheduler and the worker at least
-        sig = getattr(signal, signame)
-        stopped = time.monotonic()
-        proc.send_signal(sig)
-        code = proc.wait(timeout=20)
-        assert time.monotonic() - stopped < 20
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        leftovers = left_running(children)
-    output.thread.join(timeout=10)
-    assert code == 128 + sig, output.text
-    assert "interrupted after" in output.text, output.text
+    sig = getattr(signal, signame)
+    code, took, text, leftovers = interrupted(
+        ["loadtest", "--map", str(small_map.path), "--robots", "10", "--duration", "60", "--frames", "8",
+         "--generators", str(generators), "--out", str(out)],
+        ready="sending", children_at_least=2,  # the scheduler and the worker at least
+        interrupt=lambda proc: proc.send_signal(sig), within_s=20)
+    assert took < 20
+    assert code == 128 + sig, text
+    assert "interrupted after" in text, text
     report = json.loads((out / "report.json").read_text())
     assert report["interrupted"] is True and report["requested_duration_s"] == 60
     assert report["sent"] > 0 and 0 < report["duration_s"] < 30, report

@@ -34,31 +34,17 @@ def test_a_soak_stopped_by_ctrl_c_stops_its_robots_then_its_processes_and_report
     group and do not see it), the report covers the seconds simulated, and the exit code is 130."""
     import os
     import signal
-    import time
 
-    from zenoh_procs import Output, descendants, left_running
+    from zenoh_procs import interrupted
 
     out = tmp_path / "soak"
-    proc = subprocess.Popen(VGM + ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "3",
-                                   "--duration", "120", "--kill-worker-every", "0", "--out", str(out)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-    output = Output(proc)
-    children = []
-    try:
-        assert output.wait_for(" requests ", timeout=180), output.text  # the first progress line
-        time.sleep(3.0)
-        children = descendants(proc.pid)
-        assert len(children) >= 5, children  # router, 2 schedulers, 2 workers
-        stopped = time.monotonic()
-        os.killpg(proc.pid, signal.SIGINT)
-        code = proc.wait(timeout=30)
-        assert time.monotonic() - stopped < 30
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        leftovers = left_running(children)
-    output.thread.join(timeout=10)
-    assert code == 130, output.text
+    code, took, text, leftovers = interrupted(
+        ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "3", "--duration", "120",
+         "--kill-worker-every", "0", "--out", str(out)],
+        ready=" requests ", children_at_least=5,  # the first progress line; router, 2 schedulers, 2 workers
+        interrupt=lambda proc: os.killpg(proc.pid, signal.SIGINT), within_s=30, new_session=True)
+    assert took < 30
+    assert code == 130, text
     report = json.loads((out / "report.json").read_text())
     assert report["interrupted"] is True and report["requested_duration_s"] == 120
     assert 1 < report["duration_s"] < 60 and report["sent"] > 0, report

@@ -26,9 +26,19 @@ from hypothesis import strategies as st
 
 from fleet import wire
 from fleet.query import SearchWindow
+from sim_fleet import _fuzz as fuzz
+from sim_fleet._fuzz import Pairs, Raw, dumps
+from sim_fleet._fuzz import _at as at
 from sim_fleet._fuzz import _big_int as outside_int64
+from sim_fleet._fuzz import _dotted as dotted
+from sim_fleet._fuzz import _json_type as json_type
 from sim_fleet._fuzz import _lookup as lookup
 from sim_fleet._fuzz import _number as is_number
+from sim_fleet._fuzz import _removed as removed
+from sim_fleet._fuzz import _replaced as replaced
+from sim_fleet._fuzz import _walk as walk
+from sim_fleet._fuzz import join_frame as frame
+from sim_fleet._fuzz import split_frame as split
 from test_wire_properties import DECODERS
 
 # The contract's limits (test_the_contract_limits_and_statuses_are_named pins their values).
@@ -50,44 +60,6 @@ FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthChe
 
 
 # --- raw JSON ------------------------------------------------------------------------------------
-
-
-class Raw:
-    """JSON text written as it is."""
-
-    def __init__(self, text):
-        self.text = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else bytes(text)
-
-    def __repr__(self):
-        shown = self.text if len(self.text) <= 24 else self.text[:10] + b"..." + self.text[-6:]
-        return f"Raw({shown!r}, {len(self.text)} bytes)"
-
-
-class Pairs(list):
-    """A JSON object written with these (key, value) pairs, a key twice included."""
-
-
-def dumps(value) -> bytes:
-    if isinstance(value, Raw):
-        return value.text
-    if isinstance(value, dict):
-        value = Pairs(value.items())
-    if isinstance(value, Pairs):
-        return b"{" + b",".join((k.text if isinstance(k, Raw) else json.dumps(str(k)).encode()) + b":" + dumps(v)
-                                for k, v in value) + b"}"
-    if isinstance(value, (list, tuple)):
-        return b"[" + b",".join(dumps(v) for v in value) + b"]"
-    return json.dumps(value).encode()  # NaN and Infinity as the tokens, which the decoders must refuse
-
-
-def frame(code: int, header, payload: bytes = b"") -> bytes:
-    text = bytes(header) if isinstance(header, (bytes, bytearray)) else dumps(header)
-    return wire.PREFIX.pack(wire.MAGIC, wire.VERSION, code, len(text)) + text + payload
-
-
-def split(data: bytes) -> tuple[int, dict, bytes]:
-    _, _, code, length = wire.PREFIX.unpack_from(data)
-    return code, json.loads(data[wire.PREFIX.size: wire.PREFIX.size + length]), data[wire.PREFIX.size + length:]
 
 
 # --- one valid message of each kind --------------------------------------------------------------
@@ -273,41 +245,6 @@ def judge(kind: str, path: tuple, value, original, after: dict) -> bool | None:
 # --- paths ---------------------------------------------------------------------------------------
 
 
-def walk(value, path=()):
-    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
-    for key, child in items:
-        yield path + (key,), child
-        yield from walk(child, path + (key,))
-
-
-def at(value, path):
-    for key in path:
-        value = value[key]
-    return value
-
-
-def replaced(header, path, value):
-    out = copy.deepcopy(header)
-    at(out, path[:-1])[path[-1]] = value
-    return out
-
-
-def removed(header, path):
-    out = copy.deepcopy(header)
-    del at(out, path[:-1])[path[-1]]
-    return out
-
-
-def dotted(path) -> str:
-    return ".".join(str(p) for p in path) or "(header)"
-
-
-def json_type(value) -> str:
-    if value is None or isinstance(value, bool):
-        return repr(value)
-    return "number" if is_number(value) else type(value).__name__
-
-
 def depth_of(value) -> int:
     if isinstance(value, dict):
         return 1 + max((depth_of(v) for v in value.values()), default=0)
@@ -402,13 +339,11 @@ def check(c: Case) -> None:
 
 # --- the families --------------------------------------------------------------------------------
 
-HUGE = (1e306, -1e306, 1e308, -1.7976931348623157e308, Raw("1e400"), Raw("-1e400"), Raw("1" + "0" * 400 + ".5"),
-        INT64, -INT64, 2**64, 10**30, -10**30, Raw("9" * 5000), Raw("-" + "9" * 5000), math.inf, -math.inf, math.nan)
-TINY = (5e-324, -5e-324, -0.0, 0, 0.0, 1e-300, -1e-300, Raw("1e-400"), Raw("-0"), Raw("0e0"), 1, -1)
-WRONG = ("1", "", "null", [1], [], {"a": 1}, {}, True, False, None, 1, 1.5, -1)
-UNICODE = ("røbot-1", "ロボット", "r\u00e9", "\u0130", "a\u200bb", "\U0001F916", "\ud800", "\udc00x", "x\ud83e", "r\x00",
-           "a\u2028b", "\ufeffr1", "r1\n")
-INVALID_UTF8 = (b"\xff", b"\xc3", b"\xc0\xaf", b"\xed\xa0\x80", b"\xf4\x90\x80\x80", b"r\x80bot", b"\xe3\x81")
+HUGE = fuzz.HUGE + (math.inf, -math.inf, math.nan)
+TINY = fuzz.TINY
+WRONG = fuzz.WRONG
+UNICODE = fuzz.UNICODE_TEXT + ("r1\n",)
+INVALID_UTF8 = fuzz.INVALID_UTF8
 DTYPES = (">i2", "V8", "(3,)i2", "O", "<c16", "", "i2", "=i2", "<i8", "<u2", "<f2", "<f4", "<U2", "S2", "|b1",
           "<M8[ns]", "i2,i2", "<i2 ", "\u00fc", "|V0", "[('a', '<i2')]", ">f8", "<u1", 5, None, ["<i2"], {"a": 1}, True)
 

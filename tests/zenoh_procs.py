@@ -143,3 +143,30 @@ def left_running(pids, grace_s: float = 5.0) -> list[int]:
     for pid in alive:
         os.kill(pid, signal.SIGKILL)
     return alive
+
+
+def interrupted(args, *, ready: str, children_at_least: int, interrupt, within_s: float,
+                new_session: bool = False) -> tuple[int, float, str, list[int]]:
+    """Runs ``vgm args``; once it has printed ``ready``, 3 s later, calls ``interrupt(proc)`` (a
+    signal to it or to its group) and waits up to ``within_s`` for it to end. Returns the exit code,
+    the seconds it took to end, its output, and those of its descendants when interrupted (at least
+    ``children_at_least`` of them) still running after it (then killed)."""
+    proc = subprocess.Popen(VGM + list(args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=new_session)
+    output = Output(proc)
+    children: list[int] = []
+    try:
+        assert output.wait_for(ready, timeout=180), output.text
+        time.sleep(3.0)
+        children = descendants(proc.pid)
+        assert len(children) >= children_at_least, children
+        stopped = time.monotonic()
+        interrupt(proc)
+        code = proc.wait(timeout=within_s)
+        took = time.monotonic() - stopped
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        leftovers = left_running(children)
+    output.thread.join(timeout=10)
+    return code, took, output.text, leftovers
