@@ -110,10 +110,17 @@ def _get_all(session, key: str, payloads: list[bytes], timeout_s: float = 10.0) 
 def test_a_worker_answers_the_bad_request_alone_and_its_batch_mates_ok(small_map, worker_service):
     endpoint, fleet, procs = worker_service
     session = net.open_session(connect=(endpoint,))
+    key = net.worker_key(fleet, "w0", "match")
     try:
+        # A fresh session learns the worker's queryable a moment after it opens: until a valid
+        # request is answered, a get may find no one to ask (seen once in CI as the first one lost).
+        deadline = time.monotonic() + 10.0
+        while _get_all(session, key, [wire.encode_request(_request(small_map, 99))], timeout_s=2.0) != ["ok"]:
+            assert time.monotonic() < deadline, "the worker never answered a valid request"
+            time.sleep(0.2)
         for round_, (name, hostile) in enumerate(hostile_requests(small_map, 100).items()):
             valid = [wire.encode_request(_request(small_map, 16 * round_ + i)) for i in range(15)]
-            statuses = _get_all(session, net.worker_key(fleet, "w0", "match"), [hostile] + valid)
+            statuses = _get_all(session, key, [hostile] + valid)
             assert statuses == ["bad_request"] + ["ok"] * 15, (name, statuses)
     finally:
         session.close()
