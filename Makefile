@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(BIN)/vgm demo
 
 test: $(STAMP)
+	$(BIN)/lint-imports  # the layers of docs/architecture.md (pyproject.toml [tool.importlinter])
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

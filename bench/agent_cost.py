@@ -30,8 +30,7 @@ import numpy as np  # noqa: E402
 
 from fleet.config import load_config  # noqa: E402
 from fleet.mapdb import open_map  # noqa: E402
-from robot_agent._ekf import DelayedEkf  # noqa: E402
-from robot_agent._navigation import DwaPlanner, _grids, _search, astar  # noqa: E402
+from robot_agent import DelayedEkf, DwaPlanner, astar, astar_cells  # noqa: E402
 
 
 def ekf_ms_per_robot_second(config, robots: int, seconds: int, rng) -> float:
@@ -94,10 +93,12 @@ def main() -> int:
     ms = (time.perf_counter() - started) * 1e3 / len(cases)
     rows.append(("DWA command (343 velocities, 1.5 s roll-out)", "call", ms, 10 * ms))
 
-    fine = _grids(db.occupancy).fine
+    def cell(xy) -> tuple[int, int]:
+        return tuple(int(v) for v in db.occupancy.world2cell(xy[None])[0])
+
+    astar_cells(db.occupancy, cell(pairs[0][0]), cell(pairs[0][0]))  # prepares the fine grid outside the timing
     for name, plan in (("A*, coarse grid with fallback", lambda a, b: astar(db.occupancy, a, b)),
-                       ("A*, the occupancy's own cells", lambda a, b: _search(
-                           fine, *(tuple(db.occupancy.world2cell(p[None])[0]) for p in (a, b))))):
+                       ("A*, the occupancy's own cells", lambda a, b: astar_cells(db.occupancy, cell(a), cell(b)))):
         started = time.perf_counter()
         for a, b in pairs:
             plan(a, b)

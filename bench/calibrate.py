@@ -14,7 +14,7 @@ map's model with people and carts walking about and motion blur, the robot's edg
 * a global search.
 
 A fix is right within max(0.5 m, grid) and 5 degrees. The logistic model of
-``matcher_worker._confidence`` is fitted on the ``--map`` maps and checked on the ``--held-out``
+``matcher_worker.fit_confidence`` is fitted on the ``--map`` maps and checked on the ``--held-out``
 maps and seeds it never saw: a reliability diagram (``reliability.png``), ROC AUC of narrowed
 fixes, and at each threshold the share of right and of wrong narrowed fixes it accepts.
 Prints the device and a table last; writes ``report.json`` and ``features.npz`` to ``--out``.
@@ -35,12 +35,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
+from fleet.panorama import wrap_angle  # noqa: E402
 from fleet.query import SearchWindow  # noqa: E402
-from matcher_worker import FEATURES, Matcher, fit_confidence, right_radius_m, wrap_angle  # noqa: E402
+from matcher_worker import FEATURES, Matcher, fit_confidence, right_radius_m  # noqa: E402
 from robot_agent import TooFewEdges, edge_query  # noqa: E402
-from sim_fleet._camera import map_camera  # noqa: E402
-from sim_fleet._clutter import Clutter  # noqa: E402
-from sim_fleet._eval import sample_poses  # noqa: E402
+from sim_fleet import Clutter, map_camera, sample_poses  # noqa: E402
 
 KINDS = ("narrowed", "displaced", "global")
 THRESHOLDS = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95)

@@ -37,15 +37,8 @@ import numpy as np  # noqa: E402
 
 from fleet import net, wire  # noqa: E402
 from fleet.mapdb import open_map  # noqa: E402
-from sim_fleet._loadtest import Frame, Service, run_load_processes  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+from fleet.query import EdgeQuery  # noqa: E402
+from sim_fleet import Frame, Service, cpu_seconds, run_load_processes  # noqa: E402
 
 
 def replay_frames(db, count: int, rng) -> list[Frame]:
@@ -62,7 +55,8 @@ def replay_frames(db, count: int, rng) -> list[Frame]:
             continue
         x, y = db.positions[t]
         yaw = -2 * math.pi * column / w
-        frames.append(Frame(rows.astype(np.int16), offsets[idx].astype(np.int16), 0.05, (float(x), float(y), yaw)))
+        frames.append(Frame(EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), 0.05),
+                            (float(x), float(y), yaw)))
     return frames
 
 
@@ -146,7 +140,7 @@ def main() -> int:
     args = parser.parse_args()
     db = open_map(args.map)
     frames = replay_frames(db, 64, np.random.default_rng(0))
-    edges = int(np.median([len(f.rows) for f in frames]))
+    edges = int(np.median([f.query.size for f in frames]))
     print(f"map {db.map_id}: {db.template_count} templates, {db.cylinder.height} x {db.cylinder.width}; "
           f"{edges} edges per request; device {args.device}; {os.cpu_count()} CPUs here", flush=True)
     rows, histograms = [], {}

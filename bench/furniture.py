@@ -70,7 +70,7 @@ def main() -> int:
         model = load_mesh(maps["with"] / "model.glb", floor_z=floor_z)
         save_model_glb(model.without_kinds(FURNITURE_KINDS), scene)
     runs = {}
-    for search, window in (("global", []), ("narrowed", ["--window", "0.3", "0.15"])):
+    for search, window in (("global", []), ("narrowed", ["--window", "0.3,0.15"])):
         for frames, scene_args in (("in place", []), ("moved out", ["--scene", str(scene)])):
             folder = out / f"{search}-{'place' if frames == 'in place' else 'moved'}"
             if not (folder / "report.json").is_file():

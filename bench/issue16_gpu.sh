@@ -13,7 +13,7 @@ mkdir -p "$out"
 vgm() { python -m fleet.cli -q "$@"; }
 [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
 run() {  # name robots hostile
-  vgm loadtest --map "$map" --device cuda:0 --frames-file "$frames" --duration "${SECONDS_PER_RUN:-60}" \
+  vgm loadtest --map "$map" --device cuda:0 --frames-file "$frames" --seconds "${SECONDS_PER_RUN:-60}" \
     --robots "$2" --hostile "$3" --out "$out/$1" | tail -4
 }
 parts=" ${PARTS:-20 200 capacity} "

@@ -36,9 +36,7 @@ import warp as wp  # noqa: E402
 
 from fleet import panorama  # noqa: E402
 from fleet.config import load_config  # noqa: E402
-from map_builder._floorgen import generate_floor  # noqa: E402
-from map_builder._occupancy import build_occupancy, template_positions  # noqa: E402
-from map_builder._render import PanoramaRenderer  # noqa: E402
+from map_builder import PanoramaRenderer, build_occupancy, generate_floor, template_positions  # noqa: E402
 
 PAPER_TEMPLATES = 5109  # Table III, d = 0.1 m
 
@@ -120,7 +118,7 @@ def main() -> int:
     bytes_per_template = cylinder.width * cylinder.height
     models = [("builtin floor (seed 0)", generate_floor(seed=0))]
     if args.model:
-        from map_builder._loaders import load_mesh
+        from map_builder import load_mesh
 
         models += [(path.stem, load_mesh(path)) for path in args.model]
 
@@ -186,7 +184,7 @@ def main() -> int:
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     if args.full_build:
-        from map_builder._build import main as build
+        from map_builder import main as build
 
         grid = args.full_build_grid or (0.2 if on_gpu else 0.8)
         with tempfile.TemporaryDirectory() as tmp:

@@ -36,14 +36,9 @@ import warp as wp  # noqa: E402
 from fleet.config import load_config  # noqa: E402
 from fleet.mapdb import MapDatabase  # noqa: E402
 from fleet.panorama import yaw2column  # noqa: E402
-from fleet.query import EdgeQuery, SearchWindow  # noqa: E402
-from map_builder._build import cylinder_of  # noqa: E402
-from map_builder._floorgen import generate_floor  # noqa: E402
-from map_builder._occupancy import build_occupancy, template_positions  # noqa: E402
-from map_builder._render import PanoramaRenderer  # noqa: E402
-from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL  # noqa: E402
-from matcher_worker import Matcher  # noqa: E402
-from matcher_worker._store import orientation_channels  # noqa: E402
+from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL, EdgeQuery, SearchWindow  # noqa: E402
+from map_builder import PanoramaRenderer, build_occupancy, cylinder_of, generate_floor, template_positions  # noqa: E402
+from matcher_worker import Matcher, orientation_channels  # noqa: E402
 
 
 def building_part(lattice: np.ndarray, count: int) -> np.ndarray:
@@ -153,7 +148,7 @@ def main() -> int:
                     rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query))
             print(f"{count} templates, {bits}-bit, {score}: bound = brute on {agree:.0%} of {len(queries)} queries, "
                   f"median x-y error {xy_error:.3f} m", flush=True)
-            del matcher, brute
+            matcher = brute = None  # their device memory goes before the next pair is built
     if args.json:
         args.json.write_text(json.dumps({"device": device.name, "rows": rows}, indent=2) + "\n")
     print()

@@ -42,12 +42,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
-from fleet.panorama import column2yaw  # noqa: E402
+from fleet.panorama import column2yaw, wrap_angle  # noqa: E402
 from fleet.query import VERTICAL  # noqa: E402
-from matcher_worker._store import orientation_channels  # noqa: E402
+from matcher_worker import orientation_channels  # noqa: E402
 from robot_agent import TooFewEdges, edge_pixels, pixels2query  # noqa: E402
-from sim_fleet._camera import map_camera  # noqa: E402
-from sim_fleet._eval import sample_poses  # noqa: E402
+from sim_fleet import map_camera, sample_poses  # noqa: E402
 
 OPTIONS = ("paper", "chance", "oriented", "oriented+chance", "rowweight", "vertical")
 YAW_TOLERANCE_RAD = math.radians(5.0)
@@ -55,7 +54,7 @@ YAW_TOLERANCE_RAD = math.radians(5.0)
 
 def template_channels(templates: np.ndarray, chunk: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """(N, H, W) dilated templates -> their near-vertical and other-orientation parts, each (N, H, W)
-    uint8: the matcher's own split (:func:`matcher_worker._store.orientation_channels`), chunk by chunk."""
+    uint8: the matcher's own split (:func:`matcher_worker.orientation_channels`), chunk by chunk."""
     vertical = np.zeros_like(templates)
     other = np.zeros_like(templates)
     for first in range(0, len(templates), chunk):
@@ -164,7 +163,7 @@ def evaluate(db, frames, poses, camera, *, options=OPTIONS, torch_device=None) -
             best_col = s.argmax(axis=1)
             best = s[np.arange(len(s)), best_col]
             yaw = column2yaw(best_col, db.cylinder.width) - whole.yaw_offset_rad
-            yaw_error = np.abs((yaw - pose[2] + math.pi) % (2 * math.pi) - math.pi)
+            yaw_error = np.abs(wrap_angle(yaw - pose[2]))
             right = (distance <= right_radius) & (yaw_error <= YAW_TOLERANCE_RAD)
             order = np.argsort(-best)
             ranks = np.flatnonzero(right[order])

@@ -4,7 +4,7 @@
     python bench/sim_camera.py --map /tmp/maps/floor-g0.4 --variant plain --variant realistic \\
         --variant "realistic:max_shapes=0" --strip docs/img/sim-camera.png
 
-A variant is a preset of ``sim_fleet._camera.PRESETS`` with optional changes
+A variant is a preset of ``sim_fleet.PRESETS`` with optional changes
 (``realistic:tile_m=0,gamma=1``; ``max_shapes=0`` hides the clutter). Per
 variant: the share of frames that pass the 2.5 % edge rule, the narrowed
 (``--window`` m_d m_theta around the truth) and global x-y and yaw errors
@@ -29,8 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
-from sim_fleet._camera import SimCameraOptions, camera_options, map_camera  # noqa: E402
-from sim_fleet._clutter import Clutter  # noqa: E402
+from sim_fleet import Clutter, SimCameraOptions, camera_options, map_camera  # noqa: E402
 
 
 def parse_variant(spec: str) -> tuple[str, SimCameraOptions]:
@@ -60,7 +59,7 @@ def compare(db, variants: list[str], *, queries: int = 60, seed: int = 0, window
     every frame. Each of ``scores`` (the matcher's similarity) matches the same frames.
     """
     from matcher_worker import Matcher
-    from sim_fleet._eval import match_frame, sample_poses
+    from sim_fleet import match_frame, sample_poses
 
     rng = np.random.default_rng(seed)
     poses = sample_poses(db.occupancy, queries, rng)

@@ -26,12 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
+from fleet.panorama import wrap_angle  # noqa: E402
 
 
 def right_rank(hypotheses, truth, radius_m: float, yaw_rad: float = math.radians(5.0)) -> int | None:
     """The 0-based rank of the first hypothesis within ``radius_m`` and ``yaw_rad`` of ``truth``, or None."""
     for rank, h in enumerate(hypotheses):
-        turn = abs((h.yaw - truth[2] + math.pi) % (2 * math.pi) - math.pi)
+        turn = abs(wrap_angle(h.yaw - truth[2]))
         if math.hypot(h.x - truth[0], h.y - truth[1]) <= radius_m and turn <= yaw_rad:
             return rank
     return None
@@ -40,9 +41,7 @@ def right_rank(hypotheses, truth, radius_m: float, yaw_rad: float = math.radians
 def compare(db, *, frames: int = 60, k: int = 8, seed: int = 0, preset: str = "realistic", device: str = "cpu"):
     from matcher_worker import Matcher, right_radius_m
     from robot_agent import TooFewEdges, edge_query
-    from sim_fleet._camera import map_camera
-    from sim_fleet._clutter import Clutter
-    from sim_fleet._eval import sample_poses
+    from sim_fleet import Clutter, map_camera, sample_poses
 
     rng = np.random.default_rng(seed)
     poses = sample_poses(db.occupancy, frames, rng)

@@ -25,7 +25,7 @@ import platform
 from pathlib import Path
 
 from fleet.mapdb import open_map
-from sim_fleet._loadtest import Service, load_frames, prerender, run_load, summarize
+from sim_fleet import Service, load_frames, prerender, run_load, summarize_load
 
 
 def device_name(device: str) -> str:
@@ -57,7 +57,7 @@ def main() -> None:
     counts = [int(n) for n in args.robots.split(",")]
     frames = (load_frames(args.frames_file, db) if args.frames_file else
               prerender(db, args.frames, device=args.device if args.device.startswith("cuda") else "cpu"))
-    edges = sorted(len(f.rows) for f in frames)[len(frames) // 2]
+    edges = sorted(f.query.size for f in frames)[len(frames) // 2]
     print(f"map {db.map_id}: {db.template_count} templates, {len(frames)} frames of median {edges} edges; "
           f"worker on {args.device} ({device_name(args.device)})", flush=True)
     rows = []
@@ -66,7 +66,7 @@ def main() -> None:
             outcomes, sent_for = run_load(service.session, "capacity", db.map_id, frames, robots=robots, rate_hz=1.0,
                                           seconds=args.seconds, deadline_s=args.deadline_ms / 1e3,
                                           window=(max(0.5, db.grid_m), 0.3))
-            report = summarize(outcomes, sent_for, robots=robots, rate_hz=1.0)
+            report = summarize_load(outcomes, sent_for, robots=robots, rate_hz=1.0)
             statuses = report["status_counts"]
             by_status = report["latency_ms_by_status"]
             row = {"robots": robots, "sent": report["sent"], "ok": statuses.get("ok", 0),

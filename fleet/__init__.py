@@ -4,11 +4,11 @@ Panorama geometry (:mod:`fleet.panorama`), configuration loading
 (:mod:`fleet.config`), the map database format (:mod:`fleet.mapdb`), the query
 types (:mod:`fleet.query`), the wire protocol (:mod:`fleet.wire`), key expressions
 and Zenoh session helpers (:mod:`fleet.net`), the client robots ask with
-(:mod:`fleet.client`), MCAP logs (:mod:`fleet.logs`) and the ``vgm`` command line
-(:mod:`fleet.cli`).
+(:mod:`fleet.client`), MCAP logs, written and read (:mod:`fleet.logs`), and the ``vgm``
+entry point (:mod:`fleet.cli`) with the base's own commands (:mod:`fleet.commands`).
 
-``fleet`` imports none of the other packages; the CLI reaches each package's
-entry point lazily, inside its subcommand.
+``fleet`` imports none of the other packages: ``vgm`` finds each package's ``commands``
+module through the ``vgm.commands`` entry points (docs/architecture.md).
 """
 
 __version__ = "0.1.0"

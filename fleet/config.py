@@ -95,7 +95,7 @@ class MapConfig:
 
 @dataclass(frozen=True)
 class MatchConfig:
-    """How the matcher scores a query against a template (DESIGN.md, Matching)."""
+    """How the matcher scores a query against a template (README, "How a query is scored")."""
 
     score: str  # "oriented": each edge in its orientation's channel (default); "paper": Eq. 17 as published
 
@@ -222,9 +222,14 @@ class Config:
 
 
 def config_dir() -> Path:
-    """Folder with the TOML presets: ``$VGM_CONFIG_DIR`` or the checkout's ``configs/``."""
+    """Folder with the TOML presets: ``$VGM_CONFIG_DIR``, else the checkout's ``configs/``, else the
+    copy a wheel installs as ``fleet/configs/`` (pyproject.toml packages ``configs/`` there)."""
     env = os.environ.get("VGM_CONFIG_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "configs"
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent
+    checkout = here.parent / "configs"
+    return checkout if (checkout / "default.toml").is_file() else here / "configs"
 
 
 def preset_names() -> list[str]:

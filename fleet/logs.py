@@ -17,26 +17,53 @@ topic                      schema                     what
 ``/nav/goal``              ``foxglove.PoseInFrame``   the navigation goal
 ``/vgm/hypotheses``        ``vgm.Hypotheses``         a searching robot's places and their weights, per frame
 ``/vgm/commit``            ``vgm.Commit``             where a search settled, and why (share, frames, tests)
+``/vgm/filter``            ``vgm.FilterEvent``        what changed the EKF besides odometry and fixes: a
+                                                      (re)start with its pose and spread, a prediction
+                                                      without odometry, a frame too bare to ask about
 ``/truth/pose``            ``foxglove.PoseInFrame``   ground truth, when a simulator knows it
 =========================  =========================  ==============================================
+
+Times are Unix ns (so Foxglove shows when the run happened): the robot's clock is
+seconds since the run's start, and a message at robot time ``t`` is logged at
+``start_time_ns + round(t * 1e9)`` (:func:`log_time_ns`; :func:`robot_time_s` inverts it).
+
+Each log holds a metadata record :data:`RUN_METADATA` (all values strings): ``robot_id``,
+``map_id``, ``software_version``, ``config_preset`` (the preset the configuration equals, or
+``custom``), ``config_sha256``, ``config`` (the whole configuration as JSON), ``start_time_ns``,
+``start_time`` (ISO 8601, UTC), ``initial_pose`` (JSON, ``null`` for a robot that searched) and
+``log_format``; :func:`read_metadata` reads it. With it and ``/vgm/filter``, ``vgm play``
+runs the EKF exactly as the run did.
 
 The file is chunked and zstd-compressed, with the summary and indexes that make
 it quick to open; the chunk in progress is closed and written every ``flush_s``
 seconds, so a process killed mid-run leaves a file that :func:`read_log` reads
-back up to about that long before the kill.
+back up to about that long before the kill. :func:`read_robot_log` reads one
+robot's log into arrays (for drawing and comparing).
 """
 
 from __future__ import annotations
 
 import base64
 import json
+import logging
 import math
+import os
 import struct
 import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from fleet.mapdb import MapDatabase
+
+log = logging.getLogger(__name__)
+
+RUN_METADATA = "vgm.run"  # the name of each log's metadata record
+LOG_FORMAT = "2"  # 2: wall-clock times, the run metadata and /vgm/filter; 1 (no metadata): a clock from 0
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 _VECTOR3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
@@ -74,6 +101,11 @@ SCHEMAS: dict[str, dict] = {
         "yaw": {"type": "number"}, "share": {"type": "number"}, "frames": {"type": "integer"},
         "tests": {"type": "integer"}, "fixes": {"type": "integer"}, "places_left": {"type": "integer"},
         "searched_s": {"type": "number"}, "runner_up": {"type": ["object", "null"]}}},
+    "vgm.FilterEvent": {"type": "object", "properties": {
+        "timestamp": _TIME, "event": {"type": "string", "enum": ["start", "advance", "saw_nothing"]},
+        "t_s": {"type": "number"},
+        "pose": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+        "std": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}}},
 }
 
 TOPICS: dict[str, str] = {
@@ -88,7 +120,71 @@ TOPICS: dict[str, str] = {
     "/truth/pose": "foxglove.PoseInFrame",
     "/vgm/hypotheses": "vgm.Hypotheses",
     "/vgm/commit": "vgm.Commit",
+    "/vgm/filter": "vgm.FilterEvent",
 }
+
+
+def log_time_ns(start_time_ns: int, time_s: float) -> int:
+    """The Unix ns log time of robot time ``time_s`` (seconds since the run's start at ``start_time_ns``)."""
+    return int(start_time_ns) + int(round(time_s * 1e9))
+
+
+def robot_time_s(start_time_ns: int, log_time: int) -> float:
+    """The robot time (seconds since the run's start) of a log time: :func:`log_time_ns` inverted."""
+    return (int(log_time) - int(start_time_ns)) / 1e9
+
+
+def run_metadata(*, robot_id: str, map_id: str, config, start_time_ns: int, initial_pose=None) -> dict[str, str]:
+    """The :data:`RUN_METADATA` record of a robot's log (see the module doc); ``config`` a
+    :class:`fleet.config.Config`."""
+    import dataclasses
+    import datetime
+    import hashlib
+
+    from fleet import __version__
+
+    text = json.dumps(dataclasses.asdict(config), sort_keys=True, separators=(",", ":"))
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    started = datetime.datetime.fromtimestamp(start_time_ns / 1e9, datetime.timezone.utc)
+    return {"robot_id": str(robot_id), "map_id": str(map_id), "software_version": __version__,
+            "config_preset": _preset_of(digest), "config_sha256": digest, "config": text,
+            "start_time_ns": str(int(start_time_ns)), "start_time": started.isoformat(timespec="milliseconds"),
+            "initial_pose": json.dumps(None if initial_pose is None else [float(v) for v in initial_pose]),
+            "log_format": LOG_FORMAT}
+
+
+_PRESET_DIGESTS: dict[str, str] = {}
+
+
+def _preset_of(digest: str) -> str:
+    """The name of the preset in ``configs/`` whose configuration hashes to ``digest``, else ``custom``."""
+    import dataclasses
+    import hashlib
+
+    from fleet.config import ConfigError, load_config, preset_names
+
+    if not _PRESET_DIGESTS:
+        for name in preset_names():
+            try:
+                text = json.dumps(dataclasses.asdict(load_config(name)), sort_keys=True, separators=(",", ":"))
+            except ConfigError:
+                continue  # a preset that does not load is nobody's configuration
+            _PRESET_DIGESTS.setdefault(hashlib.sha256(text.encode()).hexdigest(), name)
+    return _PRESET_DIGESTS.get(digest, "custom")
+
+
+def config_of(metadata: Mapping[str, str]):
+    """The :class:`fleet.config.Config` a log's run had (from its :data:`RUN_METADATA`), or None when
+    the log does not hold one.
+
+    Raises:
+        fleet.config.ConfigError: the logged configuration does not fit this version's schema.
+    """
+    from fleet.config import load_config
+
+    if "config" not in metadata:
+        return None
+    return load_config().replace(**json.loads(metadata["config"]))
 
 
 def stamp(time_ns: int) -> dict[str, int]:
@@ -168,6 +264,16 @@ class LogWriter:
             self._writer.flush()  # closes the chunk in progress: what a kill -9 would lose
             self._flushed_at = time.monotonic()
 
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        """A metadata record ``name`` of string keys and values (e.g. :data:`RUN_METADATA`)."""
+        if not name:
+            raise ValueError("a metadata record needs a name")
+        bad = [k for k, v in values.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise ValueError(f"metadata {name!r}: keys and values must be strings, not {bad[0]!r}: "
+                             f"{values[bad[0]]!r}")
+        self._writer.add_metadata(name, dict(values))
+
     def close(self) -> None:
         if self._file.closed:
             return
@@ -181,14 +287,11 @@ class LogWriter:
         self.close()
 
 
-def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, str, int, dict]]:
-    """``(topic, schema name, log time ns, message)`` in file order; a file cut short (a killed
-    writer) yields what it holds up to the cut."""
+def _records(path: str | Path):
+    """The file's records in order; a file cut short (a killed writer) ends at the cut."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    schemas, channels = {}, {}
     with open(path, "rb") as stream:
         records = iter(StreamReader(stream, skip_magic=False).records)
         while True:
@@ -198,11 +301,206 @@ def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tupl
                 return
             except (McapError, EOFError, ValueError, struct.error):
                 return  # the truncated tail of a killed writer's file
-            if isinstance(record, Schema):
-                schemas[record.id] = record.name
-            elif isinstance(record, Channel):
-                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-            elif isinstance(record, Message) and record.channel_id in channels:
-                topic, schema = channels[record.channel_id]
-                if topics is None or topic in topics:
-                    yield topic, schema, record.log_time, json.loads(record.data)
+            yield record
+
+
+def read_metadata(path: str | Path, name: str = RUN_METADATA) -> dict[str, str]:
+    """The metadata record ``name`` of a log (by default the run's: see the module doc); {} when it has
+    none (a log written before there was one)."""
+    from mcap.records import Metadata
+
+    for record in _records(path):
+        if isinstance(record, Metadata) and record.name == name:
+            return dict(record.metadata)
+    return {}
+
+
+def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, str, int, dict]]:
+    """``(topic, schema name, log time ns, message)`` in file order (the order they were written); a
+    file cut short (a killed writer) yields what it holds up to the cut."""
+    from mcap.records import Channel, Message, Schema
+
+    schemas, channels = {}, {}
+    for record in _records(path):
+        if isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+        elif isinstance(record, Message) and record.channel_id in channels:
+            topic, schema = channels[record.channel_id]
+            if topics is None or topic in topics:
+                yield topic, schema, record.log_time, json.loads(record.data)
+
+
+# --- one robot's log as arrays ------------------------------------------------------------------------
+
+
+@dataclass
+class RobotLog:
+    """One robot's MCAP log as arrays; times are log times in ns (int64).
+
+    Attributes:
+        metadata: its :data:`RUN_METADATA` record ({} for an older log).
+        start_time_ns: the log time of the robot's time 0 (0 for an older log, whose clock began at 0).
+        truth_t, truth: (K,) and (K, 3) x, y, yaw from ``/truth/pose``.
+        fused_t, fused: (M,) and (M, 3) x, y, yaw from ``/robot/fused`` (``/robot/pose`` if absent).
+        fused_cov: (M, 3, 3) covariance over x, y, yaw (NaN where the log has none).
+        fused_counts: (M, 2) int the gate's ``accepted`` and ``rejected`` counters.
+        fused_lost: (M,) bool.
+        requests: by ``seq``: ``(log time, header, rows (N,) int16, offsets (N,) int16)``.
+        replies: ``(log time, header)`` in log order.
+        camera: ``(log time, JPEG bytes)`` of each logged frame.
+        goals: ``(log time, x, y)`` of each navigation goal.
+        hypotheses: ``(log time, places)`` of a search, each place a dict ``id, x, y, yaw, weight``.
+        commits: ``(log time, message)`` of each ``/vgm/commit``.
+    """
+
+    robot_id: str
+    path: Path | None
+    metadata: dict[str, str] = field(default_factory=dict)
+    start_time_ns: int = 0
+    truth_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    fused_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    fused: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    fused_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    fused_counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    fused_lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    requests: dict[int, tuple[int, dict, np.ndarray, np.ndarray]] = field(default_factory=dict)
+    replies: list[tuple[int, dict]] = field(default_factory=list)
+    camera: list[tuple[int, bytes]] = field(default_factory=list)
+    goals: list[tuple[int, float, float]] = field(default_factory=list)
+    hypotheses: list[tuple[int, list[dict]]] = field(default_factory=list)
+    commits: list[tuple[int, dict]] = field(default_factory=list)
+
+    @property
+    def empty(self) -> bool:
+        return not (len(self.truth_t) or len(self.fused_t) or self.replies or self.requests)
+
+    @property
+    def first_time_ns(self) -> int | None:
+        times = [int(a[0]) for a in (self.truth_t, self.fused_t) if len(a)]
+        times += [t for t, _ in self.replies[:1]] + [t for t, *_ in list(self.requests.values())[:1]]
+        return min(times) if times else None
+
+
+def start_time_of(metadata: Mapping[str, str]) -> int:
+    """The log time of the robot's time 0: the metadata's ``start_time_ns``, 0 for an older log."""
+    try:
+        return int(metadata.get("start_time_ns", 0))
+    except ValueError:
+        raise ValueError(f"the log's start_time_ns is not an integer: {metadata['start_time_ns']!r}") from None
+
+
+def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> RobotLog:
+    """Reads what a drawing of one robot needs from its MCAP log (a killed writer's file too).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no MCAP log at {path}")
+    metadata = read_metadata(path)
+    robot = RobotLog(robot_id or path.stem, path, metadata=metadata, start_time_ns=start_time_of(metadata))
+    truth, fused, cov, counts, lost, poses = [], [], [], [], [], []
+    topics = ["/truth/pose", "/robot/fused", "/robot/pose", "/vgm/request", "/vgm/reply", "/camera/image",
+              "/nav/goal", "/vgm/hypotheses", "/vgm/commit"]
+    for topic, _, t, message in read_log(path, topics=topics):
+        try:
+            if topic == "/truth/pose":
+                truth.append((t, *planar_pose(message)))
+            elif topic == "/robot/fused":
+                fused.append((t, float(message["x"]), float(message["y"]), float(message["yaw"])))
+                c = message.get("covariance")
+                cov.append(np.reshape(c, (3, 3)) if c is not None and len(c) == 9 else np.full((3, 3), np.nan))
+                counts.append((int(message.get("accepted", 0)), int(message.get("rejected", 0))))
+                lost.append(bool(message.get("lost", False)))
+            elif topic == "/robot/pose":
+                poses.append((t, *planar_pose(message)))
+            elif topic == "/vgm/request":
+                header = message["header"]
+                robot.requests[int(header["seq"])] = (t, header, b64_array(message["rows"]),
+                                                      b64_array(message["offsets"]))
+            elif topic == "/vgm/reply":
+                robot.replies.append((t, message["header"]))
+            elif topic == "/camera/image" and message.get("format", "jpeg") in ("jpeg", "jpg"):
+                robot.camera.append((t, base64.b64decode(message["data"])))
+            elif topic == "/nav/goal":
+                x, y, _ = planar_pose(message)
+                robot.goals.append((t, x, y))
+            elif topic == "/vgm/hypotheses":
+                robot.hypotheses.append((t, [{k: float(p[k]) for k in ("id", "x", "y", "yaw", "weight")}
+                                             for p in message["places"]]))
+            elif topic == "/vgm/commit":
+                robot.commits.append((t, {k: message[k] for k in ("x", "y", "yaw", "share", "frames", "searched_s")}))
+        except (KeyError, TypeError, ValueError) as error:
+            log.warning("%s: skipped a malformed %s message at %d ns (%r)", path, topic, t, error)
+    # Times apart from the poses: Unix ns do not fit a float64 to the nanosecond.
+    if truth:
+        robot.truth_t = np.array([row[0] for row in truth], np.int64)
+        robot.truth = np.array([row[1:] for row in truth], float)
+    if not fused and poses:  # an older log without /robot/fused: the pose, no covariance
+        fused = poses
+        cov = [np.full((3, 3), np.nan)] * len(poses)
+        counts, lost = [(0, 0)] * len(poses), [False] * len(poses)
+    if fused:
+        robot.fused_t = np.array([row[0] for row in fused], np.int64)
+        robot.fused = np.array([row[1:] for row in fused], float)
+        robot.fused_cov, robot.fused_counts = np.array(cov, float), np.array(counts, np.int64)
+        robot.fused_lost = np.array(lost, bool)
+    return robot
+
+
+def planar_pose(message: dict) -> tuple[float, float, float]:
+    """``x, y, yaw`` of a ``foxglove.PoseInFrame`` message."""
+    p = message["pose"]["position"]
+    return float(p["x"]), float(p["y"]), yaw_of(message)
+
+
+def reply_pose(header: dict) -> tuple[float, float, float] | None:
+    """A reply header's pose, or None (no pose, a status other than ``ok``, not finite):
+    ``{"x", "y", "yaw"}`` on the wire, ``[x, y, yaw]`` in agent logs."""
+    pose = header.get("pose")
+    if pose is None or header.get("status", "ok") != "ok":
+        return None
+    if isinstance(pose, Mapping):
+        pose = (pose["x"], pose["y"], pose["yaw"])
+    x, y, yaw = (float(v) for v in pose)
+    return (x, y, yaw) if all(map(math.isfinite, (x, y, yaw))) else None
+
+
+def find_map(log_path: str | os.PathLike | None, map_dir: str | os.PathLike | None = None,
+             search: Sequence[str | os.PathLike] | None = None) -> MapDatabase | None:
+    """The map of a log: ``map_dir`` if given, else ``<folder>/<map_id>`` for the first folder of
+    ``search`` that holds the map its metadata (or first request) names; None (with a warning) when none does.
+    ``search`` defaults to ``maps/`` here and beside the log's folder (``out/demo/maps`` for
+    ``out/demo/logs/robot-0.mcap``).
+
+    Raises:
+        MapFormatError: ``map_dir`` is not a readable map.
+    """
+    from fleet.mapdb import MapFormatError, open_map
+
+    if map_dir is not None:
+        return open_map(map_dir)
+    map_id = None if log_path is None else map_id_of(log_path)
+    if search is None:
+        search = [Path("maps")] + ([] if log_path is None else
+                                   [Path(log_path).parent / "maps", Path(log_path).parent.parent / "maps"])
+    for folder in search if map_id else ():
+        try:
+            return open_map(Path(folder) / str(map_id))
+        except MapFormatError:
+            continue
+    log.warning("%s: no map found%s; the recording has no occupancy grid and no Fig. 6 (pass --map)", log_path,
+                f" for map id {map_id!r} under {', '.join(map(str, search))}" if map_id else "")
+    return None
+
+
+def map_id_of(log_path: str | os.PathLike) -> str | None:
+    """The map a log was recorded on: its metadata's ``map_id``, else its first request's."""
+    map_id = read_metadata(log_path).get("map_id")
+    if map_id:
+        return map_id
+    return next((m["header"].get("map_id") for _, _, _, m in read_log(log_path, topics=["/vgm/request"])), None)

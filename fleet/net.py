@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the fleet and session set-up (DESIGN.md, Zenoh layout).
+"""Zenoh key expressions of the fleet and session set-up.
 
 =========================================  ===================  ==========================================
 key expression                             declared by          what

@@ -1,6 +1,6 @@
 """Cylinder panorama geometry of panorama-VGM (paper Section II-B), in exact form.
 
-Conventions (``DESIGN.md``, Geometry):
+Conventions:
 
 * World frame: x, y on the floor in metres, z up; yaw counter-clockwise from +x.
 * Camera frame: x right, y down, z forward (OpenCV). Pixel centres sit at
@@ -29,6 +29,15 @@ from dataclasses import dataclass
 import numpy as np
 
 TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(angle):
+    """``angle`` (radians; a float or an array of any shape) wrapped into [-pi, pi), same shape.
+
+    A float gives a float, an array an array: the one angle wrapper of every package.
+    """
+    wrapped = (np.asarray(angle, dtype=float) + math.pi) % TWO_PI - math.pi
+    return float(wrapped) if wrapped.ndim == 0 else wrapped
 
 
 def reference_radius(width_px: int, hfov_rad: float) -> float:

@@ -1,7 +1,8 @@
 """What a robot asks the matcher: its camera's edge pixels on the map's cylinder, and a window.
 
-Producers (``robot_agent``) and consumers (``matcher_worker``) share these types; the wire
-protocol carries them as arrays.
+Producers (``robot_agent``) and consumers (``matcher_worker``) share these types: a
+:class:`fleet.wire.LocalizeRequest` carries one :class:`EdgeQuery` as it is (its ``query``), which
+the wire protocol writes as arrays and header fields.
 """
 
 from __future__ import annotations

@@ -78,7 +78,6 @@ A frame that breaks any rule here raises :class:`WireError`, whose message is th
 from __future__ import annotations
 
 import json
-import math
 import re
 import struct
 from dataclasses import dataclass, field
@@ -86,6 +85,9 @@ from typing import Any
 
 import numpy as np
 
+# The generic checks; WireError is this module's public name too.
+from fleet._checked import (WireError, describe_arrays, integer, json_list, json_object, number, numbers, parse_header,
+                            read_arrays, string, symmetric_psd, typed_array)
 from fleet.query import ANY_ORIENTATION, EdgeQuery, SearchWindow
 
 MAGIC = b"VGMW"
@@ -113,7 +115,7 @@ MAX_SPEED_M_S = 100.0
 MAX_TURN_RAD_S = 100.0
 MAX_REASON_CHARS = 1000
 MAX_WORKER_ID_CHARS = 200  # a sharded reply names every worker that answered, joined by "+"
-INT64_LIMIT = 1 << 63  # integers in [-2**63, 2**63): what every other language's int64 holds
+MAX_COVARIANCE = 1e12  # no fix is that uncertain
 
 STATUSES = (
     "ok",
@@ -134,8 +136,6 @@ STATUSES = (
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _WORKER_IDS = re.compile(r"^[A-Za-z0-9_.\-+?]{1,200}$")
-_DTYPE = re.compile(r"^(\|[iu]1|<[iuf][248])$")
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 def is_valid_name(text: str) -> bool:
@@ -143,30 +143,21 @@ def is_valid_name(text: str) -> bool:
     return isinstance(text, str) and bool(_NAME.match(text))
 
 
-class WireError(ValueError):
-    """A message that does not follow the protocol; the text says what is wrong."""
-
-
 @dataclass(frozen=True)
 class LocalizeRequest:
-    """A robot's request: its edges on the map's cylinder and where to look."""
+    """A robot's request: its edges on the map's cylinder (``query``: the arrays ``rows``,
+    ``offsets`` and ``orientation`` and the fields ``edge_fraction`` and ``yaw_offset_rad``) and
+    where to look."""
 
     robot_id: str
     map_id: str
     seq: int
     capture_time_ns: int
-    rows: np.ndarray
-    offsets: np.ndarray
-    edge_fraction: float
+    query: EdgeQuery
     camera: dict[str, Any] = field(default_factory=dict)
-    yaw_offset_rad: float = 0.0
     window: SearchWindow | None = None
     deadline_ns: int = 0
     top_k: int = 5
-    orientation: np.ndarray | None = None
-
-    def query(self) -> EdgeQuery:
-        return EdgeQuery(self.rows, self.offsets, self.edge_fraction, self.yaw_offset_rad, self.orientation)
 
 
 @dataclass(frozen=True)
@@ -205,16 +196,14 @@ def error_reply(status: str, reason: str, request: LocalizeRequest | None = None
 # --- framing -------------------------------------------------------------------------------------
 
 
-def _frame(kind: int, header: dict, arrays: dict[str, np.ndarray]) -> bytes:
-    described, payload, offset = {}, [], 0
-    for name, array in arrays.items():
-        array = np.ascontiguousarray(array)
-        little = array.astype(array.dtype.newbyteorder("<"), copy=False)
-        described[name] = {"dtype": little.dtype.str, "shape": list(little.shape), "offset": offset}
-        payload.append(little.tobytes())
-        offset += little.nbytes
-    text = json.dumps({**header, "arrays": described}, separators=(",", ":"), allow_nan=False).encode()
-    return PREFIX.pack(MAGIC, VERSION, kind, len(text)) + text + b"".join(payload)
+def _encode(kind: int, header: dict, arrays: dict[str, np.ndarray], what: str) -> bytes:
+    """The frame of a message of ``kind``; ``what`` it is names it in the error."""
+    described, payload = describe_arrays(arrays)
+    try:
+        text = json.dumps({**header, "arrays": described}, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError) as error:  # NaN, infinities, numpy scalars
+        raise WireError(f"{what} cannot be encoded: {error}") from None
+    return PREFIX.pack(MAGIC, VERSION, kind, len(text)) + text + payload
 
 
 def _unframe(data: bytes | bytearray | memoryview, kind: int) -> tuple[dict, dict[str, np.ndarray]]:
@@ -234,167 +223,15 @@ def _unframe(data: bytes | bytearray | memoryview, kind: int) -> tuple[dict, dic
         raise WireError(f"message kind {got_kind}, expected {kind}")
     if header_len > MAX_HEADER_BYTES or PREFIX.size + header_len > len(data):
         raise WireError(f"header length {header_len} does not fit the {len(data)}-byte message")
-    header = _parse_header(data[PREFIX.size : PREFIX.size + header_len])
-    payload = memoryview(data)[PREFIX.size + header_len :]
-    described = header.pop("arrays", {})
-    if not isinstance(described, dict):
-        raise WireError("header 'arrays' is not an object")
-    if len(described) > MAX_ARRAYS:
-        raise WireError(f"{len(described)} arrays is over the {MAX_ARRAYS} limit")
-    arrays, spans = {}, []
-    for name, spec in described.items():
-        dtype, shape, offset = _array_spec(name, spec)
-        count = math.prod(shape)
-        nbytes = dtype.itemsize * count
-        if offset + nbytes > len(payload):
-            raise WireError(f"array {name!r} needs bytes {offset}..{offset + nbytes}; the payload has {len(payload)}")
-        if nbytes:
-            spans.append((offset, offset + nbytes, name))
-        arrays[name] = np.frombuffer(payload, dtype, count, offset).reshape(shape)
-    spans.sort()
-    for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
-        if start < end:
-            raise WireError(f"arrays {first!r} and {second!r} overlap in the payload")
+    header = parse_header(data[PREFIX.size : PREFIX.size + header_len], max_depth=MAX_JSON_DEPTH)
+    # No array dimension can be longer than a message has bytes.
+    arrays = read_arrays(header.pop("arrays", {}), memoryview(data)[PREFIX.size + header_len :],
+                         max_arrays=MAX_ARRAYS, max_dims=MAX_ARRAY_DIMS, max_side=MAX_MESSAGE_BYTES)
     return header, arrays
 
 
-def _parse_header(text: bytes) -> dict:
-    """The header's JSON object, checked for depth, duplicate keys and number ranges before use."""
-    # Python's parser recurses per level: 60 KB of "[[[[" would raise RecursionError. Count the
-    # nesting first, with strings blanked out (brackets inside them do not nest).
-    if text.count(b"[") + text.count(b"{") > MAX_JSON_DEPTH:
-        levels = np.frombuffer(_JSON_STRING.sub(b'""', text), np.uint8)
-        steps = np.isin(levels, (ord("["), ord("{"))).astype(np.int32) - np.isin(levels, (ord("]"), ord("}")))
-        if steps.size and int(np.cumsum(steps).max()) > MAX_JSON_DEPTH:
-            raise WireError(f"header nests deeper than {MAX_JSON_DEPTH} levels")
-    try:
-        header = json.loads(text.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int,
-                            parse_float=_parse_float, object_pairs_hook=_unique_keys)
-    except WireError:
-        raise
-    except (ValueError, RecursionError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise WireError(f"header is not JSON: {str(error)[:200]}") from None
-    if not isinstance(header, dict):
-        raise WireError("header is not a JSON object")
-    return header
-
-
-def _reject_constant(name: str):
-    raise WireError(f"header holds {name}: numbers must be finite")
-
-
-def _parse_int(text: str) -> int:
-    if len(text) > 20:  # also spares int() the quadratic work of a 5000-digit literal
-        raise WireError(f"integer {text[:24]}... does not fit 64 bits")
-    value = int(text)
-    if not -INT64_LIMIT <= value < INT64_LIMIT:
-        raise WireError(f"integer {text} does not fit 64 bits")
-    return value
-
-
-def _parse_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise WireError(f"number {text[:40]} overflows a double")
-    return value
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
-    header = dict(pairs)
-    if len(header) != len(pairs):
-        seen: set[str] = set()
-        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise WireError(f"key {twice[:40]!r} appears twice in one object")
-    return header
-
-
-def _array_spec(name: str, spec) -> tuple[np.dtype, tuple[int, ...], int]:
-    if not isinstance(spec, dict):
-        raise WireError(f"array {name[:40]!r} is badly described: not an object")
-    dtype, shape, offset = spec.get("dtype"), spec.get("shape"), spec.get("offset")
-    if not isinstance(dtype, str) or not _DTYPE.match(dtype):
-        raise WireError(f"array {name[:40]!r}: dtype must be little-endian integers or floats "
-                        f"(e.g. '<i2', '|u1', '<f4'), got {str(dtype)[:40]!r}")
-    # No dimension can be longer than a message has bytes (a (0, 2**62, 2**62) array holds no
-    # bytes, yet numpy cannot make it).
-    if (not isinstance(shape, list) or len(shape) > MAX_ARRAY_DIMS
-            or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_MESSAGE_BYTES for s in shape)):
-        raise WireError(f"array {name[:40]!r}: shape must be a list of at most {MAX_ARRAY_DIMS} "
-                        f"integers in 0..{MAX_MESSAGE_BYTES}, got {str(shape)[:60]}")
-    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
-        raise WireError(f"array {name[:40]!r}: offset must be a non-negative integer, got {str(offset)[:40]}")
-    return np.dtype(dtype), tuple(shape), offset
-
-
-# --- field checks --------------------------------------------------------------------------------
-
-
-def _present(obj: dict, name: str, required: bool) -> bool:
-    if name in obj and obj[name] is not None:
-        return True
-    if required:
-        raise WireError(f"field {name!r} is missing")
-    return False
-
-
-def _number(obj: dict, name: str, *, low: float, high: float, required: bool = True, default=None,
-            where: str = "") -> float | None:
-    """A finite number in [low, high]."""
-    if not _present(obj, name, required):
-        return default
-    value = obj[name]
-    label = f"{where}.{name}" if where else name
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise WireError(f"field {label!r} must be a number, got {type(value).__name__}")
-    if not low <= value <= high:  # also False for NaN
-        raise WireError(f"field {label!r} must be in [{low:g}, {high:g}], got {value:g}")
-    return float(value)
-
-
-def _integer(obj: dict, name: str, *, low: int = 0, high: int = INT64_LIMIT - 1, required: bool = True,
-             default=None) -> int | None:
-    if not _present(obj, name, required):
-        return default
-    value = obj[name]
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise WireError(f"field {name!r} must be an integer, got {type(value).__name__}")
-    if not low <= value <= high:
-        raise WireError(f"field {name!r} must be in {low}..{high}, got {value}")
-    return value
-
-
-def _text(obj: dict, name: str, *, max_chars: int, required: bool = True, default=None) -> str | None:
-    if not _present(obj, name, required):
-        return default
-    value = obj[name]
-    if not isinstance(value, str):
-        raise WireError(f"field {name!r} must be a string, got {type(value).__name__}")
-    if len(value) > max_chars:
-        raise WireError(f"field {name!r} is {len(value)} characters, over {max_chars}")
-    return value
-
-
-def _object(obj: dict, name: str, *, required: bool = True) -> dict | None:
-    if not _present(obj, name, required):
-        return None
-    if not isinstance(obj[name], dict):
-        raise WireError(f"field {name!r} must be an object, got {type(obj[name]).__name__}")
-    return obj[name]
-
-
-def _list(obj: dict, name: str, *, max_items: int, required: bool = True) -> list | None:
-    if not _present(obj, name, required):
-        return None
-    value = obj[name]
-    if not isinstance(value, list):
-        raise WireError(f"field {name!r} must be a list, got {type(value).__name__}")
-    if len(value) > max_items:
-        raise WireError(f"field {name!r} holds {len(value)} items, over {max_items}")
-    return value
-
-
 def _name(header: dict, name: str) -> str:
-    value = _text(header, name, max_chars=64)
+    value = string(header, name, max_chars=64)
     if not is_valid_name(value):
         raise WireError(f"field {name!r} must be 1-64 characters of A-Z a-z 0-9 _ . -, got {value[:80]!r}")
     return value
@@ -404,27 +241,9 @@ def _pose(obj: dict, where: str) -> tuple[float, float, float]:
     """``{"x", "y", "yaw"}``: a position on the map and a heading."""
     if not isinstance(obj, dict):
         raise WireError(f"field {where!r} must be an object")
-    x = _number(obj, "x", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
-    y = _number(obj, "y", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
-    return x, y, _number(obj, "yaw", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, where=where)
-
-
-def _covariance(header: dict) -> np.ndarray | None:
-    """9 numbers: a symmetric positive semi-definite 3 x 3 matrix over x, y, yaw, or None."""
-    values = _list(header, "covariance", max_items=9, required=False)
-    if values is None:
-        return None
-    if len(values) != 9 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
-        raise WireError(f"field 'covariance' must hold 9 numbers, got {str(values)[:80]}")
-    matrix = np.array(values, np.float64).reshape(3, 3)
-    scale = float(np.abs(matrix).max())
-    if not scale < 1e12:
-        raise WireError(f"field 'covariance' holds {scale:g}: no fix is that uncertain")
-    if not np.allclose(matrix, matrix.T, rtol=1e-6, atol=1e-12):
-        raise WireError("field 'covariance' is not symmetric")
-    if float(np.linalg.eigvalsh(matrix).min()) < -1e-9 * max(scale, 1e-12):
-        raise WireError("field 'covariance' is not positive semi-definite")
-    return matrix
+    x = number(obj, "x", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
+    y = number(obj, "y", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, where=where)
+    return x, y, number(obj, "yaw", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, where=where)
 
 
 # --- requests ------------------------------------------------------------------------------------
@@ -432,101 +251,88 @@ def _covariance(header: dict) -> np.ndarray | None:
 
 def encode_request(request: LocalizeRequest) -> bytes:
     """The frame of ``request``."""
-    window = None
+    window, query = None, request.query
     if request.window is not None:
         w = request.window
         window = {"x": w.x, "y": w.y, "yaw": w.yaw, "m_d": w.m_d, "m_theta": w.m_theta}
     header = {
         "robot_id": request.robot_id, "map_id": request.map_id, "seq": int(request.seq),
         "capture_time_ns": int(request.capture_time_ns), "deadline_ns": int(request.deadline_ns),
-        "camera": request.camera, "edge_fraction": float(request.edge_fraction),
-        "yaw_offset_rad": float(request.yaw_offset_rad), "window": window, "top_k": int(request.top_k),
+        "camera": request.camera, "edge_fraction": float(query.edge_fraction),
+        "yaw_offset_rad": float(query.yaw_offset_rad), "window": window, "top_k": int(request.top_k),
     }
-    arrays = {"rows": np.asarray(request.rows, np.int16), "offsets": np.asarray(request.offsets, np.int16)}
-    if request.orientation is not None:
-        arrays["orientation"] = np.asarray(request.orientation, np.uint8)
-    try:
-        return _frame(KIND_REQUEST, header, arrays)
-    except ValueError as error:  # json refuses NaN and infinities
-        raise WireError(f"request cannot be encoded: {error}") from None
+    arrays = {"rows": np.asarray(query.rows, np.int16), "offsets": np.asarray(query.offsets, np.int16)}
+    if query.orientation is not None:
+        arrays["orientation"] = np.asarray(query.orientation, np.uint8)
+    return _encode(KIND_REQUEST, header, arrays, "request")
 
 
 def _camera(header: dict) -> dict[str, Any]:
     """The request's camera intrinsics, each field typed and bounded."""
-    camera = _object(header, "camera", required=False)
+    camera = json_object(header, "camera", required=False)
     if camera is None:
         return {}
     if len(camera) > 16:
         raise WireError(f"field 'camera' holds {len(camera)} fields, over 16")
     for key in ("id", "model"):
-        _text(camera, key, max_chars=64, required=False)
+        string(camera, key, max_chars=64, required=False)
     for key in ("width", "height"):
-        _integer(camera, key, low=1, high=MAX_FRAME_SIDE, required=False)
+        integer(camera, key, low=1, high=MAX_FRAME_SIDE, required=False)
     for key in ("fx", "fy"):
-        _number(camera, key, low=1e-6, high=1e6, required=False, where="camera")
-    _list(camera, "distortion", max_items=14, required=False)
-    for key, value in camera.items():
-        if key in ("id", "model", "width", "height", "fx", "fy"):
-            continue
-        values = value if isinstance(value, list) else [value]
-        if len(values) > 14 or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= 1e6
-                                   for v in values):
-            raise WireError(f"camera field {key[:40]!r} must be at most 14 numbers within 1e6, got {str(value)[:80]}")
+        number(camera, key, low=1e-6, high=1e6, required=False, where="camera")
+    json_list(camera, "distortion", max_items=14, required=False)
+    for key in camera:
+        if key not in ("id", "model", "width", "height", "fx", "fy"):  # cx, cy, distortion, a newer field
+            numbers(camera, key, max_items=14, max_abs=1e6, where="camera")
     return camera
 
 
 def _window(header: dict) -> SearchWindow | None:
-    window = _object(header, "window", required=False)
+    window = json_object(header, "window", required=False)
     if window is None:
         return None
     x, y, yaw = _pose(window, "window")
-    m_d = _number(window, "m_d", low=0.0, high=MAX_COORDINATE_M, where="window")
-    m_theta = _number(window, "m_theta", low=0.0, high=MAX_ANGLE_RAD, where="window")
+    m_d = number(window, "m_d", low=0.0, high=MAX_COORDINATE_M, where="window")
+    m_theta = number(window, "m_theta", low=0.0, high=MAX_ANGLE_RAD, where="window")
     return SearchWindow(x, y, yaw, m_d, m_theta)
 
 
 def _request_fields(header: dict) -> dict[str, Any]:
-    """Every header field of a request, checked: the keyword arguments of :class:`LocalizeRequest`."""
+    """Every header field of a request, checked: the keyword arguments of :class:`LocalizeRequest`
+    but ``query``, and the query's ``edge_fraction`` and ``yaw_offset_rad``."""
     return dict(
-        robot_id=_name(header, "robot_id"), map_id=_name(header, "map_id"), seq=_integer(header, "seq"),
-        capture_time_ns=_integer(header, "capture_time_ns"),
-        deadline_ns=_integer(header, "deadline_ns", required=False, default=0),
-        edge_fraction=_number(header, "edge_fraction", low=0.0, high=1.0), camera=_camera(header),
-        yaw_offset_rad=_number(header, "yaw_offset_rad", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, required=False,
-                               default=0.0),
-        window=_window(header), top_k=_integer(header, "top_k", low=1, high=MAX_TOP_K, required=False, default=5))
+        robot_id=_name(header, "robot_id"), map_id=_name(header, "map_id"), seq=integer(header, "seq"),
+        capture_time_ns=integer(header, "capture_time_ns"),
+        deadline_ns=integer(header, "deadline_ns", required=False, default=0),
+        edge_fraction=number(header, "edge_fraction", low=0.0, high=1.0), camera=_camera(header),
+        yaw_offset_rad=number(header, "yaw_offset_rad", low=-MAX_ANGLE_RAD, high=MAX_ANGLE_RAD, required=False,
+                              default=0.0),
+        window=_window(header), top_k=integer(header, "top_k", low=1, high=MAX_TOP_K, required=False, default=5))
 
 
 def decode_request(data: bytes | bytearray | memoryview) -> LocalizeRequest:
     """The request in ``data``; :class:`WireError` with the reason when it breaks the protocol."""
     header, arrays = _unframe(data, KIND_REQUEST)
     fields = _request_fields(header)
-    for name in ("rows", "offsets"):
-        if name not in arrays:
-            raise WireError(f"array {name!r} is missing")
-        if arrays[name].dtype != np.dtype("<i2") or arrays[name].ndim != 1:
-            raise WireError(f"array {name!r} must be 1-D <i2, got {arrays[name].dtype.str} {arrays[name].shape}")
-    rows, offsets = arrays["rows"], arrays["offsets"]
+    edge_fraction, yaw_offset_rad = fields.pop("edge_fraction"), fields.pop("yaw_offset_rad")
+    rows, offsets = (typed_array(arrays, name, "<i2", ndim=1) for name in ("rows", "offsets"))
     if rows.shape != offsets.shape:
         raise WireError(f"arrays 'rows' and 'offsets' differ in length: {rows.shape[0]} and {offsets.shape[0]}")
     if rows.shape[0] > MAX_EDGES:
         raise WireError(f"{rows.shape[0]} edges is over the {MAX_EDGES} limit")
     if rows.size and rows.min() < 0:
         raise WireError("array 'rows' holds negative rows")
-    orientation = arrays.get("orientation")
-    if orientation is not None:
-        if orientation.dtype != np.dtype("|u1") or orientation.shape != rows.shape:
-            raise WireError(f"array 'orientation' must be |u1 of shape {rows.shape}, got "
-                            f"{orientation.dtype.str} {orientation.shape}")
-        if orientation.size and int(orientation.max()) > ANY_ORIENTATION:
-            raise WireError(f"array 'orientation' holds {int(orientation.max())}; values are 0, 1 or 2")
-    return LocalizeRequest(**fields, rows=rows, offsets=offsets, orientation=orientation)
+    orientation = typed_array(arrays, "orientation", "|u1", shape=rows.shape, required=False)
+    if orientation is not None and orientation.size and int(orientation.max()) > ANY_ORIENTATION:
+        raise WireError(f"array 'orientation' holds {int(orientation.max())}; values are 0, 1 or 2")
+    return LocalizeRequest(**fields, query=EdgeQuery(rows, offsets, edge_fraction, yaw_offset_rad, orientation))
 
 
 def peek_request(data: bytes | bytearray | memoryview) -> dict:
     """The request's header fields, checked, without checking or copying the arrays: what the
-    scheduler routes on (the keyword arguments of :class:`LocalizeRequest` but the arrays; the
-    window as a :class:`SearchWindow` or None), and ``edges``, the length of ``rows`` as described.
+    scheduler routes on (the keyword arguments of :class:`LocalizeRequest` but ``query``, with the
+    query's ``edge_fraction`` and ``yaw_offset_rad``; the window as a :class:`SearchWindow` or
+    None), and ``edges``, the length of ``rows`` as described.
 
     Raises:
         WireError: the frame or header is malformed.
@@ -583,14 +389,11 @@ def encode_reply(reply: LocalizeReply) -> bytes:
         "hypotheses": [{k: float(v) for k, v in h.items()} for h in reply.hypotheses],
         "worker_id": reply.worker_id, "timings_ms": {k: float(v) for k, v in reply.timings_ms.items()},
     }
-    try:
-        return _frame(KIND_REPLY, header, {})
-    except ValueError as error:
-        raise WireError(f"reply cannot be encoded: {error}") from None
+    return _encode(KIND_REPLY, header, {}, "reply")
 
 
 def _status(header: dict) -> str:
-    status = _text(header, "status", max_chars=64)
+    status = string(header, "status", max_chars=64)
     if status not in STATUSES:
         raise WireError(f"unknown status {status[:40]!r}")
     return status
@@ -608,8 +411,8 @@ def peek_reply_status(data: bytes | bytearray | memoryview) -> str:
 
 def _hypothesis(obj) -> dict[str, float]:
     x, y, yaw = _pose(obj, "hypotheses")
-    hypothesis = {"x": x, "y": y, "yaw": yaw, "score": _number(obj, "score", low=0.0, high=1.0, where="hypotheses")}
-    p_right = _number(obj, "p_right", low=0.0, high=1.0, required=False, where="hypotheses")
+    hypothesis = {"x": x, "y": y, "yaw": yaw, "score": number(obj, "score", low=0.0, high=1.0, where="hypotheses")}
+    p_right = number(obj, "p_right", low=0.0, high=1.0, required=False, where="hypotheses")
     if p_right is not None:
         hypothesis["p_right"] = p_right
     return hypothesis
@@ -619,32 +422,32 @@ def decode_reply(data: bytes | bytearray | memoryview) -> LocalizeReply:
     """The reply in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_REPLY)
     status = _status(header)
-    pose = _object(header, "pose", required=False)
+    pose = json_object(header, "pose", required=False)
     if pose is not None:
         pose = _pose(pose, "pose")
-    hypotheses = tuple(_hypothesis(h) for h in _list(header, "hypotheses", max_items=MAX_HYPOTHESES,
-                                                      required=False) or [])
-    timings = _object(header, "timings_ms", required=False) or {}
+    hypotheses = tuple(_hypothesis(h) for h in json_list(header, "hypotheses", max_items=MAX_HYPOTHESES,
+                                                         required=False) or [])
+    timings = json_object(header, "timings_ms", required=False) or {}
     if len(timings) > MAX_TIMINGS:
         raise WireError(f"field 'timings_ms' holds {len(timings)} entries, over {MAX_TIMINGS}")
-    worker_id = _text(header, "worker_id", max_chars=MAX_WORKER_ID_CHARS, required=False)
+    worker_id = string(header, "worker_id", max_chars=MAX_WORKER_ID_CHARS, required=False)
     if worker_id is not None and not _WORKER_IDS.match(worker_id):
         raise WireError(f"field 'worker_id' must be worker names joined by '+', got {worker_id[:80]!r}")
-    robot_id = _text(header, "robot_id", max_chars=64, required=False, default="")
-    map_id = _text(header, "map_id", max_chars=64, required=False, default="")
+    robot_id = string(header, "robot_id", max_chars=64, required=False, default="")
+    map_id = string(header, "map_id", max_chars=64, required=False, default="")
     for name, value in (("robot_id", robot_id), ("map_id", map_id)):
         if value and not is_valid_name(value):
             raise WireError(f"field {name!r} must be empty or a valid name, got {value[:80]!r}")
     return LocalizeReply(
-        status=status, reason=_text(header, "reason", max_chars=MAX_REASON_CHARS, required=False, default=""),
-        robot_id=robot_id, map_id=map_id, seq=_integer(header, "seq", required=False, default=0),
-        capture_time_ns=_integer(header, "capture_time_ns", required=False, default=0),
-        pose=pose, score=_number(header, "score", low=0.0, high=1.0, required=False),
-        covariance=_covariance(header),
-        ambiguity=_number(header, "ambiguity", low=0.0, high=1e6, required=False),
-        p_right=_number(header, "p_right", low=0.0, high=1.0, required=False),
+        status=status, reason=string(header, "reason", max_chars=MAX_REASON_CHARS, required=False, default=""),
+        robot_id=robot_id, map_id=map_id, seq=integer(header, "seq", required=False, default=0),
+        capture_time_ns=integer(header, "capture_time_ns", required=False, default=0),
+        pose=pose, score=number(header, "score", low=0.0, high=1.0, required=False),
+        covariance=symmetric_psd(header, "covariance", size=3, max_abs=MAX_COVARIANCE),
+        ambiguity=number(header, "ambiguity", low=0.0, high=1e6, required=False),
+        p_right=number(header, "p_right", low=0.0, high=1.0, required=False),
         hypotheses=hypotheses, worker_id=worker_id,
-        timings_ms={str(k)[:64]: _number(timings, k, low=-1e12, high=1e12, where="timings_ms") for k in timings},
+        timings_ms={str(k)[:64]: number(timings, k, low=-1e12, high=1e12, where="timings_ms") for k in timings},
     )
 
 
@@ -710,15 +513,8 @@ def _stamp_header(message) -> dict:
 
 
 def _stamp_fields(header: dict) -> dict:
-    return {"robot_id": _name(header, "robot_id"), "seq": _integer(header, "seq", required=False, default=0),
-            "time_ns": _integer(header, "time_ns")}
-
-
-def _encode(kind: int, header: dict, arrays: dict[str, np.ndarray], what: str) -> bytes:
-    try:
-        return _frame(kind, header, arrays)
-    except (TypeError, ValueError) as error:  # NaN, infinities, numpy scalars
-        raise WireError(f"{what} cannot be encoded: {error}") from None
+    return {"robot_id": _name(header, "robot_id"), "seq": integer(header, "seq", required=False, default=0),
+            "time_ns": integer(header, "time_ns")}
 
 
 def encode_camera_frame(frame: CameraFrame) -> bytes:
@@ -731,16 +527,12 @@ def encode_camera_frame(frame: CameraFrame) -> bytes:
 def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
     """The camera image in ``data``; :class:`WireError` when it breaks the protocol."""
     header, arrays = _unframe(data, KIND_CAMERA_FRAME)
-    encoding = _text(header, "encoding", max_chars=16)
+    encoding = string(header, "encoding", max_chars=16)
     if encoding not in FRAME_ENCODINGS:
         raise WireError(f"field 'encoding' must be one of {', '.join(FRAME_ENCODINGS)}, got {encoding[:40]!r}")
-    width = _integer(header, "width", low=1, high=MAX_FRAME_SIDE)
-    height = _integer(header, "height", low=1, high=MAX_FRAME_SIDE)
-    image = arrays.get("image")
-    if image is None:
-        raise WireError("array 'image' is missing")
-    if image.dtype != np.uint8:
-        raise WireError(f"array 'image' must be |u1, got {image.dtype.str}")
+    width = integer(header, "width", low=1, high=MAX_FRAME_SIDE)
+    height = integer(header, "height", low=1, high=MAX_FRAME_SIDE)
+    image = typed_array(arrays, "image", "|u1")
     if encoding == "gray8" and image.shape != (height, width):
         raise WireError(f"a gray8 image must have shape ({height}, {width}), got {image.shape}")
     if encoding == "jpeg" and (image.ndim != 1 or image.size < 4 or bytes(image[:2]) != b"\xff\xd8"):
@@ -749,10 +541,10 @@ def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
 
 
 def _twist(header: dict) -> tuple[float, float, float]:
-    twist = _object(header, "twist")
+    twist = json_object(header, "twist")
     speed = dict(low=-MAX_SPEED_M_S, high=MAX_SPEED_M_S, where="twist")
-    return (_number(twist, "vx", **speed), _number(twist, "vy", **speed),
-            _number(twist, "omega", low=-MAX_TURN_RAD_S, high=MAX_TURN_RAD_S, where="twist"))
+    return (number(twist, "vx", **speed), number(twist, "vy", **speed),
+            number(twist, "omega", low=-MAX_TURN_RAD_S, high=MAX_TURN_RAD_S, where="twist"))
 
 
 def _encode_twist(kind: int, message, what: str) -> bytes:
@@ -793,8 +585,8 @@ def encode_pose(pose: PoseStamped) -> bytes:
 def decode_pose(data: bytes | bytearray | memoryview) -> PoseStamped:
     """The stamped pose in ``data``; :class:`WireError` when it breaks the protocol."""
     header, _ = _unframe(data, KIND_POSE)
-    source = _text(header, "source", max_chars=16)
+    source = string(header, "source", max_chars=16)
     if source not in ("truth", "fused"):
         raise WireError(f"field 'source' must be 'truth' or 'fused', got {source[:40]!r}")
-    return PoseStamped(**_stamp_fields(header), pose=_pose(_object(header, "pose"), "pose"), source=source,
-                       covariance=_covariance(header))
+    return PoseStamped(**_stamp_fields(header), pose=_pose(json_object(header, "pose"), "pose"), source=source,
+                       covariance=symmetric_psd(header, "covariance", size=3, max_abs=MAX_COVARIANCE))

@@ -34,6 +34,7 @@ _EXPORTS = {
     "PanoramaRenderer": "_render",
     "RayCaster": "_render",
     "render_view_edges": "_render",
+    "view_rays": "_render",
     "build_occupancy": "_occupancy",
     "template_positions": "_occupancy",
     "generate_floor": "_floorgen",
@@ -52,6 +53,7 @@ _EXPORTS = {
     "default_map_id": "_build",
     "main": "_build",
     "show_map": "_show",
+    "OCCUPANCY_COLOURS": "_show",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -27,7 +27,7 @@ import trimesh
 from fleet.config import OccupancyConfig, RobotConfig
 from fleet.mapdb import Occupancy
 
-from ._model import BuildingModel, ModelError, Space, face_planes, normalised_kind
+from ._model import BuildingModel, ModelError, Space, face_planes
 
 log = logging.getLogger(__name__)
 

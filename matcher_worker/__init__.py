@@ -20,8 +20,9 @@ Public API::
 
 from ._confidence import FEATURES, ConfidenceModel, fit_confidence, load_confidence, right_radius_m
 from ._kernels import score_reference
-from ._matcher import SCORES, Hypothesis, Matcher, MatchResult, wrap_angle
+from ._matcher import SCORES, Hypothesis, Matcher, MatchResult
+from ._store import orientation_channels
 from ._worker import Worker, WorkerConfig
 
 __all__ = ["FEATURES", "SCORES", "ConfidenceModel", "Hypothesis", "MatchResult", "Matcher", "Worker", "WorkerConfig",
-           "fit_confidence", "load_confidence", "right_radius_m", "score_reference", "wrap_angle"]
+           "fit_confidence", "load_confidence", "orientation_channels", "right_radius_m", "score_reference"]

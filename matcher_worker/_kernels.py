@@ -1,14 +1,14 @@
 """Warp kernels that score edge queries against templates at yaw shifts, and their numpy reference.
 
-Score of template ``t`` at optical-axis column ``k`` (DESIGN.md, Matching)::
+Score of template ``t`` at optical-axis column ``k`` (the paper's Eq. 17; README.md, "Serving a fleet")::
 
     S(t, k) = sum over query edges (i, o) of T_t[i, (k + o) mod W]
 
 as an exact integer; divided by ``255 n`` it is the paper's similarity in [0, 1].
 A batch is flattened into (query, template) pairs, each with its own range of
 shifts, so one launch serves queries with different windows, and the global
-search's bound levels (:mod:`._pyramid`) run through the same kernel: their
-"templates" are max-pooled arrays and their "edges" weighted cells.
+search's bound levels (:class:`._store.BoundLevel`, searched by :mod:`._search`) run through the
+same kernel: their "templates" are max-pooled arrays and their "edges" weighted cells.
 
 Templates are stored either as one uint8 value per pixel or as 2-bit codes,
 four pixels per byte (the low bits hold the leftmost pixel), that a small

@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from fleet.mapdb import MapDatabase
-from fleet.panorama import column2yaw
+from fleet.panorama import column2yaw, wrap_angle
 from fleet.query import ANY_ORIENTATION, OTHER, EdgeQuery, SearchWindow
 
 from ._confidence import ConfidenceModel, load_confidence, model_path
@@ -77,11 +77,6 @@ class MatchResult:
     @property
     def best(self) -> Hypothesis | None:
         return self.hypotheses[0] if self.hypotheses else None
-
-
-def wrap_angle(angle: float) -> float:
-    """``angle`` wrapped into [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Matcher:

@@ -52,6 +52,7 @@ import numpy as np
 
 from fleet import net, wire
 from fleet.mapdb import open_map
+from fleet.query import EdgeQuery
 
 from ._matcher import Matcher
 
@@ -113,7 +114,7 @@ class ServiceTimes:
 
     @classmethod
     def edges(cls, request: wire.LocalizeRequest) -> int:
-        return max(int(request.rows.size), cls.MIN_EDGES)
+        return max(request.query.size, cls.MIN_EDGES)
 
     def observe(self, kind: str, *, seconds: float, edges: int) -> None:
         a, per_edge = SERVICE_TIME_SMOOTHING, seconds / max(edges, 1)
@@ -255,8 +256,9 @@ class Worker:
                                                 f"map {request.map_id!r}", request))
             return None
         cylinder = matcher.db.cylinder
-        if request.rows.size and (request.rows.max() >= cylinder.height
-                                  or np.abs(request.offsets.astype(np.int32)).max() >= cylinder.width):
+        edges = request.query
+        if edges.size and (edges.rows.max() >= cylinder.height
+                           or np.abs(edges.offsets.astype(np.int32)).max() >= cylinder.width):
             self.counts["bad_request"] += 1
             self._reply(query, wire.error_reply(
                 "bad_request", f"edges outside map {request.map_id}'s {cylinder.height} x {cylinder.width} "
@@ -454,7 +456,7 @@ class Worker:
             started = time.perf_counter()
             self.busy_until = started + self.service_times.seconds(kind, edges)
             try:
-                results = self.matchers[map_id].match([r.query() for r in requests], [r.window for r in requests],
+                results = self.matchers[map_id].match([r.query for r in requests], [r.window for r in requests],
                                                       top_k=max(r.top_k for r in requests))
             except Exception as error:
                 if len(jobs) == 1:
@@ -538,7 +540,8 @@ class Worker:
 
 
 # A global request of no edges: what expected_wait_s needs to tell a global one's wait.
-_GLOBAL_PROBE = wire.LocalizeRequest("probe", "probe", 0, 0, np.zeros(0, np.int16), np.zeros(0, np.int16), 0.0)
+_GLOBAL_PROBE = wire.LocalizeRequest("probe", "probe", 0, 0,
+                                     EdgeQuery(np.zeros(0, np.int16), np.zeros(0, np.int16), 0.0))
 
 
 def _give_up_ns(query) -> int:

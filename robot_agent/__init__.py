@@ -4,8 +4,9 @@ Camera frame -> edge query (:func:`edge_query`); the EKF that fuses 50 Hz odomet
 with late 1 Hz VGM fixes by augmented state (:class:`DelayedEkf`, models in casadi),
 with the search window of Eq. 20 and the speed the uncertainty allows; the places a
 robot without a pose keeps until motion settles which is right (``_hypotheses``); the
-request loop, A* + DWA navigation and MCAP logging (``_agent``), and the sources a robot's
-frames and odometry come from (``_sources``).
+request loop, A* + DWA navigation and MCAP logging (``_agent``), the sources a robot's
+frames and odometry come from (``_sources``), ``vgm play``'s replay of a log through the
+same filter (``_play``), and the Rerun recording of logs over their map (``_rerun``).
 
 Public API::
 
@@ -13,6 +14,10 @@ Public API::
     ekf = DelayedEkf(load_config().ekf, pose, time_s=t)
     ekf.advance_to(t); ekf.update_twist(odometry); ekf.update_pose(fix, capture_time_s)
     window = ekf.search_window()                                # the next request's Eq. 20 window
+    agent = RobotAgent(config, db, camera, send, robot_id="r-0", initial_pose=(x, y, yaw), log_writer=writer)
+    agent.summary(xy_errors_m=errors)                           # the numbers every driver reports
+    result = replay(config, "robot.mcap")                       # the log through the EKF again
+    write_recording([Path("robot.mcap")], rrd=default_rrd_path(Path("robot.mcap")))   # Rerun
 """
 
 import importlib
@@ -30,14 +35,28 @@ _EXPORTS = {
     "DelayedEkf": "_ekf",
     "EkfDiagnostics": "_ekf",
     "allowed_speed": "_ekf",
+    "replay": "_play",
+    "run_agents": "_sources",
+    "RobotAgent": "_agent",
+    "DwaPlanner": "_navigation",
+    "Limits": "_navigation",
+    "NoPath": "_navigation",
+    "astar": "_navigation",
+    "astar_cells": "_navigation",
+    "take_fix": "_agent",
+    "describe_replay": "_play",
+    "write_recording": "_rerun",
+    "default_rrd_path": "_rerun",
+    "robot_ids": "_rerun",
 }
+_RENAMED = {"describe_replay": "describe"}  # public name -> the module's name for it
 __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), _RENAMED.get(name, name))
     globals()[name] = value
     return value
 

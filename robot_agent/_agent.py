@@ -10,7 +10,13 @@ in a queue; the owner's next call applies them at their capture time. The
 control step plans with A* and DWA and scales the speed by the uncertainty (the
 exploratory motion while searching). Everything goes to the MCAP log.
 
-Time is the owner's clock in seconds; capture times go on the wire in ns.
+Time is the owner's clock in seconds since its run began (``epoch_ns``, Unix ns); capture
+times go on the wire in ns of that clock, and log times are Unix ns (:func:`fleet.logs.log_time_ns`).
+
+The log holds everything that changes the EKF, in the order it happened: odometry, the replies
+as they were applied, and ``/vgm/filter`` events (the filter's starts with their pose and spread,
+predictions without odometry, frames too bare to ask about), with the run's configuration in the
+log's metadata, so ``vgm play`` (:mod:`._play`) runs the same filter to the same poses.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import cv2
 import numpy as np
 
 from fleet import logs, wire
-from fleet.config import Config
+from fleet.config import Config, EkfConfig
 from fleet.mapdb import MapDatabase
 
 from ._ekf import DelayedEkf, allowed_speed
@@ -36,9 +42,9 @@ from ._query import Camera, TooFewEdges, edge_query
 
 log = logging.getLogger(__name__)
 
+INITIAL_POSE_STD = (0.2, 0.2, 0.1)  # m, m, rad: the spread of a known start
 NARROWED_DEADLINE_S = 2.0  # a request's deadline on the wall clock (the service answers deadline_exceeded)
 GLOBAL_DEADLINE_S = 8.0
-
 
 
 @dataclass
@@ -52,6 +58,22 @@ class AgentStats:
     commits: list[dict] = field(default_factory=list)  # each time a search settled on a place: when, where, why
 
 
+def take_fix(ekf: DelayedEkf, config: EkfConfig, *, pose, p_right: float | None, capture_time_ns: int,
+             covariance=None) -> bool:
+    """An ``ok`` reply's pose as a fix of ``ekf``; True if the filter took it.
+
+    Refused before the filter sees it when the matcher gives no ``p_right`` (it cannot be judged)
+    or one below ``ekf.min_p_right`` (counted by :meth:`DelayedEkf.refuse_fix`); else the filter's
+    gate decides. The agent and ``vgm play`` both take fixes through here, so they agree.
+    """
+    if p_right is None:
+        return False
+    if p_right < config.min_p_right:
+        ekf.refuse_fix()  # unsure: no fix this time (a long run of them lets the covariance grow)
+        return False
+    return ekf.update_pose(pose, capture_time_ns / 1e9, covariance=covariance)
+
+
 class RobotAgent:
     """One robot.
 
@@ -63,16 +85,25 @@ class RobotAgent:
             (from any thread); e.g. :meth:`fleet.client.LocalizationClient.localize_async`.
         robot_id: its name on the wire.
         initial_pose: a known start ``(x, y, yaw)``; without one, a global request finds it.
-        log_writer: an MCAP log to write to, or None.
+        log_writer: an MCAP log to write to, or None; the agent writes its metadata record first.
+        time_s: the owner's time now.
+        epoch_ns: the Unix ns of the owner's time 0 (log times are counted from it); default: now
+            minus ``time_s``.
     """
 
     def __init__(self, config: Config, db: MapDatabase, camera: Camera, send, *, robot_id: str,
-                 initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0):
+                 initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0,
+                 epoch_ns: int | None = None):
         self.config, self.db, self.camera, self.send = config, db, camera, send
         self.robot_id = robot_id
         self.log = log_writer
-        self.ekf = None if initial_pose is None else DelayedEkf(config.ekf, initial_pose, time_s=time_s,
-                                                                pose_std=(0.2, 0.2, 0.1))
+        self.epoch_ns = time.time_ns() - int(round(time_s * 1e9)) if epoch_ns is None else int(epoch_ns)
+        self.initial_pose = None if initial_pose is None else tuple(float(v) for v in initial_pose)
+        self._logging = False  # the metadata and the first filter start wait for the first message (set_epoch)
+        self._pending: list[tuple[str, float, dict]] = []
+        self.ekf: DelayedEkf | None = None
+        if initial_pose is not None:
+            self._start_filter(initial_pose, time_s, INITIAL_POSE_STD)
         self.replies: queue.Queue = queue.Queue()  # (what the request was for, its reply)
         self.waiting: dict[int, tuple] = {}  # seq -> ("track",) | ("global",) | ("place", place id), unanswered
         self.global_wait_s = 1.0 / config.ekf.request_hz  # grows while global searches give no place
@@ -101,6 +132,54 @@ class RobotAgent:
     def in_flight(self) -> bool:
         return bool(self.waiting)
 
+    def set_epoch(self, epoch_ns: int) -> None:
+        """The Unix ns of the owner's time 0, when the owner's run begins after the agent was made
+        (:func:`._sources.run_live`); only before the agent has logged anything."""
+        if self._logging:
+            raise ValueError(f"{self.robot_id}: the epoch can only be set before the agent logs anything")
+        self.epoch_ns = int(epoch_ns)
+
+    def _log_time(self, time_s: float) -> int:
+        return logs.log_time_ns(self.epoch_ns, time_s)
+
+    def _write(self, topic: str, t_ns: int, message: dict) -> None:
+        """One message to the log; the first is preceded by the run's metadata and what happened
+        before it (the filter's first start, with the epoch now known)."""
+        if not self._logging:
+            self._logging = True
+            self.log.add_metadata(logs.RUN_METADATA, logs.run_metadata(
+                robot_id=self.robot_id, map_id=self.db.map_id, config=self.config, start_time_ns=self.epoch_ns,
+                initial_pose=self.initial_pose))
+            for event, time_s, fields in self._pending:
+                self._filter_event(event, time_s, **fields)
+            self._pending = []
+        self.log.write(topic, t_ns, message)
+
+    def _start_filter(self, pose, time_s: float, std) -> None:
+        """A fresh EKF at ``pose`` (a known start, or where a search committed), logged for replay."""
+        pose = tuple(float(v) for v in pose)
+        std = tuple(float(v) for v in std)
+        self.ekf = DelayedEkf(self.config.ekf, pose, time_s=time_s, pose_std=std)
+        self._filter_event("start", time_s, pose=list(pose), std=list(std))
+
+    def _filter_event(self, event: str, time_s: float, **fields) -> None:
+        if not self.log:
+            return
+        if not self._logging:  # made before its owner's run began: logged once the epoch is known
+            self._pending.append((event, time_s, fields))
+            return
+        t = self._log_time(time_s)
+        # t_s exactly (JSON floats round-trip): the filter's clock must not move by a rounding.
+        self._write("/vgm/filter", t, {"timestamp": logs.stamp(t), "event": event, "t_s": float(time_s), **fields})
+
+    def predict_to(self, time_s: float) -> None:
+        """Steps the EKF to ``time_s`` without odometry (prediction alone: a source whose odometry
+        stopped); logged, so a replay steps it too."""
+        if self.ekf is None:
+            return
+        self.ekf.advance_to(time_s)
+        self._filter_event("advance", time_s)
+
     # --- inputs ----------------------------------------------------------------------------------
 
     def on_odometry(self, time_s: float, twist) -> None:
@@ -116,9 +195,9 @@ class RobotAgent:
         self.ekf.advance_to(time_s)
         self.ekf.update_twist(twist)
         if self.log:
-            t = int(time_s * 1e9)
-            self.log.write("/odom", t, {"timestamp": logs.stamp(t), "vx": float(twist[0]), "vy": float(twist[1]),
-                                        "omega": float(twist[2])})
+            t = self._log_time(time_s)
+            self._write("/odom", t, {"timestamp": logs.stamp(t), "vx": float(twist[0]), "vy": float(twist[1]),
+                                     "omega": float(twist[2])})
 
     def on_frame(self, time_s: float, frame: np.ndarray) -> None:
         """A camera frame captured at ``time_s``: requests if they are due and none is in flight."""
@@ -134,14 +213,16 @@ class RobotAgent:
             self.stats.skipped_frames += 1
             if not self.searching:
                 self.ekf.saw_nothing()
+                self._filter_event("saw_nothing", time_s)
             self.last_request_s = time_s  # try again in a second, as the paper does
             return
         self.last_request_s = time_s
         t_ns = int(time_s * 1e9)
         if self.log:
             jpeg = cv2.imencode(".jpg", frame)[1].tobytes()
-            self.log.write("/camera/image", t_ns, {"timestamp": logs.stamp(t_ns), "frame_id": "camera",
-                                                    "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
+            t = self.epoch_ns + t_ns
+            self._write("/camera/image", t, {"timestamp": logs.stamp(t), "frame_id": "camera",
+                                                 "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
         if not self.searching:
             self._request(query, t_ns, self.ekf.search_window(), ("track",))
         elif self.places.needs_global(time_s):
@@ -162,12 +243,11 @@ class RobotAgent:
     def _request(self, query, t_ns: int, window, purpose: tuple, *, top_k: int = 5) -> None:
         c = self.camera
         request = wire.LocalizeRequest(
-            robot_id=self.robot_id, map_id=self.db.map_id, seq=self.seq, capture_time_ns=t_ns,
-            rows=query.rows, offsets=query.offsets, orientation=query.orientation, edge_fraction=query.edge_fraction,
+            robot_id=self.robot_id, map_id=self.db.map_id, seq=self.seq, capture_time_ns=t_ns, query=query,
             camera={"width": c.width, "height": c.height, "fx": float(c.matrix[0, 0]), "fy": float(c.matrix[1, 1]),
                     "cx": float(c.matrix[0, 2]), "cy": float(c.matrix[1, 2]),
                     "distortion": [float(v) for v in c.distortion]},
-            yaw_offset_rad=query.yaw_offset_rad, window=window, top_k=top_k,
+            window=window, top_k=top_k,
             # A global search reads every template: seconds on a CPU worker, not the narrowed ~10 ms.
             deadline_ns=time.time_ns() + int((NARROWED_DEADLINE_S if window is not None else GLOBAL_DEADLINE_S) * 1e9))
         self.waiting[request.seq] = purpose
@@ -176,12 +256,14 @@ class RobotAgent:
         self.stats.global_requests += window is None
         if self.log:
             header = {"seq": request.seq, "map_id": request.map_id, "capture_time_ns": t_ns, "purpose": purpose[0],
-                      "window": None if window is None else vars(window), "edge_fraction": query.edge_fraction}
-            self.log.write("/vgm/request", t_ns, {"timestamp": logs.stamp(t_ns), "header": header,
-                                                   "rows": logs.array_b64(query.rows),
-                                                   "offsets": logs.array_b64(query.offsets),
-                                                   **({} if query.orientation is None else
-                                                      {"orientation": logs.array_b64(query.orientation)})})
+                      "window": None if window is None else vars(window), "edge_fraction": query.edge_fraction,
+                      "yaw_offset_rad": query.yaw_offset_rad}
+            t = self.epoch_ns + t_ns
+            self._write("/vgm/request", t, {"timestamp": logs.stamp(t), "header": header,
+                                                "rows": logs.array_b64(query.rows),
+                                                "offsets": logs.array_b64(query.offsets),
+                                                **({} if query.orientation is None else
+                                                   {"orientation": logs.array_b64(query.orientation)})})
         self.send(request, lambda reply, seq=request.seq: self.replies.put((seq, reply)))
 
     def set_goals(self, goals: list[tuple[float, float]]) -> None:
@@ -218,8 +300,8 @@ class RobotAgent:
                 self.velocity = self.planner.brake(self.velocity)
                 return self.velocity
             if self.log:
-                t = int(time_s * 1e9)
-                self.log.write("/nav/goal", t, logs.pose_in_frame(t, *self.goals[0], 0.0))
+                t = self._log_time(time_s)
+                self._write("/nav/goal", t, logs.pose_in_frame(t, *self.goals[0], 0.0))
         speed = allowed_speed(self.ekf, self.limits.max_speed)
         self.velocity = self.planner.command(pose, self.velocity, self.route, speed_limit=speed)
         return self.velocity
@@ -227,18 +309,18 @@ class RobotAgent:
     def log_pose(self, time_s: float, truth=None) -> None:
         if self.log is None or self.ekf is None:
             return
-        t = int(time_s * 1e9)
+        t = self._log_time(time_s)
         x, y, yaw = self.ekf.pose
         d = self.ekf.diagnostics
-        self.log.write("/robot/pose", t, logs.pose_in_frame(t, x, y, yaw))
-        self.log.write("/tf", t, logs.frame_transform(t, x, y, yaw))
-        self.log.write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": float(x), "y": float(y),
+        self._write("/robot/pose", t, logs.pose_in_frame(t, x, y, yaw))
+        self._write("/tf", t, logs.frame_transform(t, x, y, yaw))
+        self._write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": float(x), "y": float(y),
                                            "yaw": float(yaw), "covariance": self.ekf.pose_covariance.ravel().tolist(),
                                            "accepted": d.accepted,
                                            "rejected": d.rejected_gate + d.rejected_too_old + d.rejected_unsure,
                                            "lost": bool(self.ekf.lost)})
         if truth is not None:
-            self.log.write("/truth/pose", t, logs.pose_in_frame(t, *truth))
+            self._write("/truth/pose", t, logs.pose_in_frame(t, *truth))
 
     # --- replies ---------------------------------------------------------------------------------
 
@@ -251,14 +333,14 @@ class RobotAgent:
             purpose = self.waiting.pop(seq, ("track",))
             self.stats.replies[reply.status] = self.stats.replies.get(reply.status, 0) + 1
             if self.log:
-                t = int(now_s * 1e9)  # when it was applied; the header keeps the capture time
+                t = self._log_time(now_s)  # when it was applied; the header keeps the capture time
                 header = {"status": reply.status, "reason": reply.reason, "seq": reply.seq, "pose": reply.pose,
                           "score": reply.score, "ambiguity": reply.ambiguity, "p_right": reply.p_right,
                           "worker_id": reply.worker_id,
                           "capture_time_ns": reply.capture_time_ns,
                           "covariance": None if reply.covariance is None else np.ravel(reply.covariance).tolist(),
                           "timings_ms": reply.timings_ms}
-                self.log.write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": header})
+                self._write("/vgm/reply", t, {"timestamp": logs.stamp(t), "header": header})
             if purpose[0] == "track":
                 if not self.searching:
                     self.apply_reply(reply)
@@ -314,7 +396,7 @@ class RobotAgent:
                                                           "y": float(ranked[1][0].pose[1]),
                                                           "share": round(ranked[1][1], 4)}}
         std = np.sqrt(np.maximum(np.diag(place.covariance), [0.05**2, 0.05**2, 0.02**2]))
-        self.ekf = DelayedEkf(self.config.ekf, place.pose, time_s=now_s, pose_std=tuple(std))
+        self._start_filter(place.pose, now_s, std)
         self.places = self.exploration = None
         self.route = None
         self.stats.commits.append(why)
@@ -322,32 +404,47 @@ class RobotAgent:
                  "%d places left", self.robot_id, why["x"], why["y"], why["yaw"], why["searched_s"], why["share"],
                  why["frames"], why["tests"], why["places_left"])
         if self.log:
-            t = int(now_s * 1e9)
-            self.log.write("/vgm/commit", t, {"timestamp": logs.stamp(t), **why})
+            t = self._log_time(now_s)
+            self._write("/vgm/commit", t, {"timestamp": logs.stamp(t), **why})
 
     def _log_places(self, now_s: float) -> None:
         if self.log and self.places is not None:
-            t = int(now_s * 1e9)
-            self.log.write("/vgm/hypotheses", t, {"timestamp": logs.stamp(t), "none": self.places.none_weight,
+            t = self._log_time(now_s)
+            self._write("/vgm/hypotheses", t, {"timestamp": logs.stamp(t), "none": self.places.none_weight,
                                                    "places": self.places.summary()})
 
     def apply_reply(self, reply: wire.LocalizeReply) -> bool:
         """A tracking reply as a fix; True if it was taken. (A searching robot judges its places instead.)"""
         if reply.status != "ok" or reply.pose is None or self.searching:
             return False
-        if reply.p_right is None:
-            # The wire format allows an ok reply without p_right (a matcher without a confidence
-            # model); without one it cannot be judged.
-            self.stats.fixes_rejected += 1
-            return False
-        capture_s = reply.capture_time_ns / 1e9
-        if reply.p_right < self.config.ekf.min_p_right:
-            self.ekf.refuse_fix()  # unsure: no fix this time (a long run of them lets the covariance grow)
-            self.stats.fixes_rejected += 1
-            return False
-        accepted = self.ekf.update_pose(reply.pose, capture_s, covariance=reply.covariance)
+        # The wire format allows an ok reply without p_right (a matcher without a confidence model):
+        # take_fix refuses it, as it refuses an unsure one.
+        accepted = take_fix(self.ekf, self.config.ekf, pose=reply.pose, p_right=reply.p_right,
+                            capture_time_ns=reply.capture_time_ns, covariance=reply.covariance)
         if accepted:
             self.stats.fixes_accepted += 1
         else:
             self.stats.fixes_rejected += 1
         return accepted
+
+    # --- summary ---------------------------------------------------------------------------------
+
+    def summary(self, *, xy_errors_m=None) -> dict:
+        """The numbers every driver reports of this robot's run: requests, replies by status, fixes
+        taken and refused (by reason), search commits, the final pose and whether it is lost, goals
+        left; with ``xy_errors_m`` (the fused pose's x-y errors against the truth, where the driver
+        knows it) also their median and max (NaN when there are none)."""
+        ekf, stats = self.ekf, self.stats
+        summary = {
+            "robot_id": self.robot_id, "requests": stats.requests, "global_requests": stats.global_requests,
+            "replies": dict(stats.replies), "skipped_frames": stats.skipped_frames,
+            "fixes_accepted": stats.fixes_accepted, "fixes_rejected": stats.fixes_rejected,
+            "rejected_by": None if ekf is None else ekf.diagnostics.rejections(),
+            "ellipse_warnings": 0 if ekf is None else ekf.diagnostics.ellipse_warnings,
+            "commits": list(stats.commits),
+            "final_pose": None if ekf is None else [float(v) for v in ekf.pose],
+            "lost": None if ekf is None else bool(ekf.lost), "goals_left": len(self.goals)}
+        if xy_errors_m is not None:
+            e = np.asarray(xy_errors_m, float) if len(xy_errors_m) else np.array([math.nan])
+            summary.update(median_xy_error_m=float(np.median(e)), max_xy_error_m=float(np.max(e)))
+        return summary

@@ -42,6 +42,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from fleet.config import EkfConfig
+from fleet.panorama import wrap_angle
 from fleet.query import SearchWindow
 
 from . import _models as models
@@ -54,11 +55,6 @@ MAX_WARNINGS = 20  # the diagnostics keep the latest this many warning texts
 ELLIPSE_LOG_EVERY_S = 30.0  # a filter logs its ellipse warnings at most this often
 
 log = logging.getLogger(__name__)
-
-
-def wrap_angle(angle):
-    """Angles wrapped into [-pi, pi)."""
-    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass

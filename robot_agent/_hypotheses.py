@@ -26,10 +26,10 @@ import numpy as np
 
 from fleet.config import EkfConfig, RelocalizeConfig
 from fleet.mapdb import Occupancy
+from fleet.panorama import wrap_angle
 from fleet.query import SearchWindow
 
 from ._ekf import fix_noise
-from ._ekf import wrap_angle as wrap
 
 LIKELIHOOD_RANGE = (1e-3, 1e3)  # one reply moves a place's odds by at most this much
 EMPTY_WINDOW_LIKELIHOOD = 0.05  # no template near the place: the map says nobody stands there
@@ -40,7 +40,7 @@ def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(3,) pose ``b`` in the frame of pose ``a`` (both (3,) ``x, y, yaw`` in the world)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap(b[2] - a[2]))])
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
 
 
 def moved_pose(pose: np.ndarray, twist, dt: float) -> np.ndarray:
@@ -48,14 +48,14 @@ def moved_pose(pose: np.ndarray, twist, dt: float) -> np.ndarray:
     vx, vy, omega = (float(v) for v in twist)
     c, s = math.cos(pose[2]), math.sin(pose[2])
     moved = pose + np.array([vx * c - vy * s, vx * s + vy * c, omega]) * dt
-    moved[2] = float(wrap(moved[2]))
+    moved[2] = wrap_angle(moved[2])
     return moved
 
 
 def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
     """(3,) the pose ``d`` (in ``a``'s frame) in the world: the inverse of :func:`relative_pose`."""
     c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], float(wrap(a[2] + d[2]))])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], wrap_angle(a[2] + d[2])])
 
 
 @dataclass
@@ -144,8 +144,8 @@ class Places:
         return len(added)
 
     def _held(self, pose, extra) -> bool:
-        return any(math.hypot(*(pose[:2] - p.pose[:2])) < MERGE_M and abs(wrap(pose[2] - p.pose[2])) < MERGE_RAD
-                   for p in self.places + extra)
+        return any(math.hypot(*(pose[:2] - p.pose[:2])) < MERGE_M
+                   and abs(wrap_angle(pose[2] - p.pose[2])) < MERGE_RAD for p in self.places + extra)
 
     def _normalize(self) -> None:
         total = self.none_weight + sum(p.weight for p in self.places)
@@ -221,7 +221,7 @@ class Places:
         noise = fix_noise(self.ekf, covariance)
         since = relative_pose(captured, place.pose)
         residual = fix - captured
-        residual[2] = float(wrap(residual[2]))
+        residual[2] = wrap_angle(residual[2])
         gain = place.covariance @ np.linalg.inv(place.covariance + noise)
         corrected = captured + gain @ residual
         place.pose = compose_pose(corrected, since)
@@ -234,14 +234,14 @@ class Places:
         neighbouring templates of one place are distinct hypotheses to the matcher, not to the robot."""
         return sum(p.weight for p in self.places
                    if math.hypot(*(p.pose[:2] - place.pose[:2])) <= self.config.same_place_m
-                   and abs(wrap(p.pose[2] - place.pose[2])) <= MERGE_RAD)
+                   and abs(wrap_angle(p.pose[2] - place.pose[2])) <= MERGE_RAD)
 
     def _merge(self) -> None:
         """Places that came together (their fixes moved them onto one pose) become one."""
         kept: list[Place] = []
         for p in sorted(self.places, key=lambda p: -p.weight):
             twin = next((k for k in kept if math.hypot(*(p.pose[:2] - k.pose[:2])) < MERGE_M
-                         and abs(wrap(p.pose[2] - k.pose[2])) < MERGE_RAD), None)
+                         and abs(wrap_angle(p.pose[2] - k.pose[2])) < MERGE_RAD), None)
             if twin is None:
                 kept.append(p)
             else:

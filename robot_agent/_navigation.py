@@ -160,6 +160,13 @@ def _search(grid: _Grid, start: tuple[int, int], goal: tuple[int, int]) -> np.nd
     return np.stack([flat // width - 1, flat % width - 1], axis=1)
 
 
+def astar_cells(occupancy: Occupancy, start_cell: tuple[int, int], goal_cell: tuple[int, int]) -> np.ndarray | None:
+    """A* on the occupancy's own cells only (what :func:`astar` falls back to): the (K, 2) cells from
+    ``start_cell`` to ``goal_cell``, or None if they are not joined. Public so that
+    ``bench/agent_cost.py`` can time the fallback alone."""
+    return _search(_grids(occupancy).fine, start_cell, goal_cell)
+
+
 @dataclass(frozen=True)
 class Limits:
     """Table IV."""

@@ -17,7 +17,8 @@ Sources (each one robot's; several run in one process, one thread, :func:`run_li
 
 Time: every source stamps in Unix ns (a file's frames: the run's start plus the frame's
 position in the file, paced in real time). :func:`run_live` hands the agent seconds since
-the run's epoch, so requests carry capture times on one clock with the odometry. Bad
+the run's epoch (and tells it the epoch, for its log's Unix times), so requests carry capture
+times on one clock with the odometry. Bad
 messages and unreadable frames are logged (the first few, then every 100th) and dropped.
 """
 
@@ -408,7 +409,8 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
     """
     pairs = list(pairs)
     epoch_ns = time.time_ns()
-    for _, source in pairs:
+    for agent, source in pairs:
+        agent.set_epoch(epoch_ns)  # the agents' time 0 is the run's start: their logs' times are Unix ns from it
         source.start(epoch_ns)
     last_odometry = [-math.inf] * len(pairs)
     errors: list[list[float]] = [[] for _ in pairs]
@@ -439,7 +441,7 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
             now_ns = epoch_ns + int(t * 1e9)
             for i, (agent, source) in enumerate(pairs):
                 if agent.ekf is not None and t - last_odometry[i] > odometry_timeout_s:
-                    agent.ekf.advance_to(t)  # fixes alone: the EKF's prediction carries the pose
+                    agent.predict_to(t)  # fixes alone: the EKF's prediction carries the pose
                 velocity = agent.control(t)  # also applies the replies that came in
                 if source.has_base:
                     source.command(now_ns, velocity)  # zeros while the robot has no pose
@@ -460,21 +462,11 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
 
 
 def _summary(agent, source: Source, errors: list[float], track: np.ndarray, seconds: float) -> dict:
-    e = np.array(errors) if errors else np.array([math.nan])
-    ekf = agent.ekf
     s = source.stats
     return {
-        "robot_id": agent.robot_id, "source": source.kind, "seconds": round(seconds, 3),
+        **agent.summary(xy_errors_m=errors), "source": source.kind, "seconds": round(seconds, 3),
         "frames": s.frames, "odometry": s.odometry, "commands": s.commands, "bad_messages": s.bad_messages,
-        "bad_reasons": dict(s.reasons), "dropped_frames": s.dropped_frames,
-        "requests": agent.stats.requests, "replies": agent.stats.replies,
-        "skipped_frames": agent.stats.skipped_frames, "fixes_accepted": agent.stats.fixes_accepted,
-        "fixes_rejected": agent.stats.fixes_rejected,
-        "rejected_by": None if ekf is None else ekf.diagnostics.rejections(),
-        "ellipse_warnings": 0 if ekf is None else ekf.diagnostics.ellipse_warnings,
-        "final_pose": None if ekf is None else ekf.pose.tolist(), "lost": None if ekf is None else bool(ekf.lost),
-        "goals_left": len(agent.goals), "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),
-        "trajectory": track,
+        "bad_reasons": dict(s.reasons), "dropped_frames": s.dropped_frames, "trajectory": track,
     }
 
 

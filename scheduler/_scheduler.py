@@ -53,6 +53,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from fleet import net, wire
+from fleet.panorama import wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -549,7 +550,7 @@ def _readable(payload: bytes) -> wire.LocalizeReply | None:
 def _same_place(a: wire.LocalizeReply, b: wire.LocalizeReply) -> bool:
     """Two shards' poses of one place (a shard's edge seen from both sides): 0.5 m and 5 degrees."""
     (xa, ya, ta), (xb, yb, tb) = a.pose, b.pose
-    return math.hypot(xa - xb, ya - yb) < 0.5 and abs((ta - tb + math.pi) % (2 * math.pi) - math.pi) < math.radians(5)
+    return math.hypot(xa - xb, ya - yb) < 0.5 and abs(wrap_angle(ta - tb)) < math.radians(5)
 
 
 def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:

@@ -1,7 +1,7 @@
 """Accelerated time: one simulated robot as fast as the CPU allows, for accuracy and durability runs.
 
 The same parts as the real-time simulator (:mod:`sim_fleet._drive`): a
-:class:`~robot_agent._agent.RobotAgent` driven by its owner's clock, a true
+:class:`~robot_agent.RobotAgent` driven by its owner's clock, a true
 body that follows its commands and stops at obstacles
 (:func:`~sim_fleet._kinematics.step_bodies`), wheel odometry
 (:class:`~sim_fleet._odometry.WheelOdometry`) and frames rendered at the true
@@ -29,6 +29,7 @@ import numpy as np
 from fleet import logs, wire
 from fleet.config import Config
 from fleet.mapdb import MapDatabase, Occupancy
+from fleet.panorama import wrap_angle
 
 from ._kinematics import integrate, step_bodies, wheel_twists
 from ._odometry import WheelOdometry
@@ -67,14 +68,14 @@ class InProcessService:
     """The matcher as a ``send(request, on_reply)`` for accelerated time.
 
     A request goes through the wire encoding and the worker's own batch step
-    (:class:`matcher_worker._worker.Worker`: checks, matching, the reply), at once;
+    (:class:`matcher_worker.Worker`: checks, matching, the reply), at once;
     the reply is handed to ``on_reply`` by :meth:`deliver` once the simulated clock
     reaches the capture time plus the latency.
     """
 
     def __init__(self, map_dir: Path, *, device: str = "cpu", latency_s: float = 0.3,
                  global_latency_s: float = 1.5, worker_id: str = "in-process", score: str = "oriented"):
-        from matcher_worker._worker import Worker, WorkerConfig
+        from matcher_worker import Worker, WorkerConfig
 
         # The experiments opened the map already (sizes checked); hashing its templates again costs a full read.
         self.worker = Worker(WorkerConfig(worker_id=worker_id, maps=[Path(map_dir)], device=device, verify=False,
@@ -137,7 +138,7 @@ class AcceleratedRobot:
     def __init__(self, config: Config, db: MapDatabase, *, start, seed: int = 0, device: str = "cpu",
                  known_start: bool = True, service: InProcessService | None = None, camera=None,
                  log_path: Path | None = None, robot_id: str = "sim-0"):
-        from robot_agent._agent import RobotAgent
+        from robot_agent import RobotAgent
 
         from ._camera import map_camera
 
@@ -219,8 +220,6 @@ class AcceleratedRobot:
         truth = self.frame_truth.get(round(capture_s / self.dt))
         if truth is None:
             return
-        from matcher_worker import wrap_angle
-
         error = pose - truth
         error[2] = wrap_angle(float(error[2]))
         self.fix_nees.append(float(error @ np.linalg.solve(noise, error)))

@@ -38,7 +38,7 @@ class MoverKind:
 PERSON = MoverKind("person", CYLINDER, (0.25, 0.25, 1.7), (0.6, 1.4), (0.0, 4.0), (0.08, 0.7), 0.85)
 CART = MoverKind("cart", BOX, (0.45, 0.28, 1.0), (0.4, 0.9), (1.0, 8.0), (0.15, 0.85), 0.25)
 
-# The renderer's shape record (one per mover per frame); matches sim_fleet._camera.Shape.
+# The renderer's shape record (one per mover per frame); matches sim_fleet._shading.Shape.
 SHAPE_DTYPE = np.dtype([("centre", "<f4", 3), ("size", "<f4", 3), ("axis", "<f4", 2), ("kind", "<i4"),
                         ("albedo", "<f4", 3)])
 

@@ -19,48 +19,47 @@ from fleet import logs
 from fleet.config import Config
 from fleet.mapdb import open_map
 
-from ._drive import RobotSpec, simulate
-from ._loadtest import Service
+from ._drive import simulate
+from ._services import Service
+from ._routes import routes
 
 
-def routes(db, count: int, *, goals: int = 3, seed: int = 0) -> list[RobotSpec]:
-    """``count`` robots at random template positions, each with ``goals`` goals 3-10 m apart."""
-    rng = np.random.default_rng(seed)
-    xy = db.positions
-    specs = []
-    for i in range(count):
-        here = xy[rng.integers(len(xy))]
-        start = (float(here[0]), float(here[1]), float(rng.uniform(-math.pi, math.pi)))
-        targets = []
-        for _ in range(goals):
-            d = np.linalg.norm(xy - here, axis=1)
-            choices = np.flatnonzero((d > 3.0) & (d < 10.0))
-            here = xy[rng.choice(choices)] if len(choices) else xy[rng.integers(len(xy))]
-            targets.append((float(here[0]), float(here[1])))
-        specs.append(RobotSpec(f"robot-{i}", start, targets))
-    return specs
-
-
-def plot_trajectories(db, log_paths: list[Path], path: Path) -> Path:
-    """True (thin) and fused (thick) trajectories of each robot over the occupancy grid."""
+def plot_trajectories(db, log_paths: list[Path], path: Path, *, goals: list[list[tuple]] | None = None) -> Path:
+    """True (thin) and fused (thick) trajectories of each robot over the occupancy grid, in ``vgm map
+    show``'s colours (dark obstacles, light drivable floor), with each robot's start (circle) and goals
+    (stars: ``goals``, one list per log, else the goals its log names) and a legend."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from map_builder import OCCUPANCY_COLOURS
 
     fig, ax = plt.subplots(figsize=(10, 5.5))
-    ax.imshow(db.occupancy.codes == db.occupancy.DRIVABLE, origin="lower", extent=db.occupancy.extent,
-              cmap="Greys", alpha=0.35)
+    ax.imshow(db.occupancy.codes, origin="lower", extent=db.occupancy.extent, cmap=OCCUPANCY_COLOURS, vmin=0, vmax=4,
+              interpolation="nearest")
+    handles = []
     for i, log_path in enumerate(log_paths):
-        tracks = {"/truth/pose": [], "/robot/pose": []}
-        for topic, _, _, message in logs.read_log(log_path, topics=list(tracks)):
-            p = message["pose"]["position"]
-            tracks[topic].append((p["x"], p["y"]))
+        robot = logs.read_robot_log(log_path)
         color = plt.cm.tab10(i % 10)
-        for topic, width in (("/truth/pose", 0.8), ("/robot/pose", 2.0)):
-            if tracks[topic]:
-                a = np.array(tracks[topic])
-                ax.plot(a[:, 0], a[:, 1], color=color, lw=width, alpha=0.9 if width > 1 else 0.6)
+        if len(robot.truth):
+            ax.plot(robot.truth[:, 0], robot.truth[:, 1], color=color, lw=0.8, alpha=0.6)
+        if len(robot.fused):
+            ax.plot(robot.fused[:, 0], robot.fused[:, 1], color=color, lw=2.0, alpha=0.9)
+        start = robot.truth[0] if len(robot.truth) else robot.fused[0] if len(robot.fused) else None
+        if start is not None:
+            ax.plot(start[0], start[1], "o", color=color, ms=7, mec="black", mew=0.8)
+        targets = goals[i] if goals is not None else [(x, y) for _, x, y in robot.goals]
+        if targets:
+            xy = np.array(targets, float).reshape(-1, 2)
+            ax.plot(xy[:, 0], xy[:, 1], "*", color=color, ms=12, mec="black", mew=0.6, ls="none")
+        handles.append(Line2D([], [], color=color, lw=2.0, label=robot.robot_id))
+    handles += [Line2D([], [], color="grey", lw=0.8, label="truth"),
+                Line2D([], [], color="grey", lw=2.0, label="fused"),
+                Line2D([], [], marker="o", color="grey", mec="black", ls="none", label="start"),
+                Line2D([], [], marker="*", color="grey", mec="black", ms=12, ls="none", label="goal")]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.9)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -93,5 +92,6 @@ def run_fleet(config: Config, map_dir: Path, out: Path, *, robots: int, seconds:
         summaries = simulate(config, db.path, specs, seconds=seconds, connect=[service.endpoint], fleet="demo",
                              device=device, progress=progress)
     print()
-    picture = plot_trajectories(db, [s.log_path for s in specs], out / "trajectories.png")
+    picture = plot_trajectories(db, [s.log_path for s in specs], out / "trajectories.png",
+                                goals=[s.goals for s in specs])
     return {"robots": summaries, "trajectories": picture, "logs": out / "logs"}

@@ -15,7 +15,6 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,16 +24,9 @@ from fleet.client import LocalizationClient
 from fleet.config import Config
 from fleet.mapdb import open_map
 
+from ._routes import RobotSpec
+
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class RobotSpec:
-    robot_id: str
-    start: tuple[float, float, float]
-    goals: list[tuple[float, float]] = field(default_factory=list)
-    log_path: Path | None = None
-    known_start: bool = True
 
 
 def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds: float, connect, fleet: str,
@@ -46,7 +38,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     (by SIGINT, say: :func:`sim_fleet._stopping.stop_on_signals`), ends the drive at the next
     odometry step; each summary's ``seconds`` is the simulated time actually driven.
     """
-    from robot_agent._agent import RobotAgent
+    from robot_agent import RobotAgent
 
     from ._camera import map_camera
     from ._world import Bodies, noisy_odometry
@@ -68,6 +60,9 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     errors: list[list[float]] = [[] for _ in robots]
     odom_dt, control_dt = 1.0 / config.ekf.odometry_hz, 0.1
     t0 = time.monotonic()
+    epoch_ns = time.time_ns()  # simulated time 0 is now: the logs' times are Unix ns from it
+    for agent in agents:
+        agent.set_epoch(epoch_ns)
     t = next_control = next_frame = 0.0
     next_progress = 1.0
     try:
@@ -101,15 +96,9 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
                 writer.close()
     summaries = []
     for spec, agent, err, truth, hits in zip(robots, agents, errors, bodies.poses, bodies.collisions):
-        e = np.array(err) if err else np.array([math.nan])
         summaries.append({
-            "robot_id": spec.robot_id, "seconds": round(t, 3), "requests": agent.stats.requests,
-            "global_requests": agent.stats.global_requests,
-            "replies": agent.stats.replies, "skipped_frames": agent.stats.skipped_frames,
-            "fixes_accepted": agent.stats.fixes_accepted, "fixes_rejected": agent.stats.fixes_rejected,
-            "median_xy_error_m": float(np.median(e)), "max_xy_error_m": float(np.max(e)),
-            "goals_left": len(agent.goals), "final_truth": truth.tolist(), "collisions": int(hits),
-            "log": str(spec.log_path) if spec.log_path else None})
+            **agent.summary(xy_errors_m=err), "seconds": round(t, 3), "final_truth": truth.tolist(),
+            "collisions": int(hits), "log": str(spec.log_path) if spec.log_path else None})
     return summaries
 
 

@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from fleet.mapdb import MapDatabase, Occupancy, open_map
+from fleet.panorama import wrap_angle
 from fleet.query import SearchWindow
-from matcher_worker import Matcher, wrap_angle
+from matcher_worker import Matcher
 from robot_agent import Camera, TooFewEdges, edge_query
 
 from ._camera import map_camera
@@ -214,9 +215,15 @@ def localize(
     from robot_agent import check_mount_height, load_camera
 
     camera, mount_height_m = load_camera(camera_path)
+    if not Path(image_path).is_file():
+        raise FileNotFoundError(f"no image at {image_path}")
     frame = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
     if frame is None:
-        raise ValueError(f"cannot read image {image_path}")
+        raise ValueError(f"{image_path} is not an image OpenCV can read (PNG, JPEG, ...)")
+    if (frame.shape[1], frame.shape[0]) != (camera.width, camera.height):
+        # Resizing would silently pair the image with intrinsics of another size.
+        raise ValueError(f"{image_path} is {frame.shape[1]} x {frame.shape[0]} px but {camera_path} calibrates "
+                         f"{camera.width} x {camera.height}: resize the image, or give the calibration of its size")
     db = open_map(map_dir)
     check_mount_height(mount_height_m, db, source=str(camera_path))
     try:

@@ -10,11 +10,10 @@ as the steps where a body becomes blocked; a blocked body's wheels stall
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from fleet.mapdb import Occupancy
+from fleet.panorama import wrap_angle
 
 
 def integrate(poses: np.ndarray, twists: np.ndarray, dt: float) -> np.ndarray:
@@ -23,7 +22,7 @@ def integrate(poses: np.ndarray, twists: np.ndarray, dt: float) -> np.ndarray:
     c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
     moved = poses + np.stack([twists[..., 0] * c - twists[..., 1] * s, twists[..., 0] * s + twists[..., 1] * c,
                               twists[..., 2]], axis=-1) * dt
-    moved[..., 2] = (moved[..., 2] + math.pi) % (2 * math.pi) - math.pi
+    moved[..., 2] = wrap_angle(moved[..., 2])
     return moved
 
 

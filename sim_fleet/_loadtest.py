@@ -19,9 +19,6 @@ import logging
 import math
 import os
 import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -31,8 +28,10 @@ import numpy as np
 
 from fleet import net, wire
 from fleet.mapdb import MapDatabase, open_map
-from fleet.query import SearchWindow
+from fleet.panorama import wrap_angle
+from fleet.query import EdgeQuery, SearchWindow
 
+from ._services import Service
 from ._stopping import stop_on_signals
 
 log = logging.getLogger(__name__)
@@ -42,9 +41,7 @@ log = logging.getLogger(__name__)
 class Frame:
     """A pre-rendered frame's edge query and the true pose it was seen from."""
 
-    rows: np.ndarray
-    offsets: np.ndarray
-    edge_fraction: float
+    query: EdgeQuery
     truth: tuple[float, float, float]
 
 
@@ -65,7 +62,9 @@ def prerender(db: MapDatabase, count: int, *, seed: int = 0, device: str = "cpu"
                 query = edge_query(image, camera, db.cylinder)
             except TooFewEdges:
                 continue
-            frames.append(Frame(query.rows, query.offsets, query.edge_fraction, tuple(float(v) for v in pose)))
+            # Without the edges' orientation: a frames file (save_frames) holds none, and a replay is the same.
+            frames.append(Frame(EdgeQuery(query.rows, query.offsets, query.edge_fraction),
+                                tuple(float(v) for v in pose)))
             if len(frames) == count:
                 return frames
     if not frames:
@@ -77,10 +76,10 @@ def save_frames(frames: list[Frame], path: Path, db: MapDatabase) -> Path:
     """Writes ``frames`` of ``db`` as one ``.npz``: the edge sets made where OpenCV is (Canny), for a
     machine without it (the GPU image) to replay."""
     np.savez_compressed(path, map_id=db.map_id, cylinder=np.array([db.cylinder.height, db.cylinder.width]),
-                        lengths=np.array([len(f.rows) for f in frames]),
-                        rows=np.concatenate([f.rows for f in frames]),
-                        offsets=np.concatenate([f.offsets for f in frames]),
-                        edge_fraction=np.array([f.edge_fraction for f in frames]),
+                        lengths=np.array([f.query.size for f in frames]),
+                        rows=np.concatenate([f.query.rows for f in frames]),
+                        offsets=np.concatenate([f.query.offsets for f in frames]),
+                        edge_fraction=np.array([f.query.edge_fraction for f in frames]),
                         truth=np.array([f.truth for f in frames], np.float64))
     return path
 
@@ -93,89 +92,8 @@ def load_frames(path: Path, db: MapDatabase) -> list[Frame]:
                              f"of {db.map_id} on {(db.cylinder.height, db.cylinder.width)}")
         ends = np.cumsum(data["lengths"])
         rows, offsets = np.split(data["rows"], ends[:-1]), np.split(data["offsets"], ends[:-1])
-        return [Frame(r, o, float(e), tuple(float(v) for v in t))
+        return [Frame(EdgeQuery(r, o, float(e)), tuple(float(v) for v in t))
                 for r, o, e, t in zip(rows, offsets, data["edge_fraction"], data["truth"])]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def serves(stats_by_scheduler: dict[str, dict], *, workers: int, schedulers: int = 1) -> bool:
-    """True when at least ``schedulers`` schedulers' latest stats each list ``workers`` workers
-    holding their maps: the service is up."""
-    seen = [sum(1 for w in stats.get("workers", {}).values() if w["maps"])
-            for stats in list(stats_by_scheduler.values())]
-    return len(seen) >= schedulers and min(seen, default=0) >= workers
-
-
-class Service:
-    """Schedulers and workers started as processes for a run, and a session to reach them.
-
-    The first scheduler listens on ``endpoint``; the others and the workers connect to it.
-    """
-
-    def __init__(self, map_dirs: list[Path], *, workers: int, device: str = "cpu", fleet: str = "loadtest",
-                 endpoint: str | None = None, worker_queue_bound: int = 256, worker_command=None,
-                 schedulers: int = 1):
-        self.endpoint = endpoint or free_endpoint()
-        self.fleet = fleet
-        vgm = [sys.executable, "-m", "fleet.cli", "-q"]
-        # Their own process group: a terminal's Ctrl-C reaches the run, which stops the load first
-        # and then these, so that no answer still on its way is counted lost.
-        self.scheduler_procs = [
-            subprocess.Popen(vgm + ["scheduler", "--id", f"s{i}", "--fleet", fleet, "--worker-queue-bound",
-                                    str(worker_queue_bound)] +
-                             (["--listen", self.endpoint] if i == 0 else ["--connect", self.endpoint]),
-                             process_group=0)
-            for i in range(schedulers)]
-        self.worker_procs = []
-        for i in range(workers):
-            command = (worker_command(f"w{i}", self.endpoint, fleet) if worker_command else
-                       vgm + ["worker", "--id", f"w{i}", "--device", device, "--connect", self.endpoint,
-                              "--fleet", fleet] + [a for m in map_dirs for a in ("--map", str(m))])
-            self.worker_procs.append(subprocess.Popen(command, process_group=0))
-        self.procs = self.scheduler_procs + self.worker_procs
-        self.session = net.open_session(connect=(self.endpoint,))
-        self.stats: dict[str, dict] = {}  # scheduler id -> its latest stats
-
-        def on_stats(sample) -> None:
-            stats = json.loads(sample.payload.to_bytes())
-            self.stats[stats["scheduler_id"]] = stats
-
-        self._sub = self.session.declare_subscriber(net.scheduler_stats_key(fleet), on_stats)
-        deadline = time.monotonic() + 180
-
-        while not serves(self.stats, workers=workers, schedulers=schedulers):
-            if time.monotonic() > deadline or any(p.poll() is not None for p in self.procs):
-                self.close()
-                raise RuntimeError(f"the schedulers did not see {workers} workers (stats: {self.stats})")
-            time.sleep(0.1)
-
-    def routing_p99_us(self) -> float:
-        """The worst scheduler's routing time p99, from their latest stats."""
-        values = [s.get("routing_us", {}).get("p99", math.nan) for s in self.stats.values()]
-        return max(values) if values else math.nan
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self.session.close()
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-
-    def __enter__(self) -> "Service":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 @dataclass
@@ -215,7 +133,7 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
     outstanding = [0]
     from scheduler import SchedulerConfig
 
-    from ._fuzz import MUTATIONS, WEIGHTS, mutate
+    from ._fuzz_mutations import MUTATIONS, WEIGHTS, mutate
 
     # A mutation may clear the deadline, and the scheduler's default then holds: wait that long.
     hostile_wait_s = max(deadline_s, SchedulerConfig.default_deadline_ms / 1e3)
@@ -236,9 +154,8 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
         frame = frames[(robot * 7 + seq) % len(frames)]
         x, y, yaw = frame.truth
         search = None if window is None else SearchWindow(x + 0.05, y - 0.05, yaw + 0.02, *window)
-        request = wire.LocalizeRequest(f"r{first_robot + robot}", map_id, seq, time.time_ns(), frame.rows, frame.offsets,
-                                       frame.edge_fraction, window=search,
-                                       deadline_ns=time.time_ns() + int(deadline_s * 1e9))
+        request = wire.LocalizeRequest(f"r{first_robot + robot}", map_id, seq, time.time_ns(), frame.query,
+                                       window=search, deadline_ns=time.time_ns() + int(deadline_s * 1e9))
         payload, mutation = wire.encode_request(request), None
         if robot < hostile:
             mutation = MUTATIONS[int(rng.choice(len(MUTATIONS), p=WEIGHTS))]
@@ -255,7 +172,7 @@ def run_load(session, fleet: str, map_id: str, frames: list[Frame], *, robots: i
             xy = yaw_error = None
             if reply is not None and reply.pose is not None:
                 xy = math.hypot(reply.pose[0] - truth[0], reply.pose[1] - truth[1])
-                yaw_error = abs((reply.pose[2] - truth[2] + math.pi) % (2 * math.pi) - math.pi)
+                yaw_error = abs(wrap_angle(reply.pose[2] - truth[2]))
             outcome = Outcome(first_robot + robot, sent - started, (time.perf_counter() - sent) * 1e3,
                               "lost" if reply is None else reply.status,
                               None if reply is None else reply.worker_id, xy, yaw_error, robot < hostile, mutation)
@@ -446,7 +363,7 @@ def main(map_dir: Path, *, robots: int, rate_hz: float, duration_s: float, worke
         rendered = prerender(db, frames, device=device if device.startswith("cuda") else "cpu")
     if save_frames_to is not None:
         print(f"frames: {save_frames(rendered, save_frames_to, db)}")
-    print(f"{len(rendered)} frames, median {int(np.median([len(f.rows) for f in rendered]))} edges", flush=True)
+    print(f"{len(rendered)} frames, median {int(np.median([f.query.size for f in rendered]))} edges", flush=True)
     window = None if global_search else (max(0.5, db.grid_m), 0.3)  # a sparse lattice needs a wider box
     # A signal sets ``stop``: the load ends and drains before the Service's processes stop (on leaving
     # its block; they have their own process group, so a terminal's Ctrl-C does not reach them).

@@ -25,6 +25,7 @@ import numpy as np
 
 from fleet.config import Config
 from fleet.mapdb import Occupancy, open_map
+from fleet.panorama import wrap_angle
 
 RIGHT_PLACE_M = 1.0  # a place, not a precise fix: the tracking that follows refines it
 RIGHT_PLACE_RAD = math.radians(10.0)
@@ -44,7 +45,7 @@ def random_poses(occupancy: Occupancy, count: int, rng: np.random.Generator, *, 
 
 def _error(pose, truth) -> tuple[float, float]:
     return (math.hypot(pose[0] - truth[0], pose[1] - truth[1]),
-            abs((pose[2] - truth[2] + math.pi) % (2 * math.pi) - math.pi))
+            abs(wrap_angle(pose[2] - truth[2])))
 
 
 def _trial(robot, *, seconds: float, kidnap_to=None) -> dict:

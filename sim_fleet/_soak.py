@@ -23,7 +23,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -31,11 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fleet import net
 from fleet.config import Config
 from fleet.mapdb import open_map
 
-from ._loadtest import free_endpoint, serves
+from ._services import cpu_seconds, free_endpoint, start_process, stop_processes, vgm_command, wait_until_serving
 from ._stopping import stop_on_signals
 
 TIMELINE_EVERY_S = 10.0
@@ -63,19 +61,14 @@ class Processes:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def _count_cpu(self, name: str) -> None:
-        """Adds the CPU time of ``name``'s current process (read from /proc: Linux only) to ``cpu_s``."""
-        try:
-            fields = Path(f"/proc/{self.procs[name].pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            return
-        ticks = int(fields[11]) + int(fields[12])  # utime, stime
-        self.cpu_s[name] = self.cpu_s.get(name, 0.0) + ticks / os.sysconf("SC_CLK_TCK")
+        """Adds the CPU time of ``name``'s current process to ``cpu_s``."""
+        self.cpu_s[name] = self.cpu_s.get(name, 0.0) + cpu_seconds(self.procs[name].pid)
 
     def start(self, name: str) -> None:
         with self.lock:
             # Its own process group: a Ctrl-C at the terminal goes to the soak alone, which stops the
             # robots before their service (see main); otherwise every process would die at once.
-            self.procs[name] = subprocess.Popen(self.commands[name], process_group=0)
+            self.procs[name] = start_process(self.commands[name])
             self.down.discard(name)
 
     def kill(self, name: str, now_s: float) -> None:
@@ -100,53 +93,28 @@ class Processes:
         for name, proc in self.procs.items():
             if proc.poll() is None:
                 self._count_cpu(name)
-        order = sorted(self.procs.items(), key=lambda item: item[0] == "router")
-        for group in ([p for n, p in order if n != "router"], [p for n, p in order if n == "router"]):
-            for proc in group:
-                if proc.poll() is None:
-                    proc.terminate()
-            for proc in group:
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        stop_processes(p for n, p in self.procs.items() if n != "router")
+        stop_processes(p for n, p in self.procs.items() if n == "router")
 
 
 def service_processes(map_dir: Path, *, device: str, fleet: str = "soak") -> Processes:
     """Commands of a router, schedulers s0 and s1 and workers w0 and w1, all through the router."""
     endpoint = free_endpoint()
-    vgm = [sys.executable, "-m", "fleet.cli", "-q"]
-    via = ["--connect", endpoint, "--fleet", fleet]
-    commands = {"router": vgm + ["router", "--listen", endpoint]}
+    via = ("--connect", endpoint, "--fleet", fleet)
+    commands = {"router": vgm_command("router", "--listen", endpoint)}
     for sid in ("s0", "s1"):
-        commands[sid] = vgm + ["scheduler", "--id", sid] + via
+        commands[sid] = vgm_command("scheduler", "--id", sid, *via)
     for wid in ("w0", "w1"):
-        commands[wid] = vgm + ["worker", "--id", wid, "--map", str(map_dir), "--device", device] + via
+        commands[wid] = vgm_command("worker", "--id", wid, "--map", map_dir, "--device", device, *via)
     return Processes(endpoint, fleet, commands)
 
 
 def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int = 2, timeout_s: float = 120,
                       stop: threading.Event | None = None) -> None:
-    """Until every scheduler's stats list every worker with its maps (or until ``stop`` is set)."""
-    session = net.open_session(connect=(processes.endpoint,))
-    seen: dict[str, dict] = {}
-
-    def on_stats(sample) -> None:
-        stats = json.loads(sample.payload.to_bytes())
-        seen[stats["scheduler_id"]] = stats
-
-    sub = session.declare_subscriber(net.scheduler_stats_key(processes.fleet), on_stats)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if serves(seen, workers=workers, schedulers=schedulers) or (stop is not None and stop.is_set()):
-                return
-            processes.check()
-            time.sleep(0.2)
-        raise RuntimeError(f"the service did not come up within {timeout_s:.0f} s: {seen}")
-    finally:
-        sub.undeclare()
-        session.close()
+    """Until every scheduler's stats list every worker with its maps (or until ``stop`` is set),
+    restarting any process that ended meanwhile; TimeoutError after ``timeout_s``."""
+    wait_until_serving(processes.endpoint, processes.fleet, workers=workers, schedulers=schedulers,
+                       timeout_s=timeout_s, every=processes.check, stop=stop)
 
 
 class ChaosSchedule:
@@ -185,7 +153,7 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     SIGINT or SIGTERM stops the robots, then the processes, and writes the report of the simulated
     time so far (``interrupted``); the return is then the signal's shell code, 130 or 143.
     """
-    from ._demo import routes
+    from ._routes import routes
     from ._drive import simulate
 
     db = open_map(map_dir)

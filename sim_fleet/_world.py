@@ -90,7 +90,7 @@ class World:
                  device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, encoding: str = "gray8",
                  jpeg_quality: int = 90, command_timeout_s: float = 0.5, truth_hz: float = 10.0):
         import zenoh
-        from robot_agent._navigation import Limits
+        from robot_agent import Limits
 
         from ._camera import map_camera
 
@@ -228,7 +228,7 @@ def main(config, map_dir, *, robots: int, seconds: float, connect=(), listen=(),
 
     from fleet.mapdb import open_map
 
-    from ._demo import routes
+    from ._routes import routes
 
     if robots < 1 or len(starts) > robots:
         raise ValueError(f"--robots must be at least 1 and at least the {len(starts)} --start poses")

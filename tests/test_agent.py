@@ -9,6 +9,7 @@ import pytest
 from mcap.reader import make_reader
 
 from fleet.config import load_config
+from fleet.mapdb import Occupancy
 from robot_agent._play import replay
 from sim_fleet._drive import run
 from zenoh_procs import REPO, one_worker_service
@@ -84,7 +85,11 @@ def test_a_fleet_of_simulated_robots_share_one_process(small_map, service_one, t
     for s in summaries:
         assert s["replies"].get("ok", 0) >= 1 and s["fixes_accepted"] >= 1, s
         assert s["requests"] + s["skipped_frames"] >= 5
-        assert np.isfinite(s["median_xy_error_m"]) and s["collisions"] >= 0
+        # A collision holds the body back (a few decimetres of pose error can bring one on a busy
+        # machine), so whatever it counted, every body ends off the obstacles.
+        end = small_map.occupancy.code_at(np.array([s["final_truth"][:2]]))[0]
+        assert np.isfinite(s["median_xy_error_m"]) and isinstance(s["collisions"], int), s
+        assert end in (Occupancy.DRIVABLE, Occupancy.CLEARANCE), s
     picture = plot_trajectories(small_map, [s.log_path for s in specs], tmp_path / "tracks.png")
     import cv2
 

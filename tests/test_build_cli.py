@@ -116,6 +116,27 @@ def test_killed_build_leaves_no_loadable_map(tmp_path):
     assert not list(tmp_path.glob(".killed.tmp-*"))
 
 
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_an_interrupted_build_removes_its_temporary_folder_at_once(tmp_path, stop):
+    """SIGTERM or Ctrl-C while rendering: exit 130, and no temporary folder (GBs at full size) is left."""
+    target = tmp_path / "stopped"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "fleet.cli", "-c", "test-small", "map", "build", "--grid", "0.2",
+         "--out", str(target), "--no-progress", "-q"],
+        env={**os.environ, "PYTHONPATH": REPO}, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True, start_new_session=True,  # a session of its own: Ctrl-C is not ignored as in a background job
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(tmp_path.glob(".stopped.tmp-*/templates.npy")):
+        time.sleep(0.2)
+    assert list(tmp_path.glob(".stopped.tmp-*")), "the build never started rendering"
+    process.send_signal(stop)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted; nothing partial was left behind" in stderr
+    assert not list(tmp_path.iterdir())
+
+
 def _space_footprints(ifc_path, storey_elevation):
     """xy outlines of the IfcSpace volumes on a storey, straight from ifcopenshell."""
     import ifcopenshell

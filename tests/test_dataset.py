@@ -37,7 +37,7 @@ def test_dataset_round_trip(dataset):
 def test_eval_on_a_dataset(small_map, dataset, tmp_path):  # noqa: F811
     folder, poses = dataset
     out = tmp_path / "ds"
-    vgm("-q", "eval", "--map", str(small_map), "--dataset", str(folder), "--window", "0.8", "0.3", "--out", str(out))
+    vgm("-q", "eval", "--map", str(small_map), "--dataset", str(folder), "--window", "0.8,0.3", "--out", str(out))
     (entry,) = json.loads((out / "report.json").read_text())["maps"].values()
     assert entry["queries"] == len(poses)
     matched = [r for r in entry["rows"] if "xy_error_m" in r]
@@ -73,10 +73,22 @@ def test_bad_dataset_inputs(small_map, dataset, tmp_path):  # noqa: F811
     garbage.write_bytes(b"not an image")
     result = vgm("localize", "--map", str(small_map), "--image", str(garbage), "--camera",
                  str(folder / "camera.toml"), check=False)
-    assert result.returncode == 2 and "cannot read image" in result.stderr
+    assert result.returncode == 2 and "is not an image OpenCV can read" in result.stderr
+    result = vgm("localize", "--map", str(small_map), "--image", str(tmp_path / "missing.png"), "--camera",
+                 str(folder / "camera.toml"), check=False)
+    assert result.returncode == 2 and "no image at" in result.stderr
+    import cv2
+
+    frame = cv2.imread(str(folder / "frame_0000.png"))
+    larger = tmp_path / "larger.png"
+    cv2.imwrite(str(larger), cv2.resize(frame, (frame.shape[1] * 2, frame.shape[0] * 2)))
+    result = vgm("localize", "--map", str(small_map), "--image", str(larger), "--camera",
+                 str(folder / "camera.toml"), check=False)
+    assert result.returncode == 2, result.stdout
+    assert f"is {frame.shape[1] * 2} x {frame.shape[0] * 2} px but" in result.stderr
     result = vgm("localize", "--map", str(small_map), "--image", str(garbage), "--camera",
                  str(folder / "camera.toml"), "--window", "1,2,3", check=False)
-    assert result.returncode == 2 and "x,y,yaw,m_d,m_theta" in result.stderr
+    assert result.returncode == 2 and "X,Y,YAW,M_D,M_THETA" in result.stderr
 
 
 def test_a_camera_mounted_off_the_maps_height_is_refused(small_map, dataset, tmp_path):  # noqa: F811

@@ -34,7 +34,7 @@ def test_eval_writes_tables_report_and_plot(small_map, tmp_path):
 
 def test_narrowed_eval_stays_in_its_window(small_map, tmp_path):
     out = tmp_path / "narrow"
-    vgm("-q", "eval", "--map", str(small_map), "--queries", "6", "--window", "0.8", "0.2", "--out", str(out))
+    vgm("-q", "eval", "--map", str(small_map), "--queries", "6", "--window", "0.8,0.2", "--out", str(out))
     (entry,) = json.loads((out / "report.json").read_text())["maps"].values()
     for row in entry["rows"]:
         if "xy_error_m" in row:

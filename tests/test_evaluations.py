@@ -84,8 +84,7 @@ def test_in_process_replies_arrive_after_the_simulated_latency(small_floor):
     got = []
     for seq, window in ((0, SearchWindow(here[0], here[1], 0.3, 0.6, 0.3)), (1, None)):
         service.send(wire.LocalizeRequest(robot_id="r", map_id=small_floor.map_id, seq=seq,
-                                          capture_time_ns=10_000_000_000, rows=query.rows, offsets=query.offsets,
-                                          edge_fraction=query.edge_fraction, window=window), got.append)
+                                          capture_time_ns=10_000_000_000, query=query, window=window), got.append)
     assert service.deliver(10.29) == 0 and not got
     assert service.deliver(10.31) == 1 and got[0].seq == 0 and got[0].status == "ok"
     assert service.deliver(11.49) == 0 and service.deliver(11.5) == 1 and got[1].seq == 1
@@ -93,12 +92,12 @@ def test_in_process_replies_arrive_after_the_simulated_latency(small_floor):
 
 
 def test_waypoints_are_far_apart_and_joined_by_astar(small_floor):
-    from sim_fleet._experiments import _route_length, pick_waypoints
+    from sim_fleet._waypoints import pick_waypoints, route_length
 
     points = pick_waypoints(small_floor)
     assert set(points) == {"A", "B", "C"}
-    assert _route_length(small_floor, ["A", "C"], points) > 30.0  # the 40 m x 20 m floor's far ends
-    assert min(_route_length(small_floor, list(pair), points) for pair in ("AB", "BC")) > 15.0
+    assert route_length(small_floor, ["A", "C"], points) > 30.0  # the 40 m x 20 m floor's far ends
+    assert min(route_length(small_floor, list(pair), points) for pair in ("AB", "BC")) > 15.0
     assert pick_waypoints(small_floor, {"A": (12.0, 10.0)})["A"] == (12.0, 10.0)
     with pytest.raises(ValueError, match="not on drivable space"):
         pick_waypoints(small_floor, {"A": (-5.0, -5.0)})
@@ -135,14 +134,21 @@ def test_durability_ends_with_a_named_cause_and_its_counts(small_floor, tmp_path
     report = durability(config, small_floor.path, tmp_path, route="A,C", waypoints=CORRIDOR, max_minutes=1.0,
                         seed=3)
     (trial,) = report["trials"]
-    assert trial["cause"] in {"time_cap", "distance_cap", "lost", "collision", "no_path", "stuck"}
     # How long it lasts is chaotic (a metre of error ends it at a wall: with the 64 x 48 camera's fixes
-    # taken by p_right, seed 3 collides after 5.0 m); the counts must add up.
+    # taken by p_right, seed 3 collides after 5.0 m), so the cause is not pinned; it must be one these
+    # caps allow (2.59 km is out of reach in a minute, and nothing interrupts it) and what it names
+    # must have happened.
+    evidence = {"collision": trial["collisions"] >= 1, "lost": trial["lost_s"] >= 29.9,
+                "no_path": trial["time_s"] >= 10.0, "stuck": trial["time_s"] >= 60.0,
+                "time_cap": trial["time_s"] >= 60.0}
+    assert trial["cause"] in evidence and evidence[trial["cause"]], trial
     assert 0 < trial["time_s"] <= 60.0 + 0.1 and trial["distance_m"] > 2.0
     assert trial["requests"] >= 5 and sum(trial["replies"].values()) <= trial["requests"]
     assert trial["fixes_accepted"] + trial["fixes_rejected"] <= trial["replies"].get("ok", 0)
     assert trial["collisions"] >= (trial["cause"] == "collision")
-    assert trial["cycles"] >= 0 and trial["cycle_m"] > 30.0
+    # A cycle is A -> C -> A: two legs reached, and at least twice the straight A-C distance driven.
+    assert trial["cycle_m"] > 30.0 and trial["cycles"] == trial["legs_reached"] // 2
+    assert trial["distance_m"] >= trial["cycles"] * 2 * math.dist(CORRIDOR["A"], CORRIDOR["C"])
     assert cv2.imread(str(tmp_path / trial["picture"])) is not None
     assert "Table VII" in (tmp_path / "tables.md").read_text()
     # A tight cap stops it by distance instead.

@@ -16,7 +16,7 @@ import pytest
 
 from fleet import net, wire
 from fleet.client import LocalizationClient
-from fleet.query import SearchWindow
+from fleet.query import EdgeQuery, SearchWindow
 from zenoh_procs import free_port, spawn, stop, wait_for_workers
 
 
@@ -31,8 +31,9 @@ def _request(db, seq, *, robot="r1", window=True, deadline_s=5.0, edges=200):
     x, y = db.positions[seq % db.template_count]
     return wire.LocalizeRequest(
         robot_id=robot, map_id=db.map_id, seq=seq, capture_time_ns=time.time_ns(),
-        rows=rng.integers(0, h, edges).astype(np.int16), offsets=rng.integers(-w // 8, w // 8, edges).astype(np.int16),
-        edge_fraction=0.05, window=SearchWindow(float(x), float(y), 0.0, 0.5, 0.3) if window else None,
+        query=EdgeQuery(rng.integers(0, h, edges).astype(np.int16),
+                        rng.integers(-w // 8, w // 8, edges).astype(np.int16), 0.05),
+        window=SearchWindow(float(x), float(y), 0.0, 0.5, 0.3) if window else None,
         deadline_ns=time.time_ns() + int(deadline_s * 1e9))
 
 
@@ -275,7 +276,7 @@ def test_an_attacker_among_twenty_robots_costs_the_others_nothing(small_map):
     ``rate_limited``, malformed or not), and the others' p99 latency
     stays within twice that of the same run without the attacker (the figures of both runs on
     the CPU and the GPU machine are in docs/reliability.md)."""
-    from sim_fleet._loadtest import Service, prerender, run_load, summarize
+    from sim_fleet import Service, prerender, run_load, summarize_load
 
     frames = prerender(small_map, 16)
     with Service([small_map.path], workers=1, fleet="attack") as service:
@@ -283,7 +284,7 @@ def test_an_attacker_among_twenty_robots_costs_the_others_nothing(small_map):
         runs = {}
         for name, hostile in (("calm", 0), ("attacked", 1)):
             outcomes, sent_for = run_load(service.session, "attack", small_map.map_id, frames, hostile=hostile, **load)
-            runs[name] = summarize(outcomes, sent_for, robots=20, rate_hz=1.0)
+            runs[name] = summarize_load(outcomes, sent_for, robots=20, rate_hz=1.0)
         alive = all(p.poll() is None for p in service.procs)
     calm, attacked = runs["calm"], runs["attacked"]
     # All ok, but for at most one in a hundred refused at once on this shared 2-core machine (the

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from fleet import logs
@@ -44,6 +45,8 @@ def _write_every_topic(path):
         log.write("/vgm/commit", t0, {"timestamp": logs.stamp(t0), "t_s": 1.0, "x": 1.0, "y": 2.0, "yaw": 0.5,
                                       "share": 0.97, "frames": 3, "tests": 3, "fixes": 3, "places_left": 2,
                                       "searched_s": 9.0, "runner_up": None})
+        log.write("/vgm/filter", t0, {"timestamp": logs.stamp(t0), "event": "start", "t_s": 0.0,
+                                      "pose": [1.0, 2.0, 0.5], "std": [0.2, 0.2, 0.1]})
         return dict(log.counts)
 
 
@@ -99,3 +102,52 @@ def test_a_killed_writers_file_reads_to_within_a_second_of_the_kill(tmp_path):
     assert len(times) > 100
     assert killed_ns - times[-1] < 1_000_000_000
     assert times == sorted(times)
+
+
+def test_the_run_metadata_names_map_robot_version_config_and_start(tmp_path):
+    import dataclasses
+
+    from fleet import __version__
+    from fleet.config import load_config
+
+    config = load_config("test-small")
+    start_ns = 1_765_000_000_123_456_789
+    path = tmp_path / "robot.mcap"
+    with logs.LogWriter(path) as log:
+        log.add_metadata(logs.RUN_METADATA, logs.run_metadata(robot_id="r-1", map_id="floor", config=config,
+                                                              start_time_ns=start_ns, initial_pose=(1.0, 2.0, 0.5)))
+        t = logs.log_time_ns(start_ns, 1.25)
+        log.write("/odom", t, {"timestamp": logs.stamp(t), "vx": 0.1, "vy": 0.0, "omega": 0.0})
+    meta = logs.read_metadata(path)
+    assert meta["robot_id"] == "r-1" and meta["map_id"] == "floor" and meta["software_version"] == __version__
+    assert meta["config_preset"] == "test-small" and len(meta["config_sha256"]) == 64
+    assert meta["start_time_ns"] == str(start_ns) and meta["start_time"].startswith("2025-12-06T")
+    assert json.loads(meta["initial_pose"]) == [1.0, 2.0, 0.5] and meta["log_format"] == logs.LOG_FORMAT
+    assert dataclasses.asdict(logs.config_of(meta)) == dataclasses.asdict(config)
+    with open(path, "rb") as stream:  # any MCAP reader sees the record
+        (record,) = list(make_reader(stream).iter_metadata())
+    assert record.name == logs.RUN_METADATA and record.metadata == meta
+    # Log times are Unix ns; the robot's clock comes back from them exactly enough for the filter.
+    ((_, _, t_ns, _),) = list(logs.read_log(path))
+    assert t_ns == start_ns + 1_250_000_000 and logs.robot_time_s(start_ns, t_ns) == 1.25
+    robot = logs.read_robot_log(path)
+    assert robot.start_time_ns == start_ns and robot.metadata == meta
+    # Another configuration hashes otherwise and is no preset.
+    other = logs.run_metadata(robot_id="r", map_id="m", config=config.replace(ekf={"min_p_right": 0.123}),
+                              start_time_ns=0)
+    assert other["config_sha256"] != meta["config_sha256"] and other["config_preset"] == "custom"
+    assert other["initial_pose"] == "null"
+
+
+def test_an_older_log_has_no_metadata_and_bad_metadata_is_refused(tmp_path):
+    path = tmp_path / "old.mcap"
+    with logs.LogWriter(path) as log:
+        log.write("/odom", 20_000_000, {"timestamp": logs.stamp(20_000_000), "vx": 0.0, "vy": 0.0, "omega": 0.0})
+        with pytest.raises(ValueError, match="must be strings"):
+            log.add_metadata(logs.RUN_METADATA, {"start_time_ns": 5})
+        with pytest.raises(ValueError, match="needs a name"):
+            log.add_metadata("", {})
+    assert logs.read_metadata(path) == {} and logs.config_of({}) is None
+    assert logs.read_robot_log(path).start_time_ns == 0  # an older log's clock began at 0
+    with pytest.raises(ValueError, match="start_time_ns is not an integer"):
+        logs.start_time_of({"start_time_ns": "soon"})

@@ -7,7 +7,7 @@ import pytest
 
 from fleet.config import load_config
 from fleet.mapdb import Occupancy
-from robot_agent._navigation import DwaPlanner, Limits, NoPath, astar
+from robot_agent import DwaPlanner, Limits, NoPath, astar
 
 
 @pytest.fixture(scope="module")
@@ -126,8 +126,7 @@ def test_dwa_follows_an_astar_route_to_its_goal(floor_occupancy):
     cells = np.argwhere(occ.codes == Occupancy.DRIVABLE)
     xy = occ.cell2world(cells)
     start = xy[rng.integers(len(xy))]
-    # A goal 4-6 m away by the route.
-    route = None
+    # A goal 4-6 m away that A* joins to the start (a cell behind a closed door is not).
     for goal in xy[rng.permutation(len(xy))[:200]]:
         if 4.0 < np.linalg.norm(goal - start) < 6.0:
             try:
@@ -135,7 +134,9 @@ def test_dwa_follows_an_astar_route_to_its_goal(floor_occupancy):
                 break
             except NoPath:
                 continue
-    assert route is not None
+    else:
+        pytest.fail(f"no drivable goal 4-6 m from {start} is joined to it")
+    assert np.allclose(route[0], start) and np.allclose(route[-1], goal) and np.all(occ.drivable_at(route))
     planner = DwaPlanner(occ, samples=5)
     pose, velocity = np.array([*start, 0.0]), np.zeros(3)
     for _ in range(400):  # 40 s

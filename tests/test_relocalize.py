@@ -47,7 +47,8 @@ def test_a_search_is_logged_replayed_and_drawn(small_floor, tmp_path):
     where the run committed and reports it; the Rerun recording draws the places and the commit."""
     import numpy as np
 
-    from fleet import logs, rerun_view
+    from fleet import logs
+    from robot_agent import write_recording
     from fleet.config import load_config
     from robot_agent._play import replay
     from sim_fleet._accelerated import AcceleratedRobot
@@ -79,9 +80,11 @@ def test_a_search_is_logged_replayed_and_drawn(small_floor, tmp_path):
     assert purposes == {"global", "place", "track"}
     played = replay(config, path)
     assert [c["x"] for c in played["commits"]] == [commit["x"]]
+    # The filter started where the run committed, with the run's spread: the logged fused track exactly.
+    assert played["departure"] is None and played["max_xy_departure_m"] <= 1e-9, played["departure"]
     first = played["trajectory"][0]
     assert np.hypot(first[1] - commit["x"], first[2] - commit["y"]) < 0.5  # it starts where the run committed
-    rrd = rerun_view.save(tmp_path / "searcher.rrd", [path], db=small_floor)
+    rrd = write_recording([path], rrd=tmp_path / "searcher.rrd", db=small_floor)
     from rerun.chunk import RrdReader
 
     entities = {chunk.entity_path for chunk in RrdReader(rrd).stream().collect().stream()}

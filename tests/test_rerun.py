@@ -1,4 +1,4 @@
-"""Rerun recordings of robot logs (fleet.rerun_view): written as .rrd, read back with Rerun's own reader."""
+"""Rerun recordings of robot logs (robot_agent.write_recording): written as .rrd, read back with Rerun's own reader."""
 
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fleet import logs, rerun_view
+import robot_agent._rerun as rerun_view
+from fleet import logs
+from robot_agent import default_rrd_path, robot_ids, write_recording
 from fleet.mapdb import MapFormatError, MapWriter, Occupancy, open_map
 from fleet.panorama import Cylinder, yaw2column
 
@@ -126,7 +128,7 @@ def _blobs(rrd, entity: str) -> list[bytes]:
 def test_recording_holds_map_trajectories_covariance_fixes_and_fig6(tmp_path):
     db = _tiny_map(tmp_path / "tiny")
     path = _write_log(tmp_path / "robot-7.mcap")
-    rrd = rerun_view.save(tmp_path / "out" / "fleet.rrd", [path], db=db,
+    rrd = write_recording([path], rrd=tmp_path / "out" / "fleet.rrd", db=db,
                           options=rerun_view.Options(ellipse_every_s=0.0))
     rows = _entities(rrd)
     assert rows["/world/map"] == 1 and rows["/world/templates"] == 1
@@ -162,7 +164,7 @@ def test_recording_holds_map_trajectories_covariance_fixes_and_fig6(tmp_path):
 def test_the_camera_mount_yaw_offset_moves_the_query_with_it(tmp_path):
     db = _tiny_map(tmp_path / "tiny")
     path = _write_log(tmp_path / "r.mcap", yaw_offset=math.pi / 2)
-    rrd = rerun_view.save(tmp_path / "r.rrd", [path], db=db, options=rerun_view.Options(camera=False))
+    rrd = write_recording([path], rrd=tmp_path / "r.rrd", db=db, options=rerun_view.Options(camera=False))
     right = cv2.imdecode(np.frombuffer(_blobs(rrd, "/match/r/fig6")[0], np.uint8), cv2.IMREAD_COLOR)
     assert (right == 255).all(axis=2).sum() > 0
     assert not ((right[..., 0] == 255) & (right[..., 1] == 0)).any()  # BGR magenta (255, 0, 255): none
@@ -173,16 +175,16 @@ def test_several_logs_one_recording_and_ids_from_file_names(tmp_path):
     db = _tiny_map(tmp_path / "tiny")
     a = _write_log(tmp_path / "a" / "robot.mcap")
     b = _write_log(tmp_path / "b" / "robot.mcap", truth=False)
-    rrd = rerun_view.save(tmp_path / "both.rrd", [a, b], db=db)
+    rrd = write_recording([a, b], rrd=tmp_path / "both.rrd", db=db)
     rows = _entities(rrd)
     assert rows["/world/robot/fused/path"] == 1
     assert rows["/world/b%2Frobot/fused/path"] == 1 or rows["/world/b\\/robot/fused/path"] == 1
-    assert rerun_view.robot_ids([a, b]) == ["robot", "b/robot"]
+    assert robot_ids([a, b]) == ["robot", "b/robot"]
 
 
 def test_a_log_without_truth_has_no_truth_entities(tmp_path):
     db = _tiny_map(tmp_path / "tiny")
-    rrd = rerun_view.save(tmp_path / "n.rrd", [_write_log(tmp_path / "n.mcap", truth=False)], db=db)
+    rrd = write_recording([_write_log(tmp_path / "n.mcap", truth=False)], rrd=tmp_path / "n.rrd", db=db)
     rows = _entities(rrd)
     assert not [e for e in rows if "truth" in e or "xy_error" in e]
     assert rows["/world/n/fused/pose"] == 31 and rows["/match/n/fig6"] == 2
@@ -192,7 +194,7 @@ def test_an_empty_log_gives_the_map_alone(tmp_path):
     db = _tiny_map(tmp_path / "tiny")
     empty = tmp_path / "empty.mcap"
     logs.LogWriter(empty).close()
-    rrd = rerun_view.save(tmp_path / "e.rrd", [empty], db=db)
+    rrd = write_recording([empty], rrd=tmp_path / "e.rrd", db=db)
     rows = _entities(rrd)
     assert rows["/world/map"] == 1
     assert not [e for e in rows if e.startswith(("/world/empty", "/match", "/camera", "/plots"))]
@@ -202,13 +204,13 @@ def test_a_truncated_log_draws_what_it_holds(tmp_path):
     path = _write_log(tmp_path / "cut.mcap", flush_s=0.0)  # a chunk per message, as a long run has many
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    rrd = rerun_view.save(tmp_path / "cut.rrd", [path])
+    rrd = write_recording([path], rrd=tmp_path / "cut.rrd")
     rows = _entities(rrd)
     assert 0 < rows["/world/cut/fused/pose"] - 1 < 30
 
 
 def test_without_a_map_the_trajectories_are_still_drawn(tmp_path):
-    rrd = rerun_view.save(tmp_path / "m.rrd", [_write_log(tmp_path / "m.mcap")], db=None)
+    rrd = write_recording([_write_log(tmp_path / "m.mcap")], rrd=tmp_path / "m.rrd", db=None)
     rows = _entities(rrd)
     assert "/world/map" not in rows and "/match/m/fig6" not in rows
     assert rows["/world/m/fused/pose"] == 31 and rows["/world/m/fixes/accepted"] == 1
@@ -216,13 +218,13 @@ def test_without_a_map_the_trajectories_are_still_drawn(tmp_path):
 
 def test_missing_inputs_are_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no MCAP log"):
-        rerun_view.save(tmp_path / "x.rrd", [tmp_path / "nothing.mcap"])
+        write_recording([tmp_path / "nothing.mcap"], rrd=tmp_path / "x.rrd")
     with pytest.raises(MapFormatError, match="no map"):
-        rerun_view.find_map(tmp_path / "x.mcap", tmp_path / "no-map")
+        logs.find_map(tmp_path / "x.mcap", tmp_path / "no-map")
     path = _write_log(tmp_path / "x.mcap")
-    assert rerun_view.find_map(path, search=[tmp_path / "elsewhere"]) is None  # a warning, no crash
+    assert logs.find_map(path, search=[tmp_path / "elsewhere"]) is None  # a warning, no crash
     _tiny_map(tmp_path / "maps" / "tiny")
-    assert rerun_view.find_map(path).map_id == "tiny"  # maps/ beside the log's folder
+    assert logs.find_map(path).map_id == "tiny"  # maps/ beside the log's folder
 
 
 def test_cli_play_writes_the_recording_beside_the_log_and_refuses_a_bad_map(tmp_path, capsys):
@@ -234,8 +236,50 @@ def test_cli_play_writes_the_recording_beside_the_log_and_refuses_a_bad_map(tmp_
     assert "rerun recording" in capsys.readouterr().out
     rows = _entities(tmp_path / "robot-1.rrd")
     assert rows["/world/robot-1/replayed/path"] == 1 and rows["/world/map"] == 1
-    assert main(["-q", "play", str(path), "--rerun", str(tmp_path / "x.rrd"), "--map", str(tmp_path / "none")]) == 2
+    assert main(["-q", "play", str(path), "--rerun-to", str(tmp_path / "x.rrd"), "--map", str(tmp_path / "none")]) == 2
     assert not (tmp_path / "x.rrd").exists()
+
+
+def test_write_recording_takes_the_map_folder_and_refuses_a_bad_one_before_writing(tmp_path):
+    _tiny_map(tmp_path / "elsewhere" / "tiny")
+    path = _write_log(tmp_path / "robot-2.mcap")
+    assert default_rrd_path(path) == tmp_path / "robot-2.rrd"
+    rrd = write_recording([path], rrd=default_rrd_path(path), map_dir=tmp_path / "elsewhere" / "tiny",
+                          replayed={"robot-2": np.array([[0.0, 2.0, 2.0, 0.5], [0.1, 2.1, 2.0, 0.5]])})
+    rows = _entities(rrd)
+    assert rows["/world/map"] == 1 and rows["/world/robot-2/replayed/path"] == 1
+    with pytest.raises(MapFormatError):
+        write_recording([path], rrd=tmp_path / "bad.rrd", map_dir=tmp_path / "none")
+    assert not (tmp_path / "bad.rrd").exists()
+
+
+def test_a_wall_clock_log_is_on_a_timestamp_timeline_and_its_metadata_names_the_map(tmp_path):
+    """Logs are stamped in Unix time (the run's start plus the robot's clock): the timeline shows
+    dates, not durations from 1970; the map comes from the log's metadata."""
+    from fleet.config import load_config
+    from rerun.chunk import RrdReader
+
+    start_ns = 1_750_000_000_000_000_000
+    path = tmp_path / "wall.mcap"
+    with logs.LogWriter(path) as log:
+        log.add_metadata(logs.RUN_METADATA, logs.run_metadata(robot_id="wall", map_id="tiny",
+                                                              config=load_config("test-small"), start_time_ns=start_ns))
+        for k in range(5):
+            t = logs.log_time_ns(start_ns, 0.1 * k)
+            log.write("/robot/fused", t, {"timestamp": logs.stamp(t), "x": 2.0, "y": 2.0, "yaw": 0.0,
+                                          "covariance": np.eye(3).ravel().tolist(), "accepted": 0, "rejected": 0,
+                                          "lost": False})
+    _tiny_map(tmp_path / "maps" / "tiny")
+    assert logs.map_id_of(path) == "tiny" and logs.find_map(path).map_id == "tiny"
+    rrd = write_recording([path], rrd=tmp_path / "wall.rrd")
+    assert _entities(rrd)["/world/map"] == 1
+    for chunk in RrdReader(rrd).stream().collect().stream():
+        if chunk.entity_path == "/world/wall/fused/pose" and chunk.num_rows > 1:
+            times = chunk.to_record_batch().column(rerun_view.TIMELINE).to_pylist()
+            assert times[0].year >= 2025  # a timestamp (datetime), not a duration
+            break
+    else:
+        raise AssertionError("no fused poses in the recording")
 
 
 def test_match_image_puts_the_query_at_the_replied_yaw_across_the_seam():
@@ -277,7 +321,7 @@ def test_occupancy_rows_are_flipped_for_the_grid_map_and_png_decodes():
 
 
 def test_fix_verdicts_from_the_gate_counters():
-    robot = rerun_view.RobotLog("r", None)
+    robot = logs.RobotLog("r", None)
     robot.fused_t = np.array([0, 10, 20, 30, 40], np.int64)
     robot.fused_counts = np.array([[0, 0], [0, 0], [1, 0], [1, 1], [1, 1]])
     robot.replies = [(5, {"status": "ok", "pose": [0, 0, 0]}),
@@ -295,7 +339,7 @@ def test_spawn_starts_the_environments_viewer_on_the_file(tmp_path, monkeypatch)
     (bin_dir / "rerun").write_text(f"#!/bin/sh\necho \"$@\" > {tmp_path / 'argv'}\n")
     (bin_dir / "rerun").chmod(0o755)
     monkeypatch.setattr(sys, "executable", str(bin_dir / "python"))
-    rrd = rerun_view.save(tmp_path / "s.rrd", [_write_log(tmp_path / "s.mcap")], spawn=True)
+    rrd = write_recording([_write_log(tmp_path / "s.mcap")], rrd=tmp_path / "s.rrd", spawn=True)
     deadline = time.monotonic() + 10
     while not (tmp_path / "argv").exists() and time.monotonic() < deadline:
         time.sleep(0.05)

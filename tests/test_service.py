@@ -15,7 +15,7 @@ import pytest
 
 from fleet import net, wire
 from fleet.client import LocalizationClient
-from fleet.query import SearchWindow
+from fleet.query import EdgeQuery, SearchWindow
 from zenoh_procs import REPO, VGM, free_port, spawn, stop, wait_for_workers
 
 
@@ -46,8 +46,9 @@ def _request(db, seq, *, robot="r1", window=True, deadline_s=2.0, edges=300, map
     x, y = db.positions[seq % db.template_count]
     return wire.LocalizeRequest(
         robot_id=robot, map_id=map_id or db.map_id, seq=seq, capture_time_ns=time.time_ns(),
-        rows=rng.integers(0, h, edges).astype(np.int16), offsets=rng.integers(-w // 8, w // 8, edges).astype(np.int16),
-        edge_fraction=0.05, window=SearchWindow(x, y, 0.0, 0.5, 0.3) if window else None,
+        query=EdgeQuery(rng.integers(0, h, edges).astype(np.int16),
+                        rng.integers(-w // 8, w // 8, edges).astype(np.int16), 0.05),
+        window=SearchWindow(x, y, 0.0, 0.5, 0.3) if window else None,
         deadline_ns=time.time_ns() + int(deadline_s * 1e9))
 
 
@@ -85,8 +86,8 @@ def test_bad_requests_get_bad_request_and_everything_still_serves(service, small
             assert wire.decode_reply(replies[0].ok.payload.to_bytes()).status == "bad_request"
         # Edges outside the map's cylinder.
         outside = _request(small_map, 3)
-        outside = wire.LocalizeRequest(**{**outside.__dict__, "rows": np.full(5, 999, np.int16),
-                                          "offsets": np.zeros(5, np.int16)})
+        outside = wire.LocalizeRequest(**{**outside.__dict__,
+                                          "query": EdgeQuery(np.full(5, 999, np.int16), np.zeros(5, np.int16), 0.05)})
         assert client.localize(outside, timeout_s=3.0).status == "bad_request"
         assert client.localize(_request(small_map, 4), timeout_s=3.0).status == "ok"
     assert all(p.poll() is None for p in procs.values())
@@ -443,8 +444,9 @@ def test_shards_serve_a_map_split_over_workers(small_map):
         def view(t, column):
             rows, idx = np.nonzero(small_map.templates[t][:, (column + offsets) % w] == 255)
             x, y = small_map.positions[t]
-            return wire.LocalizeRequest("r8", small_map.map_id, int(t), time.time_ns(), rows.astype(np.int16),
-                                        offsets[idx].astype(np.int16), 0.05, deadline_ns=time.time_ns() + int(5e9),
+            return wire.LocalizeRequest("r8", small_map.map_id, int(t), time.time_ns(),
+                                        EdgeQuery(rows.astype(np.int16), offsets[idx].astype(np.int16), 0.05),
+                                        deadline_ns=time.time_ns() + int(5e9),
                                         window=SearchWindow(float(x), float(y), -2 * math.pi * column / w, 0.3, 0.2))
 
         east_t = int(np.argmax(xs))  # the easternmost template
@@ -470,7 +472,7 @@ def test_shards_serve_a_map_split_over_workers(small_map):
 
 def test_vgm_loadtest_reports_every_request(small_map, tmp_path):
     out = tmp_path / "load"
-    result = subprocess.run(VGM + ["loadtest", "--map", str(small_map.path), "--robots", "20", "--duration", "5",
+    result = subprocess.run(VGM + ["loadtest", "--map", str(small_map.path), "--robots", "20", "--seconds", "5",
                                    "--frames", "16", "--out", str(out)], cwd=REPO, capture_output=True, text=True,
                             timeout=240)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -496,7 +498,7 @@ def test_vgm_loadtest_stopped_by_a_signal_writes_its_partial_report(small_map, t
     out = tmp_path / "load"
     sig = getattr(signal, signame)
     code, took, text, leftovers = interrupted(
-        ["loadtest", "--map", str(small_map.path), "--robots", "10", "--duration", "60", "--frames", "8",
+        ["loadtest", "--map", str(small_map.path), "--robots", "10", "--seconds", "60", "--frames", "8",
          "--generators", str(generators), "--out", str(out)],
         ready="sending", children_at_least=2,  # the scheduler and the worker at least
         interrupt=lambda proc: proc.send_signal(sig), within_s=20)

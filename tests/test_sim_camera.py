@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 from robot_agent import TooFewEdges, edge_image, edge_query
-from sim_fleet._camera import (DEFAULT_PRESET, PRESETS, SimCamera, camera_options, map_camera,
-                               reference_camera_matrix)
-from sim_fleet._clutter import BOX, CYLINDER, SHAPE_DTYPE, Clutter, robot_shapes
-from sim_fleet._eval import sample_poses
+from sim_fleet import (DEFAULT_PRESET, PRESETS, Clutter, SimCamera, camera_options, map_camera,
+                       reference_camera_matrix, sample_poses)
+from sim_fleet._clutter import BOX, CYLINDER, SHAPE_DTYPE, robot_shapes
 
 W, H = 160, 120
 # In the box room (10 x 6 m, walls 3 m): facing the south wall from 3 m, and facing east down the room.
@@ -186,23 +185,32 @@ def test_clutter_walks_the_drivable_floor_deterministically(small_floor):
     assert [s.x for s in other] != [s.x for s in clutter.at(0.0)]
 
 
+def clear_view(occupancy, people, distance_m: float = 2.0):
+    """The first person (index, camera pose) seen from ``distance_m`` away over drivable floor, or None."""
+    for index, person_state in enumerate(people):
+        target = np.array([person_state.x, person_state.y])
+        for yaw in np.linspace(-math.pi, math.pi, 24, endpoint=False):
+            eye = target - distance_m * np.array([math.cos(yaw), math.sin(yaw)])
+            line = eye + np.linspace(0.0, 1.0, 40)[:, None] * (target - eye)
+            if np.all(occupancy.drivable_at(line)):
+                return index, np.array([*eye, yaw])
+    return None
+
+
 def test_rendered_clutter_is_reported_as_ground_truth(small_floor):
     clutter = Clutter(small_floor.occupancy, people=4, carts=0, seed=1)
     _, sim = map_camera(small_floor, clutter=clutter)
-    target = clutter.at(10.0)[2]
-    # A camera 2 m from person 2, looking at them over drivable floor.
-    for yaw in np.linspace(-math.pi, math.pi, 24, endpoint=False):
-        eye = np.array([target.x, target.y]) - 2.0 * np.array([math.cos(yaw), math.sin(yaw)])
-        line = eye + np.linspace(0.0, 1.0, 40)[:, None] * (np.array([target.x, target.y]) - eye)
-        if np.all(small_floor.occupancy.drivable_at(line)):
-            break
-    else:
-        pytest.skip("person 2 has no clear view at 2 m")
-    frames = sim.render_frames(np.array([[*eye, yaw]]), t=10.0)
+    people = clutter.at(10.0)
+    # The scene is seeded: some person has a clear view at 2 m (a changed scene must not skip the test).
+    view = clear_view(small_floor.occupancy, people)
+    assert view is not None, "no person of the seeded clutter has a clear view at 2 m"
+    index, pose = view
+    target = people[index]
+    frames = sim.render_frames(pose[None], t=10.0)
     mask = frames.clutter_mask()[0]
     seen = {int(frames.mover[0, -2 - k]) for k in np.unique(frames.surface[0][mask])}
-    assert 2 in seen
-    record = frames.shapes[0][list(frames.mover[0]).index(2)]
+    assert index in seen
+    record = frames.shapes[0][list(frames.mover[0]).index(index)]
     assert tuple(record["centre"][:2]) == pytest.approx((target.x, target.y), abs=1e-4)
 
 

@@ -12,7 +12,7 @@ from zenoh_procs import REPO, VGM
 def test_short_soak_loses_nothing_while_a_worker_and_a_scheduler_die(small_floor, tmp_path):
     out = tmp_path / "soak"
     run = subprocess.run(VGM + ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "20",
-                                "--duration", "90", "--kill-worker-every", "40", "--restart-scheduler-at", "60",
+                                "--seconds", "90", "--kill-worker-every", "40", "--restart-scheduler-at", "60",
                                 "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert (out / "report.json").is_file(), run.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
@@ -39,7 +39,7 @@ def test_a_soak_stopped_by_ctrl_c_stops_its_robots_then_its_processes_and_report
 
     out = tmp_path / "soak"
     code, took, text, leftovers = interrupted(
-        ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "3", "--duration", "120",
+        ["-c", "test-small", "soak", "--map", str(small_floor.path), "--robots", "3", "--seconds", "120",
          "--kill-worker-every", "0", "--out", str(out)],
         ready=" requests ", children_at_least=5,  # the first progress line; router, 2 schedulers, 2 workers
         interrupt=lambda proc: os.killpg(proc.pid, signal.SIGINT), within_s=30, new_session=True)

@@ -8,18 +8,19 @@ import numpy as np
 import pytest
 
 from fleet import wire
-from fleet.query import ANY_ORIENTATION, SearchWindow
+from fleet.query import ANY_ORIENTATION, EdgeQuery, SearchWindow
 
 CAMERA = {"id": "c922", "width": 320, "height": 240, "fx": 228.5, "fy": 228.5, "cx": 159.5, "cy": 119.5,
           "distortion": [0.1, -0.05, 0.0, 0.0, 0.0]}
 
 
-def _request(**changes):
+def _request(orientation=None, edge_fraction=0.043, **changes):
     rng = np.random.default_rng(0)
+    query = EdgeQuery(rng.integers(0, 240, 500).astype(np.int16), rng.integers(-170, 171, 500).astype(np.int16),
+                      edge_fraction, yaw_offset_rad=0.1, orientation=orientation)
     fields = dict(robot_id="robot-007", map_id="builtin-floor-s0-g0.2", seq=41, capture_time_ns=1_700_000_000_123,
-                  rows=rng.integers(0, 240, 500).astype(np.int16), offsets=rng.integers(-170, 171, 500).astype(np.int16),
-                  edge_fraction=0.043, camera=CAMERA, yaw_offset_rad=0.1,
-                  window=SearchWindow(3.2, -1.5, 0.7, 0.3, 0.15), deadline_ns=1_700_000_001_000, top_k=3)
+                  query=query, camera=CAMERA, window=SearchWindow(3.2, -1.5, 0.7, 0.3, 0.15),
+                  deadline_ns=1_700_000_001_000, top_k=3)
     fields.update(changes)
     return wire.LocalizeRequest(**fields)
 
@@ -39,30 +40,30 @@ def test_request_round_trip():
     frame = wire.encode_request(request)
     assert frame[:4] == b"VGMW" and struct.unpack_from("<HH", frame, 4) == (1, 1)
     back = wire.decode_request(frame)
-    np.testing.assert_array_equal(back.rows, request.rows)
-    np.testing.assert_array_equal(back.offsets, request.offsets)
+    np.testing.assert_array_equal(back.query.rows, request.query.rows)
+    np.testing.assert_array_equal(back.query.offsets, request.query.offsets)
     assert back.window == request.window and back.camera == CAMERA
     assert (back.robot_id, back.map_id, back.seq, back.capture_time_ns, back.deadline_ns, back.top_k) == \
         ("robot-007", "builtin-floor-s0-g0.2", 41, 1_700_000_000_123, 1_700_000_001_000, 3)
-    query = back.query()
+    query = back.query
     assert query.size == 500 and query.yaw_offset_rad == pytest.approx(0.1)
     # Self-describing: a client without this module finds the arrays from the header alone.
     header, payload = _header_of(frame)
     spec = header["arrays"]["offsets"]
     raw = np.frombuffer(payload, spec["dtype"], spec["shape"][0], spec["offset"])
-    np.testing.assert_array_equal(raw, request.offsets)
+    np.testing.assert_array_equal(raw, request.query.offsets)
     assert wire.decode_request(wire.encode_request(_request(window=None))).window is None
     assert wire.peek_request(frame)["map_id"] == "builtin-floor-s0-g0.2"
     # Without an orientation array (a client that has none) every edge is of unknown orientation.
-    assert back.orientation is None and np.all(query.orientations() == ANY_ORIENTATION)
+    assert query.orientation is None and np.all(query.orientations() == ANY_ORIENTATION)
 
 
 def test_request_orientation_round_trip_and_checks():
     orientation = np.random.default_rng(1).integers(0, 3, 500).astype(np.uint8)
     frame = wire.encode_request(_request(orientation=orientation))
     back = wire.decode_request(frame)
-    np.testing.assert_array_equal(back.orientation, orientation)
-    np.testing.assert_array_equal(back.query().orientations(), orientation)
+    np.testing.assert_array_equal(back.query.orientation, orientation)
+    np.testing.assert_array_equal(back.query.orientations(), orientation)
     header, payload = _header_of(frame)
     bad = orientation.copy()
     bad[7] = 3

@@ -25,20 +25,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fleet import wire
-from fleet.query import SearchWindow
-from sim_fleet import _fuzz as fuzz
-from sim_fleet._fuzz import Pairs, Raw, dumps
-from sim_fleet._fuzz import _at as at
-from sim_fleet._fuzz import _big_int as outside_int64
-from sim_fleet._fuzz import _dotted as dotted
-from sim_fleet._fuzz import _json_type as json_type
-from sim_fleet._fuzz import _lookup as lookup
-from sim_fleet._fuzz import _number as is_number
-from sim_fleet._fuzz import _removed as removed
-from sim_fleet._fuzz import _replaced as replaced
-from sim_fleet._fuzz import _walk as walk
-from sim_fleet._fuzz import join_frame as frame
-from sim_fleet._fuzz import split_frame as split
+from fleet.query import EdgeQuery, SearchWindow
+from sim_fleet import _fuzz_mutations as fuzz
+from sim_fleet._fuzz_contract import covariance_refused, lookup
+from sim_fleet._fuzz_json import (Pairs, Raw, at, dotted, dumps, is_number, json_type, outside_int64, removed, replaced,
+                                  walk)
+from sim_fleet._fuzz_json import join_frame as frame
+from sim_fleet._fuzz_json import split_frame as split
 from test_wire_properties import DECODERS
 
 # The contract's limits (test_the_contract_limits_and_statuses_are_named pins their values).
@@ -73,12 +66,13 @@ def _covariance() -> np.ndarray:
 
 def valid_messages() -> dict[str, bytes]:
     n = 40
+    query = EdgeQuery(np.arange(n, dtype=np.int16), np.arange(n, dtype=np.int16) - 20, 0.05, yaw_offset_rad=0.1,
+                      orientation=(np.arange(n) % 3).astype(np.uint8))
     request = wire.LocalizeRequest(
-        "r1", "floor", 3, 10, np.arange(n, dtype=np.int16), np.arange(n, dtype=np.int16) - 20, 0.05,
+        "r1", "floor", 3, 10, query,
         camera={"id": "cam0", "width": 64, "height": 48, "fx": 45.0, "fy": 45.0, "cx": 32.0, "cy": 24.0,
                 "distortion": [0.01, -0.002, 0.0, 0.0, 0.0]},
-        yaw_offset_rad=0.1, window=SearchWindow(1.0, 2.0, 0.1, 0.5, 0.3), deadline_ns=time.time_ns() + 10**9,
-        top_k=5, orientation=(np.arange(n) % 3).astype(np.uint8))
+        window=SearchWindow(1.0, 2.0, 0.1, 0.5, 0.3), deadline_ns=time.time_ns() + 10**9, top_k=5)
     reply = wire.LocalizeReply(
         "ok", robot_id="r1", map_id="floor", seq=3, capture_time_ns=10, pose=(1.0, 2.0, 0.1), score=0.8,
         covariance=_covariance(), ambiguity=0.5, p_right=0.9,
@@ -171,24 +165,6 @@ def not_finite(value) -> bool:
     if isinstance(value, list):
         return any(not_finite(v) for v in value)
     return isinstance(value, float) and not math.isfinite(value)
-
-
-def covariance_refused(values) -> bool | None:
-    """The contract on a covariance: 9 finite numbers, a symmetric positive semi-definite 3 x 3
-    matrix (None: within the tolerance's reach, or so large that the receiver may bound it)."""
-    if not isinstance(values, list) or len(values) != 9 or not all(is_number(v) for v in values):
-        return True
-    matrix = np.array(values, np.float64).reshape(3, 3)
-    if not np.all(np.isfinite(matrix)):
-        return True
-    scale = max(float(np.abs(matrix).max()), 1e-12)
-    if scale > 1e6:
-        return None
-    asymmetry = float(np.abs(matrix - matrix.T).max()) / scale
-    lowest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min()) / scale
-    if asymmetry > 1e-3 or lowest < -1e-3:
-        return True
-    return None if asymmetry > 1e-12 or lowest < -1e-12 else False
 
 
 def judge(kind: str, path: tuple, value, original, after: dict) -> bool | None:
@@ -295,7 +271,7 @@ def expected(name: str, c: Case) -> bool | None:
 def check_safe(name: str, message) -> None:
     """What decoded must be usable downstream without an exception or a non-finite number."""
     if name == "decode_request":
-        message.query()
+        message.query.orientations()
         assert 0 <= message.seq < INT64 and 0 <= message.deadline_ns < INT64
         assert math.isfinite((message.deadline_ns - time.time_ns()) / 1e9)  # the scheduler's budget
         window = message.window
@@ -623,7 +599,10 @@ def same(a, b) -> bool:
         return False
     for key in left:
         x, y = left[key], right[key]
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+        if isinstance(x, EdgeQuery) or isinstance(y, EdgeQuery):  # a request's edges: arrays again
+            if not (isinstance(x, EdgeQuery) and isinstance(y, EdgeQuery) and same(x, y)):
+                return False
+        elif isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
             if x is None or y is None or not np.array_equal(x, y):
                 return False
         elif x != y:

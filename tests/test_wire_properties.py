@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fleet import wire
-from fleet.query import SearchWindow
+from fleet.query import EdgeQuery, SearchWindow
 
 DECODERS = {
     "decode_request": wire.decode_request,
@@ -47,14 +47,15 @@ def requests(draw):
                                                    st.floats(0.01, 50), st.floats(0.01, 3.1))))
     return wire.LocalizeRequest(
         robot_id=draw(names), map_id=draw(names), seq=draw(st.integers(0, 2**53)),
-        capture_time_ns=draw(st.integers(0, 2**62)), rows=rows, offsets=offsets,
-        edge_fraction=draw(st.floats(0.0, 1.0)), window=window, deadline_ns=draw(st.integers(0, 2**62)),
+        capture_time_ns=draw(st.integers(0, 2**62)), query=EdgeQuery(rows, offsets, draw(st.floats(0.0, 1.0))),
+        window=window, deadline_ns=draw(st.integers(0, 2**62)),
         top_k=draw(st.integers(1, wire.MAX_TOP_K)))
 
 
 def valid_frames():
-    request = wire.LocalizeRequest("r1", "floor", 3, 10, np.arange(50, dtype=np.int16),
-                                   np.arange(50, dtype=np.int16) - 25, 0.05, window=SearchWindow(1, 2, 0.1, 0.5, 0.3))
+    request = wire.LocalizeRequest("r1", "floor", 3, 10, EdgeQuery(np.arange(50, dtype=np.int16),
+                                                                   np.arange(50, dtype=np.int16) - 25, 0.05),
+                                   window=SearchWindow(1, 2, 0.1, 0.5, 0.3))
     reply = wire.LocalizeReply("ok", robot_id="r1", map_id="floor", seq=3, pose=(1.0, 2.0, 0.1), score=0.8,
                                covariance=np.eye(3) * 0.01, ambiguity=0.5,
                                hypotheses=({"x": 1.0, "y": 2.0, "yaw": 0.1, "score": 0.8},), worker_id="w0",
@@ -111,8 +112,9 @@ def test_requests_survive_encode_decode(request):
     assert (decoded.robot_id, decoded.map_id, decoded.seq, decoded.capture_time_ns, decoded.deadline_ns,
             decoded.top_k) == (request.robot_id, request.map_id, request.seq, request.capture_time_ns,
                                request.deadline_ns, request.top_k)
-    assert np.array_equal(decoded.rows, request.rows) and np.array_equal(decoded.offsets, request.offsets)
-    assert decoded.edge_fraction == request.edge_fraction and decoded.window == request.window
+    assert np.array_equal(decoded.query.rows, request.query.rows)
+    assert np.array_equal(decoded.query.offsets, request.query.offsets)
+    assert decoded.query.edge_fraction == request.query.edge_fraction and decoded.window == request.window
     assert wire.peek_request(wire.encode_request(request))["map_id"] == request.map_id
 
 
@@ -130,7 +132,7 @@ def test_replies_survive_encode_decode(status, x, y, yaw, score, reason):
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_non_finite_request_fields_are_refused(bad):
-    request = wire.LocalizeRequest("r1", "floor", 0, 0, np.zeros(10, np.int16), np.zeros(10, np.int16), 0.05,
+    request = wire.LocalizeRequest("r1", "floor", 0, 0, EdgeQuery(np.zeros(10, np.int16), np.zeros(10, np.int16), 0.05),
                                    window=SearchWindow(1, 2, 0.1, 0.5, 0.3))
     header_len = wire.PREFIX.unpack_from(wire.encode_request(request))[3]
     frame = wire.encode_request(request)

@@ -1,73 +1,40 @@
-"""Processes of the service for tests: free ports, spawning `vgm` commands, waiting for workers."""
+"""Processes of the service for tests: the launcher of :mod:`sim_fleet` (free ports, `vgm` commands,
+waiting until workers serve) with the tests' defaults, and watching a command that is interrupted."""
 
-import json
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from fleet import net
-from sim_fleet._loadtest import serves
+from sim_fleet import free_port  # noqa: F401 (the tests import it from here)
+from sim_fleet import free_endpoint, start_process, stop_processes, vgm_command, wait_until_serving
 
 REPO = Path(__file__).resolve().parents[1]
-VGM = [sys.executable, "-m", "fleet.cli", "-q"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+VGM = vgm_command()
 
 
 def spawn(args):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen(VGM + args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    """``vgm args`` started from the repository, its output discarded; in the tests' own process
+    group, so that an interrupted test run takes it down too."""
+    return start_process(vgm_command(*args), output=subprocess.DEVNULL, new_group=False, cwd=REPO)
 
 
-def stop(procs) -> None:
-    """SIGTERM every process still running, then wait for each (kill -9 after 30 s)."""
-    procs = list(procs)
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-    for proc in procs:
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+stop = stop_processes  # SIGTERM every process still running, then wait for each (kill -9 after 30 s)
 
 
 def wait_for_workers(endpoint, fleet, count, timeout=90.0, *, schedulers=1, zenoh_config=None):
     """Waits until each of ``schedulers`` schedulers' stats list ``count`` workers with their maps."""
-    session = net.open_session(connect=(endpoint,), config_file=zenoh_config)
-    seen = {}  # scheduler id -> latest stats
-
-    def on_stats(sample):
-        stats = json.loads(sample.payload.to_bytes())
-        seen[stats["scheduler_id"]] = stats
-
-    sub = session.declare_subscriber(net.scheduler_stats_key(fleet), on_stats)
-    deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            if serves(seen, workers=count, schedulers=schedulers):
-                return
-            time.sleep(0.1)
-        raise TimeoutError(f"{schedulers} scheduler(s) did not see {count} workers within {timeout} s: {seen}")
-    finally:
-        sub.undeclare()
-        session.close()
+    wait_until_serving(endpoint, fleet, workers=count, schedulers=schedulers, timeout_s=timeout,
+                       zenoh_config=zenoh_config)
 
 
 @contextmanager
 def one_worker_service(map_path, fleet):
     """A scheduler and one worker (``w0``) on a free loopback port: yields ``(endpoint, fleet)``."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
              spawn(["worker", "--id", "w0", "--map", str(map_path), "--connect", endpoint, "--fleet", fleet])]
     try:

@@ -1,6 +1,7 @@
-"""Robot logs over their map as a Rerun recording: ``vgm play/agent/demo --rerun``.
+"""Robot logs over their map as a Rerun recording: ``vgm play/agent/demo --rerun`` (:func:`write_recording`).
 
-One recording holds the map and any number of robots' MCAP logs (:mod:`fleet.logs`).
+One recording holds the map and any number of robots' MCAP logs (read by
+:func:`fleet.logs.read_robot_log`).
 Entity paths (``<id>`` is the robot's id, by default its log's file name):
 
 ==================================  ===================  ==============================================
@@ -30,9 +31,9 @@ entity                              archetype            what
 ``plots/<id>/sigma_xy_m``           Scalars              sqrt of the largest x-y covariance eigenvalue
 ==================================  ===================  ==============================================
 
-Time-indexed entities sit on the timeline :data:`TIMELINE` at their log time (a duration
-from 0 for a simulator's clock, a timestamp for wall-clock logs), so scrubbing it moves
-every robot; the paths are static so the whole run stays in view.
+Time-indexed entities sit on the timeline :data:`TIMELINE` at their log time (a timestamp:
+logs are stamped in Unix time; a duration from 0 for an older log whose clock began at 0),
+so scrubbing it moves every robot; the paths are static so the whole run stays in view.
 
 Fig. 6 follows the paper's colours: the matched template (the template nearest to the
 replied pose) in green, its gradient dilation in dimmer green, the query's edge pixels
@@ -53,21 +54,19 @@ before a fused pose tells); a reply to a search's request (its header's ``purpos
 
 from __future__ import annotations
 
-import base64
 import logging
 import math
 import os
-import struct
 import uuid
-import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
-from fleet import logs
+from fleet.logs import RobotLog, find_map, read_robot_log, reply_pose
 from fleet.mapdb import MapDatabase, Occupancy
 from fleet.panorama import yaw2column
 
@@ -108,125 +107,6 @@ class Options:
     camera: bool = True
     full_panorama: bool = False
     ellipse_every_s: float = 0.5
-
-
-@dataclass
-class RobotLog:
-    """One robot's MCAP log as arrays; times are log times in ns (int64).
-
-    Attributes:
-        truth_t, truth: (K,) and (K, 3) x, y, yaw from ``/truth/pose``.
-        fused_t, fused: (M,) and (M, 3) x, y, yaw from ``/robot/fused`` (``/robot/pose`` if absent).
-        fused_cov: (M, 3, 3) covariance over x, y, yaw (NaN where the log has none).
-        fused_counts: (M, 2) int the gate's ``accepted`` and ``rejected`` counters.
-        fused_lost: (M,) bool.
-        requests: by ``seq``: ``(log time, header, rows (N,) int16, offsets (N,) int16)``.
-        replies: ``(log time, header)`` in log order.
-        camera: ``(log time, JPEG bytes)`` of each logged frame.
-        goals: ``(log time, x, y)`` of each navigation goal.
-        hypotheses: ``(log time, places)`` of a search, each place a dict ``id, x, y, yaw, weight``.
-        commits: ``(log time, message)`` of each ``/vgm/commit``.
-    """
-
-    robot_id: str
-    path: Path
-    truth_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    fused_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    fused: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    fused_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
-    fused_counts: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
-    fused_lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    requests: dict[int, tuple[int, dict, np.ndarray, np.ndarray]] = field(default_factory=dict)
-    replies: list[tuple[int, dict]] = field(default_factory=list)
-    camera: list[tuple[int, bytes]] = field(default_factory=list)
-    goals: list[tuple[int, float, float]] = field(default_factory=list)
-    hypotheses: list[tuple[int, list[dict]]] = field(default_factory=list)
-    commits: list[tuple[int, dict]] = field(default_factory=list)
-
-    @property
-    def empty(self) -> bool:
-        return not (len(self.truth_t) or len(self.fused_t) or self.replies or self.requests)
-
-    @property
-    def first_time_ns(self) -> int | None:
-        times = [int(a[0]) for a in (self.truth_t, self.fused_t) if len(a)]
-        times += [t for t, _ in self.replies[:1]] + [t for t, *_ in list(self.requests.values())[:1]]
-        return min(times) if times else None
-
-
-def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> RobotLog:
-    """Reads the topics this module draws from one MCAP log (a killed writer's file too).
-
-    Raises:
-        FileNotFoundError: no file at ``path``.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no MCAP log at {path}")
-    robot = RobotLog(robot_id or path.stem, path)
-    truth, fused, cov, counts, lost, poses = [], [], [], [], [], []
-    topics = ["/truth/pose", "/robot/fused", "/robot/pose", "/vgm/request", "/vgm/reply", "/camera/image",
-              "/nav/goal", "/vgm/hypotheses", "/vgm/commit"]
-    for topic, _, t, message in logs.read_log(path, topics=topics):
-        try:
-            if topic == "/truth/pose":
-                truth.append((t, *_planar(message)))
-            elif topic == "/robot/fused":
-                fused.append((t, float(message["x"]), float(message["y"]), float(message["yaw"])))
-                c = message.get("covariance")
-                cov.append(np.reshape(c, (3, 3)) if c is not None and len(c) == 9 else np.full((3, 3), np.nan))
-                counts.append((int(message.get("accepted", 0)), int(message.get("rejected", 0))))
-                lost.append(bool(message.get("lost", False)))
-            elif topic == "/robot/pose":
-                poses.append((t, *_planar(message)))
-            elif topic == "/vgm/request":
-                header = message["header"]
-                robot.requests[int(header["seq"])] = (t, header, logs.b64_array(message["rows"]),
-                                                      logs.b64_array(message["offsets"]))
-            elif topic == "/vgm/reply":
-                robot.replies.append((t, message["header"]))
-            elif topic == "/camera/image" and message.get("format", "jpeg") in ("jpeg", "jpg"):
-                robot.camera.append((t, base64.b64decode(message["data"])))
-            elif topic == "/nav/goal":
-                x, y, _ = _planar(message)
-                robot.goals.append((t, x, y))
-            elif topic == "/vgm/hypotheses":
-                robot.hypotheses.append((t, [{k: float(p[k]) for k in ("id", "x", "y", "yaw", "weight")}
-                                             for p in message["places"]]))
-            elif topic == "/vgm/commit":
-                robot.commits.append((t, {k: message[k] for k in ("x", "y", "yaw", "share", "frames", "searched_s")}))
-        except (KeyError, TypeError, ValueError) as error:
-            log.warning("%s: skipped a malformed %s message at %d ns (%r)", path, topic, t, error)
-    if truth:
-        a = np.array(truth)
-        robot.truth_t, robot.truth = a[:, 0].astype(np.int64), a[:, 1:]
-    if not fused and poses:  # an older log without /robot/fused: the pose, no covariance
-        fused = poses
-        cov = [np.full((3, 3), np.nan)] * len(poses)
-        counts, lost = [(0, 0)] * len(poses), [False] * len(poses)
-    if fused:
-        a = np.array(fused)
-        robot.fused_t, robot.fused = a[:, 0].astype(np.int64), a[:, 1:]
-        robot.fused_cov, robot.fused_counts = np.array(cov, float), np.array(counts, np.int64)
-        robot.fused_lost = np.array(lost, bool)
-    return robot
-
-
-def _planar(message: dict) -> tuple[float, float, float]:
-    p = message["pose"]["position"]
-    return float(p["x"]), float(p["y"]), logs.yaw_of(message)
-
-
-def _reply_pose(header: dict) -> tuple[float, float, float] | None:
-    """A reply header's pose: ``{"x", "y", "yaw"}`` on the wire, ``[x, y, yaw]`` in agent logs."""
-    pose = header.get("pose")
-    if pose is None or header.get("status", "ok") != "ok":
-        return None
-    if isinstance(pose, Mapping):
-        pose = (pose["x"], pose["y"], pose["yaw"])
-    x, y, yaw = (float(v) for v in pose)
-    return (x, y, yaw) if all(map(math.isfinite, (x, y, yaw))) else None
 
 
 # --- pure geometry and images -----------------------------------------------------------------------
@@ -311,18 +191,15 @@ def match_image(template: np.ndarray, rows: np.ndarray, offsets: np.ndarray, axi
 
 
 def png_bytes(image: np.ndarray) -> bytes:
-    """An (H, W, 3) or (H, W, 4) uint8 image as PNG file bytes (zlib, no filter; sparse edges pack small)."""
+    """An (H, W, 3) RGB or (H, W, 4) RGBA uint8 image as PNG file bytes (OpenCV's encoder)."""
     image = np.ascontiguousarray(image, np.uint8)
-    height, width, channels = image.shape
-    raw = np.zeros((height, 1 + width * channels), np.uint8)
-    raw[:, 1:] = image.reshape(height, -1)
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    header = struct.pack(">IIBBBBB", width, height, 8, {3: 2, 4: 6}[channels], 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6))
-            + chunk(b"IEND", b""))
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise ValueError(f"png_bytes takes an (H, W, 3) or (H, W, 4) image, got shape {image.shape}")
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR if image.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    ok, encoded = cv2.imencode(".png", bgr)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {image.shape} image as PNG")
+    return encoded.tobytes()
 
 
 def fix_verdicts(robot: RobotLog) -> list[str]:
@@ -335,7 +212,7 @@ def fix_verdicts(robot: RobotLog) -> list[str]:
         if request is not None and request[1].get("purpose", "track") != "track":
             verdicts.append("search")
             continue
-        if _reply_pose(header) is None:
+        if reply_pose(header) is None:
             verdicts.append("failed")
             continue
         after = int(np.searchsorted(t, time_ns, side="left"))
@@ -481,7 +358,7 @@ def _log_replies(rec, robot: RobotLog, base: str, rid: str, color, *, db: MapDat
     images = 0
     for (t, header), verdict in zip(robot.replies, verdicts):
         _set_time(rec, t, absolute)
-        pose = _reply_pose(header)
+        pose = reply_pose(header)
         seq = header.get("seq")
         text = f"seq {seq} {header.get('status', '?')}"
         if pose is None:
@@ -612,40 +489,6 @@ def robot_ids(paths: Sequence[Path]) -> list[str]:
     return ids
 
 
-def save(path: str | os.PathLike, log_paths: Sequence[str | os.PathLike], *, db: MapDatabase | None = None,
-         spawn: bool = False, replayed: Mapping[str, np.ndarray] | None = None, options: Options = Options(),
-         names: Sequence[str] | None = None) -> Path:
-    """Writes the recording of ``log_paths`` over ``db`` to the ``.rrd`` file ``path``; returns it.
-
-    Args:
-        spawn: then open a Rerun viewer on the file (:func:`open_viewer`; it needs a display).
-        replayed: by robot id, (K, 4) time s, x, y, yaw trajectories to draw beside the logged ones.
-        options: what to draw beyond the map and trajectories (Fig. 6 and camera images are most of the size).
-        names: the robots' ids, one per log (default :func:`robot_ids`).
-
-    Raises:
-        FileNotFoundError: a log does not exist.
-    """
-    import rerun as rr
-
-    path = Path(path)
-    names = list(names) if names is not None else robot_ids([Path(p) for p in log_paths])
-    robots = [read_robot_log(p, name) for p, name in zip(log_paths, names)]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
-    rec.set_log_time_enabled(False)  # only the logs' own clock: one timeline to scrub
-    rec.save(str(path), default_blueprint=blueprint([r.robot_id for r in robots], with_map=db is not None,
-                                                    camera=options.camera))
-    try:
-        build(rec, robots, db=db, replayed=replayed, options=options)
-    finally:
-        rec.flush()
-        rec.disconnect()
-    if spawn:
-        open_viewer(path)
-    return path
-
-
 def open_viewer(path: str | os.PathLike) -> bool:
     """Starts a Rerun viewer on an ``.rrd`` file, detached (the ``rerun`` of this environment, else of
     ``PATH``); False, with a warning, when there is none or it cannot start."""
@@ -672,48 +515,44 @@ def default_rrd_path(log_path: str | os.PathLike) -> Path:
     return Path(log_path).with_suffix(".rrd")
 
 
-def find_map(log_path: str | os.PathLike, map_dir: str | os.PathLike | None = None,
-             search: Sequence[str | os.PathLike] | None = None) -> MapDatabase | None:
-    """The map of a log: ``map_dir`` if given, else ``<folder>/<map_id>`` for the first folder of
-    ``search`` that holds the map its first request names; None (with a warning) when none does.
-    ``search`` defaults to ``maps/`` here and beside the log's folder (``out/demo/maps`` for
-    ``out/demo/logs/robot-0.mcap``).
+def write_recording(logs: list[Path], *, rrd: Path, spawn: bool = False, db: MapDatabase | None = None,
+                    map_dir: Path | None = None, replayed: dict[str, np.ndarray] | None = None,
+                    options: Options = Options()) -> Path:
+    """The Rerun recording of robot ``logs`` over their map, written to ``rrd``; returns it.
+
+    Args:
+        logs: MCAP logs, one per robot (ids from :func:`robot_ids`).
+        rrd: the ``.rrd`` file to write (its folder is created).
+        spawn: then open a Rerun viewer on it (:func:`open_viewer`; it needs a display).
+        db: the map; else ``map_dir``, else :func:`fleet.logs.find_map` of the first log (none found:
+            no occupancy grid and no Fig. 6).
+        replayed: by robot id, (K, 4) time s, x, y, yaw trajectories (``vgm play``) drawn beside the logged ones.
+        options: what to draw beyond the map and trajectories (Fig. 6 and camera images are most of the size).
 
     Raises:
-        MapFormatError: ``map_dir`` is not a readable map.
+        FileNotFoundError: a log does not exist.
+        MapFormatError: ``map_dir`` is not a readable map (checked before anything is written).
     """
-    from fleet.mapdb import MapFormatError, open_map
+    import rerun as rr
 
-    if map_dir is not None:
-        return open_map(map_dir)
-    map_id = next((m["header"].get("map_id") for _, _, _, m in logs.read_log(log_path, topics=["/vgm/request"])),
-                  None)
-    if search is None:
-        search = [Path("maps"), Path(log_path).parent / "maps", Path(log_path).parent.parent / "maps"]
-    for folder in search if map_id else ():
-        try:
-            return open_map(Path(folder) / str(map_id))
-        except MapFormatError:
-            continue
-    log.warning("%s: no map found%s; the recording has no occupancy grid and no Fig. 6 (pass --map)", log_path,
-                f" for map id {map_id!r} under {', '.join(map(str, search))}" if map_id else "")
-    return None
-
-
-def from_cli(args: Any, log_paths: Sequence[str | os.PathLike], *, default: str | os.PathLike,
-             db: MapDatabase | None = None, map_dir: str | os.PathLike | None = None,
-             replayed: Mapping[str, np.ndarray] | None = None, always: bool = False) -> Path | None:
-    """What the ``--rerun [RRD]``, ``--rerun-spawn`` (and ``--no-rerun``) flags of a command ask for.
-
-    ``--rerun`` alone writes ``default``; ``--rerun RRD`` writes RRD; ``--rerun-spawn`` also
-    opens a viewer (and implies ``--rerun``). With ``always`` (``vgm demo``) the recording is
-    written unless ``--no-rerun``. The map is ``db``, else :func:`find_map` of the first log and
-    ``map_dir``. Returns the ``.rrd`` written, or None.
-    """
-    target = getattr(args, "rerun", None)
-    spawn = bool(getattr(args, "rerun_spawn", False))
-    if getattr(args, "no_rerun", False) or (target is None and not spawn and not always):
-        return None
-    if db is None and (log_paths or map_dir is not None):
-        db = find_map(log_paths[0], map_dir) if log_paths else find_map("", map_dir)
-    return save(Path(target) if target else Path(default), log_paths, db=db, spawn=spawn, replayed=replayed)
+    logs = [Path(p) for p in logs]
+    missing = [p for p in logs if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"no MCAP log at {missing[0]}")
+    if db is None and (logs or map_dir is not None):
+        db = find_map(logs[0] if logs else None, map_dir)
+    robots = [read_robot_log(p, name) for p, name in zip(logs, robot_ids(logs))]
+    rrd = Path(rrd)
+    rrd.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+    rec.set_log_time_enabled(False)  # only the logs' own clock: one timeline to scrub
+    rec.save(str(rrd), default_blueprint=blueprint([r.robot_id for r in robots], with_map=db is not None,
+                                                   camera=options.camera))
+    try:
+        build(rec, robots, db=db, replayed=replayed, options=options)
+    finally:
+        rec.flush()
+        rec.disconnect()
+    if spawn:
+        open_viewer(rrd)
+    return rrd
