@@ -44,11 +44,12 @@ def builtin_map(config: Config, path: Path, *, device: str = "cpu") -> Path:
     return map_builder.main(config, out=path, device=device, force=True)
 
 
-def default_map(args: argparse.Namespace) -> Path:
-    """``maps/builtin-floor-s0-g0.8`` (with the preset's name for ``-c``), built on first use."""
+def default_map(args: argparse.Namespace, *, grid_m: float = BUILTIN_GRID_M) -> Path:
+    """``maps/builtin-floor-s0-g0.8`` (with the preset's name for ``-c``), built on first use: the
+    map ``vgm map build --grid 0.8`` makes, and ``vgm demo``'s."""
     preset = f"-{Path(args.config).stem}" if args.config else ""
-    path = Path("maps") / f"builtin-floor-s0-g{BUILTIN_GRID_M:g}{preset}"
-    return builtin_map(cli.config(args, map={"grid_m": BUILTIN_GRID_M}), path, device=getattr(args, "device", "cpu"))
+    path = Path("maps") / f"builtin-floor-s0-g{grid_m:g}{preset}"
+    return builtin_map(cli.config(args, map={"grid_m": grid_m}), path, device=getattr(args, "device", "cpu"))
 
 
 def map_option(parser: argparse.ArgumentParser, what: str = "map folder") -> None:
@@ -100,7 +101,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     out = Path(args.out)
     config = cli.config(args, map={"grid_m": args.grid})
-    path = builtin_map(config, out / "maps" / "builtin-floor", device=args.device)
+    path = default_map(args, grid_m=args.grid)
     db = open_map(path)
     picture = map_builder.show_map(db, out / "builtin-floor.png")
     fleet = None

@@ -1,4 +1,4 @@
-"""Cylinder geometry: the paper's equations and the DESIGN.md conventions."""
+"""Cylinder geometry: the paper's equations and the conventions of fleet/panorama.py's docstring."""
 
 import math
 
