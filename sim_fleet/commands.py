@@ -183,7 +183,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
 def cmd_sim(args: argparse.Namespace) -> int:
     from sim_fleet._world import main
 
-    main(cli.config(args), map_dir(args), robots=args.robots, seconds=args.seconds, connect=args.connect or [],
+    # Like every other process, it finds the fleet at the scheduler's default endpoint unless told.
+    connect = args.connect or ([] if args.zenoh else ["tcp/127.0.0.1:7447"])
+    main(cli.config(args), map_dir(args), robots=args.robots, seconds=args.seconds, connect=connect,
          listen=args.listen or [], fleet=args.fleet, zenoh_config=args.zenoh, starts=args.start or [],
          device=args.device, seed=args.seed, encoding="jpeg" if args.jpeg else "gray8")
     return 0
