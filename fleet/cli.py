@@ -86,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for target in command_groups().values():
         _load(target)(commands)
+    commands._choices_actions.sort(key=lambda action: action.dest)  # --help lists them alphabetically
     return parser
 
 

@@ -63,19 +63,32 @@ def _latest_stats(session, fleet: str, wait_s: float) -> dict[str, dict]:
     return latest
 
 
+def _connected(session, wait_s: float = 0.5) -> bool:
+    """Whether the session reached a router or a peer (a scheduler listens as one) within ``wait_s``."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     from fleet import net
 
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     session = net.open_session(connect=connect, config_file=args.zenoh)
     try:
-        latest = _latest_stats(session, args.fleet, args.wait)
+        reached = _connected(session)
+        latest = _latest_stats(session, args.fleet, args.wait) if reached else {}
     finally:
         session.close()
     if not latest:
-        why = (f"no scheduler published stats on fleet {args.fleet!r} at {', '.join(connect)} within {args.wait:g} s. "
-               "Start one (vgm scheduler, with vgm worker --map MAP), or point --connect at the router or "
-               "scheduler and --fleet at its fleet")
+        heard = (f"no scheduler published stats on fleet {args.fleet!r} within {args.wait:g} s" if reached else
+                 "nothing answers there")
+        why = (f"{heard} ({', '.join(connect)}). Start a scheduler (vgm scheduler, with vgm worker --map MAP), "
+               "or point --connect at the router or scheduler and --fleet at its fleet")
         if args.json:
             print(json.dumps({"fleet": args.fleet, "error": why}, indent=2))
         print(why, file=sys.stderr)

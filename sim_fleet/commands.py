@@ -452,8 +452,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                      help="count collisions instead of stopping at the first")
 
     demo = add_command(commands, "demo", cmd_demo,
-                       help="build the built-in floor's map and draw it (make demo)",
-                       description="Build the built-in floor's database and picture.")
+                       help="the whole system on the built-in floor: its map, a worker, a scheduler, robots",
+                       description="Build (or reuse) the built-in floor's map, start a worker and a scheduler, "
+                                   "drive simulated robots on it in real time, and say where the map, their "
+                                   "logs, the trajectories' picture and the Rerun recording are (make demo).")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="results folder (default out/demo)")
     demo.add_argument("--grid", type=float, default=0.8,
                       help="template spacing in metres (default 0.8, a few minutes on a CPU; 0.2 on a GPU)")

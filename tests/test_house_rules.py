@@ -1,4 +1,4 @@
-"""Rules the tests themselves keep: no assertion that cannot fail."""
+"""Rules the tests and benchmarks keep: no assertion that cannot fail; benchmarks use public names."""
 
 import re
 from pathlib import Path
@@ -34,3 +34,17 @@ def test_no_test_asserts_a_count_is_at_least_zero():
              for path in sorted(TESTS.glob("*.py"))
              for number in vacuous_count_asserts(path.read_text())]
     assert not found, "these assert that a count is at least zero, which always holds: " + ", ".join(found)
+
+
+PACKAGES = ("fleet", "map_builder", "matcher_worker", "robot_agent", "scheduler", "sim_fleet")
+PRIVATE_IMPORT = re.compile(rf"^\s*(?:from|import)\s+((?:{'|'.join(PACKAGES)})\._\w+)", re.MULTILINE)
+
+
+def test_the_benchmarks_use_public_names_only():
+    """bench/ is no package, so lint-imports does not see it: the same rule, by hand."""
+    found = [f"{path.relative_to(TESTS.parent)}: {module}"
+             for path in sorted((TESTS.parent / "bench").glob("*.py"))
+             for module in PRIVATE_IMPORT.findall(path.read_text())]
+    assert not found, "benchmarks import private modules (use the package's public names): " + ", ".join(found)
+    assert PRIVATE_IMPORT.findall("from robot_agent._navigation import astar\n    import sim_fleet._eval\n") == [
+        "robot_agent._navigation", "sim_fleet._eval"]
