@@ -23,6 +23,12 @@ topic                      schema                     what
 ``/truth/pose``            ``foxglove.PoseInFrame``   ground truth, when a simulator knows it
 =========================  =========================  ==============================================
 
+A log may also carry ROS 2 channels (:meth:`LogWriter.write_ros2`: CDR with ``ros2msg`` schemas, what
+``ros2 bag`` writes), which Foxglove shows beside the JSON ones; the readers here skip them. ``ros2
+bag`` and rosbags read one serialization format per file only (rosbag2 refuses "topics with
+different rwm serialization format", rosbags any schema but ``ros2msg``/``ros2idl``), so
+:func:`fleet.ros2.export_ros2_bag` copies a log's ROS 2 channels to a file of their own for them.
+
 Times are Unix ns (so Foxglove shows when the run happened): the robot's clock is
 seconds since the run's start, and a message at robot time ``t`` is logged at
 ``start_time_ns + round(t * 1e9)`` (:func:`log_time_ns`; :func:`robot_time_s` inverts it).
@@ -219,7 +225,7 @@ def b64_array(text: str) -> np.ndarray:
 
 
 class LogWriter:
-    """Writes the topics of :data:`TOPICS` to an MCAP file.
+    """Writes the topics of :data:`TOPICS` (and ROS 2 topics: :meth:`write_ros2`) to an MCAP file.
 
     Args:
         path: the file; its folder is created.
@@ -236,6 +242,7 @@ class LogWriter:
         self._writer.start(profile=profile, library="panorama-vgm")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._ros2_channels: dict[str, tuple[int, str]] = {}  # ROS 2 topic -> its channel and message type
         self._sequence = 0
         self._flush_s = flush_s
         self._flushed_at = time.monotonic()
@@ -255,10 +262,35 @@ class LogWriter:
 
     def write(self, topic: str, time_ns: int, message: dict[str, Any]) -> None:
         """One message at ``time_ns`` (the log and publish time)."""
-        channel = self._channel(topic)
+        self._add(self._channel(topic), topic, time_ns, json.dumps(message, separators=(",", ":")).encode())
+
+    def write_ros2(self, topic: str, type_name: str, time_ns: int, message) -> None:
+        """One ROS 2 message (a :mod:`fleet.ros2` message of ``type_name``, e.g. ``nav_msgs/msg/Odometry``)
+        on ``topic`` (fully qualified, not one of :data:`TOPICS`) at ``time_ns``, in CDR on a channel
+        of the ``ros2`` MCAP profile: its schema the ``ros2msg`` definition, as ``ros2 bag`` writes it."""
+        from fleet._ros2_messages import OFFERED_QOS_YAML, message_definition, serialize, type_hash
+
+        channel, known = self._ros2_channels.get(topic, (None, None))
+        if channel is None:
+            if topic in TOPICS or not (isinstance(topic, str) and topic.startswith("/")):
+                raise ValueError(f"a ROS 2 log topic is fully qualified and not one of the JSON topics "
+                                 f"({', '.join(TOPICS)}), got {topic!r}")
+            definition = message_definition(type_name)  # also refuses an unknown type
+            if type_name not in self._schemas:
+                self._schemas[type_name] = self._writer.register_schema(
+                    name=type_name, encoding="ros2msg", data=definition.encode())
+            channel = self._writer.register_channel(
+                topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+                metadata={"offered_qos_profiles": OFFERED_QOS_YAML, "topic_type_hash": type_hash(type_name)})
+            self._ros2_channels[topic] = channel, type_name
+            known = type_name
+        if known != type_name:
+            raise ValueError(f"log topic {topic!r} carries {known}, not {type_name}")
+        self._add(channel, topic, time_ns, serialize(message, type_name))
+
+    def _add(self, channel: int, topic: str, time_ns: int, data: bytes) -> None:
         self._sequence += 1
-        self._writer.add_message(channel, int(time_ns), json.dumps(message, separators=(",", ":")).encode(),
-                                 int(time_ns), self._sequence)
+        self._writer.add_message(channel, int(time_ns), data, int(time_ns), self._sequence)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         if time.monotonic() - self._flushed_at >= self._flush_s:
             self._writer.flush()  # closes the chunk in progress: what a kill -9 would lose
@@ -316,15 +348,16 @@ def read_metadata(path: str | Path, name: str = RUN_METADATA) -> dict[str, str]:
 
 
 def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, str, int, dict]]:
-    """``(topic, schema name, log time ns, message)`` in file order (the order they were written); a
-    file cut short (a killed writer) yields what it holds up to the cut."""
+    """``(topic, schema name, log time ns, message)`` of the JSON channels in file order (the order
+    they were written); a file cut short (a killed writer) yields what it holds up to the cut. ROS 2
+    (CDR) channels are skipped: :func:`fleet.ros2.read_ros2_log` reads them."""
     from mcap.records import Channel, Message, Schema
 
     schemas, channels = {}, {}
     for record in _records(path):
         if isinstance(record, Schema):
             schemas[record.id] = record.name
-        elif isinstance(record, Channel):
+        elif isinstance(record, Channel) and record.message_encoding == "json":
             channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
         elif isinstance(record, Message) and record.channel_id in channels:
             topic, schema = channels[record.channel_id]

@@ -5,8 +5,9 @@ with late 1 Hz VGM fixes by augmented state (:class:`DelayedEkf`, models in casa
 with the search window of Eq. 20 and the speed the uncertainty allows; the places a
 robot without a pose keeps until motion settles which is right (``_hypotheses``); the
 request loop, A* + DWA navigation and MCAP logging (``_agent``), the sources a robot's
-frames and odometry come from (``_sources``), ``vgm play``'s replay of a log through the
-same filter (``_play``), and the Rerun recording of logs over their map (``_rerun``).
+frames and odometry come from (``_sources``; a ROS 2 robot's topics over rmw_zenoh, ``_ros2``),
+``vgm play``'s replay of a log through the same filter (``_play``), and the Rerun recording of
+logs over their map (``_rerun``).
 
 Public API::
 
@@ -37,6 +38,9 @@ _EXPORTS = {
     "allowed_speed": "_ekf",
     "replay": "_play",
     "run_agents": "_sources",
+    "Ros2Source": "_sources",
+    "Ros2Link": "_ros2",
+    "map_to_odom": "_ros2",
     "RobotAgent": "_agent",
     "DwaPlanner": "_navigation",
     "Limits": "_navigation",

@@ -155,6 +155,17 @@ class RobotAgent:
             self._pending = []
         self.log.write(topic, t_ns, message)
 
+    def restart_at(self, time_s: float, pose, std) -> None:
+        """The filter starts again at ``pose`` with spread ``std`` (x, y, yaw: m, m, rad), and a search
+        in progress ends: an operator's hint (ROS 2's ``/initialpose``). Logged as a filter start, so
+        ``vgm play`` restarts there too; fixes that follow confirm it or, if the hint was wrong, are
+        refused until the robot is lost and searches again."""
+        self._start_filter(pose, time_s, std)
+        self.places = self.exploration = None
+        self.search_started_s = None
+        self._keep_estimate = False
+        self.route = None
+
     def _start_filter(self, pose, time_s: float, std) -> None:
         """A fresh EKF at ``pose`` (a known start, or where a search committed), logged for replay."""
         pose = tuple(float(v) for v in pose)

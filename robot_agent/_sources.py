@@ -13,6 +13,8 @@ Sources (each one robot's; several run in one process, one thread, :func:`run_li
   **no navigation commands are sent**: the camera has no base to drive. That mode is weak:
   the 95 % ellipse passes 2 m between 1 Hz fixes, so the gate lets a look-alike view in
   (``tests/test_sources.py`` measures it); give the odometry of a base where there is one.
+* :class:`Ros2Source`: a ROS 2 robot over rmw_zenoh (:mod:`._ros2`): Odometry, Image and
+  CameraInfo in its namespace, ``/initialpose``; the fused pose out as ``amcl_pose`` and ``/tf``.
 * ``vgm agent --source sim`` (everything in one process) stays in :mod:`sim_fleet._drive`.
 
 Time: every source stamps in Unix ns (a file's frames: the run's start plus the frame's
@@ -39,6 +41,7 @@ from fleet import net, wire
 from fleet.panorama import intrinsics
 
 from ._query import Camera, check_mount_height, load_camera
+from ._ros2 import Ros2Link, namespace_of, restart_at
 
 log = logging.getLogger(__name__)
 
@@ -48,9 +51,9 @@ RING = {"camera": 4, "odom": 512, "truth": 16}  # samples kept per subscriber be
 
 @dataclass(frozen=True)
 class Event:
-    kind: str  # "odom" (value: (3,) twist) or "frame" (value: (h, w) uint8 gray image)
+    kind: str  # "odom" ((3,) twist), "frame" ((h, w) uint8 gray), "camera" (a Camera), "initial_pose" ((pose, cov))
     time_ns: int  # Unix ns
-    value: np.ndarray
+    value: object
 
 
 @dataclass
@@ -391,6 +394,44 @@ class VideoSource(_ZenohOdometry, Source):
             self.streams.close()
 
 
+class Ros2Source(Source):
+    """A ROS 2 robot over rmw_zenoh through a :class:`._ros2.Ros2Link` (``options``: namespace, domain, frames).
+    Its camera comes from CameraInfo (frames before it are dropped, counted); its own stack drives it."""
+
+    kind = "ros2"
+
+    def __init__(self, session, robot_id: str, **options):
+        super().__init__(robot_id)
+        self.link = Ros2Link(session, on_bad=self.bad, **options)
+        self.camera: Camera | None = None  # the one the agent was told of
+
+    def poll(self) -> list[Event]:
+        events = []
+        for kind, time_ns, value in self.link.drain():
+            if kind == "frame":
+                if self.link.camera is None:
+                    self.bad("no camera_info yet: a frame without its calibration")
+                    continue
+                if self.link.camera is not self.camera:
+                    self.camera = self.link.camera
+                    events.append(Event("camera", time_ns, self.camera))
+                try:
+                    value = to_gray(value, self.camera, f"{self.link.namespace} image")
+                except ValueError as error:
+                    self.bad(f"frame size: {error}")
+                    continue
+                self.stats.frames += 1
+            self.stats.odometry += kind == "odom"
+            events.append(Event(kind, time_ns, value))
+        return events
+
+    def publish_pose(self, time_ns: int, pose, covariance) -> None:
+        self.link.publish_pose(time_ns, pose, covariance)
+
+    def close(self) -> None:
+        self.link.close()
+
+
 # --- the loop ------------------------------------------------------------------------------------
 
 
@@ -428,10 +469,15 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
             break
         for i, (agent, source) in enumerate(pairs):
             for event in source.poll():
-                if event.time_ns < epoch_ns:
-                    continue  # queued before the run began (or a clock behind ours): not on the agent's time line
+                if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo)
+                    agent.camera = event.value
+                    continue
                 at = (event.time_ns - epoch_ns) / 1e9
-                if event.kind == "odom":
+                if event.kind == "initial_pose":  # a pose hint (ROS 2 /initialpose) holds from when it came
+                    restart_at(agent, max(at, 0.0), *event.value)
+                elif event.time_ns < epoch_ns:
+                    continue  # queued before the run began (or a clock behind ours): not on the agent's time line
+                elif event.kind == "odom":
                     agent.on_odometry(at, event.value)
                     last_odometry[i] = t
                 else:
@@ -483,16 +529,17 @@ def map_reference_camera(db) -> Camera:
 def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=None, goals=(), seconds: float,
                connect, fleet: str = net.DEFAULT_FLEET, zenoh_config: str | None = None,
                log_paths=None, camera_file=None, video=None, zenoh_odometry: bool = False,
-               stop: threading.Event | None = None) -> list[dict]:
-    """``vgm agent --source zenoh|camera``: agents for ``robot_ids`` in this process, one Zenoh session.
+               stop: threading.Event | None = None, ros2: list[dict] | None = None) -> list[dict]:
+    """``vgm agent --source zenoh|camera|ros2``: agents for ``robot_ids`` in this process, one Zenoh session.
 
     Args:
-        source: ``zenoh`` (``vgm sim`` or a robot on the network) or ``camera`` (``video``
-            through :class:`VideoSource`, one robot).
+        source: ``zenoh`` (``vgm sim`` or a robot on the network), ``camera`` (``video``
+            through :class:`VideoSource`, one robot) or ``ros2`` (:class:`Ros2Source`).
         starts: known start poses, one per robot, or None (each localizes globally first).
         goals: navigation goals every robot visits in order (not with a camera without odometry).
         camera_file: the camera.toml (required for ``camera``; for ``zenoh`` the map's camera by default).
         zenoh_odometry: with ``camera``: odometry from ``vgm/<fleet>/robot/<id>/odom``.
+        ros2: with ``ros2``: each robot's :class:`._ros2.Ros2Link` options (default namespace ``/<robot id>``).
     """
     from fleet import logs
     from fleet.client import LocalizationClient
@@ -500,8 +547,10 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
 
     from ._agent import RobotAgent
 
-    if source not in ("zenoh", "camera"):
-        raise ValueError(f"unknown source {source!r}: zenoh or camera")
+    if source not in ("zenoh", "camera", "ros2"):
+        raise ValueError(f"unknown source {source!r}: zenoh, camera or ros2")
+    if ros2 is not None and len(ros2) != len(robot_ids):
+        raise ValueError(f"{len(ros2)} ROS 2 option sets for {len(robot_ids)} robots")
     if source == "camera" and (camera_file is None or video is None):
         raise ValueError("--source camera needs --camera CAMERA.toml and --video DEVICE|PATH|URL")
     if source == "camera" and len(robot_ids) != 1:
@@ -519,6 +568,10 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
         for i, robot_id in enumerate(robot_ids):
             if source == "zenoh":
                 src = ZenohSource(client.session, fleet, robot_id, camera)
+            elif source == "ros2":  # the camera comes from CameraInfo; `camera` stands in until it does
+                options = dict(ros2[i]) if ros2 else {}
+                options["namespace"] = options.get("namespace") or namespace_of(robot_id)
+                src = Ros2Source(client.session, robot_id, **options)
             else:
                 src = VideoSource(video, camera, robot_id=robot_id, fleet=fleet,
                                   session=client.session if zenoh_odometry else None)

@@ -138,7 +138,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     config = cli.config(args)
     connect = args.connect or ["tcp/127.0.0.1:7447"]
-    robot_ids = [f"robot-{i}" for i in range(args.robots)] if args.robots else (args.robot_id or ["robot-0"])
+    if args.namespace and args.source != "ros2":
+        raise ValueError("--namespace is for --source ros2")
+    # A ROS 2 robot given by its namespace alone is named after it (/robot_7: robot_7).
+    named = (args.namespace or "").rstrip("/").rsplit("/", 1)[-1] or "robot-0"
+    robot_ids = [f"robot-{i}" for i in range(args.robots)] if args.robots else (args.robot_id or [named])
     if args.source == "sim":
         from sim_fleet._drive import run
 
@@ -153,10 +157,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
         if args.start and len(args.start) == 1 and len(robot_ids) > 1:
             raise ValueError(f"give one --start per robot ({len(robot_ids)}), or none to localize globally")
         log_paths = [args.log] if len(robot_ids) == 1 else [args.log.parent / f"{r}.mcap" for r in robot_ids]
+        ros2 = None
+        if args.source == "ros2":
+            if args.namespace and len(robot_ids) > 1:
+                raise ValueError("--namespace names one robot's namespace: without it each is /<robot-id>")
+            ros2 = [{"namespace": args.namespace, "domain": args.domain, "image_topic": args.image_topic,
+                     "tf_topic": args.tf_topic, "initial_pose_topic": args.initialpose_topic,
+                     "map_frame": args.map_frame, "odom_frame": args.odom_frame} for _ in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
                              goals=args.goal or [], seconds=args.seconds, connect=connect, fleet=args.fleet,
                              zenoh_config=args.zenoh, log_paths=log_paths, camera_file=args.camera, video=args.video,
-                             zenoh_odometry=args.zenoh_odometry)
+                             zenoh_odometry=args.zenoh_odometry, ros2=ros2)
         for result in results:
             result.pop("trajectory")
     rrd = recording(args, [r["log"] for r in results if r.get("log")], default=args.log.with_suffix(".rrd"),
@@ -298,9 +309,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                        help="the robot's name (default robot-0; repeatable with --source zenoh)")
     agent.add_argument("--robots", type=int, default=0, metavar="N",
                        help="robots robot-0 ... robot-N-1 (vgm sim's names) instead of --robot-id")
-    agent.add_argument("--source", choices=("sim", "zenoh", "camera"), default="sim",
+    agent.add_argument("--source", choices=("sim", "zenoh", "camera", "ros2"), default="sim",
                        help="sim: frames rendered at a simulated true pose in this process; zenoh: vgm sim's "
-                            "(or a robot's) camera and odometry topics, commands back; camera: --video")
+                            "(or a robot's) camera and odometry topics, commands back; camera: --video; "
+                            "ros2: a ROS 2 robot's topics over rmw_zenoh, amcl_pose and /tf out (docs/ros2.md)")
     agent.add_argument("--start", type=cli.pose, action="append", default=None, metavar="X,Y,YAW",
                        help="start pose (sim: the true one, required; zenoh/camera: known starts, one per "
                             "robot; without, each localizes globally first)")
@@ -313,6 +325,17 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     agent.add_argument("--zenoh-odometry", action="store_true",
                        help="--source camera: odometry from vgm/<fleet>/robot/<id>/odom, commands to .../cmd_vel "
                             "(default: none; the EKF runs on fixes alone and nothing is driven)")
+    ros2 = agent.add_argument_group("--source ros2 (docs/ros2.md)")
+    ros2.add_argument("--namespace", default=None, metavar="/NS",
+                      help="the robot's ROS 2 namespace (default /<robot-id>; without --robot-id it names the robot)")
+    ros2.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
+    ros2.add_argument("--image-topic", default="camera/image_raw",
+                      help="raw image topic, relative to the namespace (default camera/image_raw; also /compressed, "
+                           "and camera_info beside it)")
+    ros2.add_argument("--tf-topic", default="/tf", help="map -> odom goes here (default /tf; tf in a namespaced Nav2)")
+    ros2.add_argument("--initialpose-topic", default="/initialpose", help="pose hints (default /initialpose)")
+    ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")
+    ros2.add_argument("--odom-frame", default=None, help="the tf's child (default: the Odometry's frame_id)")
     agent.add_argument("--goal", type=cli.point, action="append", default=None, metavar="X,Y",
                        help="navigation goal (repeatable, visited in order)")
     agent.add_argument("--seconds", type=float, default=30.0, help="how long to run (default 30)")

@@ -1,0 +1,346 @@
+"""ROS 2 messages without ROS 2: the Jazzy types through rosbags, CDR, and the few messages we use.
+
+:mod:`fleet.ros2` re-exports the API (the builders, readers and CDR); see its docstring for the conventions.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from functools import lru_cache
+
+import numpy as np
+
+# Jazzy's definitions: a robot on another distribution has other type hashes (REP-2011), and
+# rmw_zenoh puts the hash in every key, so the distribution is part of the protocol.
+ROS_DISTRO = "jazzy"
+
+# The types the robot agent speaks; MESSAGE_TYPES maps each to its RIHS01 type hash.
+USED_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/msg/CameraInfo",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "tf2_msgs/msg/TFMessage",
+)
+
+MAX_TIME_NS = (2**31 - 1) * 10**9  # builtin_interfaces/msg/Time holds int32 seconds
+IMAGE_ENCODINGS = {"mono8": 1, "bgr8": 3, "rgb8": 3}  # the raw encodings image_of reads: channels
+MSG_SEPARATOR = "=" * 80
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """rosbags' type store of ROS 2 Jazzy (built once: about 0.2 s)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _known(type_name: str) -> str:
+    if not isinstance(type_name, str) or type_name not in typestore().fielddefs:
+        raise ValueError(f"unknown ROS 2 message type {type_name!r} (not in ROS 2 {ROS_DISTRO}); "
+                         f"the agent uses {', '.join(USED_TYPES)}")
+    return type_name
+
+
+@lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """The RIHS01 type hash of a Jazzy message type (REP-2011: SHA-256 of its type description)."""
+    return typestore().hash_rihs01(_known(type_name))
+
+
+MESSAGE_TYPES: dict[str, str] = {name: type_hash(name) for name in USED_TYPES}
+
+
+def dds_type_name(type_name: str) -> str:
+    """The type name rmw_zenoh puts in keys: ``nav_msgs/msg/Odometry`` -> ``nav_msgs::msg::dds_::Odometry_``."""
+    package, kind, name = _known(type_name).split("/")
+    return f"{package}::{kind}::dds_::{name}_"
+
+
+def ros_type_name(dds_name: str) -> str:
+    """:func:`dds_type_name` inverted; ValueError when ``dds_name`` is not of that form."""
+    parts = str(dds_name).split("::")
+    if len(parts) != 4 or parts[2] != "dds_" or not parts[3].endswith("_") or not all(parts):
+        raise ValueError(f"not a ROS 2 DDS type name (pkg::msg::dds_::Type_): {str(dds_name)[:80]!r}")
+    return f"{parts[0]}/{parts[1]}/{parts[3][:-1]}"
+
+
+def message_definition(type_name: str) -> str:
+    """The ``ros2msg`` text of a type as rosbag2's MCAP storage writes it: the type's own definition,
+    then each type it uses after a line of 80 ``=`` and ``MSG: pkg/msg/Type`` (the rosbag2 doc
+    "Message Definition Encoding")."""
+    dependencies: dict[str, tuple[str, str]] = {}
+    text, _ = typestore().gendefhash(_known(type_name), dependencies, ros_version=2)
+    parts = [text] + [f"{MSG_SEPARATOR}\nMSG: {name}\n{definition}" for name, (definition, _) in dependencies.items()]
+    return "".join(parts)
+
+
+def serialize(message, type_name: str) -> bytes:
+    """CDR of ``message``: little-endian with its 4-byte encapsulation header, as rmw_zenoh sends it."""
+    _known(type_name)
+    if getattr(message, "__msgtype__", None) != type_name:
+        raise ValueError(f"a {getattr(message, '__msgtype__', type(message).__name__)} is not a {type_name}")
+    from rosbags.serde import SerdeError
+
+    try:
+        return bytes(typestore().serialize_cdr(message, type_name, little_endian=True))
+    # A field of the wrong type, length or range (a list of 35 covariances, seconds past int32).
+    except (SerdeError, AttributeError, TypeError, ValueError, OverflowError, IndexError, struct.error) as error:
+        raise ValueError(f"cannot serialize this {type_name}: {error}") from None
+
+
+def deserialize(data: bytes | bytearray | memoryview, type_name: str):
+    """The ``type_name`` message in the CDR bytes ``data``; ValueError when they are not one."""
+    _known(type_name)
+    data = bytes(data)
+    try:
+        return typestore().deserialize_cdr(data, type_name)
+    # rosbags' generated readers raise SerdeError for most bad input but can raise others (an index
+    # past the end, a bad enum); any of them means the bytes are not this message.
+    except Exception as error:  # noqa: BLE001
+        raise ValueError(f"malformed {type_name} CDR ({len(data)} bytes): {error}") from None
+
+
+# --- building messages -------------------------------------------------------------------------------
+
+
+def _new(type_name: str, **fields):
+    return typestore().types[type_name](**fields)
+
+
+def _finite(*values: float, what: str) -> list[float]:
+    numbers = [float(v) for v in values]
+    if not all(map(math.isfinite, numbers)):
+        raise ValueError(f"{what} must be finite, got {numbers}")
+    return numbers
+
+
+def stamp(time_ns: int):
+    """A ``builtin_interfaces/msg/Time`` of Unix time ``time_ns``."""
+    time_ns = int(time_ns)
+    if not 0 <= time_ns <= MAX_TIME_NS:
+        raise ValueError(f"a ROS 2 time is 0 .. {MAX_TIME_NS} ns, got {time_ns}")
+    return _new("builtin_interfaces/msg/Time", sec=time_ns // 10**9, nanosec=time_ns % 10**9)
+
+
+def _header(time_ns: int, frame_id: str):
+    if not isinstance(frame_id, str):
+        raise ValueError(f"a frame id is a string, got {frame_id!r}")
+    return _new("std_msgs/msg/Header", stamp=stamp(time_ns), frame_id=frame_id)
+
+
+def _quaternion(yaw: float):
+    return _new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+
+
+def _pose(x: float, y: float, yaw: float):
+    x, y, yaw = _finite(x, y, yaw, what="a pose")
+    return _new("geometry_msgs/msg/Pose", position=_new("geometry_msgs/msg/Point", x=x, y=y, z=0.0),
+                orientation=_quaternion(yaw))
+
+
+def _vector3(x: float, y: float, z: float):
+    return _new("geometry_msgs/msg/Vector3", x=x, y=y, z=z)
+
+
+def odometry(time_ns: int, *, frame_id: str = "odom", child_frame_id: str = "base_link", x: float, y: float,
+             yaw: float, vx: float, vy: float, omega: float):
+    """A ``nav_msgs/msg/Odometry``: the pose in ``frame_id``, the twist in ``child_frame_id`` (the body);
+    both covariances zero (unknown)."""
+    vx, vy, omega = _finite(vx, vy, omega, what="a twist")
+    twist = _new("geometry_msgs/msg/Twist", linear=_vector3(vx, vy, 0.0), angular=_vector3(0.0, 0.0, omega))
+    return _new("nav_msgs/msg/Odometry", header=_header(time_ns, frame_id), child_frame_id=child_frame_id,
+                pose=_new("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw),
+                          covariance=np.zeros(36)),
+                twist=_new("geometry_msgs/msg/TwistWithCovariance", twist=twist, covariance=np.zeros(36)))
+
+
+def image_mono8(time_ns: int, frame_id: str, array: np.ndarray):
+    """A ``sensor_msgs/msg/Image`` of an (H, W) uint8 gray image."""
+    array = np.asarray(array)
+    if array.ndim != 2 or array.dtype != np.uint8 or array.size == 0:
+        raise ValueError(f"a mono8 image is a non-empty (H, W) uint8 array, got {array.dtype} {array.shape}")
+    height, width = array.shape
+    return _new("sensor_msgs/msg/Image", header=_header(time_ns, frame_id), height=height, width=width,
+                encoding="mono8", is_bigendian=0, step=width, data=np.ascontiguousarray(array).ravel())
+
+
+def compressed_image(time_ns: int, frame_id: str, jpeg_bytes: bytes):
+    """A ``sensor_msgs/msg/CompressedImage`` holding a JPEG file."""
+    data = bytes(jpeg_bytes)
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("a compressed image here is the bytes of a JPEG file (starting FF D8)")
+    return _new("sensor_msgs/msg/CompressedImage", header=_header(time_ns, frame_id), format="jpeg",
+                data=np.frombuffer(data, np.uint8).copy())
+
+
+def camera_info(time_ns: int, frame_id: str, width: int, height: int, matrix: np.ndarray, distortion: np.ndarray):
+    """A ``sensor_msgs/msg/CameraInfo`` of a plumb-bob camera: ``matrix`` the 3 x 3 intrinsics K,
+    ``distortion`` k1, k2, p1, p2, k3; no rectification (R = I) and P = [K | 0]."""
+    matrix = np.asarray(matrix, float)
+    distortion = np.asarray(distortion, float)
+    if matrix.shape != (3, 3) or distortion.shape != (5,):
+        raise ValueError(f"a camera needs a (3, 3) matrix and 5 distortion coefficients, got {matrix.shape} "
+                         f"and {distortion.shape}")
+    _finite(*matrix.ravel(), *distortion, what="camera intrinsics")
+    width, height = int(width), int(height)
+    if width < 1 or height < 1:
+        raise ValueError(f"a camera image is at least 1 x 1, got {width} x {height}")
+    projection = np.hstack([matrix, np.zeros((3, 1))])
+    roi = _new("sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    return _new("sensor_msgs/msg/CameraInfo", header=_header(time_ns, frame_id), height=height, width=width,
+                distortion_model="plumb_bob", d=distortion.copy(), k=matrix.ravel().copy(),
+                r=np.eye(3).ravel(), p=projection.ravel(), binning_x=0, binning_y=0, roi=roi)
+
+
+# The 6 x 6 covariance of ROS 2 poses is over x, y, z, roll, pitch, yaw; ours are over x, y, yaw.
+_PLANAR = (0, 1, 5)
+
+
+def pose_with_covariance(time_ns: int, *, frame_id: str = "map", x: float, y: float, yaw: float,
+                         covariance_xy_yaw: np.ndarray):
+    """A ``geometry_msgs/msg/PoseWithCovarianceStamped`` of a planar pose. The 3 x 3 covariance over
+    x, y, yaw goes to rows and columns 0, 1, 5 of the row-major 6 x 6; z, roll and pitch stay 0, as
+    AMCL (nav2_amcl) publishes them."""
+    covariance = np.asarray(covariance_xy_yaw, float)
+    if covariance.shape != (3, 3):
+        raise ValueError(f"covariance_xy_yaw must be 3 x 3, got {covariance.shape}")
+    _finite(*covariance.ravel(), what="a covariance")
+    full = np.zeros((6, 6))
+    full[np.ix_(_PLANAR, _PLANAR)] = covariance
+    return _new("geometry_msgs/msg/PoseWithCovarianceStamped", header=_header(time_ns, frame_id),
+                pose=_new("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw), covariance=full.ravel()))
+
+
+def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: float, y: float, yaw: float):
+    """A ``tf2_msgs/msg/TFMessage`` of one planar transform ``parent`` -> ``child``."""
+    x, y, yaw = _finite(x, y, yaw, what="a transform")
+    stamped = _new("geometry_msgs/msg/TransformStamped", header=_header(time_ns, parent), child_frame_id=child,
+                   transform=_new("geometry_msgs/msg/Transform", translation=_vector3(x, y, 0.0),
+                                  rotation=_quaternion(yaw)))
+    return _new("tf2_msgs/msg/TFMessage", transforms=[stamped])
+
+
+# --- reading messages --------------------------------------------------------------------------------
+
+
+def _expect(message, *type_names: str) -> str:
+    got = getattr(message, "__msgtype__", None)
+    if got not in type_names:
+        raise ValueError(f"expected a {' or '.join(type_names)}, got {got or type(message).__name__}")
+    return got
+
+
+def time_ns_of(time) -> int:
+    """Unix ns of a ``builtin_interfaces/msg/Time``."""
+    if not 0 <= int(time.nanosec) < 10**9:
+        raise ValueError(f"a time's nanosec is 0 .. 999999999, got {time.nanosec}")
+    return int(time.sec) * 10**9 + int(time.nanosec)
+
+
+def yaw_of_quaternion(q) -> float:
+    """The rotation about z of quaternion ``q`` (any norm but 0): what a planar robot's heading is."""
+    x, y, z, w = _finite(q.x, q.y, q.z, q.w, what="a quaternion")
+    if x * x + y * y + z * z + w * w < 1e-12:
+        raise ValueError("a zero quaternion is no rotation")
+    # This form of the usual atan2 holds for any norm: both arguments scale with |q|^2.
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
+
+
+def _planar(pose) -> tuple[float, float, float]:
+    x, y = _finite(pose.position.x, pose.position.y, what="a position")
+    return x, y, yaw_of_quaternion(pose.orientation)
+
+
+def odometry_of(message) -> tuple[int, tuple[float, float, float], tuple[float, float, float]]:
+    """``(time_ns, (x, y, yaw), (vx, vy, omega))`` of a ``nav_msgs/msg/Odometry``: the pose in its
+    ``header.frame_id``, the twist in its ``child_frame_id`` (the body), as nav_msgs defines them."""
+    _expect(message, "nav_msgs/msg/Odometry")
+    twist = message.twist.twist
+    vx, vy, omega = _finite(twist.linear.x, twist.linear.y, twist.angular.z, what="a twist")
+    return time_ns_of(message.header.stamp), _planar(message.pose.pose), (vx, vy, omega)
+
+
+def image_of(message) -> np.ndarray:
+    """The pixels of a ``sensor_msgs/msg/Image`` (mono8, bgr8, rgb8) or ``CompressedImage``: (H, W)
+    uint8 gray, or (H, W, 3) uint8 colour in OpenCV's BGR order whatever the encoding."""
+    kind = _expect(message, "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+    if kind == "sensor_msgs/msg/CompressedImage":
+        return _decoded(np.asarray(message.data, np.uint8), str(message.format))
+    channels = IMAGE_ENCODINGS.get(str(message.encoding))
+    if channels is None:
+        raise ValueError(f"image encoding {str(message.encoding)[:40]!r} is not read here; "
+                         f"one of {', '.join(IMAGE_ENCODINGS)}")
+    height, width, step = int(message.height), int(message.width), int(message.step)
+    data = np.asarray(message.data, np.uint8)
+    if height < 1 or width < 1 or step < width * channels or data.size != height * step:
+        raise ValueError(f"a {width} x {height} {message.encoding} image with step {step} cannot hold "
+                         f"{data.size} bytes")
+    rows = data.reshape(height, step)[:, :width * channels]  # a row may be padded past its pixels
+    pixels = rows.reshape(height, width, channels) if channels == 3 else rows
+    if message.encoding == "rgb8":
+        pixels = pixels[:, :, ::-1]
+    return np.ascontiguousarray(pixels)
+
+
+def _decoded(data: np.ndarray, image_format: str) -> np.ndarray:
+    import cv2
+
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise ValueError(f"a compressed image of format {image_format[:40]!r} ({data.size} bytes) does not decode")
+    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise ValueError(f"a compressed image must decode to 8-bit gray or colour, got {image.dtype} {image.shape}")
+    return image
+
+
+def camera_of(message) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """``(width, height, K (3, 3), distortion (5,))`` of a ``sensor_msgs/msg/CameraInfo`` of a
+    plumb-bob camera (no distortion listed counts as none)."""
+    _expect(message, "sensor_msgs/msg/CameraInfo")
+    distortion = np.asarray(message.d, float)
+    if distortion.size == 0:
+        distortion = np.zeros(5)
+    if str(message.distortion_model) not in ("plumb_bob", "") or distortion.shape != (5,):
+        raise ValueError(f"only plumb_bob cameras with 5 coefficients are read here, got "
+                         f"{str(message.distortion_model)[:40]!r} with {distortion.size}")
+    matrix = np.asarray(message.k, float).reshape(3, 3)
+    _finite(*matrix.ravel(), *distortion, what="camera intrinsics")
+    if matrix[0, 0] <= 0 or matrix[1, 1] <= 0:
+        raise ValueError("the camera is not calibrated (its K has no positive focal lengths)")
+    width, height = int(message.width), int(message.height)
+    if width < 1 or height < 1:
+        raise ValueError(f"a camera image is at least 1 x 1, got {width} x {height}")
+    return width, height, matrix, distortion
+
+
+def pose_of(message) -> tuple[int, tuple[float, float, float], np.ndarray]:
+    """``(time_ns, (x, y, yaw), covariance_xy_yaw (3, 3))`` of a ``PoseWithCovarianceStamped``
+    (e.g. RViz's ``/initialpose``): rows and columns 0, 1, 5 of its 6 x 6 covariance."""
+    _expect(message, "geometry_msgs/msg/PoseWithCovarianceStamped")
+    full = np.asarray(message.pose.covariance, float).reshape(6, 6)
+    covariance = full[np.ix_(_PLANAR, _PLANAR)].copy()
+    _finite(*covariance.ravel(), what="a covariance")
+    return time_ns_of(message.header.stamp), _planar(message.pose.pose), covariance
+
+
+def transform_of(message) -> list[tuple[str, str, float, float, float]]:
+    """``(parent, child, x, y, yaw)`` of each transform of a ``tf2_msgs/msg/TFMessage``."""
+    _expect(message, "tf2_msgs/msg/TFMessage")
+    out = []
+    for stamped in message.transforms:
+        t = stamped.transform
+        x, y = _finite(t.translation.x, t.translation.y, what="a translation")
+        out.append((str(stamped.header.frame_id), str(stamped.child_frame_id), x, y, yaw_of_quaternion(t.rotation)))
+    return out
+
+
+# What rosbag2 (Jazzy, metadata version 9) records as a topic's offered_qos_profiles: one publisher,
+# reliable, volatile, keep last 10, infinite durations (rmw's RMW_DURATION_INFINITE as sec, nsec).
+_INFINITE = "\n    sec: 9223372036\n    nsec: 854775807"
+OFFERED_QOS_YAML = ("- history: keep_last\n  depth: 10\n  reliability: reliable\n  durability: volatile\n"
+                    f"  deadline:{_INFINITE}\n  lifespan:{_INFINITE}\n  liveliness: automatic\n"
+                    f"  liveliness_lease_duration:{_INFINITE}\n  avoid_ros_namespace_conventions: false")

@@ -1,0 +1,443 @@
+"""ROS 2 over Zenoh without ROS 2: the rmw_zenoh protocol (ROS 2 Jazzy's native Zenoh middleware).
+
+A ROS 2 robot running ``rmw_zenoh_cpp`` joins the fleet's Zenoh network directly, no bridge: this
+module speaks its protocol, as ``docs/design.md`` of ros2/rmw_zenoh specifies it.
+
+Data ("Topic and Service name mapping to Zenoh key expressions")::
+
+    <domain_id>/<fully qualified topic name, its leading / left out>/<DDS type name>/<type hash>
+    0/robot_7/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_3cc97dc7...
+
+The topic keeps its inner slashes (rmw_zenoh strips only a leading and a trailing one); the DDS
+type name of ``pkg/msg/Type`` is ``pkg::msg::dds_::Type_``; the hash is the type's RIHS01
+(REP-2011, of the Jazzy definitions: :data:`MESSAGE_TYPES`). The payload is the message in CDR,
+little-endian, with its 4-byte encapsulation header (:func:`serialize`).
+
+Each publication's attachment ("Publishers"): the sequence number (int64, little-endian), the
+source timestamp (Unix ns, int64, little-endian), one byte with the GID's length (16) and the
+publisher's 16-byte GID: 33 bytes (:class:`Attachment`). Numbers start at 1, as rmw_zenoh's do.
+
+Discovery ("Graph Cache"): every node, publisher and subscription holds a liveliness token::
+
+    @ros2_lv/<domain>/<zid>/<node_id>/<node_id>/NN/<enclave>/<namespace>/<node name>
+    @ros2_lv/<domain>/<zid>/<node_id>/<entity_id>/MP|MS/<enclave>/<namespace>/<node name>/<topic>/<DDS type name>/<type hash>/<qos>
+
+where a name is mangled by replacing each ``/`` by ``%`` (an unset enclave or the root namespace is
+``%``), ``zid`` is the Zenoh session's id as Zenoh prints it, and node and entity ids count from 0
+in each session. ``qos`` is rmw_zenoh's compact form (``qos_to_keyexpr`` in its
+``liveliness_utils.cpp``: the doc leaves it to the code)::
+
+    <reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:<liveliness>,<lease s>,<ns>
+
+each field empty where it equals rmw_zenoh's default (reliable, volatile, keep last, depth 42,
+infinite durations, automatic liveliness), the numbers those of rmw's enums: reliable 1, best
+effort 2; transient local 1, volatile 2; keep last 1, keep all 2. Ours (:data:`DEFAULT_QOS`) is
+``::,10:,:,:,,``: reliable, volatile, keep the last 10 (rclcpp's ``create_publisher(topic, 10)``).
+
+What rmw_zenoh does that this does not: a publisher's GID there is the XXH3-128 hash of its
+token; here it is a BLAKE2b-128 of it (no dependency on xxhash: a GID is an opaque identifier).
+No transient-local publishing (no publication cache), no services.
+
+Logs: :meth:`fleet.logs.LogWriter.write_ros2` adds ROS 2 channels to a robot's MCAP log;
+:func:`read_ros2_log` reads them back and :func:`export_ros2_bag` copies them to a file that
+``ros2 bag`` and rosbags read (neither reads a file that also holds the JSON channels).
+
+Messages are rosbags' classes of the Jazzy type store; builders (:func:`odometry`, ...) and readers
+(:func:`odometry_of`, ...) convert them to and from this project's planar poses: x, y in metres,
+yaw in radians about z, REP-103 frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import logging
+import re
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from fleet._ros2_log import export_ros2_bag, read_ros2_log
+from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, USED_TYPES, camera_info, camera_of, compressed_image,
+                                  dds_type_name, deserialize, image_mono8, image_of, message_definition, odometry,
+                                  odometry_of, pose_of, pose_with_covariance, ros_type_name, serialize, stamp,
+                                  time_ns_of, transform, transform_of, type_hash, yaw_of_quaternion)
+
+__all__ = [
+    "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "USED_TYPES", "Attachment", "Ros2Node",
+    "Ros2Publisher", "Ros2Subscription", "camera_info", "camera_of", "compressed_image", "dds_type_name",
+    "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
+    "image_of", "read_ros2_log",
+    "message_definition", "node_token", "odometry", "odometry_of", "parse_token", "pose_of",
+    "pose_with_covariance", "qos_key", "qualify", "ros_type_name", "serialize", "stamp", "time_ns_of",
+    "topic_key", "transform", "transform_of", "type_hash", "yaw_of_quaternion",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DOMAIN = 0
+MAX_DOMAIN = 2**31 - 1
+ADMIN_SPACE = "@ros2_lv"
+ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")  # node, publisher, subscription, service server, client
+GID_BYTES = 16  # RMW_GID_STORAGE_SIZE
+_ATTACHMENT = struct.Struct("<qqB")
+
+# --- names -------------------------------------------------------------------------------------------
+# ROS 2 names ("Topic and Service Names" design article): tokens of letters, digits and underscores,
+# not starting with a digit, no "__"; a namespace or fully qualified name starts with "/".
+
+_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _check_tokens(name: str, what: str) -> None:
+    tokens = name.strip("/").split("/") if name != "/" else []
+    for token in tokens:
+        if not _TOKEN.match(token) or "__" in token:
+            raise ValueError(f"{what} {name[:80]!r} is not a ROS 2 name (tokens of A-Z a-z 0-9 _, not starting "
+                             "with a digit, no '__', separated by single '/')")
+
+
+def _fully_qualified(name: str, what: str = "topic") -> str:
+    if not isinstance(name, str) or not name.startswith("/") or name == "/" or name.endswith("/"):
+        raise ValueError(f"a fully qualified {what} starts with '/' and does not end with one, got {name!r}")
+    _check_tokens(name, what)
+    return name
+
+
+def _namespace(namespace: str) -> str:
+    if not isinstance(namespace, str) or not namespace.startswith("/") or (namespace != "/" and namespace.endswith("/")):
+        raise ValueError(f"a namespace is '/' or starts with '/' and does not end with one, got {namespace!r}")
+    _check_tokens(namespace, "namespace")
+    return namespace
+
+
+def _node_name(name: str) -> str:
+    if not isinstance(name, str) or not _TOKEN.match(name) or "__" in name:
+        raise ValueError(f"a node name is one token of A-Z a-z 0-9 _ not starting with a digit, got {name!r}")
+    return name
+
+
+def qualify(namespace: str, name: str) -> str:
+    """The fully qualified name of topic ``name`` in ``namespace``: ``("/robot_7", "odom")`` ->
+    ``"/robot_7/odom"``; an absolute ``name`` stays as it is. Private (``~``) and substituted
+    (``{node}``) names are not supported."""
+    _namespace(namespace)
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a topic name is a non-empty string, got {name!r}")
+    if name.startswith("/"):
+        return _fully_qualified(name)
+    return _fully_qualified(namespace.rstrip("/") + "/" + name)
+
+
+def _domain(domain: int) -> int:
+    if isinstance(domain, bool) or not isinstance(domain, int) or not 0 <= domain <= MAX_DOMAIN:
+        raise ValueError(f"a ROS domain id is an integer 0 .. {MAX_DOMAIN}, got {domain!r}")
+    return domain
+
+
+def topic_key(topic: str, type_name: str, *, domain: int = DEFAULT_DOMAIN) -> str:
+    """The Zenoh key of ``topic`` (fully qualified, e.g. ``/robot_7/odom``) carrying ``type_name``."""
+    topic = _fully_qualified(topic)
+    return f"{_domain(domain)}/{topic.strip('/')}/{dds_type_name(type_name)}/{type_hash(type_name)}"
+
+
+# --- attachments -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Attachment:
+    """What rmw_zenoh attaches to each publication: the publisher's sequence number, when it sent it
+    (Unix ns) and its GID."""
+
+    sequence_number: int
+    source_timestamp_ns: int
+    source_gid: bytes
+
+
+def encode_attachment(attachment: Attachment) -> bytes:
+    """The 33 bytes of an attachment (see the module doc)."""
+    gid = bytes(attachment.source_gid)
+    if len(gid) != GID_BYTES:
+        raise ValueError(f"a GID is {GID_BYTES} bytes, got {len(gid)}")
+    try:
+        return _ATTACHMENT.pack(attachment.sequence_number, attachment.source_timestamp_ns, GID_BYTES) + gid
+    except struct.error as error:
+        raise ValueError(f"attachment numbers must fit int64: {error}") from None
+
+
+def decode_attachment(data: bytes | bytearray | memoryview) -> Attachment:
+    """The attachment in ``data``; ValueError when it is not one."""
+    data = bytes(data)
+    if len(data) != _ATTACHMENT.size + GID_BYTES:
+        raise ValueError(f"an rmw_zenoh attachment is {_ATTACHMENT.size + GID_BYTES} bytes, got {len(data)}")
+    sequence_number, source_timestamp_ns, gid_length = _ATTACHMENT.unpack_from(data)
+    if gid_length != GID_BYTES:
+        raise ValueError(f"an attachment's GID length must be {GID_BYTES}, got {gid_length}")
+    return Attachment(sequence_number, source_timestamp_ns, data[_ATTACHMENT.size:])
+
+
+# --- liveliness tokens -------------------------------------------------------------------------------
+
+_QOS_DEFAULTS = {"reliability": "reliable", "durability": "volatile", "history": "keep_last", "depth": 42}
+_RELIABILITY = {"0": "system_default", "1": "reliable", "2": "best_effort", "3": "unknown", "4": "best_available"}
+_DURABILITY = {"0": "system_default", "1": "transient_local", "2": "volatile", "3": "unknown", "4": "best_available"}
+_HISTORY = {"0": "system_default", "1": "keep_last", "2": "keep_all", "3": "unknown"}
+_QOS = re.compile(r"^(\d*):(\d*):(\d*),(\d*):(\d*),(\d*):(\d*),(\d*):(\d*),(\d*),(\d*)$")
+
+
+def qos_key(*, depth: int = 10, best_effort: bool = False, transient_local: bool = False,
+            keep_all: bool = False) -> str:
+    """The compact QoS of a token (see the module doc); the rest (deadline, lifespan, liveliness) default."""
+    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+        raise ValueError(f"a QoS depth is an integer >= 0, got {depth!r}")
+    reliability = "2" if best_effort else ""
+    durability = "1" if transient_local else ""
+    history = "2" if keep_all else ""
+    return f"{reliability}:{durability}:{history},{depth if depth != 42 else ''}:,:,:,,"
+
+
+DEFAULT_QOS = qos_key(depth=10)
+
+
+def _qos_profile(qos: str) -> dict:
+    match = _QOS.match(qos)
+    if match is None:
+        raise ValueError(f"not an rmw_zenoh QoS (r:d:h,depth:s,ns:s,ns:l,s,ns): {qos[:80]!r}")
+    reliability, durability, history, depth = match.group(1, 2, 3, 4)
+    try:
+        return {"reliability": _RELIABILITY[reliability] if reliability else _QOS_DEFAULTS["reliability"],
+                "durability": _DURABILITY[durability] if durability else _QOS_DEFAULTS["durability"],
+                "history": _HISTORY[history] if history else _QOS_DEFAULTS["history"],
+                "depth": int(depth) if depth else _QOS_DEFAULTS["depth"]}
+    except KeyError as error:
+        raise ValueError(f"unknown QoS policy value {error} in {qos[:80]!r}") from None
+
+
+def _mangle(name: str) -> str:
+    return name.replace("/", "%") if name else "%"
+
+
+def _demangle(name: str) -> str:
+    return name.replace("%", "/")
+
+
+def _zid(zid: str) -> str:
+    if not isinstance(zid, str) or not re.fullmatch(r"[0-9a-f]{1,32}", zid):
+        raise ValueError(f"a Zenoh id is 1-32 lowercase hex digits, got {zid!r}")
+    return zid
+
+
+def _entity_id(value: int, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{what} is an integer >= 0, got {value!r}")
+    return value
+
+
+def _enclave(enclave: str) -> str:
+    """An SROS enclave (a path like a namespace); "" and rcl's default "/" mean none (mangled "%")."""
+    return "" if enclave in ("", "/") else _namespace(enclave)
+
+
+def _node_part(kind: str, domain: int, zid: str, node_id: int, entity_id: int, enclave: str, namespace: str,
+               name: str) -> str:
+    return "/".join([ADMIN_SPACE, str(_domain(domain)), _zid(zid), str(_entity_id(node_id, "a node id")),
+                     str(_entity_id(entity_id, "an entity id")), kind, _mangle(_enclave(enclave)),
+                     _mangle(_namespace(namespace)), _node_name(name)])
+
+
+def node_token(*, domain: int, zid: str, node_id: int, namespace: str, name: str, enclave: str = "") -> str:
+    """The liveliness token of a node (its id repeated as its entity id, as rmw_zenoh does)."""
+    return _node_part("NN", domain, zid, node_id, node_id, enclave, namespace, name)
+
+
+def endpoint_token(*, kind: str, domain: int, zid: str, node_id: int, entity_id: int, namespace: str,
+                   node_name: str, topic: str, type_name: str, qos: str = DEFAULT_QOS, enclave: str = "") -> str:
+    """The liveliness token of a publisher (``kind`` ``MP``) or subscription (``MS``) of ``topic``
+    (fully qualified)."""
+    if kind not in ("MP", "MS"):
+        raise ValueError(f"an endpoint is 'MP' (publisher) or 'MS' (subscription), got {kind!r}")
+    _qos_profile(qos)
+    return "/".join([_node_part(kind, domain, zid, node_id, entity_id, enclave, namespace, node_name),
+                     _mangle(_fully_qualified(topic)), dds_type_name(type_name), type_hash(type_name), qos])
+
+
+def parse_token(key: str) -> dict:
+    """The fields of a liveliness token: ``kind``, ``domain``, ``zid``, ``node_id``, ``entity_id``,
+    ``enclave``, ``namespace``, ``node_name`` (demangled: an unset enclave and the root namespace
+    read ``/``, as rmw_zenoh reads them); and for ``MP``, ``MS``, ``SS``, ``SC`` also ``topic`` (the
+    fully qualified topic or service), ``dds_type_name``, ``type_name`` (``pkg/msg/Type``),
+    ``type_hash``, ``qos`` (the compact string) and ``qos_profile`` (``reliability``,
+    ``durability``, ``history``, ``depth``). Types of other distributions parse too.
+
+    Raises:
+        ValueError: ``key`` is not a token of that grammar.
+    """
+    parts = str(key).split("/")
+    if len(parts) < 9 or parts[0] != ADMIN_SPACE or not all(parts):
+        raise ValueError(f"not an rmw_zenoh liveliness token: {str(key)[:120]!r}")
+    kind = parts[5]
+    if kind not in ENTITY_KINDS:
+        raise ValueError(f"unknown entity kind {kind[:8]!r}; one of {', '.join(ENTITY_KINDS)}")
+    if len(parts) != (9 if kind == "NN" else 13):
+        raise ValueError(f"a {kind} token has {9 if kind == 'NN' else 13} parts, got {len(parts)}")
+    if not all(parts[i].isdigit() for i in (1, 3, 4)):
+        raise ValueError(f"domain, node and entity ids are decimal numbers: {str(key)[:120]!r}")
+    fields = {"kind": kind, "domain": int(parts[1]), "zid": parts[2], "node_id": int(parts[3]),
+              "entity_id": int(parts[4]), "enclave": _demangle(parts[6]), "namespace": _demangle(parts[7]),
+              "node_name": _demangle(parts[8])}
+    if kind == "NN":
+        return fields
+    dds_name, hash_text = _demangle(parts[10]), _demangle(parts[11])
+    if not re.fullmatch(r"RIHS01_[0-9a-f]{64}", hash_text):
+        raise ValueError(f"not an RIHS01 type hash: {hash_text[:80]!r}")
+    return {**fields, "topic": _demangle(parts[9]), "dds_type_name": dds_name, "type_name": ros_type_name(dds_name),
+            "type_hash": hash_text, "qos": parts[12], "qos_profile": _qos_profile(parts[12])}
+
+
+def _gid(token: str) -> bytes:
+    return hashlib.blake2b(token.encode(), digest_size=GID_BYTES).digest()
+
+
+# --- a node on a Zenoh session -------------------------------------------------------------------------
+
+_ids_lock = threading.Lock()
+_next_ids: dict[str, itertools.count] = {}
+
+
+def _next_entity_id(zid: str) -> int:
+    """The next node or entity id of the session ``zid``: one counter per session from 0, as rmw_zenoh's context."""
+    with _ids_lock:
+        return next(_next_ids.setdefault(zid, itertools.count()))
+
+
+class Ros2Publisher:
+    """Publishes ``type_name`` messages on one topic; made by :meth:`Ros2Node.publisher`."""
+
+    def __init__(self, node: "Ros2Node", topic: str, type_name: str):
+        self.topic, self.type_name = topic, type_name
+        self.key = topic_key(topic, type_name, domain=node.domain)
+        self.token_key = endpoint_token(kind="MP", domain=node.domain, zid=node.zid, node_id=node.node_id,
+                                        entity_id=_next_entity_id(node.zid), namespace=node.namespace,
+                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave)
+        self.gid = _gid(self.token_key)
+        self._lock = threading.Lock()
+        self._sequence = 0
+        self._publisher = node.session.declare_publisher(self.key)
+        self._token = node.session.liveliness().declare_token(self.token_key)
+
+    def publish(self, message, *, time_ns: int | None = None) -> Attachment:
+        """Serializes and sends ``message``; ``time_ns`` is the source timestamp (default: now).
+        Returns the attachment sent."""
+        payload = serialize(message, self.type_name)
+        with self._lock:  # numbers in the order the messages leave
+            self._sequence += 1
+            attachment = Attachment(self._sequence, time.time_ns() if time_ns is None else int(time_ns), self.gid)
+            self._publisher.put(payload, attachment=encode_attachment(attachment))
+        return attachment
+
+    def close(self) -> None:
+        for entity in (self._token, self._publisher):
+            entity.undeclare()
+
+
+class Ros2Subscription:
+    """Receives ``type_name`` messages of one topic; made by :meth:`Ros2Node.subscribe`."""
+
+    def __init__(self, node: "Ros2Node", topic: str, type_name: str, callback: Callable):
+        self.topic, self.type_name = topic, type_name
+        self.key = topic_key(topic, type_name, domain=node.domain)
+        self.token_key = endpoint_token(kind="MS", domain=node.domain, zid=node.zid, node_id=node.node_id,
+                                        entity_id=_next_entity_id(node.zid), namespace=node.namespace,
+                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave)
+        self._node, self._callback = node, callback
+        self._subscriber = node.session.declare_subscriber(self.key, self._on_sample)
+        self._token = node.session.liveliness().declare_token(self.token_key)
+
+    def _on_sample(self, sample) -> None:
+        # Zenoh's thread: nothing may be raised into it. A sample that is not this message is counted.
+        try:
+            message = deserialize(sample.payload.to_bytes(), self.type_name)
+            attachment = None if sample.attachment is None else decode_attachment(sample.attachment.to_bytes())
+        except ValueError as error:
+            self._node._bad_sample(f"{self.topic}: {error}")
+            return
+        try:
+            self._callback(message, attachment)
+        except Exception:  # noqa: BLE001 (the callback's bug must not end the subscription)
+            self._node.callback_errors += 1
+            log.exception("%s: the callback of %s failed", self._node.name, self.topic)
+
+    def close(self) -> None:
+        for entity in (self._token, self._subscriber):
+            entity.undeclare()
+
+
+class Ros2Node:
+    """A ROS 2 node on an open Zenoh session (:func:`fleet.net.open_session`), no ROS 2 installed.
+
+    ROS 2 tools see it (``ros2 node list``, ``ros2 topic info -v``) through its liveliness tokens;
+    its publishers and subscriptions talk to rmw_zenoh's. Topics may be relative (``odom``: in the
+    node's namespace) or fully qualified (``/tf``). Close it (or the session) to leave the graph.
+
+    Attributes:
+        bad_samples: received samples that were not the topic's message (dropped), and
+            ``last_bad_reason`` why the last one was not.
+        callback_errors: subscription callbacks that raised (logged).
+    """
+
+    def __init__(self, session, name: str, *, namespace: str = "/", domain: int = DEFAULT_DOMAIN, enclave: str = ""):
+        self.session = session
+        self.name, self.namespace, self.domain = _node_name(name), _namespace(namespace), _domain(domain)
+        self.enclave = _enclave(enclave)
+        self.zid = str(session.info.zid())
+        self.node_id = _next_entity_id(self.zid)
+        self.token_key = node_token(domain=domain, zid=self.zid, node_id=self.node_id, namespace=namespace,
+                                    name=name, enclave=self.enclave)
+        self.bad_samples, self.last_bad_reason, self.callback_errors = 0, "", 0
+        self._lock = threading.Lock()
+        self._entities: list[Ros2Publisher | Ros2Subscription] = []
+        self._token = session.liveliness().declare_token(self.token_key)
+        self._closed = False
+
+    def _bad_sample(self, reason: str) -> None:
+        with self._lock:
+            self.bad_samples += 1
+            self.last_bad_reason = reason
+        log.debug("%s: dropped a sample: %s", self.name, reason)
+
+    def _add(self, entity):
+        with self._lock:
+            if self._closed:
+                entity.close()
+                raise ValueError(f"node {self.name} is closed")
+            self._entities.append(entity)
+        return entity
+
+    def publisher(self, topic: str, type_name: str) -> Ros2Publisher:
+        """A publisher of ``type_name`` on ``topic`` (relative names in the node's namespace)."""
+        return self._add(Ros2Publisher(self, qualify(self.namespace, topic), type_name))
+
+    def subscribe(self, topic: str, type_name: str, callback: Callable) -> Ros2Subscription:
+        """Calls ``callback(message, attachment)`` on Zenoh's thread for each ``type_name`` message on
+        ``topic``; ``attachment`` is None when the sender attached none. Samples that do not decode
+        are counted in :attr:`bad_samples` and dropped."""
+        return self._add(Ros2Subscription(self, qualify(self.namespace, topic), type_name, callback))
+
+    def close(self) -> None:
+        """Undeclares every publisher, subscription and token of the node (again: nothing)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+        for entity in entities:
+            entity.close()
+        self._token.undeclare()
+
+    def __enter__(self) -> "Ros2Node":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

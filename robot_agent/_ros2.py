@@ -1,0 +1,228 @@
+"""A ROS 2 robot over rmw_zenoh, without a bridge: its topics in, the fused pose and ``map -> odom`` out.
+
+rmw_zenoh carries ROS 2 over Zenoh natively, so the agent's own Zenoh session joins the
+robot's ROS graph as a node (:class:`fleet.ros2.Ros2Node`, default ``vgm_localization``) in
+the robot's namespace. :class:`Ros2Link` is that node for one robot:
+
+* in: ``<ns>/odom`` (nav_msgs/Odometry: its twist feeds the EKF at its stamp, its pose is
+  ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
+  ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
+  and distortion; frames before the first one are dropped and counted) and ``/initialpose``
+  (a pose hint: the filter restarts there, :func:`restart_at`);
+* out, each time the runner publishes the fused pose (its control rate, 10 Hz):
+  ``<ns>/amcl_pose`` (PoseWithCovarianceStamped in ``map``, the EKF's x/y/yaw covariance in
+  the 6 x 6) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
+  inverse(odom -> base_link)``, with the latest Odometry's pose). Topics and frames are options.
+
+It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
+made gray at the calibration's size there). Stamps are Unix ns, as every source's.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import re
+import time
+
+import numpy as np
+
+from fleet import ros2
+
+from ._query import Camera
+
+NODE_NAME = "vgm_localization"
+IMAGE_TOPIC = "camera/image_raw"  # relative: in the robot's namespace
+TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/CameraInfo",
+             "image": "sensor_msgs/msg/Image", "compressed": "sensor_msgs/msg/CompressedImage",
+             "initial_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # AMCL's name: Nav2 knows it
+TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
+INITIAL_POSE_TOPIC = "/initialpose"  # global, where RViz's "2D Pose Estimate" publishes it by default
+KEEP = {"odom": 512, "image": 4, "compressed": 4, "camera_info": 1, "initial_pose": 4}  # kept between two polls
+HINT_STD_MIN = (0.05, 0.05, 0.02)  # m, m, rad: a hint is never taken as exact
+HINT_STD_DEFAULT = (0.5, 0.5, 0.26)  # RViz's 2D Pose Estimate spread, for a hint without a covariance
+
+
+def namespace_of(robot_id: str) -> str:
+    """The default namespace of a robot: ``/`` + its id, what ROS names refuse (``-``, ``.``, ``__``, a
+    leading digit) made ``_``: ``robot-0`` -> ``/robot_0``."""
+    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", robot_id))
+    return "/" + ("_" + name if name[:1].isdigit() else name)
+
+
+def relative_sibling(topic: str, name: str) -> str:
+    """``camera/image_raw`` -> ``camera/<name>``: image_transport keeps camera_info beside the image."""
+    return f"{topic.rsplit('/', 1)[0]}/{name}" if "/" in topic.strip("/") else name
+
+
+# --- SE(2) ---------------------------------------------------------------------------------------
+
+
+def compose(a, b) -> tuple[float, float, float]:
+    """``a * b`` of two ``(x, y, yaw)`` transforms (``b`` expressed in ``a``'s frame)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.remainder(a[2] + b[2], math.tau))
+
+
+def inverse(a) -> tuple[float, float, float]:
+    """The inverse of an ``(x, y, yaw)`` transform."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-(c * a[0] + s * a[1]), s * a[0] - c * a[1], math.remainder(-a[2], math.tau))
+
+
+def map_to_odom(map_base, odom_base) -> tuple[float, float, float]:
+    """REP-105: the ``map -> odom`` transform that puts the odometry's ``odom -> base_link`` on the fused
+    ``map -> base_link``."""
+    return compose(map_base, inverse(odom_base))
+
+
+# --- the pose hint -------------------------------------------------------------------------------
+
+
+def hint_std(covariance) -> tuple[float, float, float]:
+    """The spread ``(x, y, yaw)`` of a hint's 3 x 3 covariance: its diagonal, at least :data:`HINT_STD_MIN`;
+    RViz's default where it gives none (zeros, or not finite)."""
+    variances = np.diag(np.asarray(covariance, np.float64).reshape(3, 3))
+    if not np.all(np.isfinite(variances)) or not np.any(variances > 0):
+        return HINT_STD_DEFAULT
+    return tuple(float(max(math.sqrt(max(v, 0.0)), low)) for v, low in zip(variances, HINT_STD_MIN))
+
+
+def restart_at(agent, time_s: float, pose, covariance) -> None:
+    """``/initialpose``: the agent's filter starts again at ``pose`` with the hint's spread, as AMCL's
+    does, and a search in progress ends. The fixes that follow confirm it or, if the hint was wrong,
+    are refused until the robot is lost and searches globally (its estimate kept as one place).
+
+    Through :meth:`RobotAgent.restart_at`, so the log gets a ``/vgm/filter`` start that ``vgm play``
+    replays.
+    """
+    agent.restart_at(time_s, pose, hint_std(covariance))
+
+
+# --- the node ------------------------------------------------------------------------------------
+
+
+def same_camera(a: Camera | None, b: Camera) -> bool:
+    return (a is not None and (a.width, a.height) == (b.width, b.height) and np.allclose(a.matrix, b.matrix)
+            and np.allclose(a.distortion, b.distortion))
+
+
+class Ros2Link:
+    """One robot's ROS 2 topics through a node on ``session`` (see the module's docstring).
+
+    Args:
+        session: an open Zenoh session connected to the robot's rmw_zenoh router.
+        namespace: the robot's ROS 2 namespace (``/robot_7``).
+        domain: its ROS_DOMAIN_ID.
+        on_bad: ``on_bad(reason)`` for each message dropped (the source counts and logs them).
+        node_name: this node's name in the graph.
+        image_topic: the raw image topic (relative names are in ``namespace``); ``/compressed`` is
+            added for the compressed one, ``camera_info`` is its sibling.
+        tf_topic, initial_pose_topic: ``/tf`` and ``/initialpose`` by default; relative (``tf``) in a
+            namespaced Nav2, whose bringup remaps ``/tf`` to ``<ns>/tf``.
+        map_frame: the fused pose's frame and the transform's parent.
+        odom_frame: the transform's child; default each Odometry's ``header.frame_id``.
+        transform_tolerance_s: the transform is stamped this far ahead, as AMCL's is, so that tf
+            lookups at the newest sensor time need no extrapolation.
+
+    Raises:
+        ValueError: a bad namespace, domain, topic or frame name (:class:`fleet.ros2.Ros2Node` checks the names).
+    """
+
+    def __init__(self, session, *, namespace: str, domain: int = ros2.DEFAULT_DOMAIN, on_bad,
+                 node_name: str = NODE_NAME, image_topic: str = IMAGE_TOPIC, tf_topic: str = TF_TOPIC,
+                 initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
+                 transform_tolerance_s: float = 0.1):
+        for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
+            if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
+                raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
+        if not (math.isfinite(transform_tolerance_s) and 0 <= transform_tolerance_s <= 10):
+            raise ValueError(f"transform_tolerance_s must be 0-10 s, got {transform_tolerance_s!r}")
+        self.namespace, self.domain, self.on_bad = namespace, domain, on_bad
+        self.map_frame, self.odom_frame = map_frame, odom_frame
+        self.tolerance_ns = int(round(transform_tolerance_s * 1e9))
+        self.camera: Camera | None = None  # from the latest good CameraInfo
+        self.odom_pose: tuple[float, float, float] | None = None  # odom -> base_link, the latest Odometry's
+        self.odom_frame_seen = "odom"
+        self.published = collections.Counter()
+        self._bad_seen = 0
+        self._queues = {what: collections.deque(maxlen=n) for what, n in KEEP.items()}
+        topics = {"odom": "odom", "image": image_topic, "compressed": f"{image_topic}/compressed",
+                  "camera_info": relative_sibling(image_topic, "camera_info"), "initial_pose": initial_pose_topic}
+        self.node = ros2.Ros2Node(session, node_name, namespace=namespace, domain=domain)
+        try:
+            for what, topic in topics.items():
+                # Zenoh's threads only queue (deque appends are atomic); the runner's thread reads them.
+                self.node.subscribe(topic, TOPICS_IN[what],
+                                    lambda message, attachment, queue=self._queues[what]: queue.append(message))
+            self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE)
+            self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
+        except Exception:
+            self.node.close()
+            raise
+        self.topics = topics
+
+    def _take(self, what: str) -> list:
+        queue, got = self._queues[what], []
+        while queue:
+            got.append(queue.popleft())
+        return got
+
+    def drain(self) -> list[tuple[str, int, object]]:
+        """What came since the last call, as ``(kind, time_ns, value)``: ``odom`` (the (3,) body twist),
+        ``frame`` (an image array, BGR or gray), ``initial_pose`` (``(pose, covariance 3 x 3)``, stamped
+        when it came: a hint applies now), oldest first. The camera (:attr:`camera`) is updated first."""
+        # Images first, then CameraInfo: one sent just before its image is then always read with it.
+        images = [*self._take("image"), *self._take("compressed")]
+        for message in self._take("camera_info"):
+            camera = self._read(ros2.camera_of, message, "camera_info")
+            if camera is not None and not same_camera(self.camera, Camera(*camera)):
+                self.camera = Camera(*camera)
+        events = []
+        for message in self._take("odom"):
+            odometry = self._read(ros2.odometry_of, message, "odometry")
+            if odometry is not None:
+                time_ns, pose, twist = odometry
+                self.odom_pose, self.odom_frame_seen = pose, message.header.frame_id or "odom"
+                events.append(("odom", time_ns, np.array(twist, np.float64)))
+        for message in images:
+            frame = self._read(lambda m: (ros2.time_ns_of(m.header.stamp), ros2.image_of(m)), message, "image")
+            if frame is not None:
+                events.append(("frame", *frame))
+        for message in self._take("initial_pose"):
+            hint = self._read(ros2.pose_of, message, "initial pose")
+            if hint is not None and message.header.frame_id not in (self.map_frame, ""):
+                self.on_bad(f"initial pose in frame {message.header.frame_id!r}, not {self.map_frame!r}")
+            elif hint is not None:
+                events.append(("initial_pose", time.time_ns(), hint[1:]))
+        for _ in range(self.node.bad_samples - self._bad_seen):  # samples that were not their topic's message
+            self.on_bad(f"malformed ros2 sample: {self.node.last_bad_reason}")
+        self._bad_seen = self.node.bad_samples
+        events.sort(key=lambda event: event[1])
+        return events
+
+    def _read(self, reader, message, what: str):
+        """``reader(message)``, or None (reported) when the message holds no usable value."""
+        try:
+            return reader(message)
+        except ValueError as error:
+            self.on_bad(f"bad {what}: {error}")
+            return None
+
+    def publish_pose(self, time_ns: int, pose, covariance) -> None:
+        """The fused ``map -> base_link`` at ``time_ns``: ``amcl_pose``, and ``map -> odom`` on ``/tf`` once an
+        Odometry has given ``odom -> base_link``."""
+        pose = tuple(float(v) for v in pose)
+        self.pose_out.publish(ros2.pose_with_covariance(time_ns, frame_id=self.map_frame, x=pose[0], y=pose[1],
+                                                        yaw=pose[2], covariance_xy_yaw=np.asarray(covariance)))
+        self.published["pose"] += 1
+        if self.odom_pose is None:
+            return  # no odom frame yet: REP-105's map -> odom needs the odometry's pose
+        x, y, yaw = map_to_odom(pose, self.odom_pose)
+        self.tf_out.publish(ros2.transform(time_ns + self.tolerance_ns, parent=self.map_frame,
+                                           child=self.odom_frame or self.odom_frame_seen, x=x, y=y, yaw=yaw))
+        self.published["tf"] += 1
+
+    def close(self) -> None:
+        self.node.close()

@@ -1,0 +1,289 @@
+"""``vgm agent --source ros2`` against a simulated ROS 2 robot that speaks rmw_zenoh, a real scheduler
+and worker, all on 127.0.0.1.
+
+The robot here is raw Zenoh and :mod:`fleet.ros2` (no ROS 2 installed): its Odometry, Image,
+CompressedImage and CameraInfo on rmw_zenoh's keys with rmw_zenoh's attachments, frames rendered by
+the map's simulated camera along a known walk. The agent runs as a process with the test camera
+preset (``-c test-small``, 64 x 48 frames, the small_floor map) so that the test takes well under a
+minute on 2 cores; the test reads its ``amcl_pose`` and ``/tf`` back through a :class:`Ros2Node`
+and its graph through the liveliness tokens.
+"""
+
+import json
+import math
+import os
+import subprocess
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from fleet import net, ros2
+from zenoh_procs import REPO, VGM, one_worker_service
+
+NAMESPACE, DOMAIN = "/robot_7", 0
+START = np.array([20.0, 10.4, 0.0])  # the corridor of the built-in floor; the robot's odom frame starts here
+VELOCITY = np.array([0.25, 0.0, 0.1])  # world x, y in m/s, yaw rate in rad/s
+HINT_OFFSET = np.array([0.3, -0.2, 0.1])  # /initialpose is a rough hint: the fixes must correct it
+WALK_S, FPS, ODOM_HZ = 10.0, 2.0, 50.0
+AGENT_S = WALK_S + 8.0  # its run: the walk, the hint before it, and a margin for a busy CPU
+TOLERANCE_NS = 100_000_000  # the agent stamps map -> odom this far ahead (AMCL's transform_tolerance)
+
+
+def walk(t):
+    """The robot's true pose ``t`` seconds into its walk: 0.25 m/s along the corridor, turning at 0.1 rad/s."""
+    return START + VELOCITY * np.asarray(t, float)[..., None]
+
+
+def compose(a, b):
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
+
+
+def inverse(a):
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], -a[2]])
+
+
+def odom_pose(t):
+    """``odom -> base_link`` at ``t``: the walk seen from where it started (a perfect odometry pose)."""
+    return compose(inverse(START), walk(t))
+
+
+def angle(a):
+    return abs(math.remainder(a, math.tau))
+
+
+@pytest.fixture(scope="module")
+def service(small_floor):
+    with one_worker_service(small_floor.path, "ros2") as service:
+        yield service
+
+
+class Robot:
+    """A ROS 2 robot's publishers as rmw_zenoh keys them: raw Zenoh, rmw_zenoh's attachment on each sample."""
+
+    TYPES = {"odom": "nav_msgs/msg/Odometry", "camera/image_raw": "sensor_msgs/msg/Image",
+             "camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+             "camera/camera_info": "sensor_msgs/msg/CameraInfo",
+             "/initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+
+    def __init__(self, session):
+        self.publishers = {topic: session.declare_publisher(ros2.topic_key(ros2.qualify(NAMESPACE, topic), type_name,
+                                                                           domain=DOMAIN))
+                           for topic, type_name in self.TYPES.items()}
+        self.sequence = {topic: 0 for topic in self.TYPES}
+
+    def put(self, topic, message):
+        self.sequence[topic] += 1
+        gid = topic.encode().ljust(16, b"#")[:16]
+        attachment = ros2.encode_attachment(ros2.Attachment(self.sequence[topic], time.time_ns(), gid))
+        self.publishers[topic].put(ros2.serialize(message, self.TYPES[topic]), attachment=attachment)
+
+    def close(self):
+        for publisher in self.publishers.values():
+            publisher.undeclare()
+
+
+def agent_tokens(session):
+    """The parsed liveliness tokens of the graph, those of the agent's node."""
+    tokens = [ros2.parse_token(str(reply.ok.key_expr))
+              for reply in session.liveliness().get("@ros2_lv/**", timeout=2.0) if reply.ok]
+    return [t for t in tokens if t["node_name"] == "vgm_localization" and t["namespace"] == NAMESPACE]
+
+
+def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
+    from sim_fleet import map_camera
+
+    endpoint, fleet = service
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    agent = subprocess.Popen(VGM + ["-c", "test-small", "agent", "--source", "ros2", "--namespace", NAMESPACE,
+                                    "--domain", str(DOMAIN), "--map", str(small_floor.path), "--seconds", str(AGENT_S),
+                                    "--connect", endpoint, "--fleet", fleet, "--log", str(tmp_path / "robot_7.mcap"),
+                                    "--json"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    camera, sim = map_camera(small_floor)  # while the agent starts
+    frames = sim.render(walk(np.arange(int(WALK_S * FPS)) / FPS), seed=5)
+    session = net.open_session(connect=(endpoint,))
+    poses, transforms = [], []
+    listener = ros2.Ros2Node(session, "test_listener")
+    listener.subscribe(f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                       lambda message, attachment: poses.append((message, attachment)))
+    listener.subscribe("/tf", "tf2_msgs/msg/TFMessage", lambda message, attachment: transforms.append(message))
+    robot = Robot(session)
+    try:
+        # The agent joins the ROS graph: its node, publishers and subscriptions as rmw_zenoh's tokens.
+        deadline = time.monotonic() + 60
+        while len(tokens := agent_tokens(session)) < 8 and agent.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(tokens) == 8, (tokens, agent.poll())
+        (node,) = [t for t in tokens if t["kind"] == "NN"]
+        assert node["domain"] == DOMAIN and all(t["zid"] == node["zid"] and t["node_id"] == node["node_id"]
+                                                for t in tokens)
+        endpoints = {(t["kind"], t["topic"], t["type_name"]) for t in tokens if t["kind"] != "NN"}
+        assert endpoints == {
+            ("MS", f"{NAMESPACE}/odom", "nav_msgs/msg/Odometry"),
+            ("MS", f"{NAMESPACE}/camera/image_raw", "sensor_msgs/msg/Image"),
+            ("MS", f"{NAMESPACE}/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
+            ("MS", f"{NAMESPACE}/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
+            ("MS", "/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+            ("MP", f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+            ("MP", "/tf", "tf2_msgs/msg/TFMessage")}, endpoints
+
+        # A rough /initialpose (as RViz sends it, again until the agent answers: discovery takes a moment).
+        hint = START + HINT_OFFSET
+        deadline = time.monotonic() + 20
+        while not poses and time.monotonic() < deadline:
+            robot.put("/initialpose", ros2.pose_with_covariance(time.time_ns(), x=hint[0], y=hint[1], yaw=hint[2],
+                                                                covariance_xy_yaw=np.diag([0.25, 0.25, 0.07])))
+            time.sleep(0.5)
+        assert poses, "no amcl_pose after the initial pose"
+        first = ros2.pose_of(poses[0][0])[1]
+        assert np.allclose(first, hint, atol=0.05), first  # the filter restarted at the hint
+        # Two frames before any CameraInfo: dropped and counted.
+        for frame in frames[:2]:
+            robot.put("camera/image_raw", ros2.image_mono8(time.time_ns(), "camera", frame))
+        time.sleep(0.5)
+
+        # The walk: 50 Hz odometry, 2 fps frames (raw and JPEG in turn) each with its CameraInfo.
+        t0 = time.time_ns()
+        rng, ticks, shown = np.random.default_rng(0), 0, 0
+        while (elapsed := (time.time_ns() - t0) / 1e9) < WALK_S and agent.poll() is None:
+            if shown < len(frames) and elapsed >= shown / FPS:
+                stamp = t0 + int(shown / FPS * 1e9)
+                robot.put("camera/camera_info", ros2.camera_info(stamp, "camera", camera.width, camera.height,
+                                                                 camera.matrix, camera.distortion))
+                if shown % 2 == 0:
+                    robot.put("camera/image_raw", ros2.image_mono8(stamp, "camera", frames[shown]))
+                else:
+                    jpeg = cv2.imencode(".jpg", frames[shown])[1].tobytes()
+                    robot.put("camera/image_raw/compressed", ros2.compressed_image(stamp, "camera", jpeg))
+                shown += 1
+            now = time.time_ns()
+            yaw = walk((now - t0) / 1e9)[2]
+            c, s = math.cos(yaw), math.sin(yaw)
+            twist = np.array([c * VELOCITY[0] + s * VELOCITY[1], -s * VELOCITY[0] + c * VELOCITY[1],
+                              VELOCITY[2]]) + rng.normal(0, 0.02, 3)
+            x, y, yaw_odom = odom_pose((now - t0) / 1e9)
+            robot.put("odom", ros2.odometry(now, x=x, y=y, yaw=yaw_odom, vx=twist[0], vy=twist[1], omega=twist[2]))
+            ticks += 1
+            time.sleep(max(0.0, t0 / 1e9 + ticks / ODOM_HZ - time.time_ns() / 1e9))
+        out, err = agent.communicate(timeout=AGENT_S + 30)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.communicate()
+        robot.close()
+        listener.close()
+        session.close()
+    assert agent.returncode == 0, err
+    (summary,) = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+
+    # Measured (64 x 48 frames, 0.8 m grid, 2 busy cores): 20 frames, 500 odometry, 10 requests all ok,
+    # 10 fixes taken; every frame but the two before the CameraInfo reached it; nothing drove the robot
+    # (Nav2 would).
+    assert summary["source"] == "ros2" and summary["robot_id"] == "robot_7", summary
+    assert summary["bad_reasons"] == {"no camera_info yet": 2}, (summary["bad_reasons"], err[-3000:])
+    assert summary["frames"] >= FPS * WALK_S - 2 and summary["odometry"] >= 0.8 * ODOM_HZ * WALK_S, summary
+    assert summary["commands"] == 0 and summary["requests"] >= WALK_S - 2, summary
+    assert summary["replies"].get("ok", 0) >= WALK_S - 3 and summary["fixes_accepted"] >= 3, summary
+
+    # amcl_pose: in map, the fused pose against the truth with test_sources' bounds (median 0.45 m,
+    # max 1.2 m; measured 0.13-0.15 m and 0.49-0.51 m, the largest at the start: the hint is 0.36 m
+    # off); a 6 x 6 row-major covariance with the EKF's x, y, yaw at rows/columns 0, 1, 5.
+    walked = []
+    for message, attachment in poses:
+        time_ns, pose, covariance = ros2.pose_of(message)
+        full = np.asarray(message.pose.covariance).reshape(6, 6)
+        assert message.header.frame_id == "map" and attachment is not None
+        assert np.all(np.diag(covariance) > 0) and np.allclose(full, full.T), full
+        np.testing.assert_array_equal(full[np.ix_((0, 1, 5), (0, 1, 5))], covariance)
+        t = (time_ns - t0) / 1e9
+        if 0.0 <= t <= WALK_S:
+            walked.append((time_ns, t, pose))
+    assert len(walked) >= 8 * WALK_S, len(walked)  # 10 Hz
+    errors = np.array([np.hypot(*(np.asarray(pose[:2]) - walk(t)[:2])) for _, t, pose in walked])
+    assert np.median(errors) < 0.45 and errors.max() < 1.2, (np.median(errors), errors.max())
+
+    # /tf: map -> odom, stamped 0.1 s ahead of the pose it came with; with the odometry's pose it gives
+    # that pose (REP-105), up to the odometry's age (measured <= 5 mm; bound 0.1 m); the odom frame's
+    # origin is where the walk began (measured median 0.13-0.14 m off).
+    by_stamp = {}
+    for message in transforms:
+        ((parent, child, x, y, yaw),) = ros2.transform_of(message)
+        assert (parent, child) == ("map", "odom")
+        by_stamp[ros2.time_ns_of(message.transforms[0].header.stamp)] = np.array([x, y, yaw])
+    origins = []
+    for time_ns, t, pose in walked:
+        if (map_odom := by_stamp.get(time_ns + TOLERANCE_NS)) is None:
+            continue  # none before the first odometry: REP-105's map -> odom needs its odom -> base_link
+        fused = compose(map_odom, odom_pose(t))
+        assert np.hypot(*(fused[:2] - pose[:2])) < 0.1 and angle(fused[2] - pose[2]) < 0.05, (fused, pose)
+        origins.append(map_odom)
+    assert len(origins) >= len(walked) - 3, (len(origins), len(walked))
+    drift = np.linalg.norm(np.array(origins)[:, :2] - START[:2], axis=1)
+    assert np.median(drift) < 0.45, np.median(drift)
+
+
+def test_bad_ros2_inputs_are_dropped_and_counted(small_floor):
+    """Junk on a topic, a frame before its CameraInfo, an unsupported camera, a frame of another aspect
+    ratio, a hint in the wrong frame: each dropped with its reason; the good messages come through."""
+    from robot_agent import Ros2Source
+    from zenoh_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE)
+    robot = Robot(here)
+    try:
+        time.sleep(0.5)
+        matrix = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+        image = np.full((48, 64), 128, np.uint8)
+        events = []
+
+        def put(topic, message):  # one at a time: the image queue keeps the latest 4 between two polls
+            if isinstance(message, bytes):
+                robot.publishers[topic].put(message)
+            else:
+                robot.put(topic, message)
+            time.sleep(0.05)
+            events.extend(source.poll())
+        put("camera/image_raw", ros2.image_mono8(1, "camera", image))  # no CameraInfo yet
+        put("odom", b"not CDR at all")
+        info = ros2.camera_info(2, "camera", 64, 48, matrix, np.zeros(5))
+        info.distortion_model = "equidistant"
+        put("camera/camera_info", info)
+        put("camera/camera_info", ros2.camera_info(3, "camera", 64, 48, matrix, np.zeros(5)))
+        put("camera/image_raw", ros2.image_mono8(4, "camera", np.zeros((48, 50), np.uint8)))  # 25:24, not 4:3
+        put("/initialpose", ros2.pose_with_covariance(5, frame_id="odom", x=1.0, y=2.0, yaw=0.0,
+                                                      covariance_xy_yaw=np.eye(3)))
+        put("camera/image_raw", ros2.image_mono8(6, "camera", image))
+        put("odom", ros2.odometry(7, x=1.0, y=0.0, yaw=0.0, vx=0.1, vy=0.0, omega=0.0))
+        put("/initialpose", ros2.pose_with_covariance(8, x=1.0, y=2.0, yaw=0.5, covariance_xy_yaw=np.eye(3)))
+        deadline = time.monotonic() + 5
+        while len(events) < 4 and time.monotonic() < deadline:
+            events += source.poll()
+            time.sleep(0.05)
+        assert [e.kind for e in events] == ["camera", "frame", "odom", "initial_pose"], events
+        assert events[0].value.width == 64 and np.allclose(events[0].value.matrix, matrix)
+        assert events[1].time_ns == 6 and events[1].value.shape == (48, 64) and events[2].time_ns == 7
+        pose, covariance = events[3].value
+        assert pose == (1.0, 2.0, 0.5) and covariance.shape == (3, 3)
+        assert set(source.stats.reasons) == {"no camera_info yet", "malformed ros2 sample", "bad camera_info",
+                                             "frame size", "initial pose in frame 'odom', not 'map'"}, source.stats
+        assert source.stats.bad_messages == 5 and source.stats.frames == 1 and source.stats.odometry == 1
+        # map -> odom will be composed with the latest Odometry's pose.
+        assert source.link.odom_pose == (1.0, 0.0, 0.0)
+    finally:
+        source.close()
+        robot.close()
+        there.close()
+        here.close()
+    # The command line: a clear message, exit status 2, no traceback.
+    for args, message in ((["--source", "zenoh", "--namespace", NAMESPACE], "--namespace is for --source ros2"),
+                          (["--source", "ros2", "--namespace", "/robot-7"], "namespace")):
+        run = subprocess.run(VGM + ["agent", "--map", str(small_floor.path), "--seconds", "1", "--connect",
+                                    f"tcp/127.0.0.1:{free_port()}", *args],
+                             capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr, run.stderr
