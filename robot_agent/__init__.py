@@ -37,7 +37,7 @@ _EXPORTS = {
     "EkfDiagnostics": "_ekf",
     "allowed_speed": "_ekf",
     "replay": "_play",
-    "run_agents": "_sources",
+    "run_agents": "_live",
     "Ros2Source": "_sources",
     "Ros2Link": "_ros2",
     "map_to_odom": "_ros2",

@@ -17,6 +17,11 @@ The log holds everything that changes the EKF, in the order it happened: odometr
 as they were applied, and ``/vgm/filter`` events (the filter's starts with their pose and spread,
 predictions without odometry, frames too bare to ask about), with the run's configuration in the
 log's metadata, so ``vgm play`` (:mod:`._play`) runs the same filter to the same poses.
+
+With ``ros2_namespace`` the log also carries ROS 2 channels (CDR, ``ros2msg`` schemas) in that
+namespace: ``amcl_pose`` beside each fused pose and ``camera/image_raw/compressed`` beside each
+logged frame, at the same log times, so Foxglove shows them and ``vgm ros2-bag`` copies them to a
+bag for ``ros2 bag`` and rosbags (which refuse a file that mixes JSON and CDR channels).
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ log = logging.getLogger(__name__)
 INITIAL_POSE_STD = (0.2, 0.2, 0.1)  # m, m, rad: the spread of a known start
 NARROWED_DEADLINE_S = 2.0  # a request's deadline on the wall clock (the service answers deadline_exceeded)
 GLOBAL_DEADLINE_S = 8.0
+ROS2_POSE_TOPIC, ROS2_POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # as the ros2 source's
+ROS2_IMAGE_TOPIC, ROS2_IMAGE_TYPE = "camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage"
 
 
 @dataclass
@@ -74,6 +81,17 @@ def take_fix(ekf: DelayedEkf, config: EkfConfig, *, pose, p_right: float | None,
     return ekf.update_pose(pose, capture_time_ns / 1e9, covariance=covariance)
 
 
+def ros2_log_topics(namespace: str) -> tuple[str, str]:
+    """The fully qualified pose and image topics of a log's ROS 2 channels in ``namespace``.
+
+    Raises:
+        ValueError: ``namespace`` is not a ROS 2 namespace.
+    """
+    from fleet import ros2
+
+    return ros2.qualify(namespace, ROS2_POSE_TOPIC), ros2.qualify(namespace, ROS2_IMAGE_TOPIC)
+
+
 class RobotAgent:
     """One robot.
 
@@ -89,14 +107,21 @@ class RobotAgent:
         time_s: the owner's time now.
         epoch_ns: the Unix ns of the owner's time 0 (log times are counted from it); default: now
             minus ``time_s``.
+        ros2_namespace: with a log, also write its ROS 2 channels in this namespace (``/robot_7``):
+            ``<ns>/amcl_pose`` and ``<ns>/camera/image_raw/compressed`` (see the module doc); None: none.
+
+    Raises:
+        ValueError: ``ros2_namespace`` is not a ROS 2 namespace.
     """
 
     def __init__(self, config: Config, db: MapDatabase, camera: Camera, send, *, robot_id: str,
                  initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0,
-                 epoch_ns: int | None = None):
+                 epoch_ns: int | None = None, ros2_namespace: str | None = None):
         self.config, self.db, self.camera, self.send = config, db, camera, send
         self.robot_id = robot_id
         self.log = log_writer
+        # (pose topic, image topic) of the log's ROS 2 channels, or None; fleet.ros2 (rosbags) loads only then.
+        self.ros2_topics = None if ros2_namespace is None else ros2_log_topics(ros2_namespace)
         self.epoch_ns = time.time_ns() - int(round(time_s * 1e9)) if epoch_ns is None else int(epoch_ns)
         self.initial_pose = None if initial_pose is None else tuple(float(v) for v in initial_pose)
         self._logging = False  # the metadata and the first filter start wait for the first message (set_epoch)
@@ -134,7 +159,7 @@ class RobotAgent:
 
     def set_epoch(self, epoch_ns: int) -> None:
         """The Unix ns of the owner's time 0, when the owner's run begins after the agent was made
-        (:func:`._sources.run_live`); only before the agent has logged anything."""
+        (:func:`._live.run_live`); only before the agent has logged anything."""
         if self._logging:
             raise ValueError(f"{self.robot_id}: the epoch can only be set before the agent logs anything")
         self.epoch_ns = int(epoch_ns)
@@ -234,6 +259,10 @@ class RobotAgent:
             t = self.epoch_ns + t_ns
             self._write("/camera/image", t, {"timestamp": logs.stamp(t), "frame_id": "camera",
                                                  "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
+            if self.ros2_topics:
+                from fleet import ros2
+
+                self.log.write_ros2(self.ros2_topics[1], ROS2_IMAGE_TYPE, t, ros2.compressed_image(t, "camera", jpeg))
         if not self.searching:
             self._request(query, t_ns, self.ekf.search_window(), ("track",))
         elif self.places.needs_global(time_s):
@@ -330,7 +359,12 @@ class RobotAgent:
                                            "accepted": d.accepted,
                                            "rejected": d.rejected_gate + d.rejected_too_old + d.rejected_unsure,
                                            "lost": bool(self.ekf.lost)})
-        if truth is not None:
+        if self.ros2_topics:
+            from fleet import ros2
+
+            self.log.write_ros2(self.ros2_topics[0], ROS2_POSE_TYPE, t, ros2.pose_with_covariance(
+                t, frame_id="map", x=x, y=y, yaw=yaw, covariance_xy_yaw=self.ekf.pose_covariance))
+        if truth is not None:  # the simulator's truth has no ROS 2 counterpart: JSON only
             self._write("/truth/pose", t, logs.pose_in_frame(t, *truth))
 
     # --- replies ---------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The robot agent's commands: ``vgm play``; and the Rerun options of every command that draws robots."""
+"""The robot agent's commands: ``vgm play``, ``vgm ros2-bag``; the Rerun options of every command that draws robots."""
 
 from __future__ import annotations
 
@@ -75,6 +75,38 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+def ros2_namespace_of(robot_id: str) -> str:
+    """A robot's default ROS 2 namespace (``robot-0`` -> ``/robot_0``), as ``vgm agent --source ros2`` names it."""
+    from robot_agent._ros2 import namespace_of
+
+    return namespace_of(robot_id)
+
+
+def cmd_ros2_bag(args: argparse.Namespace) -> int:
+    import os
+
+    from fleet.ros2 import export_ros2_bag
+
+    if not args.log.is_file():
+        raise FileNotFoundError(f"no MCAP log at {args.log}")
+    if args.out.resolve() == args.log.resolve():
+        raise ValueError(f"the ROS 2 bag must be another file than the log {args.log}")
+    # Written beside the bag first: a log without ROS 2 channels (or a failure) leaves no file behind.
+    partial = args.out.with_name(args.out.name + ".partial")
+    try:
+        counts = export_ros2_bag(args.log, partial)
+        if not counts:
+            raise ValueError(f"{args.log} has no ROS 2 channels (they are written by vgm agent --source ros2 "
+                             "or --ros2-log)")
+        os.replace(partial, args.out)
+    finally:
+        partial.unlink(missing_ok=True)
+    print(f"{args.out}: a ROS 2 bag of {sum(counts.values())} messages from {args.log}")
+    for topic, count in sorted(counts.items()):
+        print(f"  {topic}  {count}")
+    return 0
+
+
 def add_commands(commands: argparse._SubParsersAction) -> None:
     play = add_command(commands, "play", cmd_play, help="replay a robot's MCAP log through the EKF",
                        description="Replay a log's odometry and replies in their logged order; gives the logged "
@@ -89,3 +121,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     play.add_argument("--relocalize", action="store_true",
                       help="send the recorded requests to a live scheduler again and use its replies")
     cli.fleet_options(play)
+
+    bag = add_command(commands, "ros2-bag", cmd_ros2_bag, help="write a log's ROS 2 channels as a ROS 2 bag",
+                      description="Copy the ROS 2 channels of an agent's MCAP log (vgm agent --source ros2 or "
+                                  "--ros2-log) to an MCAP file of their own, which ros2 bag and rosbags read (they "
+                                  "refuse a file that also holds JSON channels); prints the topics and their counts.")
+    bag.add_argument("log", type=Path, help="MCAP log written by vgm agent")
+    bag.add_argument("--out", type=Path, required=True, metavar="BAG.mcap", help="the ROS 2 bag to write")

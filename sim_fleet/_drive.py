@@ -52,7 +52,8 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     for spec, writer in zip(robots, writers):
         robot_client = LocalizationClient(spec.robot_id, fleet=fleet, session=client.session)
         agent = RobotAgent(config, db, camera, robot_client.localize_async, robot_id=spec.robot_id,
-                           initial_pose=spec.start if spec.known_start else None, log_writer=writer)
+                           initial_pose=spec.start if spec.known_start else None, log_writer=writer,
+                           ros2_namespace=spec.ros2_namespace)
         agent.set_goals(spec.goals)
         agents.append(agent)
     bodies = Bodies(db.occupancy, [r.start for r in robots])
@@ -104,9 +105,9 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
 
 def run(config: Config, map_dir: Path, *, robot_id: str, start, goals, seconds: float, connect, fleet: str,
         log_path: Path | None, device: str = "cpu", known_start: bool = True, odometry_noise: float = 0.02,
-        seed: int = 0) -> dict:
-    """One simulated robot (``vgm agent --source sim``)."""
-    spec = RobotSpec(robot_id, tuple(start), list(goals), log_path, known_start)
+        seed: int = 0, ros2_namespace: str | None = None) -> dict:
+    """One simulated robot (``vgm agent --source sim``); ``ros2_namespace``: its log's ROS 2 channels."""
+    spec = RobotSpec(robot_id, tuple(start), list(goals), log_path, known_start, ros2_namespace)
     (summary,) = simulate(config, map_dir, [spec], seconds=seconds, connect=connect, fleet=fleet, device=device,
                           odometry_noise=odometry_noise, seed=seed)
     return summary

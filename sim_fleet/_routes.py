@@ -18,6 +18,7 @@ class RobotSpec:
     goals: list[tuple[float, float]] = field(default_factory=list)
     log_path: Path | None = None
     known_start: bool = True  # False: the agent is not told its start and localizes globally first
+    ros2_namespace: str | None = None  # its log also carries ROS 2 channels in this namespace
 
 
 def routes(db, count: int, *, goals: int = 3, seed: int = 0) -> list[RobotSpec]:

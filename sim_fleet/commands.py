@@ -17,7 +17,7 @@ from pathlib import Path
 from fleet import cli
 from fleet.cli import add_command
 from fleet.config import Config
-from robot_agent.commands import recording, rerun_options
+from robot_agent.commands import recording, rerun_options, ros2_namespace_of
 
 log = logging.getLogger("vgm")
 
@@ -140,6 +140,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     if args.namespace and args.source != "ros2":
         raise ValueError("--namespace is for --source ros2")
+    if args.ros2_log and args.source == "ros2":
+        raise ValueError("--ros2-log is for the other sources: the ros2 source's log has its ROS 2 channels anyway")
     # A ROS 2 robot given by its namespace alone is named after it (/robot_7: robot_7).
     named = (args.namespace or "").rstrip("/").rsplit("/", 1)[-1] or "robot-0"
     robot_ids = [f"robot-{i}" for i in range(args.robots)] if args.robots else (args.robot_id or [named])
@@ -150,20 +152,24 @@ def cmd_agent(args: argparse.Namespace) -> int:
             raise ValueError("--source sim drives one robot: one --robot-id and one --start X,Y,YAW")
         results = [run(config, map_dir(args), robot_id=robot_ids[0], start=args.start[0], goals=args.goal or [],
                        seconds=args.seconds, connect=connect, fleet=args.fleet, log_path=args.log,
-                       device=args.device, known_start=not args.global_start)]
+                       device=args.device, known_start=not args.global_start,
+                       ros2_namespace=ros2_namespace_of(robot_ids[0]) if args.ros2_log else None)]
     else:
         from robot_agent import run_agents
 
         if args.start and len(args.start) == 1 and len(robot_ids) > 1:
             raise ValueError(f"give one --start per robot ({len(robot_ids)}), or none to localize globally")
         log_paths = [args.log] if len(robot_ids) == 1 else [args.log.parent / f"{r}.mcap" for r in robot_ids]
-        ros2 = None
+        ros2 = None  # per robot: the ROS 2 options; each "namespace" is also that of the log's ROS 2 channels
         if args.source == "ros2":
             if args.namespace and len(robot_ids) > 1:
                 raise ValueError("--namespace names one robot's namespace: without it each is /<robot-id>")
-            ros2 = [{"namespace": args.namespace, "domain": args.domain, "image_topic": args.image_topic,
-                     "tf_topic": args.tf_topic, "initial_pose_topic": args.initialpose_topic,
-                     "map_frame": args.map_frame, "odom_frame": args.odom_frame} for _ in robot_ids]
+            ros2 = [{"namespace": args.namespace or ros2_namespace_of(r), "domain": args.domain,
+                     "image_topic": args.image_topic, "tf_topic": args.tf_topic,
+                     "initial_pose_topic": args.initialpose_topic, "map_frame": args.map_frame,
+                     "odom_frame": args.odom_frame} for r in robot_ids]
+        elif args.ros2_log:
+            ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
                              goals=args.goal or [], seconds=args.seconds, connect=connect, fleet=args.fleet,
                              zenoh_config=args.zenoh, log_paths=log_paths, camera_file=args.camera, video=args.video,
@@ -340,6 +346,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                        help="navigation goal (repeatable, visited in order)")
     agent.add_argument("--seconds", type=float, default=30.0, help="how long to run (default 30)")
     agent.add_argument("--log", type=Path, default=Path("out/agent/robot.mcap"), help="MCAP log to write")
+    agent.add_argument("--ros2-log", action="store_true",
+                       help="the log also carries ROS 2 channels in /<robot-id> (amcl_pose, "
+                            "camera/image_raw/compressed; the ros2 source's always does), for vgm ros2-bag")
     agent.add_argument("--device", default="cpu", help="Warp device of the simulated camera")
     agent.add_argument("--json", action="store_true", help="machine-readable summary")
     rerun_options(agent, "the log's name with .rrd, after the run")

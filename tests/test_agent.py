@@ -149,7 +149,7 @@ def test_an_ok_reply_without_p_right_is_refused_not_a_crash(small_map):
     """The wire format allows ``ok`` without ``p_right``; the agent cannot judge such a fix, first or not."""
     from fleet import wire
     from robot_agent._agent import RobotAgent
-    from robot_agent._sources import map_reference_camera
+    from robot_agent._live import map_reference_camera
 
     config = load_config("test-small")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
@@ -173,7 +173,7 @@ def test_fixes_are_taken_by_p_right_not_by_score(small_map):
     a robot without a pose takes no single fix as its start."""
     from fleet import wire
     from robot_agent._agent import RobotAgent
-    from robot_agent._sources import map_reference_camera
+    from robot_agent._live import map_reference_camera
 
     config = load_config("test-small")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
@@ -196,7 +196,7 @@ def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
     """Lost, it must not drive to its goal, but standing still before a bare wall it would never see
     anything to localize on: it searches, turning in place first."""
     from robot_agent._agent import RobotAgent
-    from robot_agent._sources import map_reference_camera
+    from robot_agent._live import map_reference_camera
     from sim_fleet._camera import map_camera
 
     config = load_config("test-small")

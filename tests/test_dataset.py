@@ -111,7 +111,7 @@ def test_a_camera_mounted_off_the_maps_height_is_refused(small_map, dataset, tmp
             assert (result.returncode == 2) == refused, result.stderr
             if refused:
                 assert "0.800 m above the floor" in result.stderr and "rendered for 0.750 m" in result.stderr
-    from robot_agent._sources import run_agents
+    from robot_agent._live import run_agents
 
     with pytest.raises(ValueError, match="rendered for 0.750 m"):
         run_agents(None, small_map, source="camera", robot_ids=["c"], seconds=1.0, connect=[],

@@ -15,7 +15,8 @@ import pytest
 from fleet import net, wire
 from fleet.config import load_config
 from robot_agent._query import Camera
-from robot_agent._sources import VideoSource, ZenohSource, map_reference_camera, run_live
+from robot_agent._live import map_reference_camera, run_live
+from robot_agent._sources import VideoSource, ZenohSource
 from zenoh_procs import REPO, VGM, free_port, one_worker_service
 
 FPS, SECONDS = 5.0, 10.0

@@ -1,0 +1,195 @@
+"""Agents in one process on the wall clock: :func:`run_live` runs :class:`RobotAgent` s with their
+sources (:mod:`._sources`) in one thread, and :func:`run_agents` is ``vgm agent --source
+zenoh|camera|ros2``: the agents of several robots on one Zenoh session.
+
+Time: :func:`run_live` hands each agent seconds since the run's epoch (and tells it the epoch,
+for its log's Unix times), so requests carry capture times on one clock with the odometry.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from fleet import net
+from fleet.panorama import intrinsics
+
+from ._query import Camera, check_mount_height, load_camera
+from ._ros2 import namespace_of, restart_at
+from ._sources import Ros2Source, Source, VideoSource, ZenohSource
+
+log = logging.getLogger(__name__)
+
+
+# --- the loop ------------------------------------------------------------------------------------
+
+
+def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading.Event | None = None,
+             odometry_timeout_s: float = 0.5, drain_s: float = 2.5, poll_s: float = 0.005) -> list[dict]:
+    """Runs ``pairs`` of ``(RobotAgent, Source)`` on the wall clock for ``seconds`` (or until
+    ``stop`` is set, or every source has finished); returns one summary per robot.
+
+    Each source's odometry and frames go to its agent as they come (the agent requests a fix
+    once a second); at ``control_hz`` each agent's command goes to its source's base, its pose
+    to the log and to Zenoh. Where no odometry came for ``odometry_timeout_s`` the loop steps
+    the EKF itself (prediction alone: the constant-velocity model between fixes). Events
+    stamped before the run began (queued while it set up) are dropped. When
+    every source has finished, replies still in flight get ``drain_s`` to land. All agent
+    calls happen on this thread.
+    """
+    pairs = list(pairs)
+    epoch_ns = time.time_ns()
+    for agent, source in pairs:
+        agent.set_epoch(epoch_ns)  # the agents' time 0 is the run's start: their logs' times are Unix ns from it
+        source.start(epoch_ns)
+    last_odometry = [-math.inf] * len(pairs)
+    errors: list[list[float]] = [[] for _ in pairs]
+    tracks: list[list[tuple[float, float, float, float]]] = [[] for _ in pairs]
+    control_dt = 1.0 / control_hz
+    next_control = 0.0
+    ended_at = None
+    while True:
+        t = (time.time_ns() - epoch_ns) / 1e9
+        if t >= seconds or (stop is not None and stop.is_set()):
+            break
+        if ended_at is None and all(source.finished for _, source in pairs):
+            ended_at = t
+        if ended_at is not None and (t - ended_at > drain_s or not any(a.in_flight for a, _ in pairs)):
+            break
+        for i, (agent, source) in enumerate(pairs):
+            for event in source.poll():
+                if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo)
+                    agent.camera = event.value
+                    continue
+                at = (event.time_ns - epoch_ns) / 1e9
+                if event.kind == "initial_pose":  # a pose hint (ROS 2 /initialpose) holds from when it came
+                    restart_at(agent, max(at, 0.0), *event.value)
+                elif event.time_ns < epoch_ns:
+                    continue  # queued before the run began (or a clock behind ours): not on the agent's time line
+                elif event.kind == "odom":
+                    agent.on_odometry(at, event.value)
+                    last_odometry[i] = t
+                else:
+                    agent.on_frame(at, event.value)
+        if t >= next_control:
+            next_control = max(next_control + control_dt, t)
+            now_ns = epoch_ns + int(t * 1e9)
+            for i, (agent, source) in enumerate(pairs):
+                if agent.ekf is not None and t - last_odometry[i] > odometry_timeout_s:
+                    agent.predict_to(t)  # fixes alone: the EKF's prediction carries the pose
+                velocity = agent.control(t)  # also applies the replies that came in
+                if source.has_base:
+                    source.command(now_ns, velocity)  # zeros while the robot has no pose
+                if agent.ekf is None:
+                    continue
+                agent.ekf.name = agent.robot_id
+                pose = agent.ekf.pose
+                source.publish_pose(now_ns, pose, agent.ekf.pose_covariance)
+                tracks[i].append((t, *map(float, pose)))
+                truth = source.truth if abs(now_ns - source.truth_time_ns) < 0.5e9 else None
+                agent.log_pose(t, truth)
+                if truth is not None:
+                    errors[i].append(math.hypot(*(pose[:2] - truth[:2])))
+        time.sleep(poll_s)
+    elapsed = (time.time_ns() - epoch_ns) / 1e9
+    return [_summary(agent, source, err, np.array(track).reshape(-1, 4), elapsed)
+            for (agent, source), err, track in zip(pairs, errors, tracks)]
+
+
+def _summary(agent, source: Source, errors: list[float], track: np.ndarray, seconds: float) -> dict:
+    s = source.stats
+    return {
+        **agent.summary(xy_errors_m=errors), "source": source.kind, "seconds": round(seconds, 3),
+        "frames": s.frames, "odometry": s.odometry, "commands": s.commands, "bad_messages": s.bad_messages,
+        "bad_reasons": dict(s.reasons), "dropped_frames": s.dropped_frames, "trajectory": track,
+    }
+
+
+# --- agents in one process -----------------------------------------------------------------------
+
+
+def map_reference_camera(db) -> Camera:
+    """The camera a map was built for (undistorted, level): the simulator's camera."""
+    meta = db.meta["camera"]
+    width, height = int(meta["width"]), int(meta["height"])
+    return Camera(width, height, intrinsics(width, height, math.radians(float(meta["hfov_deg"]))), np.zeros(5))
+
+
+def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=None, goals=(), seconds: float,
+               connect, fleet: str = net.DEFAULT_FLEET, zenoh_config: str | None = None,
+               log_paths=None, camera_file=None, video=None, zenoh_odometry: bool = False,
+               stop: threading.Event | None = None, ros2: list[dict] | None = None) -> list[dict]:
+    """``vgm agent --source zenoh|camera|ros2``: agents for ``robot_ids`` in this process, one Zenoh session.
+
+    Args:
+        source: ``zenoh`` (``vgm sim`` or a robot on the network), ``camera`` (``video``
+            through :class:`VideoSource`, one robot) or ``ros2`` (:class:`Ros2Source`).
+        starts: known start poses, one per robot, or None (each localizes globally first).
+        goals: navigation goals every robot visits in order (not with a camera without odometry).
+        camera_file: the camera.toml (required for ``camera``; for ``zenoh`` the map's camera by default).
+        zenoh_odometry: with ``camera``: odometry from ``vgm/<fleet>/robot/<id>/odom``.
+        ros2: per robot, a dict: with ``source="ros2"`` its :class:`._ros2.Ros2Link` options (default
+            namespace ``/<robot id>``); with the other sources, ``{"namespace": ...}`` writes the log's
+            ROS 2 channels in that namespace (``vgm agent --ros2-log``).
+    """
+    from fleet import logs
+    from fleet.client import LocalizationClient
+    from fleet.mapdb import open_map
+
+    from ._agent import RobotAgent
+
+    if source not in ("zenoh", "camera", "ros2"):
+        raise ValueError(f"unknown source {source!r}: zenoh, camera or ros2")
+    if ros2 is not None and len(ros2) != len(robot_ids):
+        raise ValueError(f"{len(ros2)} ROS 2 option sets for {len(robot_ids)} robots")
+    if source == "camera" and (camera_file is None or video is None):
+        raise ValueError("--source camera needs --camera CAMERA.toml and --video DEVICE|PATH|URL")
+    if source == "camera" and len(robot_ids) != 1:
+        raise ValueError("--source camera drives one robot (one video)")
+    if starts is not None and len(starts) != len(robot_ids):
+        raise ValueError(f"{len(starts)} start poses for {len(robot_ids)} robots")
+    db = open_map(map_dir)
+    camera = map_reference_camera(db)
+    if camera_file is not None:
+        camera, mount_height_m = load_camera(camera_file)
+        check_mount_height(mount_height_m, db, source=str(camera_file))
+    client = LocalizationClient(robot_ids[0], fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
+    pairs, writers = [], []
+    try:
+        for i, robot_id in enumerate(robot_ids):
+            if source == "zenoh":
+                src = ZenohSource(client.session, fleet, robot_id, camera)
+            elif source == "ros2":  # the camera comes from CameraInfo; `camera` stands in until it does
+                options = dict(ros2[i]) if ros2 else {}
+                options["namespace"] = options.get("namespace") or namespace_of(robot_id)
+                src = Ros2Source(client.session, robot_id, **options)
+            else:
+                src = VideoSource(video, camera, robot_id=robot_id, fleet=fleet,
+                                  session=client.session if zenoh_odometry else None)
+            if goals and not src.has_base:
+                log.warning("%s: a camera without odometry has no base to drive: goals ignored", robot_id)
+            writer = logs.LogWriter(log_paths[i]) if log_paths else None
+            writers.append(writer)
+            robot_client = LocalizationClient(robot_id, fleet=fleet, session=client.session,
+                                              directory=client.directory)
+            agent = RobotAgent(config, db, camera, robot_client.localize_async, robot_id=robot_id, log_writer=writer,
+                               initial_pose=None if starts is None else starts[i],
+                               ros2_namespace=ros2[i].get("namespace") if ros2 else None)
+            agent.set_goals(list(goals) if src.has_base else [])
+            pairs.append((agent, src))
+        summaries = run_live(pairs, seconds=seconds, stop=stop)
+    finally:
+        for _, src in pairs:
+            src.close()
+        time.sleep(0.1)  # replies still on Zenoh's threads land in queues nobody reads: harmless
+        client.close()
+        for writer in writers:
+            if writer:
+                writer.close()
+    for summary, path in zip(summaries, log_paths or [None] * len(summaries)):
+        summary["log"] = None if path is None else str(path)
+    return summaries
