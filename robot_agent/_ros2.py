@@ -143,6 +143,7 @@ class Ros2Link:
         self.map_frame, self.odom_frame = map_frame, odom_frame
         self.tolerance_ns = int(round(transform_tolerance_s * 1e9))
         self.camera: Camera | None = None  # from the latest good CameraInfo
+        self.camera_since_ns: int | None = None  # the stamp of the first: frames stamped before it have none
         self.odom_pose: tuple[float, float, float] | None = None  # odom -> base_link, the latest Odometry's
         self.odom_frame_seen = "odom"
         self.published = collections.Counter()
@@ -177,7 +178,11 @@ class Ros2Link:
         images = [*self._take("image"), *self._take("compressed")]
         for message in self._take("camera_info"):
             camera = self._read(ros2.camera_of, message, "camera_info")
-            if camera is not None and not same_camera(self.camera, Camera(*camera)):
+            if camera is None:
+                continue
+            stamp = ros2.time_ns_of(message.header.stamp)
+            self.camera_since_ns = stamp if self.camera_since_ns is None else min(self.camera_since_ns, stamp)
+            if not same_camera(self.camera, Camera(*camera)):
                 self.camera = Camera(*camera)
         events = []
         for message in self._take("odom"):

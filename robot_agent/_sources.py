@@ -393,33 +393,45 @@ class VideoSource(_ZenohOdometry, Source):
 
 class Ros2Source(Source):
     """A ROS 2 robot over rmw_zenoh through a :class:`._ros2.Ros2Link` (``options``: namespace, domain, frames).
-    Its camera comes from CameraInfo (frames before it are dropped, counted); its own stack drives it."""
+    Its camera comes from CameraInfo; its own stack drives it.
+
+    Frames stamped before the first CameraInfo are dropped and counted. Image and CameraInfo come on
+    two topics, so an image may arrive just before the CameraInfo of its stamp: a frame that comes
+    while no CameraInfo has is held (up to :data:`HOLD_S`) and judged by its stamp once one comes."""
 
     kind = "ros2"
+    HOLD_S = 1.0  # how long a frame waits for the first CameraInfo (wall clock)
 
     def __init__(self, session, robot_id: str, **options):
         super().__init__(robot_id)
         self.link = Ros2Link(session, on_bad=self.bad, **options)
         self.camera: Camera | None = None  # the one the agent was told of
+        self.held: collections.deque = collections.deque()  # (stamp ns, frame, when it came): no CameraInfo yet
 
     def poll(self) -> list[Event]:
-        events = []
+        events, now = [], time.monotonic()
         for kind, time_ns, value in self.link.drain():
             if kind == "frame":
-                if self.link.camera is None:
-                    self.bad("no camera_info yet: a frame without its calibration")
-                    continue
-                if self.link.camera is not self.camera:
-                    self.camera = self.link.camera
-                    events.append(Event("camera", time_ns, self.camera))
-                try:
-                    value = to_gray(value, self.camera, f"{self.link.namespace} image")
-                except ValueError as error:
-                    self.bad(f"frame size: {error}")
-                    continue
-                self.stats.frames += 1
-            self.stats.odometry += kind == "odom"
-            events.append(Event(kind, time_ns, value))
+                self.held.append((time_ns, value, now))
+            else:
+                self.stats.odometry += kind == "odom"
+                events.append(Event(kind, time_ns, value))
+        while self.held and (self.link.camera is not None or now - self.held[0][2] > self.HOLD_S or
+                             len(self.held) > 4):
+            time_ns, frame, _ = self.held.popleft()
+            if self.link.camera is None or time_ns < self.link.camera_since_ns:
+                self.bad("no camera_info yet: a frame without its calibration")
+                continue
+            if self.link.camera is not self.camera:
+                self.camera = self.link.camera
+                events.append(Event("camera", time_ns, self.camera))
+            try:
+                events.append(Event("frame", time_ns, to_gray(frame, self.camera, f"{self.link.namespace} image")))
+            except ValueError as error:
+                self.bad(f"frame size: {error}")
+                continue
+            self.stats.frames += 1
+        events.sort(key=lambda event: event.time_ns)  # held frames before newer odometry
         return events
 
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
