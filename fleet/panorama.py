@@ -40,6 +40,25 @@ def wrap_angle(angle):
     return float(wrapped) if wrapped.ndim == 0 else wrapped
 
 
+def compose_pose(a, b) -> np.ndarray:
+    """(3,) ``a * b`` of two planar poses ``(x, y, yaw)``: ``b``, given in ``a``'s frame, in ``a``'s parent's."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2])])
+
+
+def invert_pose(a) -> np.ndarray:
+    """(3,) the inverse of the planar pose ``a``: ``compose_pose(a, invert_pose(a))`` is the identity."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], wrap_angle(-a[2])])
+
+
+def relative_pose(a, b) -> np.ndarray:
+    """(3,) the planar pose ``b`` in the frame of ``a`` (both in one frame): ``invert_pose(a) * b``."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
+
+
 def reference_radius(width_px: int, hfov_rad: float) -> float:
     """R' of the reference camera (Eq. 4): ``w / (2 sin(phi / 2))`` pixels."""
     if not 0.0 < hfov_rad < math.pi:

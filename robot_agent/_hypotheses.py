@@ -26,7 +26,7 @@ import numpy as np
 
 from fleet.config import EkfConfig, RelocalizeConfig
 from fleet.mapdb import Occupancy
-from fleet.panorama import wrap_angle
+from fleet.panorama import compose_pose, relative_pose, wrap_angle
 from fleet.query import SearchWindow
 
 from ._ekf import fix_noise
@@ -36,13 +36,6 @@ EMPTY_WINDOW_LIKELIHOOD = 0.05  # no template near the place: the map says nobod
 MERGE_M, MERGE_RAD = 0.5, math.radians(20.0)  # a new place this near an old one is the same
 
 
-def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3,) pose ``b`` in the frame of pose ``a`` (both (3,) ``x, y, yaw`` in the world)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
-
-
 def moved_pose(pose: np.ndarray, twist, dt: float) -> np.ndarray:
     """(3,) ``pose`` after the body ``twist`` (vx, vy, omega) for ``dt`` (one Euler step, yaw wrapped)."""
     vx, vy, omega = (float(v) for v in twist)
@@ -50,12 +43,6 @@ def moved_pose(pose: np.ndarray, twist, dt: float) -> np.ndarray:
     moved = pose + np.array([vx * c - vy * s, vx * s + vy * c, omega]) * dt
     moved[2] = wrap_angle(moved[2])
     return moved
-
-
-def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """(3,) the pose ``d`` (in ``a``'s frame) in the world: the inverse of :func:`relative_pose`."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], wrap_angle(a[2] + d[2])])
 
 
 @dataclass

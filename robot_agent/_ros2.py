@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from fleet import ros2
+from fleet.panorama import compose_pose, invert_pose
 
 from ._query import Camera
 
@@ -56,25 +57,11 @@ def relative_sibling(topic: str, name: str) -> str:
     return f"{topic.rsplit('/', 1)[0]}/{name}" if "/" in topic.strip("/") else name
 
 
-# --- SE(2) ---------------------------------------------------------------------------------------
-
-
-def compose(a, b) -> tuple[float, float, float]:
-    """``a * b`` of two ``(x, y, yaw)`` transforms (``b`` expressed in ``a``'s frame)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.remainder(a[2] + b[2], math.tau))
-
-
-def inverse(a) -> tuple[float, float, float]:
-    """The inverse of an ``(x, y, yaw)`` transform."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (-(c * a[0] + s * a[1]), s * a[0] - c * a[1], math.remainder(-a[2], math.tau))
-
-
 def map_to_odom(map_base, odom_base) -> tuple[float, float, float]:
     """REP-105: the ``map -> odom`` transform that puts the odometry's ``odom -> base_link`` on the fused
     ``map -> base_link``."""
-    return compose(map_base, inverse(odom_base))
+    x, y, yaw = compose_pose(map_base, invert_pose(odom_base))
+    return float(x), float(y), float(yaw)
 
 
 # --- the pose hint -------------------------------------------------------------------------------

@@ -117,3 +117,17 @@ def test_cylinder_directions_are_unit_and_match_columns(cylinder):
     np.testing.assert_allclose(back[..., 0], rows, atol=1e-9)
     dc = np.abs(back[..., 1] - cols)
     assert np.minimum(dc, 1752 - dc).max() < 1e-9
+
+
+def test_planar_pose_algebra():
+    """compose, invert and relative agree with each other and with a rotation matrix's algebra."""
+    from fleet.panorama import compose_pose, invert_pose, relative_pose, wrap_angle
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        a, b = rng.uniform([-10, -10, -4], [10, 10, 4], (2, 3))
+        assert np.allclose(compose_pose(a, invert_pose(a)), 0.0, atol=1e-12)
+        assert np.allclose(relative_pose(a, compose_pose(a, b)), [b[0], b[1], wrap_angle(b[2])], atol=1e-9)
+        ca, sa = np.cos(a[2]), np.sin(a[2])
+        world = np.array([[ca, -sa], [sa, ca]]) @ b[:2] + a[:2]
+        assert np.allclose(compose_pose(a, b)[:2], world, atol=1e-12)
