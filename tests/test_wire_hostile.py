@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 from fleet import wire
 from fleet.query import EdgeQuery, SearchWindow
 from sim_fleet import _fuzz_mutations as fuzz
+from sim_fleet import _fuzz_contract as contract
 from sim_fleet._fuzz_contract import covariance_refused, lookup
 from sim_fleet._fuzz_json import (Pairs, Raw, at, dotted, dumps, is_number, json_type, outside_int64, removed, replaced,
                                   walk)
@@ -137,20 +138,15 @@ SPEC = {
              "pose.yaw": _ANGLE, "covariance": ("cov",), "covariance.*": ("cov",)},
 }
 # Fields that may be null (read as absent); fields that may be left out; fields that may not.
+# The request's and reply's contract is the fuzzer's (one description); the streams' is added here.
 NULLABLE = {
-    "request": {"camera", "window", "top_k", "yaw_offset_rad", "deadline_ns"},
-    "reply": {"reason", "robot_id", "map_id", "seq", "capture_time_ns", "pose", "score", "covariance", "ambiguity",
-              "p_right", "hypotheses", "worker_id", "timings_ms", "hypotheses.*.p_right"},
+    **contract.NULLABLE,
     "camera_frame": {"seq"}, "odometry": {"seq"}, "velocity_command": {"seq"}, "pose": {"seq", "covariance"},
 }
 REMOVABLE = {kind: NULLABLE[kind] | ({"arrays"} if kind not in WITH_ARRAYS else set()) for kind in KINDS}
 REMOVABLE["reply"] |= {"hypotheses.*", "timings_ms.*"}
 REQUIRED = {
-    "request": {"robot_id", "map_id", "seq", "capture_time_ns", "edge_fraction", "arrays", "arrays.rows",
-                "arrays.offsets", "arrays.*.dtype", "arrays.*.shape", "arrays.*.shape.*", "arrays.*.offset",
-                "window.*"},
-    "reply": {"status", "pose.*", "hypotheses.*.x", "hypotheses.*.y", "hypotheses.*.yaw", "hypotheses.*.score",
-              "covariance.*"},
+    **contract.REQUIRED,
     "camera_frame": {"robot_id", "time_ns", "encoding", "width", "height", "arrays", "arrays.image",
                      "arrays.*.dtype", "arrays.*.shape", "arrays.*.shape.*", "arrays.*.offset"},
     "odometry": {"robot_id", "time_ns", "twist", "twist.*"},
