@@ -3,6 +3,11 @@
 Producers (``robot_agent``) and consumers (``matcher_worker``) share these types: a
 :class:`fleet.wire.LocalizeRequest` carries one :class:`EdgeQuery` as it is (its ``query``), which
 the wire protocol writes as arrays and header fields.
+
+A query need not be one frame: :func:`stitch_queries` joins the frames of a turn in place, or of
+several cameras on one robot, into one query up to the full 360 degrees of the templates. The
+matcher scores any width alike (offsets wrap around the cylinder), so look-alike rooms that one
+70 degree frame cannot tell apart are told apart by the whole view.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet.panorama import TWO_PI
+from fleet.panorama import TWO_PI, wrap_angle
 
 # An edge pixel's orientation, which the matcher's default score matches channel by channel:
 # near-vertical in the image (door frames, wall corners: upright on a level camera), every other
@@ -58,6 +63,73 @@ class EdgeQuery:
     @property
     def size(self) -> int:
         return int(self.rows.shape[0])
+
+    def columns_covered(self, width: int) -> int:
+        """How many of the cylinder's ``width`` columns hold at least one of its edges."""
+        return int(np.unique(np.mod(self.offsets.astype(np.int64), width)).size)
+
+
+def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, reference: int = -1,
+                   min_edge_fraction: float = 0.0) -> EdgeQuery:
+    """Frames of one place (a turn in place, several cameras, or both) -> one wider query.
+
+    Each frame's edges move along the cylinder by the yaw between its camera and the reference
+    frame's camera: ``(body_yaws_rad[j] + queries[j].yaw_offset_rad) - (the same of the reference)``,
+    ``-delta W / (2 pi)`` columns (columns grow clockwise), rounded, and wrap into ``[-W/2, W/2)``.
+    Where several frames put an edge on one cylinder pixel (overlapping views, a turn past 360
+    degrees) it counts once, with the orientation of the first frame that saw it. The result
+    reads like the reference frame's query: the matcher's yaw is the body's at the reference frame.
+
+    Args:
+        queries: each frame's query (``yaw_offset_rad``: its camera's mount on the body).
+        body_yaws_rad: (F,) the body's yaw at each frame's capture, in any one frame (odometry's).
+        width: the map's panorama width ``W``.
+        reference: the frame whose pose the stitched query asks for (default the last, the newest).
+        min_edge_fraction: a frame below it adds nothing (the edge rule, frame by frame).
+
+    Returns:
+        An :class:`EdgeQuery` with offsets relative to the reference camera's axis, its
+        ``yaw_offset_rad``, ``edge_fraction`` the mean of the frames that count, and an
+        orientation when every counted frame has one.
+
+    Raises:
+        ValueError: no frames, ``body_yaws_rad`` of another length, or no frame passes the edge rule.
+    """
+    yaws = np.asarray(body_yaws_rad, np.float64).reshape(-1)
+    if not queries or len(yaws) != len(queries):
+        raise ValueError(f"stitching needs one body yaw per frame, got {len(queries)} frames and {len(yaws)} yaws")
+    if not np.all(np.isfinite(yaws)):
+        raise ValueError(f"body yaws must be finite, got {yaws.tolist()}")
+    if width < 1:
+        raise ValueError(f"width must be positive, got {width}")
+    base = queries[reference]
+    base_yaw = float(yaws[reference]) + base.yaw_offset_rad
+    counted = [j for j, q in enumerate(queries) if q.edge_fraction >= min_edge_fraction]
+    if not counted:
+        raise ValueError(f"no frame has {min_edge_fraction * 100:.2f} % edge pixels or more")
+    # The reference frame first: its edges keep their exact offsets and orientations.
+    ref = reference % len(queries)
+    order = ([ref] if ref in counted else []) + [j for j in counted if j != ref]
+    rows, offsets, orientation = [], [], []
+    oriented = all(queries[j].orientation is not None for j in order)
+    for j in order:
+        q = queries[j]
+        delta = wrap_angle(float(yaws[j]) + q.yaw_offset_rad - base_yaw)
+        shift = int(round(-delta * width / TWO_PI))
+        rows.append(q.rows.astype(np.int64))
+        offsets.append(np.mod(q.offsets.astype(np.int64) + shift + width // 2, width) - width // 2)
+        if oriented:
+            orientation.append(q.orientation)
+    rows, offsets = np.concatenate(rows), np.concatenate(offsets)
+    _, first = np.unique(rows * (2 * width) + (offsets + width), return_index=True)
+    first.sort()  # np.unique keeps the first occurrence of each pixel: the reference frame's, then in order
+    return EdgeQuery(
+        rows=rows[first].astype(np.int16),
+        offsets=offsets[first].astype(np.int16),
+        edge_fraction=float(np.mean([queries[j].edge_fraction for j in order])),
+        yaw_offset_rad=base.yaw_offset_rad,
+        orientation=np.concatenate(orientation)[first].astype(np.uint8) if oriented else None,
+    )
 
 
 @dataclass(frozen=True)
