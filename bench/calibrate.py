@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 from fleet.mapdb import open_map  # noqa: E402
 from fleet.panorama import wrap_angle  # noqa: E402
 from fleet.query import SearchWindow  # noqa: E402
-from matcher_worker import FEATURES, Matcher, fit_confidence, right_radius_m  # noqa: E402
+from matcher_worker import FEATURES, Matcher, fit_confidence, right_radius_m, roc_auc as auc  # noqa: E402
 from robot_agent import TooFewEdges, edge_query  # noqa: E402
 from sim_fleet import Clutter, map_camera, sample_poses  # noqa: E402
 
@@ -90,21 +90,6 @@ def collect(db, matcher: Matcher, preset: str, *, frames: int, seed: int, device
                              "right": bool(xy_error <= radius and yaw_error <= math.radians(5.0)),
                              "xy_error_m": xy_error, "yaw_error_rad": yaw_error, **result.features})
     return rows
-
-
-def auc(p: np.ndarray, right: np.ndarray) -> float:
-    """ROC AUC: the chance that a right fix has a higher p than a wrong one (ties count half)."""
-    pos, neg = p[right], p[~right]
-    if not len(pos) or not len(neg):
-        return float("nan")
-    order = np.argsort(np.concatenate([pos, neg]), kind="stable")
-    ranks = np.empty(len(order))
-    ranks[order] = np.arange(1, len(order) + 1)
-    values = np.concatenate([pos, neg])
-    for v in np.unique(values):  # average ranks of ties
-        tied = values == v
-        ranks[tied] = ranks[tied].mean()
-    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
 def reliability(p: np.ndarray, right: np.ndarray, bins: int = 10) -> list[dict]:

@@ -18,6 +18,7 @@ import argparse
 import importlib
 import importlib.metadata
 import logging
+import math
 import sys
 import tomllib
 from collections.abc import Callable
@@ -190,6 +191,35 @@ def window_size(text: str) -> tuple[float, float]:
 def window(text: str) -> tuple[float, float, float, float, float]:
     """``X,Y,YAW,M_D,M_THETA``: a search window around a given pose."""
     return _floats(text, 5, "X,Y,YAW,M_D,M_THETA")
+
+
+MAX_RIG_CAMERAS = 16
+
+
+def rig(text: str) -> list[float]:
+    """``N`` (N cameras evenly around the body, the first looking ahead) or ``YAW,YAW,...`` (each
+    camera's mount yaw in degrees, counter-clockwise from the body's +x) -> the mount yaws in degrees."""
+    try:
+        if "," not in text:
+            count = int(text)
+            if not 1 <= count <= MAX_RIG_CAMERAS:
+                raise argparse.ArgumentTypeError(f"a rig has 1 to {MAX_RIG_CAMERAS} cameras, got {count}")
+            return [360.0 * k / count for k in range(count)]
+        yaws = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N cameras or YAW,YAW,... in degrees, got {text!r}") from None
+    if not 1 <= len(yaws) <= MAX_RIG_CAMERAS or not all(math.isfinite(v) and abs(v) <= 360 for v in yaws):
+        raise argparse.ArgumentTypeError(f"expected 1 to {MAX_RIG_CAMERAS} finite mount yaws within 360 degrees, "
+                                         f"got {text!r}")
+    return yaws
+
+
+def people_carts(text: str) -> tuple[int, int]:
+    """``PEOPLE,CARTS``: simulated clutter walking the floor (whole numbers, 0 or more)."""
+    values = _floats(text, 2, "PEOPLE,CARTS")
+    if any(v < 0 or v != int(v) or v > 1000 for v in values):
+        raise argparse.ArgumentTypeError(f"expected two whole numbers 0..1000 (PEOPLE,CARTS), got {text!r}")
+    return int(values[0]), int(values[1])
 
 
 def positive_int(text: str) -> int:

@@ -18,11 +18,11 @@ Public API::
     Worker(WorkerConfig("w0", [Path("maps/...")], device="cuda:0")).start()   # vgm worker
 """
 
-from ._confidence import FEATURES, ConfidenceModel, fit_confidence, load_confidence, right_radius_m
+from ._confidence import FEATURES, ConfidenceModel, fit_confidence, load_confidence, right_radius_m, roc_auc
 from ._kernels import score_reference
 from ._matcher import SCORES, Hypothesis, Matcher, MatchResult
 from ._store import orientation_channels
 from ._worker import Worker, WorkerConfig
 
 __all__ = ["FEATURES", "SCORES", "ConfidenceModel", "Hypothesis", "MatchResult", "Matcher", "Worker", "WorkerConfig",
-           "fit_confidence", "load_confidence", "orientation_channels", "right_radius_m", "score_reference"]
+           "fit_confidence", "load_confidence", "orientation_channels", "right_radius_m", "roc_auc", "score_reference"]

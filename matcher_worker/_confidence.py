@@ -36,6 +36,23 @@ RIGHT_YAW_DEG = 5.0
 RIGHT_MIN_XY_M = 0.5
 
 
+def roc_auc(p: np.ndarray, right: np.ndarray) -> float:
+    """ROC AUC of (N,) ``p`` for (N,) bool ``right``: the chance that a right fix has a higher ``p``
+    than a wrong one (ties count half); NaN without both kinds."""
+    p, right = np.asarray(p, np.float64), np.asarray(right, bool)
+    pos, neg = p[right], p[~right]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    values = np.concatenate([pos, neg])
+    order = np.argsort(values, kind="stable")
+    ranks = np.empty(len(order))
+    ranks[order] = np.arange(1, len(order) + 1)
+    for v in np.unique(values):  # average ranks of ties
+        tied = values == v
+        ranks[tied] = ranks[tied].mean()
+    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
 def right_radius_m(grid_m: float) -> float:
     """A fix within this of the truth (and :data:`RIGHT_YAW_DEG`) counts as right: max(0.5 m, the grid)."""
     return max(RIGHT_MIN_XY_M, float(grid_m))

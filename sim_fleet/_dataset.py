@@ -4,7 +4,9 @@ Layout (read by ``vgm eval --dataset``, written by :func:`write_dataset`)::
 
     camera.toml   width, height, fx, fy, cx, cy, k1, k2, p1, p2, k3, mount_height_m
                   [, pitch_deg, yaw_offset_deg]
-    poses.csv     image,x,y,yaw        (metres, radians; the robot's pose)
+    poses.csv     image,x,y,yaw[,group] (metres, radians; the robot's pose; rows of one group, or
+                  without the column of equal x and y, are the frames of one turn in place:
+                  vgm eval --dataset --turn stitches them)
     <images>      any format OpenCV reads
 """
 
@@ -48,6 +50,21 @@ def _pose_rows(path: Path) -> list[tuple[int, str, float, float, float]]:
     if not rows:
         raise ValueError(f"{path}: no poses")
     return rows
+
+
+def pose_groups(path: Path) -> list[str] | None:
+    """The ``group`` column of ``poses.csv`` (one label a row, as text), or None without one;
+    an empty label is a ValueError naming its line."""
+    with open(path, newline="") as stream:
+        reader = csv.DictReader(stream)
+        if reader.fieldnames is None or "group" not in reader.fieldnames:
+            return None
+        labels = []
+        for row in reader:
+            if not (row.get("group") or "").strip():
+                raise ValueError(f"{path}:{reader.line_num}: the group column is empty")
+            labels.append(row["group"].strip())
+    return labels
 
 
 def checked_poses(folder: Path) -> list[tuple[str, int, float, float, float]]:

@@ -67,6 +67,20 @@ def map_dir(args: argparse.Namespace) -> Path:
 def cmd_eval(args: argparse.Namespace) -> int:
     from sim_fleet import evaluate
 
+    if args.turn is not None or args.cameras is not None:
+        from sim_fleet._turn_eval import main as turn_eval
+
+        if args.turn is not None and args.cameras is not None:
+            raise SystemExit("vgm eval: --turn and --cameras are two experiments; give one")
+        if args.dataset is not None and args.cameras is not None:
+            raise SystemExit("vgm eval: a dataset's turns come from its poses.csv groups (--turn), not --cameras")
+        out = turn_eval(args.map or [default_map(args)], out=args.out, queries=args.queries, seed=args.seed,
+                        device=args.device, turn=args.turn, rig_yaws_deg=args.cameras, dataset=args.dataset,
+                        preset=args.camera, clutter=args.clutter, config=cli.config(args), score=cli.score(args))
+        print(f"report: {out / 'turn-report.json'}, tables: {out / 'turn-tables.md'}, "
+              f"plot: {out / 'turn-error-cdf.png'}")
+        return 0
+
     out = evaluate(args.map or [default_map(args)], queries=args.queries, seed=args.seed, device=args.device,
                    out=args.out, window=args.window, dataset=args.dataset, bits=args.bits, scene=args.scene,
                    score=cli.score(args))
@@ -292,6 +306,16 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ev.add_argument("--scene", type=Path, default=None,
                     help="render the queries from this mesh (in the maps' coordinates) instead of each map's "
                          "model.glb: the building as it is now, e.g. with its furniture moved out")
+    ev.add_argument("--turn", type=cli.positive_int, default=None, metavar="K",
+                    help="K frames per pose over a full turn in place, stitched into one query: reports 1, 2, 3 "
+                         "and K frames side by side (with --dataset: its poses.csv groups are the turns)")
+    ev.add_argument("--cameras", type=cli.rig, default=None, metavar="N|YAW,...",
+                    help="a rig: N cameras evenly around the robot, or their mount yaws in degrees; every "
+                         "query is one of all cameras (reports 1, 2, 3 and N cameras)")
+    ev.add_argument("--camera", default=None, metavar="PRESET",
+                    help="simulated camera preset with --turn/--cameras: plain, realistic or busy (default realistic)")
+    ev.add_argument("--clutter", type=cli.people_carts, default=None, metavar="PEOPLE,CARTS",
+                    help="people and carts walking the floor with --turn/--cameras (default none)")
 
     loc = add_command(commands, "localize", cmd_localize,
                       help="one photo -> pose on a map",
