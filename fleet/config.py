@@ -173,8 +173,12 @@ class RelocalizeConfig:
     turn_rad_s: float  # the exploratory motion: a full turn in place at this rate ...
     explore_m: float  # ... then this far straight along the freest direction under every live place
     explore_speed: float  # m/s
+    turn_deg: float  # a robot without a pose first turns in place until its frames cover this much of the view ...
+    stitch_search_deg: float  # ... and stitches them, each frame's odometry yaw refined by up to this much
 
     def __post_init__(self) -> None:
+        _require(0.0 <= self.turn_deg <= 720.0, "relocalize.turn_deg", "must be in [0, 720] degrees (0: one frame)")
+        _require(0.0 <= self.stitch_search_deg <= 45.0, "relocalize.stitch_search_deg", "must be in [0, 45] degrees")
         _require(1 <= self.top_k <= 32, "relocalize.top_k", "must be in 1..32 (the wire's limit)")
         _require(0.0 < self.null_weight < 1.0 and 0.0 < self.prior_right < 1.0, "relocalize.null_weight/prior_right",
                  "must be in (0, 1)")

@@ -69,6 +69,75 @@ class EdgeQuery:
         return int(np.unique(np.mod(self.offsets.astype(np.int64), width)).size)
 
 
+ALIGN_MIN_MATCHES = 20  # edges that must land on the frames before for a yaw to be refined
+ALIGN_MIN_CONTRAST = 1.3  # ... and that many times the typical count over the searched shifts
+
+
+def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_deg: float = 10.0) -> np.ndarray:
+    """(F,) the body yaws of a turn's frames refined by their overlap: odometry's yaw corrected.
+
+    Wheel odometry turning in place is off by a few percent of the turn (a 2 % scale error is 6
+    degrees over a full turn, six times the templates' dilation), so the frames are registered as a
+    panorama stitcher does: in capture order, each frame's column shift is searched within
+    ``search_deg`` of where odometry (and the corrections so far) put it, for the most of its edges
+    landing within a pixel of the edges of the frames placed before it (the last ones close the
+    loop on the first). A frame whose best shift is not clear (fewer than :data:`ALIGN_MIN_MATCHES`
+    edges, or not :data:`ALIGN_MIN_CONTRAST` times the typical count) keeps odometry's step. The
+    first frame keeps its yaw: the refined yaws are relative to it as odometry's were.
+
+    Args:
+        queries: (F,) the frames' queries in capture order.
+        body_yaws_rad: (F,) odometry's body yaw at each frame.
+        width: the map's panorama width ``W``.
+        search_deg: how far odometry's yaw may be off, frame by frame (0: keep odometry's).
+    """
+    yaws = np.asarray(body_yaws_rad, np.float64).reshape(-1).copy()
+    if len(yaws) != len(queries):
+        raise ValueError(f"aligning needs one body yaw per frame, got {len(queries)} frames and {len(yaws)} yaws")
+    if not np.all(np.isfinite(yaws)) or not math.isfinite(search_deg) or search_deg < 0:
+        raise ValueError(f"body yaws and search_deg must be finite (search_deg >= 0), got {yaws.tolist()}, {search_deg}")
+    per_column = TWO_PI / width
+    radius = int(round(math.radians(search_deg) / per_column))
+    if radius == 0 or len(queries) < 2:
+        return yaws
+    height = max(int(q.rows.max()) + 2 for q in queries if q.size) if any(q.size for q in queries) else 1
+    # Where the frames placed so far have an edge, and within a pixel of one (a row above and below
+    # the panorama: the 3 x 3 neighbourhood never wraps rows). A shift scores both: the near hits
+    # make the peak, the exact ones its centre.
+    exact = np.zeros((height + 2, width), bool)
+    near = np.zeros((height + 2, width), bool)
+
+    def columns(q: EdgeQuery, yaw: float) -> np.ndarray:
+        return np.mod(q.offsets.astype(np.int64) - int(round((yaw + q.yaw_offset_rad) / per_column)), width)
+
+    def place(q: EdgeQuery, yaw: float) -> None:
+        c, r = columns(q, yaw), q.rows.astype(np.int64) + 1
+        exact[r, c] = True
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                near[r + dr, np.mod(c + dc, width)] = True
+
+    correction = 0.0  # radians: how far odometry had drifted by the last frame registered
+    first = True
+    trials = np.arange(-radius, radius + 1)
+    for j, q in enumerate(queries):
+        guess = yaws[j] + correction
+        if q.size and not first:
+            c, r = columns(q, guess), q.rows.astype(np.int64) + 1
+            # Column c at yaw (guess + k step) moves to c - k: count hits for every trial k at once.
+            where = (r[None, :], np.mod(c[None, :] - trials[:, None], width))
+            hits = near[where].sum(axis=1)
+            best = int(np.argmax(hits + exact[where].sum(axis=1)))
+            if hits[best] >= ALIGN_MIN_MATCHES and hits[best] >= ALIGN_MIN_CONTRAST * max(float(np.median(hits)), 1.0):
+                guess += trials[best] * per_column
+                correction = guess - yaws[j]
+        yaws[j] = guess
+        if q.size:
+            place(q, guess)
+            first = False
+    return yaws
+
+
 def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, reference: int = -1,
                    min_edge_fraction: float = 0.0) -> EdgeQuery:
     """Frames of one place (a turn in place, several cameras, or both) -> one wider query.

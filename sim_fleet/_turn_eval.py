@@ -4,9 +4,11 @@ Each seeded pose is rendered K times while the body turns in place counter-clock
 ``360 / K`` degrees between frames (motion blur of the turn's rate, ``relocalize.turn_rad_s``), or,
 with a rig, once per camera at its mount yaw. The frames go through the robot's own edge path
 (:func:`robot_agent.edge_query`, the 2.5 % rule frame by frame) and the first 1, 2, 3 and K of them
-are stitched (:func:`fleet.query.stitch_queries`) with the odometry's yaws (the true turn plus
-:data:`ODOMETRY_YAW_STD_RAD` of noise per frame; a rig's mounts are exact) into one global query
-each, referenced to the first frame that passed the rule. Per number of frames the report gives
+are stitched (:func:`fleet.query.stitch_queries`) into one global query each, referenced to the
+first frame that passed the rule, with the yaws the robot would use: odometry's (the true turn times
+one plus a scale error of ``sim.odometry_scale_std``, plus :data:`ODOMETRY_YAW_STD_RAD` of noise per
+frame) refined by the frames' overlap (:func:`fleet.query.aligned_yaws`, within
+``relocalize.stitch_search_deg``); a rig's mounts are exact. Per number of frames the report gives
 right first (the best place within :data:`RIGHT_M` and :data:`RIGHT_DEG` of the truth), right among
 the top-K places, the median x-y error, the ROC AUC of ``p_right`` (right as its model defines it:
 max(0.5 m, grid) and 5 degrees), edges and ms per query.
@@ -28,7 +30,7 @@ import numpy as np
 
 from fleet.mapdb import MapDatabase, open_map
 from fleet.panorama import wrap_angle
-from fleet.query import EdgeQuery, stitch_queries
+from fleet.query import EdgeQuery, aligned_yaws, stitch_queries
 from matcher_worker import Matcher, right_radius_m, roc_auc
 from robot_agent import Camera, TooFewEdges, edge_query
 
@@ -49,7 +51,7 @@ def turn_yaws(start_yaw: float, frames: int) -> np.ndarray:
 
 
 def stitched_rows(matcher: Matcher, queries: list[EdgeQuery | None], odometry_yaws: np.ndarray,
-                  true_poses: np.ndarray, counts: list[int], *, top_k: int) -> list[dict]:
+                  true_poses: np.ndarray, counts: list[int], *, top_k: int, search_deg: float = 0.0) -> list[dict]:
     """Per number of frames ``n`` in ``counts``: the first ``n`` frames' queries (None: below the edge
     rule) stitched and matched globally, its errors against the reference frame's true pose.
 
@@ -66,10 +68,14 @@ def stitched_rows(matcher: Matcher, queries: list[EdgeQuery | None], odometry_ya
             rows.append({**row, "status": "too_few_edges"})
             continue
         reference = kept[0]
-        query = stitch_queries([queries[j] for j in kept], odometry_yaws[kept], matcher.width, reference=0)
+        frames = [queries[j] for j in kept]
+        yaws = aligned_yaws(frames, odometry_yaws[kept], matcher.width, search_deg=search_deg)
+        query = stitch_queries(frames, yaws, matcher.width, reference=0)
         started = time.perf_counter()
         (result,) = matcher.match([query], [None], top_k=top_k)
-        row.update(status=result.status, edges=query.size, columns=query.columns_covered(matcher.width),
+        turned = np.unwrap(true_poses[kept, 2]) - true_poses[reference, 2]
+        row.update(stitch_error_deg=float(np.degrees(np.abs(wrap_angle(yaws - yaws[0] - turned)).max())),
+                   status=result.status, edges=query.size, columns=query.columns_covered(matcher.width),
                    ms=(time.perf_counter() - started) * 1e3)
         if result.pose is not None:
             truth = true_poses[reference]
@@ -108,7 +114,8 @@ def frame_queries(frames: np.ndarray, cameras: list[Camera], db: MapDatabase, *,
 def evaluate_turns(db: MapDatabase, *, queries: int, seed: int, device: str, turn: int | None = None,
                    rig_yaws_deg: list[float] | None = None, preset: str | None = None, clutter=None,
                    turn_rad_s: float = 0.6, top_k: int = 8, min_edge_fraction: float = 0.025,
-                   score: str = "oriented", progress: bool = True) -> dict:
+                   score: str = "oriented", odometry_scale_std: float = 0.02, search_deg: float = 10.0,
+                   progress: bool = True) -> dict:
     """``queries`` seeded poses of ``db``, each seen by a turn of ``turn`` frames or by a rig of cameras
     at ``rig_yaws_deg`` (their mounts on the body); the report of :func:`summarize_turns`."""
     from dataclasses import replace
@@ -144,10 +151,13 @@ def evaluate_turns(db: MapDatabase, *, queries: int, seed: int, device: str, tur
         frames = sim.render_frames(camera_poses, seed=seed * 100_003 + i, t=i * 10.0 + np.arange(frames_per_pose),
                                    velocities=np.tile(velocity, (frames_per_pose, 1))).images
         odometry = np.unwrap(body_yaws)
-        if turn is not None:  # the turn as odometry measured it: each frame's yaw a degree or so off
-            odometry = odometry + np.concatenate([[0.0], rng.normal(0.0, ODOMETRY_YAW_STD_RAD, turn - 1)])
+        if turn is not None:  # the turn as odometry measured it: a scale error, and a degree or so of noise
+            turned = odometry - odometry[0]
+            odometry = odometry[0] + turned * (1.0 + rng.normal(0.0, odometry_scale_std)) + np.concatenate(
+                [[0.0], rng.normal(0.0, ODOMETRY_YAW_STD_RAD, turn - 1)])
         found = frame_queries(frames, cameras, db, min_edge_fraction=min_edge_fraction)
-        for row in stitched_rows(matcher, found, odometry, true_poses, counts, top_k=top_k):
+        for row in stitched_rows(matcher, found, odometry, true_poses, counts, top_k=top_k,
+                                 search_deg=search_deg if turn is not None else 0.0):
             rows.append({"pose": i, "x": float(start[0]), "y": float(start[1]), "yaw": float(start[2]), **row})
         if progress and ((i + 1) % max(1, queries // 10) == 0 or i + 1 == queries):
             log.info("%s: %d of %d poses (%.0f s)", db.map_id, i + 1, queries, time.perf_counter() - started)
@@ -169,7 +179,8 @@ def dataset_groups(poses: list[tuple[str, int, float, float, float]], groups: li
 
 
 def evaluate_dataset_turns(db: MapDatabase, dataset: Path, *, device: str, top_k: int = 8,
-                           min_edge_fraction: float = 0.025, score: str = "oriented") -> dict:
+                           min_edge_fraction: float = 0.025, score: str = "oriented", search_deg: float = 10.0
+                           ) -> dict:
     """A recorded dataset's turns (:func:`dataset_groups`) stitched and matched as :func:`evaluate_turns` does."""
     from robot_agent import check_mount_height, load_camera
 
@@ -190,7 +201,7 @@ def evaluate_dataset_turns(db: MapDatabase, dataset: Path, *, device: str, top_k
         true_poses = np.array([poses[j][2:] for j in members], np.float64)
         odometry = np.unwrap(true_poses[:, 2])
         here = [n for n in counts if n <= len(members)]
-        for row in stitched_rows(matcher, found, odometry, true_poses, here, top_k=top_k):
+        for row in stitched_rows(matcher, found, odometry, true_poses, here, top_k=top_k, search_deg=search_deg):
             rows.append({"pose": number, "image": poses[members[0]][0], "x": float(true_poses[0, 0]),
                          "y": float(true_poses[0, 1]), "yaw": float(true_poses[0, 2]), **row})
     return summarize_turns(db, rows, counts, device=device, preset=None, dataset=str(dataset))
@@ -216,6 +227,7 @@ def summarize_turns(db: MapDatabase, rows: list[dict], counts: list[int], *, dev
             if judged else None,
             "median_edges": float(np.median([r["edges"] for r in mine if "edges" in r])) if matched else None,
             "ms_per_query": float(np.median([r["ms"] for r in mine if "ms" in r])) if matched else None,
+            "max_stitch_error_deg": max((r["stitch_error_deg"] for r in mine if "stitch_error_deg" in r), default=None),
         })
     return {"map_id": db.map_id, "grid_m": db.grid_m, "templates": db.template_count, "device": device,
             "camera_preset": preset, **what, "by_frames": table, "rows": rows}
@@ -283,7 +295,7 @@ def main(map_dirs: list[Path], *, out: Path, queries: int = 50, seed: int = 0, d
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     common = {"device": device, "top_k": config.relocalize.top_k, "min_edge_fraction": config.query.min_edge_fraction,
-              "score": score}
+              "score": score, "search_deg": config.relocalize.stitch_search_deg}
     reports = []
     for map_dir in map_dirs:
         db = open_map(map_dir)
@@ -292,7 +304,7 @@ def main(map_dirs: list[Path], *, out: Path, queries: int = 50, seed: int = 0, d
         else:
             reports.append(evaluate_turns(db, queries=queries, seed=seed, turn=turn, rig_yaws_deg=rig_yaws_deg,
                                           preset=preset, clutter=clutter, turn_rad_s=config.relocalize.turn_rad_s,
-                                          **common))
+                                          odometry_scale_std=config.sim.odometry_scale_std, **common))
     (out / "turn-report.json").write_text(json.dumps({"seed": seed, "maps": reports}, indent=2) + "\n")
     text = turn_table(reports)
     (out / "turn-tables.md").write_text(text)

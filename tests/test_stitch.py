@@ -98,3 +98,39 @@ def test_bad_stitching_input_is_refused():
         stitch_queries([], [], WIDTH)
     with pytest.raises(ValueError, match="finite"):
         stitch_queries([frame], [math.nan], WIDTH)
+
+
+def sparse_panorama(seed: int, height: int = 100) -> set[tuple[int, int, int]]:
+    """Edges on 1 % of a taller panorama: few enough that a wrong shift finds few near them."""
+    rng = np.random.default_rng(seed)
+    return {(int(r), int(c), OTHER) for r, c in zip(rng.integers(0, height, 400), rng.integers(0, WIDTH, 400))}
+
+
+def test_aligning_a_turn_undoes_odometry_drift():
+    from fleet.query import aligned_yaws
+
+    panorama = sparse_panorama(5)
+    truth = np.radians(np.arange(8) * 40.0)  # 280 degrees in 8 frames of 70: each overlaps the one before
+    frames = [frame_of(panorama, y, 35) for y in truth]
+    odometry = truth * 1.04 + np.radians([0, 0.5, -0.5, 0.3, 0, -0.4, 0.2, 0.6])  # 4 % scale error: 11 deg at the end
+    refined = aligned_yaws(frames, odometry, WIDTH, search_deg=15.0)
+    assert np.abs(np.degrees(refined - truth)).max() <= 1.0 + 1e-9  # whole columns of one degree
+    assert np.abs(np.degrees(odometry - truth)).max() > 10
+    stitched = stitch_queries(frames, refined, WIDTH, reference=0)
+    covered = {c for _, c, _ in as_panorama(stitched, truth[0])}
+    assert as_panorama(stitched, truth[0]) == {p for p in panorama if p[1] in covered}
+
+
+def test_aligning_keeps_odometry_where_the_views_do_not_overlap():
+    from fleet.query import aligned_yaws
+
+    panorama = sparse_panorama(6)
+    truth = np.radians([0.0, 120.0, 240.0])  # 70 degree frames 120 apart: nothing in common
+    frames = [frame_of(panorama, y, 35) for y in truth]
+    odometry = truth + np.radians([0.0, 3.0, -2.0])
+    refined = aligned_yaws(frames, odometry, WIDTH, search_deg=10.0)
+    # Without overlap a random shift can still collect a few hits, but not a clear peak.
+    assert np.allclose(refined, odometry)
+    assert np.allclose(aligned_yaws(frames, odometry, WIDTH, search_deg=0.0), odometry)
+    with pytest.raises(ValueError, match="one body yaw per frame"):
+        aligned_yaws(frames, odometry[:2], WIDTH)

@@ -1,0 +1,68 @@
+"""The frames of a turn in place, gathered by a searching robot until they cover the view (robot_agent._turn)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fleet.config import load_config
+from fleet.panorama import intrinsics
+from fleet.query import EdgeQuery
+from robot_agent import Camera
+from robot_agent._turn import TurnCapture, horizontal_fov
+
+WIDTH = 360
+
+
+def camera(yaw_offset_rad: float = 0.0) -> Camera:
+    return Camera(320, 240, intrinsics(320, 240, math.radians(70)), np.zeros(5), yaw_offset_rad=yaw_offset_rad)
+
+
+def a_query(seed: int, yaw_offset_rad: float = 0.0) -> EdgeQuery:
+    """A frame's edges as robot_agent.edge_query gives them: the camera's mount travels along."""
+    rng = np.random.default_rng(seed)
+    cells = np.unique(np.column_stack([rng.integers(0, 50, 80), rng.integers(-35, 35, 80)]), axis=0)
+    return EdgeQuery(cells[:, 0].astype(np.int16), cells[:, 1].astype(np.int16), 0.05, yaw_offset_rad)
+
+
+def test_the_field_of_view_comes_from_the_intrinsics():
+    assert math.degrees(horizontal_fov(camera())) == pytest.approx(70.0, abs=0.2)
+
+
+def test_a_full_turn_is_done_once_its_frames_cover_the_view():
+    config = load_config().relocalize
+    capture = TurnCapture(config, [camera()], WIDTH)
+    omega, dt, t = 0.6, 0.02, 0.0
+    frames = 0
+    while not capture.done:
+        t += dt
+        capture.moved(t, omega, dt)
+        if round(t / dt) % 50 == 0:  # a frame a second
+            capture.add(t, [a_query(frames) if frames % 3 else None])  # every third below the edge rule
+            frames += 1
+        assert t < 20
+    # 70 degrees of view and 0.6 rad/s: a full view after turning 290 degrees, in 9 seconds or so.
+    assert math.degrees(capture.yaw) >= 360 - 70 - 1
+    assert 8 <= frames <= 11 and capture.bare_frames == math.ceil(frames / 3)
+    stitched = capture.stitched()
+    assert stitched.capture_time_s == pytest.approx(capture.frames[-1][0])
+    assert len(stitched.frame_times_s) == frames - capture.bare_frames
+    assert stitched.query.size > a_query(1).size
+    # Each frame's yaw is the odometry's at its capture time: 0.6 rad/s since the start.
+    np.testing.assert_allclose(stitched.odometry_yaws, 0.6 * np.array(stitched.frame_times_s), atol=1e-9)
+
+
+def test_a_rig_covers_the_view_at_once():
+    config = load_config().relocalize
+    rig = [camera(k * 2 * math.pi / 6) for k in range(6)]
+    capture = TurnCapture(config, rig, WIDTH)
+    capture.moved(0.0, 0.0, 0.0)
+    capture.add(0.0, [a_query(k, c.yaw_offset_rad) for k, c in enumerate(rig)])
+    assert capture.done and capture.covered_deg == 360.0
+    assert capture.stitched().query.yaw_offset_rad == pytest.approx(rig[-1].yaw_offset_rad)
+
+
+def test_no_frame_with_edges_gives_no_query():
+    capture = TurnCapture(load_config().relocalize, [camera()], WIDTH)
+    capture.add(0.0, [None])
+    assert capture.stitched() is None and not capture.done
