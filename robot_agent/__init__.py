@@ -3,8 +3,10 @@
 Camera frame -> edge query (:func:`edge_query`); the EKF that fuses 50 Hz odometry
 with late 1 Hz VGM fixes by augmented state (:class:`DelayedEkf`, models in casadi),
 with the search window of Eq. 20 and the speed the uncertainty allows; the places a
-robot without a pose keeps until motion settles which is right (``_hypotheses``); the
-request loop, A* + DWA navigation and MCAP logging (``_agent``), the sources a robot's
+robot without a pose keeps until motion settles which is right (``_hypotheses``) and the
+search that asks about them (``_search``); the agent that coordinates the request loop
+(``_agent``; a request's purpose, ``_requests``), A* + DWA driving (``_driving``, over
+``_navigation``) and MCAP logging (``_recording``); the sources a robot's
 frames and odometry come from (``_sources``; a ROS 2 robot's topics over rmw_zenoh, ``_ros2``),
 ``vgm play``'s replay of a log through the same filter (``_play``), and the Rerun recording of
 logs over their map (``_rerun``).

@@ -1,6 +1,6 @@
 """``vgm play``: a recorded log through the EKF again, to the logged fused track, or where and why not.
 
-The agent logs everything that changes its filter, in the order it happened (:mod:`._agent`):
+The agent logs everything that changes its filter, in the order it happened (:mod:`._recording`):
 odometry, the replies as it applied them, and ``/vgm/filter`` events (each start of the filter
 with its pose and spread: a known start, or where a search committed; predictions without
 odometry; frames too bare to ask about), and the run's configuration in the log's metadata
