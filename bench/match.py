@@ -2,6 +2,7 @@
 
     python bench/match.py                          # this machine's CPU, small sizes
     python bench/match.py --device cuda:0          # a GPU: 396, 1,379, 5,109 and 20,000 templates
+    python bench/match.py --turn 6                 # also global search of full-turn queries (issue 24)
 
 Templates are rendered from the built-in floor on a 0.1 m lattice (the paper's
 Table III spacing): the ``count`` lattice points nearest the floor's middle, a
@@ -16,6 +17,14 @@ search by branch and bound and by brute force (ms per query, agreement of their
 best scores, x-y error of the best template), narrowed search, and the device
 memory. Needs numpy, warp, trimesh, shapely and OpenCV (occupancy). Prints a
 table last; --json writes the numbers.
+
+``--turn K`` adds wide queries (``fleet.query.stitch_queries``): at each of the same
+poses, K of those 70° views at evenly spaced yaws of a full turn in place, the last at
+the true yaw, stitched by odometry yaws about 1° off (``--turn-noise-deg``), for global
+search by branch and bound and by brute force beside the one-frame queries. For every
+query kind the table gives its edges (median), and for branch and bound the template
+values its bounds and exact scores read, as a share of brute force's (templates x W x
+edges per query; ``Matcher.search_reads``).
 """
 
 from __future__ import annotations
@@ -36,7 +45,7 @@ import warp as wp  # noqa: E402
 from fleet.config import load_config  # noqa: E402
 from fleet.mapdb import MapDatabase  # noqa: E402
 from fleet.panorama import yaw2column  # noqa: E402
-from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL, EdgeQuery, SearchWindow  # noqa: E402
+from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL, EdgeQuery, SearchWindow, stitch_queries  # noqa: E402
 from map_builder import PanoramaRenderer, build_occupancy, cylinder_of, generate_floor, template_positions  # noqa: E402
 from matcher_worker import Matcher, orientation_channels  # noqa: E402
 
@@ -67,6 +76,23 @@ def view_query(edges: np.ndarray, column: int, half_width: int) -> EdgeQuery:
                      orientation=orientation)
 
 
+def turn_query(edges: np.ndarray, yaw: float, frames: int, half_width: int, noise_rad: np.ndarray) -> EdgeQuery:
+    """A turn in place at one pose: ``frames`` views of (H, W) ``edges`` at evenly spaced yaws, the
+    last at ``yaw``, stitched with each yaw off by ``noise_rad`` (odometry's error)."""
+    width = edges.shape[1]
+    yaws = yaw - 2 * math.pi / frames * np.arange(frames)[::-1]
+    views = [view_query(edges, int(round(yaw2column(y, width))) % width, half_width) for y in yaws]
+    return stitch_queries(views, yaws + noise_rad, width)
+
+
+def read_share(matcher: Matcher, queries: list[EdgeQuery], count: int, width: int) -> float:
+    """Global search of ``queries`` once: its bound and exact reads over brute force's."""
+    before = dict(matcher.search_reads)
+    matcher.match(queries)
+    reads = sum(matcher.search_reads[k] - before[k] for k in ("bound", "exact"))
+    return reads / (count * width * sum(q.size for q in queries))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -76,8 +102,14 @@ def main() -> int:
     parser.add_argument("--bits", default="8,2", help="template storage forms to measure")
     parser.add_argument("--scores", default="oriented,paper", help="similarities to measure (default both)")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--turn", type=int, default=0, metavar="K",
+                        help="also global search of queries stitched from K views of a full turn (default none)")
+    parser.add_argument("--turn-noise-deg", type=float, default=1.0,
+                        help="odometry's yaw error per view of a turn, standard deviation (default 1)")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
+    if args.turn < 0 or args.turn == 1:
+        parser.error("--turn takes 2 views or more (0: none)")
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -103,8 +135,9 @@ def main() -> int:
 
     rng = np.random.default_rng(0)
     half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
-    rows = []
+    rows, seconds = [], {}
     for count in counts:
+        count_started = time.perf_counter()
         positions = part[:count]
         truth_xy = positions[rng.integers(0, count, n_queries)] + rng.uniform(-0.05, 0.05, (n_queries, 2))
         truth_yaw = rng.uniform(-math.pi, math.pi, n_queries)
@@ -116,50 +149,74 @@ def main() -> int:
         truth_xy, truth_yaw = truth_xy[keep], truth_yaw[keep]
         windows = [SearchWindow(x, y, yaw, 0.3, 0.15) for (x, y), yaw in zip(truth_xy, truth_yaw)]
         n_edges = int(np.median([q.size for q in queries]))
+        kinds = [(1, queries)]  # (views per query, queries)
+        if args.turn:
+            # Its own generator: the one-frame queries stay those of a run without --turn.
+            noise = np.random.default_rng(count).standard_normal((len(queries), args.turn))
+            noise *= np.radians(args.turn_noise_deg)
+            kinds.append((args.turn, [turn_query(edges[i], truth_yaw[j], args.turn, half_width, noise[j])
+                                      for j, i in enumerate(keep)]))
         meta = {"map_id": f"floor-part-{count}", "grid_m": 0.1, "cylinder": vars(cylinder)}
         db = MapDatabase(Path("."), meta, positions.astype(np.float64), templates[:count], occupancy)
         for bits, score in [(int(b), s) for b in args.bits.split(",") for s in args.scores.split(",")]:
             matcher = Matcher(db, device=args.device, bits=bits, score=score)
             brute = Matcher(db, device=args.device, bits=bits, global_search="brute", score=score)
-            # Same run, same queries: does branch and bound find brute force's best, and how close is it?
-            fast = matcher.match(queries)
-            slow = brute.match(queries)
-            agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
-            xy_error = float(np.median([math.hypot(f.best.x - x, f.best.y - y) for f, (x, y) in zip(fast, truth_xy)]))
-            common = dict(templates=count, bits=bits, score=score, edges=n_edges, device_mb=matcher.device_bytes / 1e6,
-                          template_mb=matcher.store.template_bytes / 1e6, agree=agree, xy_error_m=xy_error)
-            for b in batches:
-                # Batches of b consecutive queries, up to 8 of them, so that batch 1 is not one query's time.
-                n_batches = max(1, min(8, len(queries) // b))
-                chunks = [(queries * (b * n_batches // len(queries) + 1))[i * b : (i + 1) * b] for i in range(n_batches)]
-                boxes = [(windows * (b * n_batches // len(windows) + 1))[i * b : (i + 1) * b] for i in range(n_batches)]
-                per_query = b * n_batches / 1e3
+            for views, kind in kinds:
+                # Same run, same poses: does branch and bound find brute force's best, and how close is it?
+                fast = matcher.match(kind)
+                slow = brute.match(kind)
+                agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
+                xy_error = float(np.median([math.hypot(f.best.x - x, f.best.y - y)
+                                            for f, (x, y) in zip(fast, truth_xy)]))
+                common = dict(templates=count, bits=bits, score=score, frames=views,
+                              edges=int(np.median([q.size for q in kind])), device_mb=matcher.device_bytes / 1e6,
+                              template_mb=matcher.store.template_bytes / 1e6, agree=agree, xy_error_m=xy_error,
+                              reads=read_share(matcher, kind, count, cylinder.width))
+                for b in batches:
+                    if views > 1 and b > 16:
+                        continue  # wide queries: global search only, which runs at batches up to 16
+                    # Batches of b consecutive queries, up to 8 of them, so that batch 1 is not one query's time.
+                    n_batches = max(1, min(8, len(kind) // b))
+                    chunks = [(kind * (b * n_batches // len(kind) + 1))[i * b : (i + 1) * b] for i in range(n_batches)]
+                    boxes = [(windows * (b * n_batches // len(windows) + 1))[i * b : (i + 1) * b]
+                             for i in range(n_batches)]
+                    per_query = b * n_batches / 1e3
 
-                def run(m, narrowed):
-                    for qs, ws in zip(chunks, boxes):
-                        m.match(qs, ws if narrowed else None)
+                    def run(m, narrowed):
+                        for qs, ws in zip(chunks, boxes):
+                            m.match(qs, ws if narrowed else None)
 
-                t = timed(lambda: run(matcher, True), args.repeat)
-                rows.append(dict(common, batch=b, search="narrowed", ms=t / per_query))
-                if b <= 16:
-                    t = timed(lambda: run(matcher, False), args.repeat)
-                    rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / per_query))
-                    t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
-                    rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query))
-            print(f"{count} templates, {bits}-bit, {score}: bound = brute on {agree:.0%} of {len(queries)} queries, "
-                  f"median x-y error {xy_error:.3f} m", flush=True)
+                    if views == 1:
+                        t = timed(lambda: run(matcher, True), args.repeat)
+                        rows.append(dict(common, batch=b, search="narrowed", ms=t / per_query, reads=None))
+                    if b <= 16:
+                        t = timed(lambda: run(matcher, False), args.repeat)
+                        rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / per_query))
+                        t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
+                        rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query, reads=None))
+                print(f"{count} templates, {bits}-bit, {score}, {views} view{'s' * (views > 1)} per query "
+                      f"(~{common['edges']} edges): bound = brute on {agree:.0%} of {len(kind)} queries, "
+                      f"median x-y error {xy_error:.3f} m, bound reads {common['reads']:.2%} of brute force's",
+                      flush=True)
             matcher = brute = None  # their device memory goes before the next pair is built
+        seconds[count] = time.perf_counter() - count_started
+        print(f"{count} templates: {seconds[count]:.0f} s", flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"device": device.name, "rows": rows}, indent=2) + "\n")
+        args.json.write_text(json.dumps({"device": device.name, "turn": args.turn,
+                                         "turn_noise_deg": args.turn_noise_deg, "seconds": seconds, "rows": rows},
+                                        indent=2) + "\n")
     print()
-    print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges")
-    print("| templates | storage | score | batch | search | ms per query | queries/s | bound = brute | x-y error [m] "
-          "| device MB (templates) |")
-    print("|---:|---|---|---:|---|---:|---:|---:|---:|---:|")
+    turned = f"; turns of {args.turn} views, {args.turn_noise_deg:g}° yaw noise" if args.turn else ""
+    print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges{turned}; "
+          f"seconds per size: {', '.join(f'{c:,} {s:.0f} s' for c, s in seconds.items())}")
+    print("| templates | storage | score | views | edges | batch | search | ms per query | queries/s | bound = brute "
+          "| x-y error [m] | reads [% of brute] | device MB (templates) |")
+    print("|---:|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['score']} | {r['batch']} | "
-              f"{r['search']} | "
-              f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {r['agree']:.0%} | {r['xy_error_m']:.3f} | "
+        reads = "" if r["reads"] is None else f"{100 * r['reads']:.2f}"
+        print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['score']} | {r['frames']} | "
+              f"{r['edges']:,} | {r['batch']} | {r['search']} | "
+              f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {r['agree']:.0%} | {r['xy_error_m']:.3f} | {reads} | "
               f"{r['device_mb']:,.0f} ({r['template_mb']:,.0f}) |")
     return 0
 

@@ -134,6 +134,10 @@ class Matcher:
             )
         self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits, channels=channels)
         self.device_bytes = self.store.device_bytes
+        # Template values read by the global searches by branch and bound so far, for benchmarks:
+        # "queries" searched, "bound" reads on the bound levels, "exact" reads of exact scores
+        # (brute force reads templates x W x edges per query).
+        self.search_reads = {"queries": 0, "bound": 0, "exact": 0}
         log.info("map %s on %s: %d templates at %d bits, %s score, %.1f MB with bound levels", db.map_id,
                  self.device, count, bits, score, self.device_bytes / 1e6)
 
@@ -191,6 +195,8 @@ class Matcher:
                                   keep_ratio=keep_ratio, top_k=top_k, positions=self.positions,
                                   min_separation_m=min_separation_m)
             parts.append((np.asarray(wide)[found.query], found.template, found.score, found.column))
+            for key, reads in (("queries", len(wide)), ("bound", found.bound_reads), ("exact", found.exact_reads)):
+                self.search_reads[key] += int(reads)
         if not parts:
             return results
         pair_query, pair_template, best, column = (np.concatenate(a) for a in zip(*parts))
