@@ -1,7 +1,9 @@
 """``RobotAgent``: one robot's loop, driven by whoever owns the clock (a simulator, a real robot, a log).
 
 Odometry (50 Hz) steps and corrects the EKF. A frame, once a second, becomes an
-edge query and a request narrowed by Eq. 20 around the fused pose. A robot
+edge query and a request narrowed by Eq. 20 around the fused pose; a robot with several
+cameras (a rig, each with its mount yaw) sends one query of all their frames
+(:func:`fleet.query.stitch_queries`). A robot
 without a pose (at start, or lost) searches instead (:mod:`._search`, over the
 hypotheses of :mod:`._hypotheses`) until it commits to a place, where the filter
 starts. Replies arrive on Zenoh's threads and wait in a queue; the owner's next
@@ -31,6 +33,7 @@ import numpy as np
 from fleet import logs, wire
 from fleet.config import Config, EkfConfig
 from fleet.mapdb import MapDatabase
+from fleet.query import EdgeQuery, stitch_queries
 
 from ._driving import Driver
 from ._ekf import DelayedEkf
@@ -76,7 +79,8 @@ class RobotAgent:
     Args:
         config: the full configuration (camera, query, ekf).
         db: the map it localizes on (cylinder, occupancy for navigation).
-        camera: its calibrated camera.
+        camera: its calibrated camera, or a rig's cameras (a list: each with its ``yaw_offset_rad``;
+            :meth:`on_frame` then takes one frame of each, and every request is one query of all).
         send: ``send(request, on_reply)``: sends a request and calls ``on_reply(reply)`` once
             (from any thread); e.g. :meth:`fleet.client.LocalizationClient.localize_async`.
         robot_id: its name on the wire.
@@ -92,10 +96,14 @@ class RobotAgent:
         ValueError: ``ros2_namespace`` is not a ROS 2 namespace.
     """
 
-    def __init__(self, config: Config, db: MapDatabase, camera: Camera, send, *, robot_id: str,
+    def __init__(self, config: Config, db: MapDatabase, camera: Camera | list[Camera], send, *, robot_id: str,
                  initial_pose=None, log_writer: logs.LogWriter | None = None, time_s: float = 0.0,
                  epoch_ns: int | None = None, ros2_namespace: str | None = None):
-        self.config, self.db, self.camera, self.send = config, db, camera, send
+        self.cameras = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+        if not self.cameras:
+            raise ValueError("a robot needs at least one camera")
+        self.config, self.db, self.send = config, db, send
+        self.camera = self.cameras[0]  # the request's calibration: a rig's first camera
         self.robot_id = robot_id
         self.recorder = Recorder(log_writer, robot_id=robot_id, map_id=db.map_id, config=config, time_s=time_s,
                                  epoch_ns=epoch_ns, initial_pose=initial_pose, ros2_namespace=ros2_namespace)
@@ -177,40 +185,62 @@ class RobotAgent:
         dt = 0.0 if self.last_odometry_s is None else time_s - self.last_odometry_s
         self.last_odometry_s = time_s
         if self.searching and self.search is not None:
-            self.search.moved(twist, dt)
+            self.search.moved(time_s, twist, dt)
         if self.ekf is None:
             return
         self.ekf.advance_to(time_s)
         self.ekf.update_twist(twist)
         self.recorder.odometry(time_s, twist)
 
-    def on_frame(self, time_s: float, frame: np.ndarray) -> None:
-        """A camera frame captured at ``time_s``: requests if they are due and none is in flight."""
+    def on_frame(self, time_s: float, frame) -> None:
+        """A camera frame captured at ``time_s`` (a rig: a list of one frame per camera, in the order
+        of its cameras): requests if they are due and none is in flight."""
         if self.in_flight or time_s - self.last_request_s < 1.0 / self.config.ekf.request_hz - 1e-9:
             return
+        frames = list(frame) if isinstance(frame, (list, tuple)) else [frame]
+        if len(frames) != len(self.cameras):
+            raise ValueError(f"{self.robot_id}: {len(frames)} frames for a rig of {len(self.cameras)} cameras")
         if self.searching and self.search is None:
             self.search = Search(self.config, self.db.occupancy, time_s, robot_id=self.robot_id,
-                                 lost_filter=self.ekf, recorder=self.recorder)
-        q = self.config.query
-        try:
-            query = edge_query(frame, self.camera, self.db.cylinder, canny_low=q.canny_low, canny_high=q.canny_high,
-                               min_edge_fraction=q.min_edge_fraction)
-        except TooFewEdges:
+                                 lost_filter=self.ekf, recorder=self.recorder, cameras=self.cameras,
+                                 width=self.db.cylinder.width)
+        queries = [self._edges(image, camera) for image, camera in zip(frames, self.cameras)]
+        self.last_request_s = time_s  # a bare frame too: try again in a second, as the paper does
+        query = self._rig_query(queries)
+        if query is None:
             self.stats.skipped_frames += 1
             if not self.searching:
                 self.ekf.saw_nothing()
                 self.recorder.filter_event("saw_nothing", time_s)
-            self.last_request_s = time_s  # try again in a second, as the paper does
-            return
-        self.last_request_s = time_s
-        self.recorder.frame(time_s, frame)
+        for k, (image, found) in enumerate(zip(frames, queries)):
+            if found is not None:
+                self.recorder.frame(time_s, image, camera=k)
         if not self.searching:
-            self._request(query, time_s, self.ekf.search_window(), TRACK)
-        else:
-            self.search.on_query(time_s, query, self._request)  # what a search asks is its own policy
+            if query is not None:
+                self._request(query, time_s, self.ekf.search_window(), TRACK)
+        else:  # what a search asks is its own policy; a turn's bare frames count as turned through
+            self.search.on_frame(time_s, queries, query, self._request)
 
-    def _request(self, query, capture_s: float, window, purpose: Purpose, *, top_k: int = 5) -> int:
-        """Sends a request about ``query`` (captured at ``capture_s``) for ``purpose``; its seq."""
+    def _edges(self, image: np.ndarray, camera: Camera) -> EdgeQuery | None:
+        """One camera's frame as its query, or None below the edge rule."""
+        q = self.config.query
+        try:
+            return edge_query(image, camera, self.db.cylinder, canny_low=q.canny_low, canny_high=q.canny_high,
+                              min_edge_fraction=q.min_edge_fraction)
+        except TooFewEdges:
+            return None
+
+    def _rig_query(self, queries: list[EdgeQuery | None]) -> EdgeQuery | None:
+        """The cameras' queries of one moment as one (each camera's edges moved by its mount), or None."""
+        found = [q for q in queries if q is not None]
+        if len(found) <= 1:
+            return found[0] if found else None
+        return stitch_queries(found, np.zeros(len(found)), self.db.cylinder.width, reference=0)
+
+    def _request(self, query, capture_s: float, window, purpose: Purpose, *, top_k: int = 5,
+                 stitched: dict | None = None) -> int:
+        """Sends a request about ``query`` (captured at ``capture_s``) for ``purpose``; its seq.
+        ``stitched``: a turn's frames and yaws, for the log."""
         request = localize_request(robot_id=self.robot_id, map_id=self.db.map_id, seq=self.seq,
                                    capture_time_ns=int(capture_s * 1e9), query=query, camera=self.camera,
                                    window=window, top_k=top_k)
@@ -218,7 +248,7 @@ class RobotAgent:
         self.seq += 1
         self.stats.requests += 1
         self.stats.global_requests += window is None
-        self.recorder.request(request, purpose.kind)
+        self.recorder.request(request, purpose.kind, stitched=stitched)
         self.send(request, lambda reply, seq=request.seq: self.replies.put((seq, reply)))
         return request.seq
 

@@ -283,6 +283,10 @@ class Exploration:
         self.config = config
         self.phase, self.turned, self.driven, self.aim = "turn", 0.0, 0.0, 0.0
 
+    def turn_in_place(self) -> None:
+        """A full turn in place from now (the frames of a turn become one query: :mod:`._turn`)."""
+        self.phase, self.turned = "turn", 0.0
+
     def moved(self, twist, dt: float) -> None:
         self.turned += abs(float(twist[2])) * dt
         self.driven += math.hypot(float(twist[0]), float(twist[1])) * dt

@@ -129,27 +129,32 @@ class Recorder:
 
     # --- what the robot saw and asked ------------------------------------------------------------
 
-    def frame(self, capture_s: float, frame: np.ndarray) -> None:
-        """A camera frame about to be asked about (JPEG; and the ROS 2 compressed image)."""
+    def frame(self, capture_s: float, frame: np.ndarray, *, camera: int = 0) -> None:
+        """A camera frame about to be asked about (JPEG; and the ROS 2 compressed image): frame id
+        ``camera``, or ``camera_<k>`` for a rig's camera ``k`` > 0."""
         if not self.writer:
             return
         jpeg = cv2.imencode(".jpg", frame)[1].tobytes()
         t = self.epoch_ns + int(capture_s * 1e9)  # the capture time as the request's, on the wire
-        self._write("/camera/image", t, {"timestamp": logs.stamp(t), "frame_id": "camera",
+        frame_id = f"camera_{camera}" if camera else "camera"
+        self._write("/camera/image", t, {"timestamp": logs.stamp(t), "frame_id": frame_id,
                                          "data": base64.b64encode(jpeg).decode(), "format": "jpeg"})
-        if self.ros2_topics:
+        if self.ros2_topics and not camera:  # the ROS 2 channel is the robot's one camera topic
             from fleet import ros2
 
             self.writer.write_ros2(self.ros2_topics[1], ROS2_IMAGE_TYPE, t, ros2.compressed_image(t, "camera", jpeg))
 
-    def request(self, request: wire.LocalizeRequest, kind: str) -> None:
-        """A request sent, with its purpose's ``kind`` (``track``, ``global``, ``place``)."""
+    def request(self, request: wire.LocalizeRequest, kind: str, *, stitched: dict | None = None) -> None:
+        """A request sent, with its purpose's ``kind`` (``track``, ``global``, ``place``) and, for a
+        turn's frames stitched into one query, which frames and yaws (``stitched``)."""
         if not self.writer:
             return
         query, window, t_ns = request.query, request.window, request.capture_time_ns
         header = {"seq": request.seq, "map_id": request.map_id, "capture_time_ns": t_ns, "purpose": kind,
                   "window": None if window is None else vars(window), "edge_fraction": query.edge_fraction,
                   "yaw_offset_rad": query.yaw_offset_rad}
+        if stitched is not None:
+            header["stitched"] = stitched
         t = self.epoch_ns + t_ns
         self._write("/vgm/request", t, {"timestamp": logs.stamp(t), "header": header,
                                         "rows": logs.array_b64(query.rows),

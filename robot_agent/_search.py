@@ -4,10 +4,14 @@ The agent makes one when a robot that has no pose to trust gets a frame, and dro
 search commits (the filter starts at the place) or an operator's hint restarts the filter. It
 holds the hypotheses (:class:`._hypotheses.Places`) and the exploratory motion
 (:class:`._hypotheses.Exploration`), and decides what to ask about each frame
-(:meth:`Search.on_query`): a global request gives it the top places, each frame tests each of them
-with a narrowed request while the robot turns and moves a little, and a reply to a test weighs its
-place; once one place holds the belief for long enough the search commits
-(:class:`Commit`). A global answer without a new place makes the next global request wait longer.
+(:meth:`Search.on_frame`). When it needs places (none yet, or none that holds) it turns in place and
+gathers the frames of the turn (:class:`._turn.TurnCapture`) until they cover ``relocalize.turn_deg``
+of the view, stitches them into one panoramic query and asks one global search (one 70-degree
+frame often fits several look-alike rooms; the whole view rarely does); the answer's top-K are its
+places. Each frame then tests each place with a narrowed request while the robot turns and moves a
+little, and a reply to a test weighs its place; once one place holds the belief for long enough the
+search commits (:class:`Commit`). A global answer without a new place makes the next global
+request wait longer.
 
 A lost robot's own estimate is often still near the truth: it joins the places of the search's
 first global answer.
@@ -29,13 +33,16 @@ from fleet.query import EdgeQuery
 
 from ._ekf import DelayedEkf
 from ._hypotheses import Exploration, Places
+from ._query import Camera
 from ._recording import Recorder
 from ._requests import GLOBAL, Purpose
+from ._turn import StitchedQuery, TurnCapture
 
 log = logging.getLogger(__name__)
 
-# ask(query, capture_s, window, purpose, *, top_k=5) -> seq: sends one request about ``query``
-# (captured at ``capture_s``, the owner's time) and returns its seq, by which its reply comes back.
+# ask(query, capture_s, window, purpose, *, top_k=5, stitched=None) -> seq: sends one request about
+# ``query`` (captured at ``capture_s``, the owner's time; ``stitched``, a turn's record for the log) and
+# returns its seq, by which its reply comes back.
 Ask = Callable[..., int]
 
 
@@ -60,11 +67,14 @@ class Search:
         lost_filter: the filter that lost its pose (its estimate joins the first global answer's
             places), or None for a robot that never had one.
         recorder: the agent's log (the places after each change).
+        cameras: the robot's cameras, and ``width`` the map's panorama width (for the turn's frames).
     """
 
     def __init__(self, config: Config, occupancy: Occupancy, time_s: float, *, robot_id: str,
-                 lost_filter: DelayedEkf | None, recorder: Recorder):
+                 lost_filter: DelayedEkf | None, recorder: Recorder, cameras: list[Camera], width: int):
         self.config, self.robot_id, self.recorder = config, robot_id, recorder
+        self.cameras, self.width = list(cameras), int(width)
+        self.capture: TurnCapture | None = None  # while gathering a turn's frames for a global request
         self.places = Places(config.relocalize, config.ekf, occupancy)
         self.exploration = Exploration(config.relocalize)
         self.started_s = time_s
@@ -76,10 +86,12 @@ class Search:
 
     # --- motion ----------------------------------------------------------------------------------
 
-    def moved(self, twist, dt: float) -> None:
-        """The body moved by ``twist`` (vx, vy, omega) for ``dt``: so did every place."""
+    def moved(self, time_s: float, twist, dt: float) -> None:
+        """The body moved by ``twist`` (vx, vy, omega) for ``dt`` up to ``time_s``: so did every place."""
         self.places.predict(twist, dt)
         self.exploration.moved(twist, dt)
+        if self.capture is not None:
+            self.capture.moved(time_s, twist, dt)
 
     def command(self) -> np.ndarray:
         """The exploratory motion now."""
@@ -89,28 +101,43 @@ class Search:
 
     # --- what to ask: the search's policy, all of it here -------------------------------------------
 
-    def on_query(self, time_s: float, query: EdgeQuery, ask: Ask) -> None:
-        """What the search asks about the frame captured at ``time_s`` (its edges ``query``), through ``ask``.
+    def on_frame(self, time_s: float, frames: list[EdgeQuery | None], query: EdgeQuery | None, ask: Ask) -> None:
+        """What the search asks about the frame captured at ``time_s``, through ``ask``: ``frames`` is
+        each camera's query (None below the edge rule), ``query`` all of them as one (None: no edges).
 
-        A global request when the places need one (none yet, "none of them" holds most of the
-        belief, or no commit ``reseed_s`` after the last seeding) and its wait has passed; else a
-        narrowed test of each live place. Every request a search sends starts here, and each reply
-        comes back through :meth:`on_reply`: another policy of what to ask (e.g. the frames of a
-        turn in place stitched into one panoramic query, :func:`fleet.query.stitch_queries`, asked
-        once globally, its top-K seeding the places) replaces this method's body.
+        When the places need a global search (none yet, "none of them" holds most of the belief,
+        or no commit ``reseed_s`` after the last seeding) and its wait has passed, the frame joins
+        the turn in place; once the turn's frames cover ``relocalize.turn_deg`` they go as one
+        stitched global request (with ``turn_deg`` 0, this frame alone does). Meanwhile, and
+        otherwise, the frame tests each live place with a narrowed request. Every request a search
+        sends starts here, and each reply comes back through :meth:`on_reply`.
         """
-        if self.places.needs_global(time_s):
-            if time_s - self.last_global_s >= self.global_wait_s - 1e-9:
-                self.last_global_s = time_s
-                self._ask_global(query, time_s, ask)
-                return
-            if not self.places.places:
-                return
-        self._test_places(query, time_s, ask)
+        wants_global = (self.places.needs_global(time_s)
+                        and time_s - self.last_global_s >= self.global_wait_s - 1e-9)
+        if wants_global and self.config.relocalize.turn_deg > 0:
+            if self.capture is None:
+                self.capture = TurnCapture(self.config.relocalize, self.cameras, self.width)
+                self.capture.moved(time_s, (0.0, 0.0, 0.0), 0.0)
+                self.exploration.turn_in_place()
+            self.capture.add(time_s, frames)
+            if self.capture.done:
+                stitched, self.capture = self.capture.stitched(), None
+                if stitched is not None:  # a turn without a frame with edges: the next turn tries again
+                    self.last_global_s = time_s
+                    self._ask_global(stitched.query, stitched.capture_time_s, ask, stitched)
+                    return
+        elif wants_global and query is not None:
+            self.last_global_s = time_s
+            self._ask_global(query, time_s, ask)
+            return
+        if query is not None and self.places.places:
+            self._test_places(query, time_s, ask)
 
-    def _ask_global(self, query: EdgeQuery, capture_s: float, ask: Ask) -> None:
+    def _ask_global(self, query: EdgeQuery, capture_s: float, ask: Ask, stitched: StitchedQuery | None = None
+                    ) -> None:
         """One global request; its top-K replies seed the places (:meth:`_seed`)."""
-        seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k)
+        seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k,
+                  stitched=None if stitched is None else stitched.describe())
         self.places.frame_sent(seq)  # the motion since this frame carries its answer's places to now
 
     def _test_places(self, query: EdgeQuery, capture_s: float, ask: Ask) -> None:

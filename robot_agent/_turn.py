@@ -7,6 +7,8 @@ rooms, so a searching robot turns in place (``relocalize.turn_rad_s``) until its
 by the body's yaw at its capture time, from the odometry the robot integrates meanwhile, refined by
 the frames' overlap; the stitched query asks for the pose at the newest frame, whose capture time
 it carries. Frames below the edge rule add nothing but their view still counts as turned through.
+A body that moves more than :data:`MAX_TRANSLATION_M` starts the capture again: stitching holds
+for a turn in place, where a view's edges only shift along the cylinder.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from ._query import Camera
 
 COVERAGE_BINS = 360  # the view is counted in whole degrees
 ODOMETRY_HISTORY_S = 120.0  # how far back a frame's capture time may look up the body's yaw
+MAX_TRANSLATION_M = 0.1  # a 1 m away wall's edges move ~5 px on the default cylinder: still in the dilation
 
 
 def horizontal_fov(camera: Camera) -> float:
@@ -64,18 +67,26 @@ class TurnCapture:
         self.fovs = [horizontal_fov(c) for c in self.cameras]
         self.yaw = 0.0  # the body's yaw by odometry since the capture began, unwrapped
         self.history: list[tuple[float, float]] = []  # (time, yaw)
+        self.restart()
+
+    def restart(self) -> None:
+        """Drops the frames gathered so far (the body moved away from where they were taken)."""
         self.covered = np.zeros(COVERAGE_BINS, bool)
         self.frames: list[tuple[float, float, EdgeQuery]] = []  # (time, odometry yaw, query) with edges
         self.bare_frames = 0
+        self.translation_m = 0.0
 
     @property
     def wanted_deg(self) -> float:
         return min(float(self.config.turn_deg), 360.0)
 
-    def moved(self, time_s: float, omega: float, dt: float) -> None:
-        """The body turned at ``omega`` (rad/s) for ``dt`` up to ``time_s`` (an odometry sample)."""
+    def moved(self, time_s: float, twist, dt: float) -> None:
+        """The body moved at ``twist`` (vx, vy, omega) for ``dt`` up to ``time_s`` (an odometry sample)."""
         if dt > 0:
-            self.yaw += float(omega) * dt
+            self.yaw += float(twist[2]) * dt
+            self.translation_m += math.hypot(float(twist[0]), float(twist[1])) * dt
+            if self.translation_m > MAX_TRANSLATION_M:
+                self.restart()
         self.history.append((float(time_s), self.yaw))
         while self.history and self.history[0][0] < time_s - ODOMETRY_HISTORY_S:
             self.history.pop(0)

@@ -100,12 +100,13 @@ def test_a_robot_without_a_pose_searches_by_hypotheses_and_commits_to_the_place_
     """Global answers with no place double the wait (1, 2, 4 s: ekf.lost_retry_max_s); then a global
     answer gives two look-alike places, each frame tests both with a narrowed request, the one whose
     fixes the matcher believes takes the belief, and after relocalize.commit_frames frames the filter
-    starts there and tracking asks once a second."""
+    starts there and tracking asks once a second. (One frame a global request: relocalize.turn_deg
+    0; the turn in place is the next test's.)"""
     from fleet import wire
     from robot_agent._agent import RobotAgent
     from sim_fleet._camera import map_camera
 
-    config = load_config("test-small")
+    config = load_config("test-small", relocalize={"turn_deg": 0.0})
     camera, sim = map_camera(small_map, device="cpu")
     here = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
     twin = (*map(float, small_map.positions[0]), 0.3)
@@ -143,6 +144,71 @@ def test_a_robot_without_a_pose_searches_by_hypotheses_and_commits_to_the_place_
     assert len(tested) == 2 * config.relocalize.commit_frames  # both places, every frame, until the commit
     tracking = [t for t, window in sent if window is not None and t > commit["t_s"]]
     assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking
+
+
+def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_commits(small_map, tmp_path):
+    """The robot turns in place (its control command is its odometry here), gathers the turn's frames
+    until they cover the view, asks one global search with them stitched into one query (logged with
+    its frames and yaws), seeds its places from the answer's top-K and commits where the tests hold."""
+    from fleet import logs, wire
+    from fleet.panorama import wrap_angle
+    from robot_agent._agent import RobotAgent
+    from sim_fleet._camera import map_camera
+
+    config = load_config("test-small")
+    camera, sim = map_camera(small_map, device="cpu")
+    start = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
+    twin = (*map(float, small_map.positions[0]), 0.3)
+    sent = []  # (time, request)
+    truth = {"yaw": start[2]}
+    yaw_at: dict[float, float] = {}
+
+    def send(request, on_reply):
+        t = request.capture_time_ns / 1e9
+        sent.append((t, request))
+        common = dict(robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
+                      capture_time_ns=request.capture_time_ns, score=0.5, ambiguity=0.5)
+        here = (start[0], start[1], yaw_at[round(t, 3)])
+        if request.window is None:
+            places = tuple({"x": p[0], "y": p[1], "yaw": p[2], "score": 0.5, "p_right": 0.6}
+                           for p in (here, (*twin[:2], here[2])))
+            on_reply(wire.LocalizeReply("ok", pose=here, p_right=0.6, hypotheses=places, **common))
+            return
+        w = request.window
+        at_here = math.hypot(w.x - here[0], w.y - here[1]) < 1.0
+        on_reply(wire.LocalizeReply("ok", pose=(w.x, w.y, w.yaw), p_right=0.9 if at_here else 0.05, **common))
+
+    writer = logs.LogWriter(tmp_path / "turn.mcap")
+    agent = RobotAgent(config, small_map, camera, send, robot_id="turning", initial_pose=None, log_writer=writer)
+    command = np.zeros(3)
+    for k in range(1, 301):  # 30 s at 10 Hz, frames at 1 Hz
+        t = k * 0.1
+        truth["yaw"] = wrap_angle(truth["yaw"] + command[2] * 0.1)
+        agent.on_odometry(t, command)
+        if k % 10 == 0:
+            yaw_at[round(t, 3)] = truth["yaw"]
+            agent.on_frame(t, sim.render(np.array([[start[0], start[1], truth["yaw"]]]), seed=k)[0])
+        command = agent.control(t)
+        if agent.stats.commits:
+            break
+    writer.close()
+    searches = [(t, r) for t, r in sent if r.window is None]
+    assert len(searches) == 1, [t for t, _ in searches]
+    t_global, request = searches[0]
+    # The turn at relocalize.turn_rad_s until 70-degree frames cover 360: about 290 degrees of turning.
+    turned = (t_global - 1.0) * config.relocalize.turn_rad_s
+    assert math.radians(280) <= turned <= math.radians(360), math.degrees(turned)
+    single = [r for t, r in sent if r.window is not None]
+    assert request.query.columns_covered(small_map.cylinder.width) > 0.8 * small_map.cylinder.width
+    (commit,) = agent.stats.commits
+    assert math.hypot(commit["x"] - start[0], commit["y"] - start[1]) < 0.3
+    assert abs(wrap_angle(commit["yaw"] - truth["yaw"])) < 0.2
+    assert single and all(r.capture_time_ns / 1e9 > t_global for r in single)  # no places before the answer
+    logged = [message for _, _, _, message in logs.read_log(tmp_path / "turn.mcap", ["/vgm/request"])]
+    stitched = [m["header"]["stitched"] for m in logged if m["header"]["purpose"] == "global"]
+    assert len(stitched) == 1 and stitched[0]["frames"] + stitched[0]["bare_frames"] >= 5
+    assert len(stitched[0]["yaws"]) == stitched[0]["frames"] == len(stitched[0]["frame_times_s"])
+    assert stitched[0]["frame_times_s"][-1] == pytest.approx(t_global)
 
 
 def test_an_ok_reply_without_p_right_is_refused_not_a_crash(small_map):
@@ -210,4 +276,5 @@ def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
     assert agent.ekf.lost and agent.searching
     agent.on_frame(1.0, map_camera(small_map)[1].render(np.array([here]), seed=1)[0])
     np.testing.assert_allclose(agent.control(1.1), [0.0, 0.0, config.relocalize.turn_rad_s])
-    assert agent.in_flight  # its global search
+    # Its global search waits for the turn's frames: the first one has begun gathering them.
+    assert not agent.in_flight and agent.search.capture is not None and len(agent.search.capture.frames) == 1

@@ -116,14 +116,16 @@ def _drive_by_hand(agent, frame, *, seconds: float, odometry_gap=(5.0, 7.0), bar
 
 def test_what_changes_the_filter_besides_odometry_and_fixes_is_logged_and_replayed(small_floor, tmp_path):
     """Predictions without odometry, bare frames, unsure fixes (p_right below ekf.min_p_right), gate
-    rejections, a known start and a search's commit: each reaches the log, and the replay is exact."""
+    rejections, a known start and a search's commit: each reaches the log, and the replay is exact.
+    (The hand-driven odometry moves ahead, so no turn in place ever completes: its search asks with
+    one frame, relocalize.turn_deg 0.)"""
     import math
 
     from fleet import wire
     from robot_agent import RobotAgent
     from sim_fleet._camera import map_camera
 
-    config = load_config("test-small")
+    config = load_config("test-small", relocalize={"turn_deg": 0.0})
     camera, sim = map_camera(small_floor, device="cpu")
     here = (*map(float, small_floor.positions[len(small_floor.positions) // 2]), 0.3)
     twin = (*map(float, small_floor.positions[0]), 0.3)

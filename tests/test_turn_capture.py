@@ -36,7 +36,7 @@ def test_a_full_turn_is_done_once_its_frames_cover_the_view():
     frames = 0
     while not capture.done:
         t += dt
-        capture.moved(t, omega, dt)
+        capture.moved(t, (0.0, 0.0, omega), dt)
         if round(t / dt) % 50 == 0:  # a frame a second
             capture.add(t, [a_query(frames) if frames % 3 else None])  # every third below the edge rule
             frames += 1
@@ -56,7 +56,7 @@ def test_a_rig_covers_the_view_at_once():
     config = load_config().relocalize
     rig = [camera(k * 2 * math.pi / 6) for k in range(6)]
     capture = TurnCapture(config, rig, WIDTH)
-    capture.moved(0.0, 0.0, 0.0)
+    capture.moved(0.0, (0.0, 0.0, 0.0), 0.0)
     capture.add(0.0, [a_query(k, c.yaw_offset_rad) for k, c in enumerate(rig)])
     assert capture.done and capture.covered_deg == 360.0
     assert capture.stitched().query.yaw_offset_rad == pytest.approx(rig[-1].yaw_offset_rad)
@@ -66,3 +66,13 @@ def test_no_frame_with_edges_gives_no_query():
     capture = TurnCapture(load_config().relocalize, [camera()], WIDTH)
     capture.add(0.0, [None])
     assert capture.stitched() is None and not capture.done
+
+
+def test_moving_away_starts_the_capture_again():
+    capture = TurnCapture(load_config().relocalize, [camera()], WIDTH)
+    capture.moved(0.0, (0.0, 0.0, 0.0), 0.0)
+    capture.add(0.0, [a_query(0)])
+    capture.moved(0.5, (0.1, 0.0, 0.5), 0.5)  # 5 cm: still in place
+    assert len(capture.frames) == 1
+    capture.moved(1.5, (0.1, 0.0, 0.5), 1.0)  # 15 cm in all: the frames no longer share a centre
+    assert not capture.frames and capture.covered_deg == 0.0 and capture.stitched() is None
