@@ -71,6 +71,7 @@ class EdgeQuery:
 
 ALIGN_MIN_MATCHES = 20  # edges that must land on the frames before for a yaw to be refined
 ALIGN_MIN_CONTRAST = 1.3  # ... and that many times the typical count over the searched shifts
+ALIGN_MIN_PEAK_RATIO = 1.25  # ... and that many times the best count 3 or more columns away (one clear peak)
 
 
 def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_deg: float = 10.0) -> np.ndarray:
@@ -82,7 +83,8 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
     ``search_deg`` of where odometry (and the corrections so far) put it, for the most of its edges
     landing within a pixel of the edges of the frames placed before it (the last ones close the
     loop on the first). A frame whose best shift is not clear (fewer than :data:`ALIGN_MIN_MATCHES`
-    edges, or not :data:`ALIGN_MIN_CONTRAST` times the typical count) keeps odometry's step. The
+    edges, not :data:`ALIGN_MIN_CONTRAST` times the typical count, or a rival peak within
+    :data:`ALIGN_MIN_PEAK_RATIO` of it: a repeated texture, or too little overlap) keeps odometry's step. The
     first frame keeps its yaw: the refined yaws are relative to it as odometry's were.
 
     Args:
@@ -128,7 +130,9 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
             where = (r[None, :], np.mod(c[None, :] - trials[:, None], width))
             hits = near[where].sum(axis=1)
             best = int(np.argmax(hits + exact[where].sum(axis=1)))
-            if hits[best] >= ALIGN_MIN_MATCHES and hits[best] >= ALIGN_MIN_CONTRAST * max(float(np.median(hits)), 1.0):
+            rival = hits[np.abs(trials - trials[best]) >= 3].max(initial=0)
+            if (hits[best] >= ALIGN_MIN_MATCHES and hits[best] >= ALIGN_MIN_CONTRAST * max(float(np.median(hits)), 1.0)
+                    and hits[best] >= ALIGN_MIN_PEAK_RATIO * rival):
                 guess += trials[best] * per_column
                 correction = guess - yaws[j]
         yaws[j] = guess

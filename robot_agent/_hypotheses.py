@@ -81,9 +81,10 @@ class Places:
         self.odometry = np.zeros(3)
         self.at_frame: dict[int, np.ndarray] = {}
 
-    def frame_sent(self, seq: int) -> None:
-        """A request ``seq`` about the frame just captured went out."""
-        self.at_frame[seq] = self.odometry.copy()
+    def frame_sent(self, seq: int, *, turned_since_rad: float = 0.0) -> None:
+        """A request ``seq`` about the frame just captured went out (or about one captured since when
+        the body turned ``turned_since_rad`` in place: a turn's newest frame with edges)."""
+        self.at_frame[seq] = compose_pose(self.odometry, np.array([0.0, 0.0, -float(turned_since_rad)]))
 
     def since(self, seq: int) -> np.ndarray:
         """(3,) the body's motion since request ``seq``'s frame, in that frame's body coordinates."""

@@ -75,6 +75,10 @@ class Search:
         self.config, self.robot_id, self.recorder = config, robot_id, recorder
         self.cameras, self.width = list(cameras), int(width)
         self.capture: TurnCapture | None = None  # while gathering a turn's frames for a global request
+        # The frames of the last turn in place, rolling: the places are tested with all of them as one
+        # query, which tells look-alike rooms apart as the global search's turn did.
+        self.view = TurnCapture(config.relocalize, self.cameras, self.width)
+        self.view.moved(time_s, (0.0, 0.0, 0.0), 0.0)
         self.places = Places(config.relocalize, config.ekf, occupancy)
         self.exploration = Exploration(config.relocalize)
         self.started_s = time_s
@@ -90,6 +94,7 @@ class Search:
         """The body moved by ``twist`` (vx, vy, omega) for ``dt`` up to ``time_s``: so did every place."""
         self.places.predict(twist, dt)
         self.exploration.moved(twist, dt)
+        self.view.moved(time_s, twist, dt)
         if self.capture is not None:
             self.capture.moved(time_s, twist, dt)
 
@@ -114,6 +119,10 @@ class Search:
         """
         wants_global = (self.places.needs_global(time_s)
                         and time_s - self.last_global_s >= self.global_wait_s - 1e-9)
+        self.view.add(time_s, frames)
+        self.view.keep_last_turn()
+        if query is not None and self.config.relocalize.turn_deg > 0:
+            query = self.view.stitched().query  # the newest frame (this one) and the turn before it
         if wants_global and self.config.relocalize.turn_deg > 0:
             if self.capture is None:
                 self.capture = TurnCapture(self.config.relocalize, self.cameras, self.width)
@@ -138,7 +147,9 @@ class Search:
         """One global request; its top-K replies seed the places (:meth:`_seed`)."""
         seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k,
                   stitched=None if stitched is None else stitched.describe())
-        self.places.frame_sent(seq)  # the motion since this frame carries its answer's places to now
+        # The motion since this frame carries its answer's places to now (a turn's newest frame with
+        # edges may be a frame or two old: the turn went on through bare ones).
+        self.places.frame_sent(seq, turned_since_rad=0.0 if stitched is None else stitched.turned_since_rad)
 
     def _test_places(self, query: EdgeQuery, capture_s: float, ask: Ask) -> None:
         """A narrowed request around each live place; their replies weigh the places (:meth:`on_reply`)."""

@@ -44,6 +44,7 @@ class StitchedQuery:
     odometry_yaws: list[float] = field(default_factory=list)  # the body's yaw at each, by odometry
     yaws: list[float] = field(default_factory=list)  # ... refined by the frames' overlap
     bare_frames: int = 0  # frames of the turn below the edge rule
+    turned_since_rad: float = 0.0  # how far the body turned from the newest frame to the stitching
 
     def describe(self) -> dict:
         """The stitching in a log record's terms."""
@@ -111,6 +112,14 @@ class TurnCapture:
             else:
                 self.frames.append((float(time_s), yaw, query))
 
+    def keep_last_turn(self) -> None:
+        """Forgets the frames a full turn or more before the newest (a rolling view of the last turn:
+        what a searching robot tests its places with, :class:`._search.Search`)."""
+        if not self.frames:
+            return
+        newest = self.frames[-1][1]
+        self.frames = [f for f in self.frames if abs(newest - f[1]) < 2 * math.pi - 1e-9]
+
     @property
     def covered_deg(self) -> float:
         return float(self.covered.sum()) * 360.0 / COVERAGE_BINS
@@ -127,4 +136,5 @@ class TurnCapture:
         times, odometry, queries = (list(v) for v in zip(*self.frames))
         yaws = aligned_yaws(queries, odometry, self.width, search_deg=self.config.stitch_search_deg)
         query = stitch_queries(queries, yaws, self.width, reference=-1)
-        return StitchedQuery(query, times[-1], times, odometry, [float(v) for v in yaws], self.bare_frames)
+        return StitchedQuery(query, times[-1], times, odometry, [float(v) for v in yaws], self.bare_frames,
+                             turned_since_rad=self.yaw - odometry[-1])

@@ -308,6 +308,9 @@ def main(map_dirs: list[Path], *, out: Path, queries: int = 50, seed: int = 0, d
     (out / "turn-report.json").write_text(json.dumps({"seed": seed, "maps": reports}, indent=2) + "\n")
     text = turn_table(reports)
     (out / "turn-tables.md").write_text(text)
-    plot_turn_cdf(reports, out / "turn-error-cdf.png")
+    try:
+        plot_turn_cdf(reports, out / "turn-error-cdf.png")
+    except ImportError:  # the GPU image has no matplotlib: plot_turn_cdf on turn-report.json elsewhere
+        log.warning("no plot: matplotlib is not installed")
     print(text)
     return out
