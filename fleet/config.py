@@ -175,6 +175,7 @@ class RelocalizeConfig:
     explore_speed: float  # m/s
     turn_deg: float  # a robot without a pose first turns in place until its frames cover this much of the view ...
     stitch_search_deg: float  # ... and stitches them, each frame's odometry yaw refined by up to this much
+    ask_at_once: bool  # its first frame asks a global search already, while the turn goes on
 
     def __post_init__(self) -> None:
         _require(0.0 <= self.turn_deg <= 720.0, "relocalize.turn_deg", "must be in [0, 720] degrees (0: one frame)")

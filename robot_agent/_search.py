@@ -4,14 +4,16 @@ The agent makes one when a robot that has no pose to trust gets a frame, and dro
 search commits (the filter starts at the place) or an operator's hint restarts the filter. It
 holds the hypotheses (:class:`._hypotheses.Places`) and the exploratory motion
 (:class:`._hypotheses.Exploration`), and decides what to ask about each frame
-(:meth:`Search.on_frame`). When it needs places (none yet, or none that holds) it turns in place and
-gathers the frames of the turn (:class:`._turn.TurnCapture`) until they cover ``relocalize.turn_deg``
-of the view, stitches them into one panoramic query and asks one global search (one 70-degree
-frame often fits several look-alike rooms; the whole view rarely does); the answer's top-K are its
-places. Each frame then tests each place with a narrowed request while the robot turns and moves a
-little, and a reply to a test weighs its place; once one place holds the belief for long enough the
-search commits (:class:`Commit`). A global answer without a new place makes the next global
-request wait longer.
+(:meth:`Search.on_frame`). It keeps the view of its last turn in place (:class:`._turn.TurnCapture`:
+the frames since the body last moved away, at most a turn back). When it needs places (none yet,
+or none that holds) it turns in place until that view covers ``relocalize.turn_deg`` and asks one
+global search with the view stitched into one panoramic query (one 70-degree frame often fits
+several look-alike rooms; the whole view rarely does); with ``relocalize.ask_at_once`` its first
+frame asks already, and the whole view's search follows only if those places do not hold. The
+answers' top-K are its places. Each frame then tests each place with a narrowed request of the
+view, while the robot turns and moves a little, and a reply to a test weighs its place; once one
+place holds the belief for long enough the search commits (:class:`Commit`). A global answer
+without a new place makes the next global request wait longer.
 
 A lost robot's own estimate is often still near the truth: it joins the places of the search's
 first global answer.
@@ -74,10 +76,11 @@ class Search:
                  lost_filter: DelayedEkf | None, recorder: Recorder, cameras: list[Camera], width: int):
         self.config, self.robot_id, self.recorder = config, robot_id, recorder
         self.cameras, self.width = list(cameras), int(width)
-        self.capture: TurnCapture | None = None  # while gathering a turn's frames for a global request
-        # The frames of the last turn in place, rolling: the places are tested with all of them as one
-        # query, which tells look-alike rooms apart as the global search's turn did.
+        # The frames of the last turn in place, rolling (restarted when the body moves away): once
+        # they cover relocalize.turn_deg they go as one global request, and the places are tested
+        # with all of them as one query, which tells look-alike rooms apart as a single frame cannot.
         self.view = TurnCapture(config.relocalize, self.cameras, self.width)
+        self.asked_global = False  # in this search
         self.view.moved(time_s, (0.0, 0.0, 0.0), 0.0)
         self.places = Places(config.relocalize, config.ekf, occupancy)
         self.exploration = Exploration(config.relocalize)
@@ -95,8 +98,6 @@ class Search:
         self.places.predict(twist, dt)
         self.exploration.moved(twist, dt)
         self.view.moved(time_s, twist, dt)
-        if self.capture is not None:
-            self.capture.moved(time_s, twist, dt)
 
     def command(self) -> np.ndarray:
         """The exploratory motion now."""
@@ -110,41 +111,38 @@ class Search:
         """What the search asks about the frame captured at ``time_s``, through ``ask``: ``frames`` is
         each camera's query (None below the edge rule), ``query`` all of them as one (None: no edges).
 
-        When the places need a global search (none yet, "none of them" holds most of the belief,
-        or no commit ``reseed_s`` after the last seeding) and its wait has passed, the frame joins
-        the turn in place; once the turn's frames cover ``relocalize.turn_deg`` they go as one
-        stitched global request (with ``turn_deg`` 0, this frame alone does). Meanwhile, and
-        otherwise, the frame tests each live place with a narrowed request. Every request a search
-        sends starts here, and each reply comes back through :meth:`on_reply`.
+        The frame joins the view of the last turn in place. When the places need a global search
+        (none yet, "none of them" holds most of the belief, or no commit ``reseed_s`` after the
+        last seeding) and its wait has passed, the view goes as one stitched global request once
+        it covers ``relocalize.turn_deg`` (with ``turn_deg`` 0, this frame alone does); until then
+        the robot turns in place, and with ``relocalize.ask_at_once`` its very first frame asks
+        already, so that places are tested while it turns. Meanwhile, and otherwise, the view tests
+        each live place with a narrowed request. Every request a search sends starts here, and each
+        reply comes back through :meth:`on_reply`.
         """
-        wants_global = (self.places.needs_global(time_s)
-                        and time_s - self.last_global_s >= self.global_wait_s - 1e-9)
-        self.view.add(time_s, frames)
-        self.view.keep_last_turn()
-        if query is not None and self.config.relocalize.turn_deg > 0:
-            query = self.view.stitched().query  # the newest frame (this one) and the turn before it
-        if wants_global and self.config.relocalize.turn_deg > 0:
-            if self.capture is None:
-                self.capture = TurnCapture(self.config.relocalize, self.cameras, self.width)
-                self.capture.moved(time_s, (0.0, 0.0, 0.0), 0.0)
-                self.exploration.turn_in_place()
-            self.capture.add(time_s, frames)
-            if self.capture.done:
-                stitched, self.capture = self.capture.stitched(), None
-                if stitched is not None:  # a turn without a frame with edges: the next turn tries again
-                    self.last_global_s = time_s
-                    self._ask_global(stitched.query, stitched.capture_time_s, ask, stitched)
+        view, relocalize = self.view, self.config.relocalize
+        view.add(time_s, frames)
+        view.keep_last_turn()
+        if self.places.needs_global(time_s) and time_s - self.last_global_s >= self.global_wait_s - 1e-9:
+            if view.done:
+                stitched = view.stitched()
+                if stitched is not None:
+                    self._ask_global(stitched.query, stitched.capture_time_s, ask, stitched, time_s=time_s)
                     return
-        elif wants_global and query is not None:
-            self.last_global_s = time_s
-            self._ask_global(query, time_s, ask)
-            return
+            elif relocalize.ask_at_once and not self.asked_global and query is not None:
+                self._ask_global(query, time_s, ask, time_s=time_s)
+                return
+            if not view.done and self.exploration.phase != "turn":
+                self.exploration.turn_in_place()  # the view needs the rest of a turn in place
         if query is not None and self.places.places:
+            if relocalize.turn_deg > 0 and view.frames and view.frames[-1][0] == time_s:
+                query = view.stitched().query  # this frame and the turn before it
             self._test_places(query, time_s, ask)
 
-    def _ask_global(self, query: EdgeQuery, capture_s: float, ask: Ask, stitched: StitchedQuery | None = None
-                    ) -> None:
+    def _ask_global(self, query: EdgeQuery, capture_s: float, ask: Ask, stitched: StitchedQuery | None = None, *,
+                    time_s: float) -> None:
         """One global request; its top-K replies seed the places (:meth:`_seed`)."""
+        self.last_global_s, self.asked_global = time_s, True
         seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k,
                   stitched=None if stitched is None else stitched.describe())
         # The motion since this frame carries its answer's places to now (a turn's newest frame with

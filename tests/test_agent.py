@@ -146,16 +146,19 @@ def test_a_robot_without_a_pose_searches_by_hypotheses_and_commits_to_the_place_
     assert tracking and np.allclose(np.diff(tracking), 1.0, atol=0.15), tracking
 
 
-def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_commits(small_map, tmp_path):
+@pytest.mark.parametrize("at_once", [False, True])
+def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_commits(small_map, tmp_path, at_once):
     """The robot turns in place (its control command is its odometry here), gathers the turn's frames
     until they cover the view, asks one global search with them stitched into one query (logged with
-    its frames and yaws), seeds its places from the answer's top-K and commits where the tests hold."""
+    its frames and yaws), seeds its places from the answer's top-K and commits where the tests hold.
+    With relocalize.ask_at_once its first frame asks too, and the places of that answer that do not
+    hold (none here: the matcher answers nowhere) bring the stitched search once the view is whole."""
     from fleet import logs, wire
     from fleet.panorama import wrap_angle
     from robot_agent._agent import RobotAgent
     from sim_fleet._camera import map_camera
 
-    config = load_config("test-small")
+    config = load_config("test-small", relocalize={"ask_at_once": at_once})
     camera, sim = map_camera(small_map, device="cpu")
     start = (*map(float, small_map.positions[len(small_map.positions) // 2]), 0.3)
     twin = (*map(float, small_map.positions[0]), 0.3)
@@ -170,8 +173,9 @@ def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_comm
                       capture_time_ns=request.capture_time_ns, score=0.5, ambiguity=0.5)
         here = (start[0], start[1], yaw_at[round(t, 3)])
         if request.window is None:
-            places = tuple({"x": p[0], "y": p[1], "yaw": p[2], "score": 0.5, "p_right": 0.6}
-                           for p in (here, (*twin[:2], here[2])))
+            one_frame = request.query.columns_covered(small_map.cylinder.width) < small_map.cylinder.width // 2
+            places = () if one_frame else tuple({"x": p[0], "y": p[1], "yaw": p[2], "score": 0.5, "p_right": 0.6}
+                                                for p in (here, (*twin[:2], here[2])))
             on_reply(wire.LocalizeReply("ok", pose=here, p_right=0.6, hypotheses=places, **common))
             return
         w = request.window
@@ -193,6 +197,9 @@ def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_comm
             break
     writer.close()
     searches = [(t, r) for t, r in sent if r.window is None]
+    if at_once:  # the first frame's search (which found nothing), then the whole view's
+        assert searches[0][0] == pytest.approx(1.0) and len(searches) == 2, [t for t, _ in searches]
+        searches = searches[1:]
     assert len(searches) == 1, [t for t, _ in searches]
     t_global, request = searches[0]
     # The turn at relocalize.turn_rad_s until 70-degree frames cover 360: about 290 degrees of turning.
@@ -205,7 +212,8 @@ def test_a_robot_without_a_pose_turns_sends_one_stitched_global_request_and_comm
     assert abs(wrap_angle(commit["yaw"] - truth["yaw"])) < 0.2
     assert single and all(r.capture_time_ns / 1e9 > t_global for r in single)  # no places before the answer
     logged = [message for _, _, _, message in logs.read_log(tmp_path / "turn.mcap", ["/vgm/request"])]
-    stitched = [m["header"]["stitched"] for m in logged if m["header"]["purpose"] == "global"]
+    stitched = [m["header"]["stitched"] for m in logged if "stitched" in m["header"]]
+    assert sum(m["header"]["purpose"] == "global" for m in logged) == 1 + at_once
     assert len(stitched) == 1 and stitched[0]["frames"] + stitched[0]["bare_frames"] >= 5
     assert len(stitched[0]["yaws"]) == stitched[0]["frames"] == len(stitched[0]["frame_times_s"])
     assert stitched[0]["frame_times_s"][-1] == pytest.approx(t_global)
@@ -276,5 +284,5 @@ def test_a_lost_robot_turns_in_place_for_a_new_view(small_map):
     assert agent.ekf.lost and agent.searching
     agent.on_frame(1.0, map_camera(small_map)[1].render(np.array([here]), seed=1)[0])
     np.testing.assert_allclose(agent.control(1.1), [0.0, 0.0, config.relocalize.turn_rad_s])
-    # Its global search waits for the turn's frames: the first one has begun gathering them.
-    assert not agent.in_flight and agent.search.capture is not None and len(agent.search.capture.frames) == 1
+    # Its first frame asks a global search at once (relocalize.ask_at_once) and begins the view of its turn.
+    assert agent.in_flight and len(agent.search.view.frames) == 1
