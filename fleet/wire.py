@@ -53,6 +53,8 @@ Camera frame (kind 3): ``encoding`` (``"gray8"`` or ``"jpeg"``), ``width`` and `
 1..8192). Array ``image`` (``|u1``): shape (height, width), row-major 8-bit gray, for ``gray8``;
 the bytes of a JPEG file, shape (n,), for ``jpeg`` (its decoded size must be width x height; the
 receiver checks). A gray8 frame must fit the 1 MB message limit (640 x 480 does); larger, use jpeg.
+Optional ``camera`` (int, 0..15, absent for 0): which camera of a rig took it; a robot with
+several cameras publishes one frame of each per moment, all with the same ``time_ns``.
 
 Odometry (kind 4) and velocity command (kind 5): ``twist`` (``{"vx", "vy", "omega"}``: body
 velocity in m/s and rad/s, x forward, y left, counter-clockwise). No arrays.
@@ -102,6 +104,7 @@ MAX_JSON_DEPTH = 8  # the deepest real header nests 3 (request: arrays -> rows -
 MAX_EDGES = 200_000
 MAX_TOP_K = 32
 MAX_FRAME_SIDE = 8192
+MAX_RIG_CAMERAS = 16  # cameras on one robot (a camera frame's ``camera`` index)
 MAX_HYPOTHESES = 2 * MAX_TOP_K  # a sharded reply ranks several shards' places together
 MAX_ARRAYS = 8
 MAX_ARRAY_DIMS = 4
@@ -474,6 +477,7 @@ class CameraFrame:
     encoding: str
     data: np.ndarray
     seq: int = 0
+    camera: int = 0  # a rig's camera index (0 for a robot's one camera)
 
 
 @dataclass(frozen=True)
@@ -520,7 +524,7 @@ def _stamp_fields(header: dict) -> dict:
 def encode_camera_frame(frame: CameraFrame) -> bytes:
     """The frame of a camera image (kind 3)."""
     header = {**_stamp_header(frame), "encoding": frame.encoding, "width": int(frame.width),
-              "height": int(frame.height)}
+              "height": int(frame.height), **({"camera": int(frame.camera)} if frame.camera else {})}
     return _encode(KIND_CAMERA_FRAME, header, {"image": np.asarray(frame.data, np.uint8)}, "camera frame")
 
 
@@ -537,7 +541,9 @@ def decode_camera_frame(data: bytes | bytearray | memoryview) -> CameraFrame:
         raise WireError(f"a gray8 image must have shape ({height}, {width}), got {image.shape}")
     if encoding == "jpeg" and (image.ndim != 1 or image.size < 4 or bytes(image[:2]) != b"\xff\xd8"):
         raise WireError("a jpeg image must be the 1-D bytes of a JPEG file (starting FF D8)")
-    return CameraFrame(**_stamp_fields(header), width=width, height=height, encoding=encoding, data=image)
+    camera = integer(header, "camera", high=MAX_RIG_CAMERAS - 1, required=False, default=0)
+    return CameraFrame(**_stamp_fields(header), width=width, height=height, encoding=encoding, data=image,
+                       camera=camera)
 
 
 def _twist(header: dict) -> tuple[float, float, float]:

@@ -7,7 +7,8 @@ robot without a pose keeps until motion settles which is right (``_hypotheses``)
 search that asks about them (``_search``); the agent that coordinates the request loop
 (``_agent``; a request's purpose, ``_requests``), A* + DWA driving (``_driving``, over
 ``_navigation``) and MCAP logging (``_recording``); the sources a robot's
-frames and odometry come from (``_sources``; a ROS 2 robot's topics over rmw_zenoh, ``_ros2``),
+frames and odometry come from (``_sources``; a ROS 2 robot's topics over rmw_zenoh, ``_ros2``;
+several cameras' videos as one rig, ``_rig``),
 ``vgm play``'s replay of a log through the same filter (``_play``), and the Rerun recording of
 logs over their map (``_rerun``).
 

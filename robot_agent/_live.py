@@ -1,6 +1,8 @@
 """Agents in one process on the wall clock: :func:`run_live` runs :class:`RobotAgent` s with their
 sources (:mod:`._sources`) in one thread, and :func:`run_agents` is ``vgm agent --source
-zenoh|camera|ros2``: the agents of several robots on one Zenoh session.
+zenoh|camera|ros2``: the agents of several robots on one Zenoh session. A robot may have a rig of
+cameras (:func:`rig_of`: several ``camera.toml`` files, or the map's camera at ``--cameras`` mounts):
+its source then gives one frame per camera each moment, and its agent one query of them all.
 
 Time: :func:`run_live` hands each agent seconds since the run's epoch (and tells it the epoch,
 for its log's Unix times), so requests carry capture times on one clock with the odometry.
@@ -119,18 +121,51 @@ def map_reference_camera(db) -> Camera:
     return Camera(width, height, intrinsics(width, height, math.radians(float(meta["hfov_deg"]))), np.zeros(5))
 
 
+def _listed(value) -> list:
+    return [] if value is None else list(value) if isinstance(value, (list, tuple)) else [value]
+
+
+def rig_of(db, camera_files, *, rig_yaws_deg=None) -> Camera | list[Camera]:
+    """The robot's camera, or a rig's cameras (a list): from its ``camera.toml`` files (each checked
+    against the map's mount height; several: a rig, each with its ``yaw_offset_deg``), else the map's
+    camera, at each of ``rig_yaws_deg`` (degrees) where given."""
+    from dataclasses import replace
+
+    files = _listed(camera_files)
+    if files and rig_yaws_deg is not None:
+        raise ValueError("a rig is its camera.toml files (each with its yaw_offset_deg) or --cameras on the map's "
+                         "camera, not both")
+    cameras = []
+    for path in files:
+        camera, mount_height_m = load_camera(path)
+        check_mount_height(mount_height_m, db, source=str(path))
+        cameras.append(camera)
+    if not files:
+        camera = map_reference_camera(db)
+        if rig_yaws_deg is None:
+            return camera
+        cameras = [replace(camera, yaw_offset_rad=math.radians(float(yaw))) for yaw in rig_yaws_deg]
+    return cameras if len(cameras) > 1 or rig_yaws_deg is not None else cameras[0]
+
+
 def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=None, goals=(), seconds: float,
                connect, fleet: str = net.DEFAULT_FLEET, zenoh_config: str | None = None,
                log_paths=None, camera_file=None, video=None, zenoh_odometry: bool = False,
-               stop: threading.Event | None = None, ros2: list[dict] | None = None) -> list[dict]:
+               stop: threading.Event | None = None, ros2: list[dict] | None = None,
+               rig_yaws_deg: list[float] | None = None) -> list[dict]:
     """``vgm agent --source zenoh|camera|ros2``: agents for ``robot_ids`` in this process, one Zenoh session.
 
     Args:
         source: ``zenoh`` (``vgm sim`` or a robot on the network), ``camera`` (``video``
-            through :class:`VideoSource`, one robot) or ``ros2`` (:class:`Ros2Source`).
+            through :class:`VideoSource`, one robot; several videos: a rig, :class:`._rig.RigSource`)
+            or ``ros2`` (:class:`Ros2Source`).
         starts: known start poses, one per robot, or None (each localizes globally first).
         goals: navigation goals every robot visits in order (not with a camera without odometry).
-        camera_file: the camera.toml (required for ``camera``; for ``zenoh`` the map's camera by default).
+        camera_file: the camera.toml, or a list of them (a rig: one per ``video`` for ``camera``, or
+            the rig the ``zenoh`` frames come from); required for ``camera``; for ``zenoh`` the map's
+            camera by default.
+        video: a device index, file or URL, or a list of them (a rig, in ``camera_file``'s order).
+        rig_yaws_deg: ``zenoh``: the map's camera at these mount yaws (``vgm sim --cameras``'s rig).
         zenoh_odometry: with ``camera``: odometry from ``vgm/<fleet>/robot/<id>/odom``.
         ros2: per robot, a dict: with ``source="ros2"`` its :class:`._ros2.Ros2Link` options (default
             namespace ``/<robot id>``); with the other sources, ``{"namespace": ...}`` writes the log's
@@ -146,17 +181,23 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
         raise ValueError(f"unknown source {source!r}: zenoh, camera or ros2")
     if ros2 is not None and len(ros2) != len(robot_ids):
         raise ValueError(f"{len(ros2)} ROS 2 option sets for {len(robot_ids)} robots")
-    if source == "camera" and (camera_file is None or video is None):
+    files, videos = _listed(camera_file), _listed(video)
+    if source == "camera" and (not files or not videos):
         raise ValueError("--source camera needs --camera CAMERA.toml and --video DEVICE|PATH|URL")
+    if source == "camera" and len(files) != len(videos):
+        raise ValueError(f"--source camera takes one --camera CAMERA.toml per --video, in order: got {len(files)} "
+                         f"--camera and {len(videos)} --video")
     if source == "camera" and len(robot_ids) != 1:
-        raise ValueError("--source camera drives one robot (one video)")
+        raise ValueError("--source camera drives one robot (one video, or one rig of them)")
+    if rig_yaws_deg is not None and source != "zenoh":
+        raise ValueError("--cameras N|YAW,... is for the simulated sources and zenoh; a camera rig's mounts are "
+                         "its camera.toml files' yaw_offset_deg")
+    if source == "ros2" and len(files) > 1:
+        raise ValueError("--source ros2 has one camera (its CameraInfo): one --camera at most")
     if starts is not None and len(starts) != len(robot_ids):
         raise ValueError(f"{len(starts)} start poses for {len(robot_ids)} robots")
     db = open_map(map_dir)
-    camera = map_reference_camera(db)
-    if camera_file is not None:
-        camera, mount_height_m = load_camera(camera_file)
-        check_mount_height(mount_height_m, db, source=str(camera_file))
+    camera = rig_of(db, files, rig_yaws_deg=rig_yaws_deg)
     client = LocalizationClient(robot_ids[0], fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
     pairs, writers = [], []
     try:
@@ -167,9 +208,14 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
                 options = dict(ros2[i]) if ros2 else {}
                 options["namespace"] = options.get("namespace") or namespace_of(robot_id)
                 src = Ros2Source(client.session, robot_id, **options)
-            else:
-                src = VideoSource(video, camera, robot_id=robot_id, fleet=fleet,
+            elif len(videos) == 1:
+                src = VideoSource(videos[0], camera, robot_id=robot_id, fleet=fleet,
                                   session=client.session if zenoh_odometry else None)
+            else:
+                from ._rig import RigSource
+
+                src = RigSource(videos, camera, robot_id=robot_id, fleet=fleet,
+                                session=client.session if zenoh_odometry else None)
             if goals and not src.has_base:
                 log.warning("%s: a camera without odometry has no base to drive: goals ignored", robot_id)
             writer = logs.LogWriter(log_paths[i]) if log_paths else None

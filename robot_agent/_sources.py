@@ -5,7 +5,8 @@ Sources (each one robot's; several run in one process, one thread: :func:`._live
 * :class:`ZenohSource`: the streams of ``vgm sim`` (or of a real robot that publishes
   them): camera frames on ``vgm/<fleet>/robot/<id>/camera``, odometry on ``.../odom``, the
   true pose on ``.../truth``; the agent's commands go back on ``.../cmd_vel`` and its fused
-  pose on ``.../pose`` (wire kinds 3-6, :mod:`fleet.wire`).
+  pose on ``.../pose`` (wire kinds 3-6, :mod:`fleet.wire`). A rig's frames come one message
+  per camera (its ``camera`` index), joined by their stamp into one event.
 * :class:`VideoSource`: ``cv2.VideoCapture`` on a device index, a file or a URL, with the
   intrinsics of a ``camera.toml``. Odometry comes from Zenoh (``.../odom``) when a session
   is given, and commands then go to ``.../cmd_vel`` for the base that publishes it. Without
@@ -13,6 +14,7 @@ Sources (each one robot's; several run in one process, one thread: :func:`._live
   **no navigation commands are sent**: the camera has no base to drive. That mode is weak:
   the 95 % ellipse passes 2 m between 1 Hz fixes, so the gate lets a look-alike view in
   (``tests/test_sources.py`` measures it); give the odometry of a base where there is one.
+  Several cameras on one robot (a rig) are one :class:`._rig.RigSource` over one reader each.
 * :class:`Ros2Source`: a ROS 2 robot over rmw_zenoh (:mod:`._ros2`): Odometry, Image and
   CameraInfo in its namespace, ``/initialpose``; the fused pose out as ``amcl_pose`` and ``/tf``.
 * ``vgm agent --source sim`` (everything in one process) stays in :mod:`sim_fleet._drive`.
@@ -44,11 +46,13 @@ log = logging.getLogger(__name__)
 
 LOG_FIRST_BAD = 5  # bad messages logged one by one; after that every 100th
 RING = {"camera": 4, "odom": 512, "truth": 16}  # samples kept per subscriber between two polls
+RIG_PENDING = 8  # a rig's moments waiting for their last cameras
 
 
 @dataclass(frozen=True)
 class Event:
-    kind: str  # "odom" ((3,) twist), "frame" ((h, w) uint8 gray), "camera" (a Camera), "initial_pose" ((pose, cov))
+    kind: str  # "odom" ((3,) twist), "frame" ((h, w) uint8 gray; a rig: a list, one per camera), "camera" (a Camera),
+    # "initial_pose" ((pose, cov))
     time_ns: int  # Unix ns
     value: object
 
@@ -111,11 +115,13 @@ class _RobotStreams:
     """The Zenoh side of one robot: ring-buffered subscribers polled from the runner's thread
     (no Python thread per subscriber), and publishers."""
 
-    def __init__(self, session, fleet: str, robot_id: str, *, listen: tuple[str, ...], speak: tuple[str, ...]):
+    def __init__(self, session, fleet: str, robot_id: str, *, listen: tuple[str, ...], speak: tuple[str, ...],
+                 cameras: int = 1):
         import zenoh
 
+        ring = dict(RING, camera=RING["camera"] * cameras)  # a rig's frames of one moment come together
         self.subscribers = {what: session.declare_subscriber(net.robot_key(fleet, robot_id, what),
-                                                             zenoh.handlers.RingChannel(RING[what]))
+                                                             zenoh.handlers.RingChannel(ring[what]))
                             for what in listen}
         self.publishers = {what: session.declare_publisher(net.robot_key(fleet, robot_id, what)) for what in speak}
         self.seq = collections.Counter()
@@ -200,36 +206,72 @@ def to_gray(image: np.ndarray, camera: Camera, where: str) -> np.ndarray:
 class ZenohSource(_ZenohOdometry, Source):
     """One simulated (``vgm sim``) or networked robot's camera, odometry and truth over Zenoh.
 
+    A rig (``camera`` a list) takes frame messages with ``camera`` indices 0..K-1 and gives one
+    event per stamp once every camera's frame of it has come (a list, in camera order); a moment
+    still missing a camera when a newer one is complete is dropped (``dropped_frames``). A frame
+    of a camera index the robot does not have is bad (a rig seen by a one-camera agent).
+
     Args:
         session: an open Zenoh session (shared by all the robots of a process).
         fleet: the fleet's name in the keys.
         robot_id: the robot.
-        camera: its calibration: frames of another size are resized if the aspect ratio
-            matches, else dropped as bad.
+        camera: its calibration, or a rig's (a list, each with its ``yaw_offset_rad``): frames of
+            another size are resized if the aspect ratio matches, else dropped as bad.
     """
 
     kind = "zenoh"
     has_base = True
 
-    def __init__(self, session, fleet: str, robot_id: str, camera: Camera):
+    def __init__(self, session, fleet: str, robot_id: str, camera: Camera | list[Camera]):
         super().__init__(robot_id)
-        self.camera = camera
+        self.cameras = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+        self.camera = self.cameras[0]
+        self.rig = isinstance(camera, (list, tuple))
+        self.moments: dict[int, dict[int, np.ndarray]] = {}  # a rig's stamp -> camera index -> frame
         self.streams = _RobotStreams(session, fleet, robot_id, listen=("camera", "odom", "truth"),
-                                     speak=("cmd_vel", "pose"))
+                                     speak=("cmd_vel", "pose"), cameras=len(self.cameras))
 
     def poll(self) -> list[Event]:
         events = self._odometry_events()
         for payload in self.streams.drain("camera"):
             frame = _decode(self, wire.decode_camera_frame, payload)
+            if frame is not None and frame.camera >= len(self.cameras):
+                self.bad(f"camera index: a frame of camera {frame.camera}, this robot has {len(self.cameras)} "
+                         "(vgm agent --cameras)")
+                continue
             image = None if frame is None else self._image(frame)
-            if image is not None:
+            if image is None:
+                continue
+            if not self.rig:
                 self.stats.frames += 1
                 events.append(Event("frame", frame.time_ns, image))
+            else:
+                self.moments.setdefault(frame.time_ns, {})[frame.camera] = image
+        events += self._rig_events()
         for payload in self.streams.drain("truth"):
             truth = _decode(self, wire.decode_pose, payload)
             if truth is not None and truth.time_ns >= self.truth_time_ns:
                 self.truth, self.truth_time_ns = np.array(truth.pose), truth.time_ns
         events.sort(key=lambda e: e.time_ns)
+        return events
+
+    def _rig_events(self) -> list[Event]:
+        """A rig's complete moments as frame events; the incomplete ones before them dropped."""
+        complete = [t for t, got in self.moments.items() if len(got) == len(self.cameras)]
+        last = max(complete, default=-1)
+        events = []
+        for t in sorted(self.moments):
+            if t > last and len(self.moments) <= RIG_PENDING:
+                break
+            got = self.moments.pop(t)
+            if len(got) < len(self.cameras):
+                self.stats.dropped_frames += 1
+                if self.stats.dropped_frames <= LOG_FIRST_BAD or self.stats.dropped_frames % 100 == 0:
+                    log.warning("%s: a rig moment without all its %d cameras (got %s): dropped", self.robot_id,
+                                len(self.cameras), sorted(got))
+                continue
+            self.stats.frames += 1
+            events.append(Event("frame", t, [got[k] for k in range(len(self.cameras))]))
         return events
 
     def _image(self, frame: wire.CameraFrame) -> np.ndarray | None:
@@ -240,7 +282,7 @@ class ZenohSource(_ZenohOdometry, Source):
                 self.bad(f"bad jpeg: does not decode to {frame.width} x {frame.height}")
                 return None
         try:
-            return to_gray(image, self.camera, f"{self.robot_id} camera topic")
+            return to_gray(image, self.cameras[frame.camera], f"{self.robot_id} camera topic")
         except ValueError as error:
             self.bad(f"frame size: {error}")
             return None

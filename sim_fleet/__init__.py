@@ -2,7 +2,8 @@
 
 A simulated camera (:class:`SimCamera`, shaded frames of a model ray-cast with Warp) and
 ``vgm eval`` (:func:`evaluate`, the paper's Section IV on rendered queries); robots with
-odometry noise, routes and ground truth; load tests, fuzzing, soaks and durability runs
+odometry noise, routes and ground truth (each with the map's camera, or a rig of them:
+``--cameras``); load tests, fuzzing, soaks and durability runs
 (``vgm loadtest``, ``vgm fuzz``, ``vgm soak``, ``vgm durability``); the service processes they,
 the benchmarks and the tests start (:class:`Service`, :func:`start_process`). May import every
 other package.

@@ -5,8 +5,9 @@ The same parts as the real-time simulator (:mod:`sim_fleet._drive`): a
 body that follows its commands and stops at obstacles
 (:func:`~sim_fleet._kinematics.step_bodies`), wheel odometry
 (:class:`~sim_fleet._odometry.WheelOdometry`) and frames rendered at the true
-pose once a second. What differs is the clock and the service: simulated time
-advances one odometry period per :meth:`AcceleratedRobot.tick`, nothing sleeps,
+pose once a second (a rig: one per camera, :mod:`sim_fleet._rig`). What differs is the
+clock and the service: simulated time advances one odometry period per
+:meth:`AcceleratedRobot.tick`, nothing sleeps,
 and the matcher runs in this process (:class:`InProcessService`, the worker's own
 request-to-reply path), its reply held back until ``sim.reply_latency_s``
 (``sim.global_reply_latency_s`` for a global search) after the frame's capture,
@@ -33,6 +34,7 @@ from fleet.panorama import wrap_angle
 
 from ._kinematics import integrate, step_bodies, wheel_twists
 from ._odometry import WheelOdometry
+from ._rig import render_rig, rig_cameras
 
 CONTROL_HZ = 10.0  # the agent's control and pose-logging rate (as in the real-time simulator)
 
@@ -132,18 +134,21 @@ class AcceleratedRobot:
         seed: seeds the odometry and the camera noise.
         known_start: tell the agent its start (else it localizes globally first).
         service: a shared :class:`InProcessService` (one per map saves loading it again).
+        camera: ``(Camera, SimCamera)`` of :func:`~sim_fleet._camera.map_camera` (default: the map's).
         log_path: an MCAP log of the agent, or None.
+        rig_yaws_deg: a rig's mount yaws in degrees (:mod:`sim_fleet._rig`); None: one camera.
     """
 
     def __init__(self, config: Config, db: MapDatabase, *, start, seed: int = 0, device: str = "cpu",
                  known_start: bool = True, service: InProcessService | None = None, camera=None,
-                 log_path: Path | None = None, robot_id: str = "sim-0"):
+                 log_path: Path | None = None, robot_id: str = "sim-0", rig_yaws_deg=None):
         from robot_agent import RobotAgent
 
         from ._camera import map_camera
 
         self.config, self.db = config, db
-        self.camera, self.sim = camera if camera is not None else map_camera(db, device=device)
+        camera, self.sim = camera if camera is not None else map_camera(db, device=device)
+        self.camera = rig_cameras(camera, rig_yaws_deg)  # a rig: a list
         self.service = service or InProcessService(db.path, device=device, score=config.match.score,
                                                    latency_s=config.sim.reply_latency_s,
                                                    global_latency_s=config.sim.global_reply_latency_s)
@@ -190,7 +195,7 @@ class AcceleratedRobot:
         self.dead = integrate(self.dead, reading, self.dt)
         self.agent.on_odometry(t, reading)
         if self.ticks % self.frame_every == 0:
-            frame = self.sim.render(self.truth[None], seed=self.seed * 7919 + self.ticks)[0]
+            frame = render_rig(self.sim, self.truth[None], self.camera, seed=self.seed * 7919 + self.ticks)[0]
             self.frame_truth[self.ticks] = self.truth.copy()
             self.frame_truth.pop(self.ticks - 60 * self.frame_every, None)  # a minute back is plenty
             self.agent.on_frame(t, frame)

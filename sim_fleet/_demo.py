@@ -70,8 +70,10 @@ def plot_trajectories(db, log_paths: list[Path], path: Path, *, goals: list[list
     return path
 
 
-def run_fleet(config: Config, map_dir: Path, out: Path, *, robots: int, seconds: float, device: str) -> dict:
-    """The fleet part of the demo on an existing map; returns the summaries and output paths."""
+def run_fleet(config: Config, map_dir: Path, out: Path, *, robots: int, seconds: float, device: str,
+              rig_yaws_deg=None) -> dict:
+    """The fleet part of the demo on an existing map; returns the summaries and output paths.
+    ``rig_yaws_deg``: every robot's cameras' mounts (a rig), or None (one camera)."""
     db = open_map(map_dir)
     specs = routes(db, robots)
     for spec in specs:
@@ -90,7 +92,7 @@ def run_fleet(config: Config, map_dir: Path, out: Path, *, robots: int, seconds:
         print(f"service up in {time.perf_counter() - started:.0f} s; driving {robots} robots for {seconds:.0f} s",
               flush=True)
         summaries = simulate(config, db.path, specs, seconds=seconds, connect=[service.endpoint], fleet="demo",
-                             device=device, progress=progress)
+                             device=device, progress=progress, rig_yaws_deg=rig_yaws_deg)
     print()
     picture = plot_trajectories(db, [s.log_path for s in specs], out / "trajectories.png",
                                 goals=[s.goals for s in specs])

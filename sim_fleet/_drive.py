@@ -3,7 +3,7 @@
 Each true pose follows its agent's commands exactly (a perfect base, blocked by
 obstacles: :class:`~sim_fleet._world.Bodies`, the same as ``vgm sim``'s); odometry
 reports them with Gaussian noise (a blocked robot's wheels stall); once a second
-one batched render gives every robot the view at its true pose. The clock keeps
+one batched render gives every robot the view at its true pose (a rig: one per camera). The clock keeps
 pace with the wall clock, so request latencies are real: one simulated second
 takes one second, or longer when the machine cannot keep up (the loop then runs
 flat out). All agents live in this process and share one Zenoh session.
@@ -31,8 +31,11 @@ log = logging.getLogger(__name__)
 
 def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds: float, connect, fleet: str,
              device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, progress=None,
-             stop: threading.Event | None = None) -> list[dict]:
+             stop: threading.Event | None = None, rig_yaws_deg=None) -> list[dict]:
     """Drives ``robots`` for ``seconds``; returns one summary per robot (error against the truth, counts).
+
+    ``rig_yaws_deg``: every robot has a rig of cameras at these mount yaws (degrees,
+    :mod:`sim_fleet._rig`); None: the map's one camera.
 
     ``progress(t, agents, truths)``, if given, is called about once a second. ``stop``, once set
     (by SIGINT, say: :func:`sim_fleet._stopping.stop_on_signals`), ends the drive at the next
@@ -41,10 +44,12 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     from robot_agent import RobotAgent
 
     from ._camera import map_camera
+    from ._rig import render_rig, rig_cameras
     from ._world import Bodies, noisy_odometry
 
     db = open_map(map_dir)
     camera, sim = map_camera(db, device=device)
+    camera = rig_cameras(camera, rig_yaws_deg)
     rng = np.random.default_rng(seed)
     client = LocalizationClient("sim", fleet=fleet, connect=tuple(connect))
     writers = [logs.LogWriter(r.log_path) if r.log_path else None for r in robots]
@@ -74,7 +79,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
             for agent, twist in zip(agents, noisy_odometry(commands, blocked, rng, odometry_noise)):
                 agent.on_odometry(t, twist)
             if t >= next_frame:
-                for agent, frame in zip(agents, sim.render(truths, seed=int(t * 1000))):
+                for agent, frame in zip(agents, render_rig(sim, truths, camera, seed=int(t * 1000))):
                     agent.on_frame(t, frame)
                 next_frame += 1.0 / config.ekf.request_hz
             if t >= next_control:
@@ -105,9 +110,10 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
 
 def run(config: Config, map_dir: Path, *, robot_id: str, start, goals, seconds: float, connect, fleet: str,
         log_path: Path | None, device: str = "cpu", known_start: bool = True, odometry_noise: float = 0.02,
-        seed: int = 0, ros2_namespace: str | None = None) -> dict:
-    """One simulated robot (``vgm agent --source sim``); ``ros2_namespace``: its log's ROS 2 channels."""
+        seed: int = 0, ros2_namespace: str | None = None, rig_yaws_deg=None) -> dict:
+    """One simulated robot (``vgm agent --source sim``); ``ros2_namespace``: its log's ROS 2 channels;
+    ``rig_yaws_deg``: its cameras' mounts (a rig), or None."""
     spec = RobotSpec(robot_id, tuple(start), list(goals), log_path, known_start, ros2_namespace)
     (summary,) = simulate(config, map_dir, [spec], seconds=seconds, connect=connect, fleet=fleet, device=device,
-                          odometry_noise=odometry_noise, seed=seed)
+                          odometry_noise=odometry_noise, seed=seed, rig_yaws_deg=rig_yaws_deg)
     return summary

@@ -225,8 +225,9 @@ def _setup(config: Config, map_dir: Path, waypoints, device: str, camera_preset:
 
 def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str] | None = None, seed: int = 0,
                   waypoints: dict | None = None, device: str = "cpu", max_minutes: float | None = None,
-                  logs: bool = False, camera_preset: str | None = None) -> dict:
-    """Tables V and VI, Figs. 9 and 10: one trial per route (default the paper's A,C / A,C / A,C,A).
+                  logs: bool = False, camera_preset: str | None = None, rig_yaws_deg=None) -> dict:
+    """Tables V and VI, Figs. 9 and 10: one trial per route (default the paper's A,C / A,C / A,C,A);
+    ``rig_yaws_deg``: the robot's rig of cameras (mount yaws in degrees), None for one camera.
 
     Writes ``report.json``, ``tables.md`` and per trial ``trial-N-error-map.png`` and
     ``trial-N-odometry-vs-fused.png`` to ``out``; returns the report.
@@ -244,7 +245,7 @@ def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str]
         # Time cap: the planned route at a fifth of the top speed, plus two minutes.
         cap = 60.0 * max_minutes if max_minutes else planned / 0.2 + 120.0
         robot = AcceleratedRobot(config, db, start=start_pose(db, points[names[0]], points[names[1]]),
-                                 seed=seed + number, service=service, camera=camera,
+                                 seed=seed + number, service=service, camera=camera, rig_yaws_deg=rig_yaws_deg,
                                  log_path=out / f"trial-{number}.mcap" if logs else None, robot_id=f"trial-{number}")
         started = time.perf_counter()
         try:
@@ -266,7 +267,8 @@ def navigate_eval(config: Config, map_dir: Path, out: Path, *, routes: list[str]
             break
     return _write_report(out, navigation_tables, experiment="navigation accuracy (paper Tables V, VI)", db=db,
                          points=points, device=device, config=config, trials=trials,
-                         camera_preset=_preset_name(camera_preset))
+                         camera_preset=_preset_name(camera_preset),
+                         **({} if rig_yaws_deg is None else {"rig_yaws_deg": [float(v) for v in rig_yaws_deg]}))
 
 
 def durability(config: Config, map_dir: Path, out: Path, *, route: str = "B,C", trials: int = 1, seed: int = 0,

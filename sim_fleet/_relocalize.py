@@ -83,10 +83,11 @@ def _trial(robot, *, seconds: float, kidnap_to=None) -> dict:
 
 def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 50, seconds: float = 30.0,
                     seed: int = 0, kidnap: bool = False, kidnap_m: float = KIDNAP_M, device: str = "cpu",
-                    camera_preset: str | None = None, progress: bool = True) -> dict:
+                    camera_preset: str | None = None, progress: bool = True, rig_yaws_deg=None) -> dict:
     """``trials`` seeded trials; writes ``report.json`` (``trials``, ``success_rate``,
     ``wrong_commit_rate``, ``median_time_to_commit_s``, per-trial rows) and
-    ``time-to-commit-cdf.png`` to ``out``; returns the report."""
+    ``time-to-commit-cdf.png`` to ``out``; returns the report. ``rig_yaws_deg``: the robot's rig
+    of cameras (mount yaws in degrees; then the report's ``rig_yaws_deg``), None for one camera."""
     from ._accelerated import AcceleratedRobot, InProcessService
     from ._camera import map_camera
 
@@ -112,7 +113,7 @@ def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 5
                                  f"a smaller map needs a shorter kidnapping (--kidnap-m)")
             kidnap_to = far[0]
         robot = AcceleratedRobot(config, db, start=tuple(start), seed=seed + number, service=service, camera=camera,
-                                 known_start=kidnap, robot_id=f"relocalize-{number}")
+                                 known_start=kidnap, robot_id=f"relocalize-{number}", rig_yaws_deg=rig_yaws_deg)
         try:
             row = {"trial": number, "seed": seed + number, "start": [float(v) for v in start],
                    "kidnapped_to": None if kidnap_to is None else [float(v) for v in kidnap_to],
@@ -130,6 +131,7 @@ def relocalize_eval(config: Config, map_dir: Path, out: Path, *, trials: int = 5
         "experiment": "recovery from a kidnapping" if kidnap else "global localization from an unknown start",
         "map_id": db.map_id, "map": str(db.path), "grid_m": db.grid_m, "templates": db.template_count,
         "device": device, "camera_preset": camera_preset or "realistic", "seconds": seconds, "seed": seed,
+        **({} if rig_yaws_deg is None else {"rig_yaws_deg": [float(v) for v in rig_yaws_deg]}),
         "kidnap_m": kidnap_m if kidnap else None, "right_place_m": RIGHT_PLACE_M, "right_place_deg": math.degrees(RIGHT_PLACE_RAD),
         "config": {"relocalize": vars(config.relocalize)},
         "trials": len(rows),
@@ -177,11 +179,16 @@ def plot_time_to_commit(report: dict, path: Path) -> Path:
     return path
 
 
+def _rig(report: dict) -> str:
+    yaws = report.get("rig_yaws_deg")
+    return f" (a rig at {'/'.join(f'{v:g}' for v in yaws)} deg)" if yaws else ""
+
+
 def table(report: dict) -> str:
     t = report["median_time_to_commit_s"]
     return "\n".join([
         f"{report['experiment']}: {report['map_id']} ({report['templates']} templates, {report['grid_m']:g} m), "
-        f"{report['camera_preset']} camera, {report['trials']} trials of {report['seconds']:g} s, device "
+        f"{report['camera_preset']} camera{_rig(report)}, {report['trials']} trials of {report['seconds']:g} s, device "
         f"{report['device']}",
         "| trials | right commit | wrong commit | blind (no frame with edges) | median time to a right commit [s] |",
         "|---:|---:|---:|---:|---:|",

@@ -9,7 +9,9 @@ noisy odometry at ``ekf.odometry_hz`` (50 Hz), a frame rendered at its true pose
 :class:`robot_agent._sources.ZenohSource`). Keys: :func:`fleet.net.robot_key`; messages:
 wire kinds 3-6. A robot whose commands stop for ``command_timeout_s`` stops; a command over
 the base's limits is clipped; a bad command is logged and dropped. The odometry is the
-command plus Gaussian noise, as in ``--source sim``.
+command plus Gaussian noise, as in ``--source sim``. With a rig (``vgm sim --cameras``) each
+robot's frame moment is one message per camera, its ``camera`` index set, all of one stamp
+(:class:`robot_agent._sources.ZenohSource` joins them again).
 
 The clock is an integer count of odometry periods from the start, so frames are exactly
 a second apart; stamps are the start's Unix time plus it, and each period's state is
@@ -84,15 +86,18 @@ class World:
         db: the map; its model renders the frames.
         starts: (N, 3) start poses; robots are ``robot-0`` ... unless ``robot_ids`` names them.
         encoding: frames as ``gray8`` (lossless, the default) or ``jpeg``.
+        rig_yaws_deg: every robot's cameras' mount yaws in degrees (a rig); None: one camera.
     """
 
     def __init__(self, config, db, starts, *, session, fleet: str = net.DEFAULT_FLEET, robot_ids=None,
                  device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, encoding: str = "gray8",
-                 jpeg_quality: int = 90, command_timeout_s: float = 0.5, truth_hz: float = 10.0):
+                 jpeg_quality: int = 90, command_timeout_s: float = 0.5, truth_hz: float = 10.0,
+                 rig_yaws_deg=None):
         import zenoh
         from robot_agent import Limits
 
         from ._camera import map_camera
+        from ._rig import rig_cameras
 
         if encoding not in wire.FRAME_ENCODINGS:
             raise ValueError(f"frame encoding must be one of {', '.join(wire.FRAME_ENCODINGS)}, got {encoding!r}")
@@ -109,7 +114,8 @@ class World:
         if np.any(codes != db.occupancy.DRIVABLE):
             bad = [self.robot_ids[i] for i in np.flatnonzero(codes != db.occupancy.DRIVABLE)]
             raise ValueError(f"start poses of {', '.join(bad)} are not on drivable space")
-        self.camera, self.sim = map_camera(db, device=device)
+        camera, self.sim = map_camera(db, device=device)
+        self.camera = rig_cameras(camera, rig_yaws_deg)
         self.sim.render(self.bodies.poses[:1])  # compiles and loads the kernels before the clock starts
         self.rng = np.random.default_rng(seed)
         self.seed, self.odometry_noise = seed, odometry_noise
@@ -165,14 +171,18 @@ class World:
     def _publish_frames(self, stamp_ns: int, tick: int) -> None:
         import cv2
 
-        frames = self.sim.render(self.bodies.poses, seed=self.seed * 1_000_003 + tick)
-        h, w = frames.shape[1:]
-        for robot_id, frame in zip(self.robot_ids, frames):
-            data = frame if self.encoding == "gray8" else \
-                cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])[1].ravel()
-            message = wire.CameraFrame(robot_id, stamp_ns, w, h, self.encoding, data, seq=tick // self.frame_every)
-            self.publishers[robot_id, "camera"].put(wire.encode_camera_frame(message))
-        self.published["frames"] += len(frames)
+        from ._rig import render_rig
+
+        views = render_rig(self.sim, self.bodies.poses, self.camera, seed=self.seed * 1_000_003 + tick)
+        for robot_id, view in zip(self.robot_ids, views):
+            for k, frame in enumerate(view if isinstance(view, list) else [view]):
+                h, w = frame.shape
+                data = frame if self.encoding == "gray8" else \
+                    cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])[1].ravel()
+                message = wire.CameraFrame(robot_id, stamp_ns, w, h, self.encoding, data, seq=tick // self.frame_every,
+                                           camera=k)
+                self.publishers[robot_id, "camera"].put(wire.encode_camera_frame(message))
+                self.published["frames"] += 1
 
     def run(self, seconds: float, *, stop: threading.Event | None = None) -> dict:
         """Runs for ``seconds`` of wall time (0: until ``stop``); returns the summary."""
@@ -221,9 +231,10 @@ class World:
 
 def main(config, map_dir, *, robots: int, seconds: float, connect=(), listen=(), fleet: str = net.DEFAULT_FLEET,
          zenoh_config: str | None = None, starts=(), device: str = "cpu", seed: int = 0,
-         encoding: str = "gray8", odometry_noise: float = 0.02) -> dict:
+         encoding: str = "gray8", odometry_noise: float = 0.02, rig_yaws_deg=None) -> dict:
     """``vgm sim``: ``robots`` robots for ``seconds`` (0: until SIGTERM or SIGINT); prints and returns
-    the summary. Start poses: ``starts`` first, then random template positions."""
+    the summary. Start poses: ``starts`` first, then random template positions. ``rig_yaws_deg``:
+    every robot's rig of cameras (mount yaws in degrees), or None (one camera each)."""
     import signal
 
     from fleet.mapdb import open_map
@@ -240,7 +251,7 @@ def main(config, map_dir, *, robots: int, seconds: float, connect=(), listen=(),
     session = net.open_session(connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config)
     try:
         world = World(config, db, poses[:robots], session=session, fleet=fleet, device=device, seed=seed,
-                      encoding=encoding, odometry_noise=odometry_noise)
+                      encoding=encoding, odometry_noise=odometry_noise, rig_yaws_deg=rig_yaws_deg)
         log.info("world: %d robots on %s, fleet %r: %s", robots, db.map_id, fleet,
                  ", ".join(f"{r} at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})" for r, p in zip(world.robot_ids, poses)))
         try:

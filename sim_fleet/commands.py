@@ -122,7 +122,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.robots > 0:
         from sim_fleet._demo import run_fleet
 
-        fleet = run_fleet(config, path, out, robots=args.robots, seconds=args.seconds, device=args.device)
+        fleet = run_fleet(config, path, out, robots=args.robots, seconds=args.seconds, device=args.device,
+                          rig_yaws_deg=args.cameras)
     rrd = recording(args, [r["log"] for r in (fleet or {}).get("robots", []) if r.get("log")],
                     default=out / "fleet.rrd", always=True, db=db)
     info = db.summary()
@@ -166,7 +167,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
             raise ValueError("--source sim drives one robot: one --robot-id and one --start X,Y,YAW")
         results = [run(config, map_dir(args), robot_id=robot_ids[0], start=args.start[0], goals=args.goal or [],
                        seconds=args.seconds, connect=connect, fleet=args.fleet, log_path=args.log,
-                       device=args.device, known_start=not args.global_start,
+                       device=args.device, known_start=not args.global_start, rig_yaws_deg=args.cameras,
                        ros2_namespace=ros2_namespace_of(robot_ids[0]) if args.ros2_log else None)]
     else:
         from robot_agent import run_agents
@@ -187,7 +188,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
                              goals=args.goal or [], seconds=args.seconds, connect=connect, fleet=args.fleet,
                              zenoh_config=args.zenoh, log_paths=log_paths, camera_file=args.camera, video=args.video,
-                             zenoh_odometry=args.zenoh_odometry, ros2=ros2)
+                             zenoh_odometry=args.zenoh_odometry, ros2=ros2, rig_yaws_deg=args.cameras)
         for result in results:
             result.pop("trajectory")
     rrd = recording(args, [r["log"] for r in results if r.get("log")], default=args.log.with_suffix(".rrd"),
@@ -218,7 +219,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     connect = args.connect or ([] if args.zenoh else ["tcp/127.0.0.1:7447"])
     main(cli.config(args), map_dir(args), robots=args.robots, seconds=args.seconds, connect=connect,
          listen=args.listen or [], fleet=args.fleet, zenoh_config=args.zenoh, starts=args.start or [],
-         device=args.device, seed=args.seed, encoding="jpeg" if args.jpeg else "gray8")
+         device=args.device, seed=args.seed, encoding="jpeg" if args.jpeg else "gray8", rig_yaws_deg=args.cameras)
     return 0
 
 
@@ -245,7 +246,7 @@ def cmd_navigate_eval(args: argparse.Namespace) -> int:
 
     navigate_eval(cli.config(args), map_dir(args), args.out, routes=args.route, seed=args.seed,
                   waypoints=dict(args.waypoint or []), device=args.device, max_minutes=args.max_minutes,
-                  logs=args.logs, camera_preset=args.camera)
+                  logs=args.logs, camera_preset=args.camera, rig_yaws_deg=args.cameras)
     print(f"report: {args.out / 'report.json'}, tables: {args.out / 'tables.md'}, pictures: {args.out}/trial-*.png")
     return 0
 
@@ -255,7 +256,7 @@ def cmd_relocalize_eval(args: argparse.Namespace) -> int:
 
     report = relocalize_eval(cli.config(args), map_dir(args), args.out, trials=args.trials, seconds=args.seconds,
                              seed=args.seed, kidnap=args.kidnap, kidnap_m=args.kidnap_m, device=args.device,
-                             camera_preset=args.camera)
+                             camera_preset=args.camera, rig_yaws_deg=args.cameras)
     print(table(report))
     print(f"report: {args.out / 'report.json'}, picture: {args.out / report['cdf']}")
     return 0
@@ -284,6 +285,13 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
     from sim_fleet._fuzz import main
 
     return main(map_dir(args), count=args.messages, out=args.out, seed=args.seed, device=args.device)
+
+
+def rig_option(parser: argparse.ArgumentParser, who: str) -> None:
+    """``--cameras N|YAW,...``: a simulated rig of the map's camera (:mod:`sim_fleet._rig`)."""
+    parser.add_argument("--cameras", type=cli.rig, default=None, metavar="N|YAW,...",
+                        help=f"a rig for {who}: N cameras evenly around the body (the first ahead) or their mount "
+                             "yaws in degrees, every request one query of all (default: one camera)")
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -348,10 +356,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                             "robot; without, each localizes globally first)")
     agent.add_argument("--global-start", action="store_true",
                        help="sim: do not tell the agent its start: it localizes globally first")
-    agent.add_argument("--camera", type=Path, default=None, metavar="CAMERA.toml",
-                       help="intrinsics (required for --source camera; zenoh: default the map's camera)")
-    agent.add_argument("--video", default=None, metavar="0|PATH|URL",
-                       help="--source camera: a device index, a video file (played in real time) or a URL")
+    agent.add_argument("--camera", type=Path, action="append", default=None, metavar="CAMERA.toml",
+                       help="intrinsics (required for --source camera; zenoh: default the map's camera); repeat it "
+                            "with --video for a rig, one camera.toml (its yaw_offset_deg the mount) per video")
+    agent.add_argument("--video", action="append", default=None, metavar="0|PATH|URL",
+                       help="--source camera: a device index, a video file (played in real time) or a URL; "
+                            "repeated: a rig's cameras in --camera's order (files paired frame by frame, to the "
+                            "shortest; devices by their newest frames)")
+    rig_option(agent, "sim and zenoh (vgm sim --cameras)")
     agent.add_argument("--zenoh-odometry", action="store_true",
                        help="--source camera: odometry from vgm/<fleet>/robot/<id>/odom, commands to .../cmd_vel "
                             "(default: none; the EKF runs on fixes alone and nothing is driven)")
@@ -391,6 +403,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     sim.add_argument("--seed", type=int, default=0, help="seed of the random starts, noise and frames (default 0)")
     sim.add_argument("--jpeg", action="store_true", help="send frames as JPEG (default raw 8-bit gray)")
     sim.add_argument("--device", default="cpu", help="Warp device of the renderer (default cpu)")
+    rig_option(sim, "each robot (a frame message per camera, with its index; give vgm agent the same --cameras)")
     sim.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
     cli.fleet_options(sim)
 
@@ -476,6 +489,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     nav.add_argument("--max-minutes", type=float, default=None,
                      help="simulated time cap per trial (default: the route at 0.2 m/s plus 2 minutes)")
     nav.add_argument("--logs", action="store_true", help="also write each trial's MCAP log")
+    rig_option(nav, "the robot")
 
     rel = add_command(commands, "relocalize-eval", cmd_relocalize_eval,
                       help="global localization from an unknown start (or a kidnapping)",
@@ -489,6 +503,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     rel.add_argument("--kidnap", action="store_true",
                      help="start tracking at a known pose, then carry the robot --kidnap-m or more away")
     rel.add_argument("--kidnap-m", type=float, default=10.0, help="how far a kidnapping carries it (default 10)")
+    rig_option(rel, "the robot")
 
     dur = add_command(commands, "durability", cmd_durability,
                       help="the paper's durability test (Table VII)",
@@ -518,4 +533,5 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     cli.device_option(demo)
     demo.add_argument("--robots", type=int, default=10, help="simulated robots (default 10; 0: the map only)")
     demo.add_argument("--seconds", type=float, default=120.0, help="how long they drive (default 120)")
+    rig_option(demo, "every robot")
     rerun_options(demo, "OUT/fleet.rrd (written unless --no-rerun)", always=True)
