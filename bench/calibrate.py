@@ -13,6 +13,13 @@ map's model with people and carts walking about and motion blur, the robot's edg
 * the same window displaced 0.8-2.5 m (a robot that has drifted: its fixes are mostly wrong);
 * a global search.
 
+With ``--views N``, also N poses per map and preset seen by a turn in place of 8 frames (45 degrees
+apart, the turn's motion blur), of which the first 2-8 are stitched into one query as a searching
+robot's view of its turn is (``fleet.query.aligned_yaws`` on odometry with the simulated 2 % scale
+error, then ``stitch_queries``, the newest frame the reference), asked the same three ways
+(``view-narrowed``, ``view-displaced``, ``view-global``): the queries the agent sends while it
+searches.
+
 A fix is right within max(0.5 m, grid) and 5 degrees. The logistic model of
 ``matcher_worker.fit_confidence`` is fitted on the ``--map`` maps and checked on the ``--held-out``
 maps and seeds it never saw: a reliability diagram (``reliability.png``), ROC AUC of narrowed
@@ -36,12 +43,14 @@ import numpy as np  # noqa: E402
 
 from fleet.mapdb import open_map  # noqa: E402
 from fleet.panorama import wrap_angle  # noqa: E402
-from fleet.query import SearchWindow  # noqa: E402
+from fleet.query import SearchWindow, aligned_yaws, stitch_queries  # noqa: E402
 from matcher_worker import FEATURES, Matcher, fit_confidence, right_radius_m, roc_auc as auc  # noqa: E402
 from robot_agent import TooFewEdges, edge_query  # noqa: E402
 from sim_fleet import Clutter, map_camera, sample_poses  # noqa: E402
 
-KINDS = ("narrowed", "displaced", "global")
+KINDS = ("narrowed", "displaced", "global", "view-narrowed", "view-displaced", "view-global")
+VIEW_FRAMES = 8
+TURN_RAD_S = 0.6  # relocalize.turn_rad_s: the blur of a frame taken while turning
 THRESHOLDS = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95)
 
 
@@ -56,7 +65,35 @@ def requests_for(pose: np.ndarray, rng: np.random.Generator) -> list[tuple[str, 
             ("global", None)]
 
 
-def collect(db, matcher: Matcher, preset: str, *, frames: int, seed: int, device: str, batch: int = 32) -> list[dict]:
+def view_jobs(db, camera, sim, poses: np.ndarray, rng: np.random.Generator, *, seed: int) -> list[tuple]:
+    """Per pose the first 2-8 frames of a turn in place stitched into one query, as (kind, true pose at the
+    newest frame, query, window) rows of the three requests."""
+    jobs = []
+    for i, pose in enumerate(poses):
+        yaws = pose[2] + np.arange(VIEW_FRAMES) * 2 * math.pi / VIEW_FRAMES
+        camera_poses = np.column_stack([np.tile(pose[:2], (VIEW_FRAMES, 1)), yaws])
+        images = sim.render_frames(camera_poses, seed=seed * 1009 + i, t=i * 10.0 + np.arange(VIEW_FRAMES),
+                                   velocities=np.tile([0.0, 0.0, TURN_RAD_S], (VIEW_FRAMES, 1))).images
+        count = int(rng.integers(2, VIEW_FRAMES + 1))
+        odometry = yaws[0] + (yaws - yaws[0]) * (1.0 + rng.normal(0.0, 0.02))
+        found = []
+        for j in range(count):
+            try:
+                found.append((edge_query(images[j], camera, db.cylinder), odometry[j], yaws[j]))
+            except TooFewEdges:
+                continue
+        if not found:
+            continue
+        queries, believed, true_yaws = zip(*found)
+        aligned = aligned_yaws(list(queries), np.array(believed), db.cylinder.width, search_deg=10.0)
+        query = stitch_queries(list(queries), aligned, db.cylinder.width, reference=-1)
+        newest = np.array([pose[0], pose[1], wrap_angle(true_yaws[-1])])
+        jobs += [(f"view-{kind}", newest, query, window) for kind, window in requests_for(newest, rng)]
+    return jobs
+
+
+def collect(db, matcher: Matcher, preset: str, *, frames: int, seed: int, device: str, batch: int = 32,
+            views: int = 0) -> list[dict]:
     """One row per answered request: its features, whether it was right, and where it came from."""
     rng = np.random.default_rng(seed)
     poses = sample_poses(db.occupancy, frames, rng)
@@ -73,9 +110,11 @@ def collect(db, matcher: Matcher, preset: str, *, frames: int, seed: int, device
         except TooFewEdges:
             continue
         jobs += [(kind, pose, query, window) for kind, window in requests_for(pose, rng)]
+    if views:
+        jobs += view_jobs(db, camera, sim, sample_poses(db.occupancy, views, rng), rng, seed=seed)
     rows = []
     radius = right_radius_m(db.grid_m)
-    for kind in KINDS:  # global searches batch with each other, narrowed with narrowed
+    for kind in KINDS:  # global searches batch with each other, narrowed with narrowed (one kind a batch)
         same = [j for j in jobs if j[0] == kind]
         for first in range(0, len(same), batch):
             part = same[first : first + batch]
@@ -133,8 +172,12 @@ def summary_rows(p: np.ndarray, rows: list[dict]) -> list[dict]:
     kinds = np.array([r["kind"] for r in rows])
     score = np.array([r["score"] for r in rows])
     out = []
-    for kind in KINDS + ("narrowed+displaced",):
-        keep = np.isin(kinds, ("narrowed", "displaced")) if kind == "narrowed+displaced" else kinds == kind
+    for kind in KINDS + ("narrowed+displaced", "view-narrowed+displaced"):
+        if kind.endswith("narrowed+displaced"):
+            prefix = kind[: -len("narrowed+displaced")]
+            keep = np.isin(kinds, (prefix + "narrowed", prefix + "displaced"))
+        else:
+            keep = kinds == kind
         if not keep.any():
             continue
         entry = {"kind": kind, "fixes": int(keep.sum()), "right": float(right[keep].mean()),
@@ -153,6 +196,7 @@ def main() -> int:
     parser.add_argument("--held-out", type=Path, action="append", default=[], help="a map to check on (repeatable)")
     parser.add_argument("--preset", action="append", default=None, help="camera preset (repeatable; default realistic)")
     parser.add_argument("--frames", type=int, default=100, help="frames per map and preset")
+    parser.add_argument("--views", type=int, default=0, help="turns in place per map and preset, stitched (default none)")
     parser.add_argument("--seed", type=int, default=0, help="fit maps use seed, seed + 1, ...; held-out maps seed + 100")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--score", default="oriented", choices=("oriented", "paper"))
@@ -167,13 +211,15 @@ def main() -> int:
             db = open_map(path)
             matcher = Matcher(db, device=args.device, score=args.score, confidence=False)
             for j, preset in enumerate(presets):
-                rows = collect(db, matcher, preset, frames=args.frames, seed=base + 10 * i + j, device=args.device)
+                rows = collect(db, matcher, preset, frames=args.frames, seed=base + 10 * i + j, device=args.device,
+                               views=args.views)
                 group.extend(rows)
                 print(f"  {db.map_id} {preset}: {len(rows)} fixes, {np.mean([r['right'] for r in rows]):.0%} right "
                       f"({time.perf_counter() - started:.0f} s)", flush=True)
     features = lambda rows: np.array([[r[f] for f in FEATURES] for r in rows], np.float64)  # noqa: E731
     labels = lambda rows: np.array([r["right"] for r in rows])  # noqa: E731
     fitted_on = {"maps": sorted({r["map"] for r in fit_rows}), "presets": presets, "frames_per_map": args.frames,
+                 "views_per_map": args.views,
                  "fixes": len(fit_rows), "seed": args.seed, "held_out": sorted({r["map"] for r in held_rows}),
                  "clutter": "people and carts", "motion_blur": True, "requests": list(KINDS)}
     model = fit_confidence(features(fit_rows), labels(fit_rows), score=args.score, fitted_on=fitted_on)

@@ -115,7 +115,7 @@ class RobotAgent:
         self.search: Search | None = None  # while searching (no pose, or lost), once it has seen a frame
         self.last_odometry_s: float | None = None
         self.seq = 0
-        self.last_request_s = -math.inf
+        self.last_frame_s = -math.inf  # the last frame looked at (asked about, or seen while searching)
         self.stats = AgentStats()
         self.driver = Driver(db.occupancy, robot_id=robot_id, on_route=self.recorder.goal)
 
@@ -194,8 +194,12 @@ class RobotAgent:
 
     def on_frame(self, time_s: float, frame) -> None:
         """A camera frame captured at ``time_s`` (a rig: a list of one frame per camera, in the order
-        of its cameras): requests if they are due and none is in flight."""
-        if self.in_flight or time_s - self.last_request_s < 1.0 / self.config.ekf.request_hz - 1e-9:
+        of its cameras), looked at once per ``1 / ekf.request_hz``: requests when none is in flight;
+        while searching the frame joins the view of the turn even then (a turn's frames must not wait
+        for the answers to its tests)."""
+        if time_s - self.last_frame_s < 1.0 / self.config.ekf.request_hz - 1e-9:
+            return
+        if self.in_flight and not self.searching:
             return
         frames = list(frame) if isinstance(frame, (list, tuple)) else [frame]
         if len(frames) != len(self.cameras):
@@ -205,7 +209,7 @@ class RobotAgent:
                                  lost_filter=self.ekf, recorder=self.recorder, cameras=self.cameras,
                                  width=self.db.cylinder.width)
         queries = [self._edges(image, camera) for image, camera in zip(frames, self.cameras)]
-        self.last_request_s = time_s  # a bare frame too: try again in a second, as the paper does
+        self.last_frame_s = time_s  # a bare frame too: try again in a second, as the paper does
         query = self._rig_query(queries)
         if query is None:
             self.stats.skipped_frames += 1
@@ -219,7 +223,7 @@ class RobotAgent:
             if query is not None:
                 self._request(query, time_s, self.ekf.search_window(), TRACK)
         else:  # what a search asks is its own policy; a turn's bare frames count as turned through
-            self.search.on_frame(time_s, queries, query, self._request)
+            self.search.on_frame(time_s, queries, query, self._request, can_ask=not self.in_flight)
 
     def _edges(self, image: np.ndarray, camera: Camera) -> EdgeQuery | None:
         """One camera's frame as its query, or None below the edge rule."""

@@ -107,9 +107,11 @@ class Search:
 
     # --- what to ask: the search's policy, all of it here -------------------------------------------
 
-    def on_frame(self, time_s: float, frames: list[EdgeQuery | None], query: EdgeQuery | None, ask: Ask) -> None:
+    def on_frame(self, time_s: float, frames: list[EdgeQuery | None], query: EdgeQuery | None, ask: Ask, *,
+                 can_ask: bool = True) -> None:
         """What the search asks about the frame captured at ``time_s``, through ``ask``: ``frames`` is
-        each camera's query (None below the edge rule), ``query`` all of them as one (None: no edges).
+        each camera's query (None below the edge rule), ``query`` all of them as one (None: no edges);
+        ``can_ask`` False (requests in flight): the frame only joins the view.
 
         The frame joins the view of the last turn in place. When the places need a global search
         (none yet, "none of them" holds most of the belief, or no commit ``reseed_s`` after the
@@ -123,6 +125,8 @@ class Search:
         view, relocalize = self.view, self.config.relocalize
         view.add(time_s, frames)
         view.keep_last_turn()
+        if not can_ask:
+            return
         if self.places.needs_global(time_s) and time_s - self.last_global_s >= self.global_wait_s - 1e-9:
             if view.done:
                 stitched = view.stitched()

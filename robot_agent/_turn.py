@@ -25,6 +25,7 @@ from ._query import Camera
 
 COVERAGE_BINS = 360  # the view is counted in whole degrees
 ODOMETRY_HISTORY_S = 120.0  # how far back a frame's capture time may look up the body's yaw
+MAX_VIEW_FRAMES = 16  # a rolling view keeps at most this many, the newest (a slow turn sees much twice)
 MAX_TRANSLATION_M = 0.1  # a 1 m away wall's edges move ~5 px on the default cylinder: still in the dilation
 
 
@@ -118,7 +119,7 @@ class TurnCapture:
         if not self.frames:
             return
         newest = self.frames[-1][1]
-        self.frames = [f for f in self.frames if abs(newest - f[1]) < 2 * math.pi - 1e-9]
+        self.frames = [f for f in self.frames if abs(newest - f[1]) < 2 * math.pi - 1e-9][-MAX_VIEW_FRAMES:]
 
     @property
     def covered_deg(self) -> float:
