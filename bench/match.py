@@ -201,10 +201,10 @@ def main() -> int:
             matcher = brute = None  # their device memory goes before the next pair is built
         seconds[count] = time.perf_counter() - count_started
         print(f"{count} templates: {seconds[count]:.0f} s", flush=True)
-    if args.json:
-        args.json.write_text(json.dumps({"device": device.name, "turn": args.turn,
-                                         "turn_noise_deg": args.turn_noise_deg, "seconds": seconds, "rows": rows},
-                                        indent=2) + "\n")
+        if args.json:  # after every size: a run cut short keeps what it measured
+            args.json.write_text(json.dumps({"device": device.name, "turn": args.turn,
+                                             "turn_noise_deg": args.turn_noise_deg, "seconds": seconds, "rows": rows},
+                                            indent=2) + "\n")
     print()
     turned = f"; turns of {args.turn} views, {args.turn_noise_deg:g}° yaw noise" if args.turn else ""
     print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges{turned}; "
