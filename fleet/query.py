@@ -149,9 +149,11 @@ def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, refer
     Each frame's edges move along the cylinder by the yaw between its camera and the reference
     frame's camera: ``(body_yaws_rad[j] + queries[j].yaw_offset_rad) - (the same of the reference)``,
     ``-delta W / (2 pi)`` columns (columns grow clockwise), rounded, and wrap into ``[-W/2, W/2)``.
-    Where several frames put an edge on one cylinder pixel (overlapping views, a turn past 360
-    degrees) it counts once, with the orientation of the first frame that saw it. The result
-    reads like the reference frame's query: the matcher's yaw is the body's at the reference frame.
+    Where views overlap (neighbouring frames, a turn past 360 degrees) each column is taken from
+    the frame whose axis is nearest (a seam halfway between axes, as a panorama stitcher cuts), so
+    an edge seen twice counts once even where the yaws are a few columns off; a pixel that two
+    frames still share counts once, with the first frame's orientation. The result reads like the
+    reference frame's query: the matcher's yaw is the body's at the reference frame.
 
     Args:
         queries: each frame's query (``yaw_offset_rad``: its camera's mount on the body).
@@ -183,17 +185,23 @@ def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, refer
     # The reference frame first: its edges keep their exact offsets and orientations.
     ref = reference % len(queries)
     order = ([ref] if ref in counted else []) + [j for j in counted if j != ref]
-    rows, offsets, orientation = [], [], []
+    rows, offsets, orientation, owner = [], [], [], []
     oriented = all(queries[j].orientation is not None for j in order)
-    for j in order:
+    shifts = np.array([int(round(-wrap_angle(float(yaws[j]) + queries[j].yaw_offset_rad - base_yaw) * width / TWO_PI))
+                       for j in order])
+    for k, j in enumerate(order):
         q = queries[j]
-        delta = wrap_angle(float(yaws[j]) + q.yaw_offset_rad - base_yaw)
-        shift = int(round(-delta * width / TWO_PI))
         rows.append(q.rows.astype(np.int64))
-        offsets.append(np.mod(q.offsets.astype(np.int64) + shift + width // 2, width) - width // 2)
+        offsets.append(np.mod(q.offsets.astype(np.int64) + shifts[k] + width // 2, width) - width // 2)
+        owner.append(np.full(q.size, k))
         if oriented:
             orientation.append(q.orientation)
-    rows, offsets = np.concatenate(rows), np.concatenate(offsets)
+    rows, offsets, owner = np.concatenate(rows), np.concatenate(offsets), np.concatenate(owner)
+    # Columns from the view whose axis is nearest: overlaps are cut at a seam (on the seam itself
+    # both views keep theirs, and a pixel both have counts once below).
+    distance = np.abs(np.mod(offsets[:, None] - shifts[None, :] + width // 2, width) - width // 2)
+    seamed = np.flatnonzero(distance[np.arange(len(owner)), owner] <= distance.min(axis=1))
+    rows, offsets, owner = rows[seamed], offsets[seamed], owner[seamed]
     _, first = np.unique(rows * (2 * width) + (offsets + width), return_index=True)
     first.sort()  # np.unique keeps the first occurrence of each pixel: the reference frame's, then in order
     return EdgeQuery(
@@ -201,7 +209,7 @@ def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, refer
         offsets=offsets[first].astype(np.int16),
         edge_fraction=float(np.mean([queries[j].edge_fraction for j in order])),
         yaw_offset_rad=base.yaw_offset_rad,
-        orientation=np.concatenate(orientation)[first].astype(np.uint8) if oriented else None,
+        orientation=np.concatenate(orientation)[seamed][first].astype(np.uint8) if oriented else None,
     )
 
 

@@ -134,3 +134,20 @@ def test_aligning_keeps_odometry_where_the_views_do_not_overlap():
     assert np.allclose(aligned_yaws(frames, odometry, WIDTH, search_deg=0.0), odometry)
     with pytest.raises(ValueError, match="one body yaw per frame"):
         aligned_yaws(frames, odometry[:2], WIDTH)
+
+
+def test_overlapping_views_a_few_columns_off_count_their_common_edges_once():
+    """Odometry a couple of degrees off puts the overlap's edges a few columns apart: the seam halfway
+    between the axes keeps one view's copy, so only the few columns by which a view is off can count twice."""
+    panorama = known_panorama(7)
+    truth = np.radians(np.arange(6) * 60.0)  # 70-degree views 60 apart: 10 degrees of overlap each
+    frames = [frame_of(panorama, y, 35) for y in truth]
+    believed = truth + np.radians([0.0, 2.0, -3.0, 2.0, -2.0, 3.0])
+    stitched = stitch_queries(frames, believed, WIDTH, reference=0)
+    both_copies = len({(r, (o + round(-b * WIDTH / TWO_PI)) % WIDTH) for f, b in zip(frames, believed)
+                       for r, o in zip(f.rows.tolist(), f.offsets.tolist())})
+    per_column = len(panorama) / WIDTH
+    assert stitched.size <= len(panorama) + 3 * 6 * per_column * 1.5  # off by <= 3 columns at each of 6 seams
+    assert both_copies - stitched.size >= 0.5 * (both_copies - len(panorama))
+    exact = stitch_queries(frames, truth, WIDTH, reference=0)
+    assert as_panorama(exact, truth[0]) == panorama  # and with the true yaws, all of it
