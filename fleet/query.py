@@ -72,6 +72,7 @@ class EdgeQuery:
 ALIGN_MIN_MATCHES = 20  # edges that must land on the frames before for a yaw to be refined
 ALIGN_MIN_CONTRAST = 1.3  # ... and that many times the typical count over the searched shifts
 ALIGN_MIN_PEAK_RATIO = 1.25  # ... and that many times the best count 3 or more columns away (one clear peak)
+ALIGN_MIN_OVERLAP_DEG = 5.0  # ... where odometry says the frame overlaps those before by this much at least
 
 
 def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_deg: float = 10.0) -> np.ndarray:
@@ -84,7 +85,9 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
     landing within a pixel of the edges of the frames placed before it (the last ones close the
     loop on the first). A frame whose best shift is not clear (fewer than :data:`ALIGN_MIN_MATCHES`
     edges, not :data:`ALIGN_MIN_CONTRAST` times the typical count, or a rival peak within
-    :data:`ALIGN_MIN_PEAK_RATIO` of it: a repeated texture, or too little overlap) keeps odometry's step. The
+    :data:`ALIGN_MIN_PEAK_RATIO` of it: a repeated texture, or too little overlap), and one that odometry
+    says overlaps the frames before by less than :data:`ALIGN_MIN_OVERLAP_DEG` (a busy view's edges
+    coincide somewhere by chance), keep odometry's step. The
     first frame keeps its yaw: the refined yaws are relative to it as odometry's were.
 
     Args:
@@ -108,12 +111,20 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
     # make the peak, the exact ones its centre.
     exact = np.zeros((height + 2, width), bool)
     near = np.zeros((height + 2, width), bool)
+    seen = np.zeros(width, bool)  # the columns the placed frames span
+    min_overlap = math.radians(ALIGN_MIN_OVERLAP_DEG) / per_column
 
     def columns(q: EdgeQuery, yaw: float) -> np.ndarray:
         return np.mod(q.offsets.astype(np.int64) - int(round((yaw + q.yaw_offset_rad) / per_column)), width)
 
+    def span(q: EdgeQuery, yaw: float) -> np.ndarray:
+        """The columns between the frame's outermost edges."""
+        first = int(q.offsets.min()) - int(round((yaw + q.yaw_offset_rad) / per_column))
+        return np.mod(np.arange(first, first + int(q.offsets.max()) - int(q.offsets.min()) + 1), width)
+
     def place(q: EdgeQuery, yaw: float) -> None:
         c, r = columns(q, yaw), q.rows.astype(np.int64) + 1
+        seen[span(q, yaw)] = True
         exact[r, c] = True
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
@@ -124,7 +135,7 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
     trials = np.arange(-radius, radius + 1)
     for j, q in enumerate(queries):
         guess = yaws[j] + correction
-        if q.size and not first:
+        if q.size and not first and seen[span(q, guess)].sum() >= min_overlap:
             c, r = columns(q, guess), q.rows.astype(np.int64) + 1
             # Column c at yaw (guess + k step) moves to c - k: count hits for every trial k at once.
             where = (r[None, :], np.mod(c[None, :] - trials[:, None], width))

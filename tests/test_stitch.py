@@ -134,6 +134,10 @@ def test_aligning_keeps_odometry_where_the_views_do_not_overlap():
     assert np.allclose(aligned_yaws(frames, odometry, WIDTH, search_deg=0.0), odometry)
     with pytest.raises(ValueError, match="one body yaw per frame"):
         aligned_yaws(frames, odometry[:2], WIDTH)
+    # A busy view (an edge on an eighth of the pixels) coincides with another somewhere by chance:
+    # views that odometry says do not overlap are not registered at all.
+    dense = [frame_of(known_panorama(8), y, 35) for y in truth]
+    assert np.allclose(aligned_yaws(dense, odometry, WIDTH, search_deg=10.0), odometry)
 
 
 def test_overlapping_views_a_few_columns_off_count_their_common_edges_once():
