@@ -204,7 +204,8 @@ class RobotAgent:
         frames = list(frame) if isinstance(frame, (list, tuple)) else [frame]
         if len(frames) != len(self.cameras):
             raise ValueError(f"{self.robot_id}: {len(frames)} frames for a rig of {len(self.cameras)} cameras")
-        if self.searching and self.search is None:
+        searching = self.searching  # as the frame came: a bare frame below may make a tracking robot lost
+        if searching and self.search is None:
             self.search = Search(self.config, self.db.occupancy, time_s, robot_id=self.robot_id,
                                  lost_filter=self.ekf, recorder=self.recorder, cameras=self.cameras,
                                  width=self.db.cylinder.width)
@@ -213,13 +214,13 @@ class RobotAgent:
         query = self._rig_query(queries)
         if query is None:
             self.stats.skipped_frames += 1
-            if not self.searching:
+            if not searching:
                 self.ekf.saw_nothing()
                 self.recorder.filter_event("saw_nothing", time_s)
         for k, (image, found) in enumerate(zip(frames, queries)):
             if found is not None:
                 self.recorder.frame(time_s, image, camera=k)
-        if not self.searching:
+        if not searching:
             if query is not None:
                 self._request(query, time_s, self.ekf.search_window(), TRACK)
         else:  # what a search asks is its own policy; a turn's bare frames count as turned through

@@ -81,6 +81,10 @@ class Search:
         # with all of them as one query, which tells look-alike rooms apart as a single frame cannot.
         self.view = TurnCapture(config.relocalize, self.cameras, self.width)
         self.asked_global = False  # in this search
+        # A commit waits until the places were tested with a whole view once: a part of a turn can
+        # fit a look-alike room for three frames in a row (with ask_at_once on the built-in floor,
+        # 2 of 50 robots committed to one).
+        self.whole_view_seen = config.relocalize.turn_deg <= 0
         self.view.moved(time_s, (0.0, 0.0, 0.0), 0.0)
         self.places = Places(config.relocalize, config.ekf, occupancy)
         self.exploration = Exploration(config.relocalize)
@@ -125,6 +129,7 @@ class Search:
         view, relocalize = self.view, self.config.relocalize
         view.add(time_s, frames)
         view.keep_last_turn()
+        self.whole_view_seen = self.whole_view_seen or view.done
         if not can_ask:
             return
         if self.places.needs_global(time_s) and time_s - self.last_global_s >= self.global_wait_s - 1e-9:
@@ -192,7 +197,7 @@ class Search:
         places = self.places
         place = places.end_frame()
         self.recorder.hypotheses(now_s, places)
-        if place is None:
+        if place is None or not self.whole_view_seen:  # its streak goes on: it commits once the view was whole
             return None
         ranked = places.shares()
         why = {"t_s": round(now_s, 3), "x": float(place.pose[0]), "y": float(place.pose[1]),
