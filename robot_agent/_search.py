@@ -81,10 +81,11 @@ class Search:
         # with all of them as one query, which tells look-alike rooms apart as a single frame cannot.
         self.view = TurnCapture(config.relocalize, self.cameras, self.width)
         self.asked_global = False  # in this search
-        # A commit waits until the places were tested with a whole view once: a part of a turn can
-        # fit a look-alike room for three frames in a row (with ask_at_once on the built-in floor,
-        # 2 of 50 robots committed to one).
-        self.whole_view_seen = config.relocalize.turn_deg <= 0
+        # A commit waits for the answer to a whole view's global search: one frame's places may lack
+        # the right one and hold a look-alike room that a whole view, tested there, cannot refute
+        # (with ask_at_once alone, 2 of 50 robots on the built-in floor committed to one).
+        self.whole_view_answered = config.relocalize.turn_deg <= 0
+        self._whole_view_seq: int | None = None  # that search's request, while unanswered
         self.view.moved(time_s, (0.0, 0.0, 0.0), 0.0)
         self.places = Places(config.relocalize, config.ekf, occupancy)
         self.exploration = Exploration(config.relocalize)
@@ -122,17 +123,19 @@ class Search:
         last seeding) and its wait has passed, the view goes as one stitched global request once
         it covers ``relocalize.turn_deg`` (with ``turn_deg`` 0, this frame alone does); until then
         the robot turns in place, and with ``relocalize.ask_at_once`` its very first frame asks
-        already, so that places are tested while it turns. Meanwhile, and otherwise, the view tests
+        already, so that places are tested while it turns; the whole view's search is then asked
+        anyway, and the search commits only once it is answered. Meanwhile, and otherwise, the view tests
         each live place with a narrowed request. Every request a search sends starts here, and each
         reply comes back through :meth:`on_reply`.
         """
         view, relocalize = self.view, self.config.relocalize
         view.add(time_s, frames)
         view.keep_last_turn()
-        self.whole_view_seen = self.whole_view_seen or view.done
         if not can_ask:
             return
-        if self.places.needs_global(time_s) and time_s - self.last_global_s >= self.global_wait_s - 1e-9:
+        wait_over = time_s - self.last_global_s >= self.global_wait_s - 1e-9
+        first_whole_view = not self.whole_view_answered and self._whole_view_seq is None and wait_over
+        if first_whole_view or (self.places.needs_global(time_s) and wait_over):
             if view.done:
                 stitched = view.stitched()
                 if stitched is not None:
@@ -154,6 +157,8 @@ class Search:
         self.last_global_s, self.asked_global = time_s, True
         seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k,
                   stitched=None if stitched is None else stitched.describe())
+        if stitched is not None and not self.whole_view_answered:
+            self._whole_view_seq = seq
         # The motion since this frame carries its answer's places to now (a turn's newest frame with
         # edges may be a frame or two old: the turn went on through bare ones).
         self.places.frame_sent(seq, turned_since_rad=0.0 if stitched is None else stitched.turned_since_rad)
@@ -176,6 +181,8 @@ class Search:
         return None if tests_pending else self._end_frame(now_s)
 
     def _seed(self, reply: wire.LocalizeReply, seq: int, now_s: float) -> None:
+        if seq == self._whole_view_seq:  # answered: commits may come; not (an error): it asks again
+            self.whole_view_answered, self._whole_view_seq = reply.status == "ok", None
         hypotheses = reply.hypotheses if reply.status == "ok" else ()
         # The lost filter went on with the odometry: its pose is now's, as the places are.
         lost = self._lost_filter
@@ -197,7 +204,7 @@ class Search:
         places = self.places
         place = places.end_frame()
         self.recorder.hypotheses(now_s, places)
-        if place is None or not self.whole_view_seen:  # its streak goes on: it commits once the view was whole
+        if place is None or not self.whole_view_answered:  # its streak goes on until the whole view's answer
             return None
         ranked = places.shares()
         why = {"t_s": round(now_s, 3), "x": float(place.pose[0]), "y": float(place.pose[1]),
