@@ -13,7 +13,9 @@ mkdir -p "$out"
 vgm() { python -m fleet.cli -q "$@"; }
 parts=" ${PARTS:-match eval} "
 if [[ $parts == *" match "* ]]; then
-  python bench/match.py --device cuda:0 --turn 6 --json "$out/match-turn.json" | tail -30
+  # Brute force of a turn costs ~6x one frame's: one storage and score, so that it fits a 10-minute call.
+  python bench/match.py --device cuda:0 --turn 6 --counts 396,1379,5109 --bits 8 --scores oriented --queries 32 \
+    --json "$out/match-turn.json" | tail -30
 fi
 if [[ $parts == *" eval "* ]]; then
   [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
