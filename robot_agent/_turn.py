@@ -76,7 +76,7 @@ class TurnCapture:
         self.covered = np.zeros(COVERAGE_BINS, bool)
         self.frames: list[tuple[float, float, EdgeQuery]] = []  # (time, odometry yaw, query) with edges
         self.bare_frames = 0
-        self.translation_m = 0.0
+        self.moved_xy = np.zeros(2)  # the body's displacement since the restart (odometry, metres)
 
     @property
     def wanted_deg(self) -> float:
@@ -85,9 +85,13 @@ class TurnCapture:
     def moved(self, time_s: float, twist, dt: float) -> None:
         """The body moved at ``twist`` (vx, vy, omega) for ``dt`` up to ``time_s`` (an odometry sample)."""
         if dt > 0:
+            # Where the body went, not how far it went: odometry's noise turning in place (a
+            # centimetre a second either way) sums to nothing, not to a false 0.1 m in 10 s.
+            c, s = math.cos(self.yaw), math.sin(self.yaw)
+            vx, vy = float(twist[0]), float(twist[1])
+            self.moved_xy += np.array([c * vx - s * vy, s * vx + c * vy]) * dt
             self.yaw += float(twist[2]) * dt
-            self.translation_m += math.hypot(float(twist[0]), float(twist[1])) * dt
-            if self.translation_m > MAX_TRANSLATION_M:
+            if math.hypot(*self.moved_xy) > MAX_TRANSLATION_M:
                 self.restart()
         self.history.append((float(time_s), self.yaw))
         while self.history and self.history[0][0] < time_s - ODOMETRY_HISTORY_S:

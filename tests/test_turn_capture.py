@@ -76,3 +76,15 @@ def test_moving_away_starts_the_capture_again():
     assert len(capture.frames) == 1
     capture.moved(1.5, (0.1, 0.0, 0.5), 1.0)  # 15 cm in all: the frames no longer share a centre
     assert not capture.frames and capture.covered_deg == 0.0 and capture.stitched() is None
+
+
+def test_odometry_noise_turning_in_place_does_not_restart_the_view():
+    """Wheel odometry turning in place reads a centimetre a second of speed either way: the view is
+    restarted by where the body went, not by the sum of those readings."""
+    capture = TurnCapture(load_config().relocalize, [camera()], WIDTH)
+    rng = np.random.default_rng(0)
+    capture.moved(0.0, (0.0, 0.0, 0.0), 0.0)
+    capture.add(0.0, [a_query(0)])
+    for k in range(1, 1001):  # 20 s at 50 Hz: 0.2 m of |speed| summed
+        capture.moved(k * 0.02, (rng.normal(0.0, 0.01), rng.normal(0.0, 0.01), 0.6), 0.02)
+    assert len(capture.frames) == 1
