@@ -181,8 +181,12 @@ class Search:
         return None if tests_pending else self._end_frame(now_s)
 
     def _seed(self, reply: wire.LocalizeReply, seq: int, now_s: float) -> None:
-        if seq == self._whole_view_seq:  # answered: commits may come; not (an error): it asks again
-            self.whole_view_answered, self._whole_view_seq = reply.status == "ok", None
+        if seq == self._whole_view_seq:
+            # Answered, commits may come. Refused by a service too busy for it (a whole view's search
+            # is seconds on a CPU worker): the places' tests, themselves of the whole view, decide.
+            # Another failure (an error, a deadline): it asks again.
+            self.whole_view_answered = reply.status in ("ok", "overloaded", "rate_limited")
+            self._whole_view_seq = None
         hypotheses = reply.hypotheses if reply.status == "ok" else ()
         # The lost filter went on with the odometry: its pose is now's, as the places are.
         lost = self._lost_filter
@@ -191,9 +195,9 @@ class Search:
         self._keep_estimate = False
         # An answer with no new place: the robot turns, so the next view differs, but wait longer
         # each time (ekf.lost_retry_max_s) not to fill the workers with global searches (seconds
-        # each on a CPU) that starve the others' tracking. No answer (an error, a deadline) is no
-        # reason to wait longer.
-        if reply.status == "ok" and not added:
+        # each on a CPU) that starve the others' tracking; so does a service that says it is
+        # overloaded. Another failure (an error, a deadline) is no reason to wait longer.
+        if (reply.status == "ok" and not added) or reply.status in ("overloaded", "rate_limited"):
             self.global_wait_s = min(2.0 * self.global_wait_s, self.config.ekf.lost_retry_max_s)
         else:
             self.global_wait_s = 1.0 / self.config.ekf.request_hz
