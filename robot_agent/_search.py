@@ -141,7 +141,9 @@ class Search:
                 if stitched is not None:
                     self._ask_global(stitched.query, stitched.capture_time_s, ask, stitched, time_s=time_s)
                     return
-            elif relocalize.ask_at_once and not self.asked_global and query is not None:
+            elif query is not None and ((relocalize.ask_at_once and not self.asked_global) or view.overdue(time_s)):
+                # The first frame at once; or a view that does not grow (a base that does not turn,
+                # no odometry): single frames, each answer without a new place doubling the wait.
                 self._ask_global(query, time_s, ask, time_s=time_s)
                 return
             if not view.done and self.exploration.phase != "turn":

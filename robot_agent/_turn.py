@@ -25,6 +25,7 @@ from ._query import Camera
 
 COVERAGE_BINS = 360  # the view is counted in whole degrees
 ODOMETRY_HISTORY_S = 120.0  # how far back a frame's capture time may look up the body's yaw
+OVERDUE_MARGIN_S = 5.0  # beyond a full turn's time at turn_rad_s
 MAX_VIEW_FRAMES = 16  # a rolling view keeps at most this many, the newest (a slow turn sees much twice)
 MAX_TRANSLATION_M = 0.1  # a 1 m away wall's edges move ~5 px on the default cylinder: still in the dilation
 
@@ -77,6 +78,7 @@ class TurnCapture:
         self.frames: list[tuple[float, float, EdgeQuery]] = []  # (time, odometry yaw, query) with edges
         self.bare_frames = 0
         self.moved_xy = np.zeros(2)  # the body's displacement since the restart (odometry, metres)
+        self.started_s: float | None = None  # the first frame's time since the restart
 
     @property
     def wanted_deg(self) -> float:
@@ -107,6 +109,8 @@ class TurnCapture:
     def add(self, time_s: float, queries: list[EdgeQuery | None]) -> None:
         """One frame per camera captured at ``time_s`` (None: below the edge rule)."""
         yaw = self.yaw_at(time_s)
+        if self.started_s is None:
+            self.started_s = float(time_s)
         for camera, fov, query in zip(self.cameras, self.fovs, queries):
             axis = math.degrees(yaw + camera.yaw_offset_rad)
             half = math.degrees(fov) / 2.0
@@ -128,6 +132,12 @@ class TurnCapture:
     @property
     def covered_deg(self) -> float:
         return float(self.covered.sum()) * 360.0 / COVERAGE_BINS
+
+    def overdue(self, time_s: float) -> bool:
+        """The view is still short of ``turn_deg`` well after a turn should have covered it (a base
+        that does not turn, or no odometry: a camera alone): the search asks with single frames."""
+        turn_s = 2 * math.pi / self.config.turn_rad_s
+        return self.started_s is not None and time_s - self.started_s > turn_s + OVERDUE_MARGIN_S
 
     @property
     def done(self) -> bool:

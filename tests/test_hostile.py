@@ -252,16 +252,20 @@ def test_an_agent_fed_hostile_replies_counts_them_and_keeps_going(small_map):
                 on_reply(read_reply(lies[len(sent) % 4 - 1], request))
 
         agent = RobotAgent(config, small_map, camera, send, robot_id="r", initial_pose=initial_pose)
-        for k in range(1, 121):  # 12 s
+        command = np.zeros(3)
+        for k in range(1, 301 if initial_pose is None else 121):  # 12 s tracking, 30 s searching
             t = k * 0.1
-            agent.on_odometry(t, np.zeros(3))
+            agent.on_odometry(t, command)  # the base does what it is told: a searching robot turns
             if k % 10 == 0:
                 agent.on_frame(t, frame)
-            agent.control(t)
+            command = agent.control(t)
         replies = agent.stats.replies
-        # A tracking robot asks every frame; a searching one waits longer after each answer without a
-        # new place (the absurd ones), as designed.
-        assert sum(replies.values()) == len(sent) >= (12 if initial_pose else 6)
+        # A tracking robot asks every frame; a searching one asks with its first frame and with each
+        # whole view of its turn, waiting longer after each answer without a new place (the absurd
+        # ones), as designed.
+        assert sum(replies.values()) == len(sent) >= (12 if initial_pose else 3)
+        if initial_pose is None:
+            assert agent.stats.global_requests == len(sent)  # never a place to test
         assert replies["bad_reply"] == len(sent) - replies.get("ok", 0) >= len(sent) // 2
         assert agent.stats.fixes_accepted == 0 and not agent.stats.commits
         if initial_pose is not None:

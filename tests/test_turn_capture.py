@@ -88,3 +88,13 @@ def test_odometry_noise_turning_in_place_does_not_restart_the_view():
     for k in range(1, 1001):  # 20 s at 50 Hz: 0.2 m of |speed| summed
         capture.moved(k * 0.02, (rng.normal(0.0, 0.01), rng.normal(0.0, 0.01), 0.6), 0.02)
     assert len(capture.frames) == 1
+
+
+def test_a_view_that_does_not_grow_is_overdue_after_a_turns_time():
+    """A base that does not turn (or no odometry: a camera alone) never completes its view: after a
+    full turn's time at turn_rad_s and a margin, the search asks with single frames instead."""
+    config = load_config().relocalize
+    capture = TurnCapture(config, [camera()], WIDTH)
+    capture.add(1.0, [a_query(0)])
+    turn_s = 2 * math.pi / config.turn_rad_s
+    assert not capture.overdue(1.0 + turn_s) and capture.overdue(1.0 + turn_s + 6.0) and not capture.done
