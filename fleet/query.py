@@ -105,7 +105,7 @@ def aligned_yaws(queries: list[EdgeQuery], body_yaws_rad, width: int, *, search_
     radius = int(round(math.radians(search_deg) / per_column))
     if radius == 0 or len(queries) < 2:
         return yaws
-    height = max(int(q.rows.max()) + 2 for q in queries if q.size) if any(q.size for q in queries) else 1
+    height = 1 + max((int(q.rows.max()) for q in queries if q.size), default=0)
     # Where the frames placed so far have an edge, and within a pixel of one (a row above and below
     # the panorama: the 3 x 3 neighbourhood never wraps rows). A shift scores both: the near hits
     # make the peak, the exact ones its centre.
@@ -212,7 +212,7 @@ def stitch_queries(queries: list[EdgeQuery], body_yaws_rad, width: int, *, refer
     # both views keep theirs, and a pixel both have counts once below).
     distance = np.abs(np.mod(offsets[:, None] - shifts[None, :] + width // 2, width) - width // 2)
     seamed = np.flatnonzero(distance[np.arange(len(owner)), owner] <= distance.min(axis=1))
-    rows, offsets, owner = rows[seamed], offsets[seamed], owner[seamed]
+    rows, offsets = rows[seamed], offsets[seamed]
     _, first = np.unique(rows * (2 * width) + (offsets + width), return_index=True)
     first.sort()  # np.unique keeps the first occurrence of each pixel: the reference frame's, then in order
     return EdgeQuery(

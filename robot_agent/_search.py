@@ -9,8 +9,8 @@ the frames since the body last moved away, at most a turn back). When it needs p
 or none that holds) it turns in place until that view covers ``relocalize.turn_deg`` and asks one
 global search with the view stitched into one panoramic query (one 70-degree frame often fits
 several look-alike rooms; the whole view rarely does); with ``relocalize.ask_at_once`` its first
-frame asks already, and the whole view's search follows only if those places do not hold. The
-answers' top-K are its places. Each frame then tests each place with a narrowed request of the
+frame asks already, and the whole view's search follows all the same: the search commits only
+after its answer (or the service's refusal of it). The answers' top-K are its places. Each frame then tests each place with a narrowed request of the
 view, while the robot turns and moves a little, and a reply to a test weighs its place; once one
 place holds the belief for long enough the search commits (:class:`Commit`). A global answer
 without a new place makes the next global request wait longer.
@@ -80,7 +80,6 @@ class Search:
         # they cover relocalize.turn_deg they go as one global request, and the places are tested
         # with all of them as one query, which tells look-alike rooms apart as a single frame cannot.
         self.view = TurnCapture(config.relocalize, self.cameras, self.width)
-        self.asked_global = False  # in this search
         # A commit waits for the answer to a whole view's global search: one frame's places may lack
         # the right one and hold a look-alike room that a whole view, tested there, cannot refute
         # (with ask_at_once alone, 2 of 50 robots on the built-in floor committed to one).
@@ -141,7 +140,8 @@ class Search:
                 if stitched is not None:
                     self._ask_global(stitched.query, stitched.capture_time_s, ask, stitched, time_s=time_s)
                     return
-            elif query is not None and ((relocalize.ask_at_once and not self.asked_global) or view.overdue(time_s)):
+            elif query is not None and ((relocalize.ask_at_once and math.isinf(self.last_global_s))
+                                        or view.overdue(time_s)):
                 # The first frame at once; or a view that does not grow (a base that does not turn,
                 # no odometry): single frames, each answer without a new place doubling the wait.
                 self._ask_global(query, time_s, ask, time_s=time_s)
@@ -156,7 +156,7 @@ class Search:
     def _ask_global(self, query: EdgeQuery, capture_s: float, ask: Ask, stitched: StitchedQuery | None = None, *,
                     time_s: float) -> None:
         """One global request; its top-K replies seed the places (:meth:`_seed`)."""
-        self.last_global_s, self.asked_global = time_s, True
+        self.last_global_s = time_s
         seq = ask(query, capture_s, None, GLOBAL, top_k=self.config.relocalize.top_k,
                   stitched=None if stitched is None else stitched.describe())
         if stitched is not None and not self.whole_view_answered:

@@ -13,6 +13,7 @@ for a turn in place, where a view's edges only shift along the cylinder.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field
 
@@ -69,7 +70,7 @@ class TurnCapture:
         self.cameras = list(cameras)
         self.fovs = [horizontal_fov(c) for c in self.cameras]
         self.yaw = 0.0  # the body's yaw by odometry since the capture began, unwrapped
-        self.history: list[tuple[float, float]] = []  # (time, yaw)
+        self.history: collections.deque[tuple[float, float]] = collections.deque()  # (time, yaw)
         self.restart()
 
     def restart(self) -> None:
@@ -97,7 +98,7 @@ class TurnCapture:
                 self.restart()
         self.history.append((float(time_s), self.yaw))
         while self.history and self.history[0][0] < time_s - ODOMETRY_HISTORY_S:
-            self.history.pop(0)
+            self.history.popleft()  # at 50 Hz, two minutes: a list's pop(0) would move 6,000 entries
 
     def yaw_at(self, time_s: float) -> float:
         """The body's odometry yaw at ``time_s`` (interpolated between samples; held past the ends)."""
