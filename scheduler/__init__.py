@@ -11,6 +11,6 @@ Public API::
     scheduler.close()
 """
 
-from ._scheduler import Scheduler, SchedulerConfig, main
+from ._scheduler import Scheduler, SchedulerConfig, main, merge_replies
 
-__all__ = ["Scheduler", "SchedulerConfig", "main"]
+__all__ = ["Scheduler", "SchedulerConfig", "main", "merge_replies"]

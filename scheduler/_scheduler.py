@@ -141,16 +141,33 @@ class _RobotShare:
     in_flight: int = 0
 
 
+# A request's way through the scheduler, and who moves it (``_Pending.state``; every move under
+# the scheduler's lock, by :meth:`Scheduler._move`):
+#
+#   routing    Zenoh's request thread: admitted against its robot's share, its header checked, its
+#              shards planned and workers picked; answered at once (refused), or
+#   forwarded  the same thread: its parts sent; each part's answer is noted on Zenoh's reply thread
+#              and finished on the hand-off pool (a retry on another worker, or the part done);
+#   merging    the pool thread that finished its last part: the parts' replies made one;
+#   answered   whoever gets there first, from any state: its one reply sent, its robot's place in
+#              flight given back and its status counted. Nothing moves it further.
+#
+# A failure anywhere (a bug, a reply that cannot be encoded) answers the request ``internal_error``
+# rather than leaving it: a request left in ``forwarded`` would hold its robot's place for good.
+_MOVES = {"routing": {"forwarded", "answered"}, "forwarded": {"merging", "answered"},
+          "merging": {"answered"}, "answered": set()}
+
+
 @dataclass
 class _Pending:
     query: object
-    payload: bytes
-    map_id: str
-    deadline: float  # time.monotonic()
-    received: float
+    received: float  # time.perf_counter()
+    payload: bytes = b""
+    map_id: str = ""
+    deadline: float = 0.0  # time.monotonic()
     echo: dict = field(default_factory=dict)
     parts: list[_Part] = field(default_factory=list)
-    answered: bool = False
+    state: str = "routing"
     robot: _RobotShare | None = None
 
 
@@ -159,6 +176,7 @@ class Scheduler:
         self.config = config
         self.workers: dict[str, _WorkerState] = {}
         self.lock = threading.Lock()
+        # Written from Zenoh's threads and the hand-off pool: only under the lock (:meth:`_count`).
         self.counts = {"requests": 0, "ok": 0, "bad_request": 0, "no_worker": 0, "overloaded": 0, "rate_limited": 0,
                        "retries": 0, "worker_failed": 0, "deadline_exceeded": 0, "internal_error": 0, "other": 0,
                        "overloaded_early": 0}
@@ -240,55 +258,44 @@ class Scheduler:
 
     def _on_request(self, query) -> None:
         """Zenoh's thread: one reply for every query, whatever happens while routing it."""
-        started = time.perf_counter()
-        self.counts["requests"] += 1
+        pending = _Pending(query, time.perf_counter())
+        self._count("requests")
         try:
-            self._route(query, started)
+            self._route(pending)
         except Exception as error:
-            log.exception("scheduler %s: request of robot %s failed while routing", self.config.scheduler_id,
-                          str(query.key_expr).rsplit("/", 1)[-1])  # the key names the robot
-            self._answer_now(query, wire.LocalizeReply("internal_error", reason=f"scheduler "
-                                                       f"{self.config.scheduler_id}: {type(error).__name__}: {error}"))
+            self._failed(pending, error, "while routing")
 
-    def _route(self, query, started: float) -> None:
+    def _route(self, pending: _Pending) -> None:
         # Every message counts against the share of the robot whose key it came on, a malformed one
         # too: a robot that floods garbage pays for it in its own requests, not in the others'.
-        c = self.config
-        robot = self._admit(str(query.key_expr).rsplit("/", 1)[-1])
-        if robot is None:
-            self._answer_now(query, wire.LocalizeReply(
+        c, query = self.config, pending.query
+        pending.robot = self._admit(str(query.key_expr).rsplit("/", 1)[-1])
+        if pending.robot is None:
+            self._answer(pending, wire.LocalizeReply(
                 "rate_limited", reason=f"over {c.robot_rate_hz:g} requests/s (burst {c.robot_burst}) or "
                                        f"{c.robot_in_flight} in flight for this robot"))
             return
+        pending.payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                header = wire.peek_request(payload)
-            except wire.WireError as error:
-                self._release(robot)
-                self._answer_now(query, wire.error_reply("bad_request", str(error)))
-                return
-            budget = c.default_deadline_ms / 1e3
-            if header["deadline_ns"]:
-                budget = min((header["deadline_ns"] - time.time_ns()) / 1e9, c.max_deadline_ms / 1e3)
-            echo = {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")}
-            if budget <= 0:
-                self._release(robot)
-                self._answer_now(query, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed",
-                                                           **echo))
-                return
-            self._forward(query, payload, header, budget, echo, robot, started)
-        except BaseException:
-            self._release(robot)
-            raise
+            header = wire.peek_request(pending.payload)
+        except wire.WireError as error:
+            self._answer(pending, wire.error_reply("bad_request", str(error)))
+            return
+        budget = c.default_deadline_ms / 1e3
+        if header["deadline_ns"]:
+            budget = min((header["deadline_ns"] - time.time_ns()) / 1e9, c.max_deadline_ms / 1e3)
+        pending.echo = {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")}
+        if budget <= 0:
+            self._answer(pending, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed",
+                                                     **pending.echo))
+            return
+        pending.map_id, pending.deadline = header["map_id"], time.monotonic() + budget
+        self._forward(pending, header, budget)
 
-    def _forward(self, query, payload: bytes, header: dict, budget: float, echo: dict, robot: _RobotShare,
-                 started: float) -> None:
-        pending = _Pending(query, payload, header["map_id"], time.monotonic() + budget, started, echo, robot=robot)
+    def _forward(self, pending: _Pending, header: dict, budget: float) -> None:
         shards, reason = self._plan(pending.map_id, header["window"])
         if shards is None:
-            self._release(robot)
-            self._answer_now(query, wire.LocalizeReply("no_worker", reason=reason, **echo))
+            self._answer(pending, wire.LocalizeReply("no_worker", reason=reason, **pending.echo))
             return
         pending.parts = [_Part(shard) for shard in shards]
         # Pick every part's worker before sending any, so that a full pool refuses the whole request.
@@ -298,11 +305,10 @@ class Scheduler:
                 for worker, _ in chosen:
                     if worker is not None:
                         worker.in_flight -= 1
-            self._release(robot)
             status = next(status for worker, status in chosen if worker is None)
             reason = {"no_worker": f"no live worker holds map {pending.map_id!r}",
                       "overloaded": "every worker holding the map is at its queue bound"}[status]
-            self._answer_now(query, wire.LocalizeReply(status, reason=reason, **echo))
+            self._answer(pending, wire.LocalizeReply(status, reason=reason, **pending.echo))
             return
         kind = "narrowed" if header["window"] is not None else "global"
         if len(chosen) == 1:
@@ -311,20 +317,24 @@ class Scheduler:
             worker, now = chosen[0][0], time.monotonic()
             with self.lock:
                 expected = worker.expected_s(kind, header["edges"], now)
-            if expected is not None and expected > wire.ADMIT_SHARE * budget:
-                with self.lock:
+                if expected is not None and expected > wire.ADMIT_SHARE * budget:
                     worker.in_flight -= 1
-                self._release(robot)
-                self.counts["overloaded_early"] += 1
-                self._answer_now(query, wire.LocalizeReply(
-                    "overloaded", reason=f"worker {worker.worker_id} expects {expected * 1e3:.0f} ms to wait and "
-                    f"match; the requester waits {budget * 1e3:.0f} ms", **echo))
+                    self.counts["overloaded_early"] += 1
+                    expected_ms = expected * 1e3
+                else:
+                    expected_ms = None
+            if expected_ms is not None:
+                self._answer(pending, wire.LocalizeReply(
+                    "overloaded", reason=f"worker {worker.worker_id} expects {expected_ms:.0f} ms to wait and "
+                    f"match; the requester waits {budget * 1e3:.0f} ms", **pending.echo))
                 return
+        self._move(pending, "forwarded")
         for part, (worker, _) in zip(pending.parts, chosen):
             with self.lock:
                 worker.since[kind] += header["edges"]
             self._send(pending, part, worker)
-        self.routing_us.append((time.perf_counter() - started) * 1e6)
+        with self.lock:
+            self.routing_us.append((time.perf_counter() - pending.received) * 1e6)
 
     def _admit(self, robot_id: str) -> _RobotShare | None:
         """The robot's share with one request taken from it, or None when it has none left."""
@@ -341,10 +351,20 @@ class Scheduler:
             share.in_flight += 1
             return share
 
-    def _release(self, share: _RobotShare | None) -> None:
-        if share is not None:
-            with self.lock:
-                share.in_flight -= 1
+    def _move(self, pending: _Pending, state: str) -> bool:
+        """Moves ``pending`` to ``state``; False when that move is not allowed from where it is (it
+        was answered meanwhile: the caller leaves it)."""
+        with self.lock:
+            if state not in _MOVES[pending.state]:
+                return False
+            pending.state = state
+            if state == "answered" and pending.robot is not None:
+                pending.robot.in_flight -= 1
+            return True
+
+    def _count(self, name: str) -> None:
+        with self.lock:
+            self.counts[name if name in self.counts else "other"] += 1
 
     def _plan(self, map_id: str, window) -> tuple[list | None, str]:
         """The shards a request needs: ``[None]`` when a worker holds the whole map; else the shards
@@ -407,12 +427,8 @@ class Scheduler:
         def on_done() -> None:
             try:
                 finish()
-            except Exception:  # the request must still get its reply
-                log.exception("scheduler %s: request of robot %s failed after its forward",
-                              self.config.scheduler_id, pending.echo.get("robot_id"))
-                part.answer(wire.LocalizeReply("internal_error", reason="scheduler failed after the worker's answer",
-                                               **pending.echo))
-                self._part_done(pending, part)
+            except Exception as error:  # the request must still get its reply
+                self._failed(pending, error, "after the worker's answer")
 
         def finish() -> None:
             reply = _readable(got[0]) if got else None
@@ -429,8 +445,8 @@ class Scheduler:
             if (not got or overloaded) and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
-                    self.counts["retries"] += 1
-                    if self._hand_off(self._send, pending, part, retry):
+                    self._count("retries")
+                    if self._hand_off(pending, self._send, pending, part, retry):
                         return  # else closing: answer as things stand
             if got:
                 part.reply, part.status = got[0], reply.status if reply is not None else "other"
@@ -441,7 +457,7 @@ class Scheduler:
                 why = ("did not answer within its share of the deadline" if hung else "went away before answering")
                 part.answer(wire.LocalizeReply(status, reason=f"worker(s) {', '.join(part.tried)}: {why}",
                                                **pending.echo))
-            if not self._hand_off(self._part_done, pending, part):
+            if not self._hand_off(pending, self._part_done, pending, part):
                 self._part_done(pending, part)  # closing: nothing else is left to wait for
 
         give_up_ns = time.time_ns() + int(timeout * 1e9)
@@ -455,10 +471,18 @@ class Scheduler:
             part.answer(wire.LocalizeReply("worker_failed", reason=f"cannot forward: {error}", **pending.echo))
             self._part_done(pending, part)
 
-    def _hand_off(self, fn, *args) -> bool:
-        """Runs ``fn(*args)`` on the handoff pool; False once the scheduler is closing (the pool is shut)."""
+    def _hand_off(self, pending: _Pending, fn, *args) -> bool:
+        """Runs ``fn(*args)`` for ``pending`` on the hand-off pool; False once the scheduler is closing
+        (the pool is shut). What ``fn`` raises answers ``pending`` ``internal_error``: the pool would
+        drop it, and the request with it."""
+        def guarded() -> None:
+            try:
+                fn(*args)
+            except Exception as error:
+                self._failed(pending, error, "on the hand-off pool")
+
         try:
-            self._handoff.submit(fn, *args)
+            self._handoff.submit(guarded)
             return True
         except RuntimeError:
             return False
@@ -468,35 +492,57 @@ class Scheduler:
             part.done = True
             if not all(p.done for p in pending.parts):
                 return
+        if not self._move(pending, "merging"):
+            return  # answered meanwhile (a failure elsewhere)
         if len(pending.parts) == 1:
-            self._relay(pending, pending.parts[0].reply, pending.parts[0].status)
-        else:
+            self._send_reply(pending, pending.parts[0].reply, pending.parts[0].status)
+            return
+        try:
             merged = merge_replies([p.reply for p in pending.parts])
-            self._relay(pending, wire.encode_reply(merged), merged.status)
+        except Exception as error:
+            self._failed(pending, error, "while merging the shards' replies")
+            return
+        if not merged.robot_id:  # made here, for parts that were unreadable: say which request it answers
+            merged = replace(merged, **pending.echo)
+        self._answer(pending, merged)
 
-    def _relay(self, pending: _Pending, payload: bytes, status: str) -> None:
-        """Answers the robot's query with ``payload`` (a reply of ``status``), once."""
+    def _answer(self, pending: _Pending, reply: wire.LocalizeReply) -> None:
+        """Answers ``pending`` with ``reply``, once; a reply that cannot be encoded is answered
+        ``internal_error`` instead (logged at WARNING: the reply was the service's own)."""
+        try:
+            payload = wire.encode_reply(reply)
+        except Exception as error:
+            log.warning("scheduler %s: the %s reply to robot %s #%s cannot be encoded (%s); answered "
+                        "internal_error", self.config.scheduler_id, reply.status, pending.echo.get("robot_id"),
+                        pending.echo.get("seq"), error)
+            reply = wire.LocalizeReply("internal_error", reason=f"scheduler {self.config.scheduler_id}: its "
+                                       f"{reply.status} reply could not be encoded: {error}", **pending.echo)
+            payload = wire.encode_reply(reply)
+        self._send_reply(pending, payload, reply.status)
+
+    def _send_reply(self, pending: _Pending, payload: bytes, status: str) -> None:
+        """Answers the robot's query with ``payload`` (a reply of ``status``) if ``pending`` was not
+        answered yet: the one place a reply leaves the scheduler."""
+        if not self._move(pending, "answered"):
+            return
         with self.lock:
-            if pending.answered:
-                return
-            pending.answered = True
-            if pending.robot is not None:
-                pending.robot.in_flight -= 1
-        self.counts[status if status in self.counts else "other"] += 1
-        self.latencies_ms.append((time.perf_counter() - pending.received) * 1e3)
+            self.counts[status if status in self.counts else "other"] += 1
+            self.latencies_ms.append((time.perf_counter() - pending.received) * 1e3)
         try:
             with pending.query as query:
                 query.reply(query.key_expr, payload)
-        except Exception:
-            log.debug("relay failed", exc_info=True)
+        except Exception as error:  # the robot's session went away: nobody is left to answer
+            log.info("scheduler %s: the reply to robot %s #%s could not be sent: %s", self.config.scheduler_id,
+                     pending.echo.get("robot_id"), pending.echo.get("seq"), error)
 
-    def _answer_now(self, query, reply: wire.LocalizeReply) -> None:
-        self.counts[reply.status if reply.status in self.counts else "other"] += 1
-        try:
-            with query:
-                query.reply(query.key_expr, wire.encode_reply(reply))
-        except Exception:
-            log.debug("reply failed", exc_info=True)
+    def _failed(self, pending: _Pending, error: Exception, where: str) -> None:
+        """A bug met while handling ``pending``: logged with its traceback, answered ``internal_error``."""
+        log.error("scheduler %s: request of robot %s #%s failed %s", self.config.scheduler_id,
+                  pending.echo.get("robot_id") or str(pending.query.key_expr).rsplit("/", 1)[-1],
+                  pending.echo.get("seq"), where, exc_info=error)
+        self._answer(pending, wire.LocalizeReply(
+            "internal_error", reason=f"scheduler {self.config.scheduler_id} failed {where}: "
+                                     f"{type(error).__name__}: {error}", **pending.echo))
 
     # --- stats -----------------------------------------------------------------------------------
 
@@ -510,9 +556,9 @@ class Scheduler:
                                      "failed": w.failed, **{k: w.stats.get(k) for k in
                                                            ("queue", "p50_ms", "p95_ms", "p99_ms", "rejected")}}
                        for w in self.workers.values()}
-        return {"scheduler_id": self.config.scheduler_id, "counts": dict(self.counts),
-                "latency_ms": pct(list(self.latencies_ms)),
-                "routing_us": pct(list(self.routing_us)), "workers": workers, "time_ns": time.time_ns()}
+            counts, latencies, routing = dict(self.counts), list(self.latencies_ms), list(self.routing_us)
+        return {"scheduler_id": self.config.scheduler_id, "counts": counts, "latency_ms": pct(latencies),
+                "routing_us": pct(routing), "workers": workers, "time_ns": time.time_ns()}
 
     def _forget_idle_robots(self, idle_s: float = 60.0) -> None:
         """Drops the shares of robots silent for ``idle_s`` (a full bucket again, as for a new robot)."""
@@ -540,6 +586,18 @@ class Scheduler:
             self.session = None
 
 
+def _shard_reply(payload: bytes | None) -> wire.LocalizeReply:
+    """A shard's reply as the merge may use it: read, and an ``ok`` one with its pose and score."""
+    try:
+        reply = wire.decode_reply(payload if payload is not None else b"")
+    except wire.WireError as error:
+        return wire.LocalizeReply("worker_failed", reason=f"unreadable shard reply: {error}")
+    if reply.status == "ok" and (reply.pose is None or reply.score is None):
+        return wire.LocalizeReply("worker_failed", reason=f"shard worker {reply.worker_id} answered ok without a "
+                                  "pose or a score", worker_id=reply.worker_id)
+    return reply
+
+
 def _readable(payload: bytes) -> wire.LocalizeReply | None:
     try:
         return wire.decode_reply(payload)
@@ -553,15 +611,14 @@ def _same_place(a: wire.LocalizeReply, b: wire.LocalizeReply) -> bool:
     return math.hypot(xa - xb, ya - yb) < 0.5 and abs(wrap_angle(ta - tb)) < math.radians(5)
 
 
-def merge_replies(payloads: list[bytes]) -> wire.LocalizeReply:
+def merge_replies(payloads: list[bytes | None]) -> wire.LocalizeReply:
     """One reply from the shards' replies to one request: the best-scoring ``ok`` one, with every
-    shard's hypotheses ranked together; a failure only if no shard answered ``ok``."""
-    replies = []
-    for payload in payloads:
-        try:
-            replies.append(wire.decode_reply(payload))
-        except wire.WireError as error:
-            replies.append(wire.LocalizeReply("worker_failed", reason=f"unreadable shard reply: {error}"))
+    shard's hypotheses ranked together; a failure only if no shard answered ``ok``. A part that
+    cannot be read, or an ``ok`` without a pose or a score (a broken worker), counts as that shard's
+    ``worker_failed``."""
+    if not payloads:
+        return wire.LocalizeReply("internal_error", reason="no shard replies to merge")
+    replies = [_shard_reply(payload) for payload in payloads]
     ok = [r for r in replies if r.status == "ok"]
     if not ok:
         return replies[0]
