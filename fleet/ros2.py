@@ -70,7 +70,7 @@ __all__ = [
     "Ros2Publisher", "Ros2Subscription", "camera_info", "camera_of", "compressed_image", "dds_type_name",
     "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
     "image_of", "read_ros2_log",
-    "message_definition", "node_token", "odometry", "odometry_of", "parse_token", "pose_of",
+    "message_definition", "namespace_of", "node_token", "odometry", "odometry_of", "parse_token", "pose_of",
     "pose_with_covariance", "qos_key", "qualify", "ros_type_name", "serialize", "stamp", "time_ns_of",
     "topic_key", "transform", "transform_of", "type_hash", "yaw_of_quaternion",
 ]
@@ -117,6 +117,14 @@ def _node_name(name: str) -> str:
     if not isinstance(name, str) or not _TOKEN.match(name) or "__" in name:
         raise ValueError(f"a node name is one token of A-Z a-z 0-9 _ not starting with a digit, got {name!r}")
     return name
+
+
+def namespace_of(robot_id: str) -> str:
+    """The default namespace of a robot: ``/`` + its id, what ROS names refuse (``-``, ``.``, ``__``, a
+    leading digit) made ``_``: ``robot-0`` -> ``/robot_0``. (``vgm agent --source ros2`` puts its node
+    there, and ``vgm secure-config`` gives the robot's certificate that namespace's keys.)"""
+    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", robot_id))
+    return "/" + ("_" + name if name[:1].isdigit() else name)
 
 
 def qualify(namespace: str, name: str) -> str:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import collections
 import math
-import re
 import time
 
 import numpy as np
@@ -45,11 +44,7 @@ HINT_STD_MIN = (0.05, 0.05, 0.02)  # m, m, rad: a hint is never taken as exact
 HINT_STD_DEFAULT = (0.5, 0.5, 0.26)  # RViz's 2D Pose Estimate spread, for a hint without a covariance
 
 
-def namespace_of(robot_id: str) -> str:
-    """The default namespace of a robot: ``/`` + its id, what ROS names refuse (``-``, ``.``, ``__``, a
-    leading digit) made ``_``: ``robot-0`` -> ``/robot_0``."""
-    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_]", "_", robot_id))
-    return "/" + ("_" + name if name[:1].isdigit() else name)
+namespace_of = ros2.namespace_of  # the default namespace of a robot (``robot-0`` -> ``/robot_0``)
 
 
 def relative_sibling(topic: str, name: str) -> str:
