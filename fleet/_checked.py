@@ -22,7 +22,6 @@ import numpy as np
 INT64_LIMIT = 1 << 63  # integers in [-2**63, 2**63): what every other language's int64 holds
 
 _DTYPE = re.compile(r"^(\|[iu]1|<[iuf][248])$")
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
 class WireError(ValueError):
@@ -35,12 +34,9 @@ class WireError(ValueError):
 def parse_header(text: bytes, *, max_depth: int) -> dict:
     """The header's JSON object, checked for depth, duplicate keys and number ranges before use."""
     # Python's parser recurses per level: 60 KB of "[[[[" would raise RecursionError. Count the
-    # nesting first, with strings blanked out (brackets inside them do not nest).
-    if text.count(b"[") + text.count(b"{") > max_depth:
-        levels = np.frombuffer(_JSON_STRING.sub(b'""', text), np.uint8)
-        steps = np.isin(levels, (ord("["), ord("{"))).astype(np.int32) - np.isin(levels, (ord("]"), ord("}")))
-        if steps.size and int(np.cumsum(steps).max()) > max_depth:
-            raise WireError(f"header nests deeper than {max_depth} levels")
+    # nesting first (brackets inside strings do not nest), in one linear pass.
+    if text.count(b"[") + text.count(b"{") > max_depth and _nesting_depth(text) > max_depth:
+        raise WireError(f"header nests deeper than {max_depth} levels")
     try:
         header = json.loads(text.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int,
                             parse_float=_parse_float, object_pairs_hook=_unique_keys)
@@ -51,6 +47,35 @@ def parse_header(text: bytes, *, max_depth: int) -> dict:
     if not isinstance(header, dict):
         raise WireError("header is not a JSON object")
     return header
+
+
+def _nesting_depth(text: bytes) -> int:
+    """The deepest nesting of brackets outside strings in ``text``, read as JSON reads strings.
+
+    A quote is escaped when an odd run of backslashes comes before it; the others open and close
+    strings in turn; the depth is the running sum of the brackets outside them. Linear in the
+    text (a regex that blanks strings restarts at every quote of an unterminated one: 64 KB of
+    escaped quotes took 30 s). Wherever this reading and the parser's could differ, the text is
+    not JSON there (a backslash or a control character outside a string...): the parser stops
+    at that first invalid character, and up to it both read the same strings and brackets, so a
+    text that passes this scan cannot make the parser nest deeper than it says. UTF-8 keeps
+    every byte below 0x80 for its ASCII character, so the bytes can be read as they are.
+    """
+    chars = np.frombuffer(text, np.uint8)
+    if not chars.size:
+        return 0
+    position = np.arange(chars.size, dtype=np.int32)  # a header is far under 2 GB
+    backslash = chars == ord("\\")
+    # The position of the last character up to each one that is not a backslash, so the run of
+    # backslashes just before character i is (i - 1) - that position at i - 1.
+    last_other = np.maximum.accumulate(np.where(backslash, np.int32(-1), position))
+    run_before = np.zeros(chars.size, np.int32)
+    run_before[1:] = position[:-1] - last_other[:-1]
+    quote = (chars == ord('"')) & (run_before % 2 == 0)
+    in_string = np.cumsum(quote, dtype=np.int32) % 2 == 1  # a bracket is never a quote: inside or out
+    steps = (np.isin(chars, (ord("["), ord("{"))).astype(np.int32)
+             - np.isin(chars, (ord("]"), ord("}")))) * ~in_string
+    return int(np.cumsum(steps).max())
 
 
 def _reject_constant(name: str):
@@ -128,12 +153,16 @@ def _array_spec(name: str, spec, max_dims: int, max_side: int) -> tuple[np.dtype
     if not isinstance(dtype, str) or not _DTYPE.match(dtype):
         raise WireError(f"array {name[:40]!r}: dtype must be little-endian integers or floats "
                         f"(e.g. '<i2', '|u1', '<f4'), got {str(dtype)[:40]!r}")
-    # No dimension can be longer than a message has bytes (a (0, 2**62, 2**62) array holds no
-    # bytes, yet numpy cannot make it).
+    # No dimension can be longer than a message has bytes, nor can the dimensions but the zeros
+    # multiply past it: an empty array of 0 x 2**20 x 2**20 x 2**20 holds no bytes, yet numpy
+    # cannot make it (its size times 8 bytes overflows int64).
     if (not isinstance(shape, list) or len(shape) > max_dims
             or any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= max_side for s in shape)):
         raise WireError(f"array {name[:40]!r}: shape must be a list of at most {max_dims} "
                         f"integers in 0..{max_side}, got {str(shape)[:60]}")
+    if math.prod(s for s in shape if s) > max_side:
+        raise WireError(f"array {name[:40]!r}: shape {str(shape)[:60]} has more elements (zero dimensions "
+                        f"left out) than the {max_side} a message can hold")
     if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0:
         raise WireError(f"array {name[:40]!r}: offset must be a non-negative integer, got {str(offset)[:40]}")
     return np.dtype(dtype), tuple(shape), offset

@@ -8,6 +8,8 @@ bomb) is refused from its header, before any pixel is decoded.
 
 from __future__ import annotations
 
+import json
+import math
 import struct
 import time
 import zlib
@@ -16,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fleet import images
+from fleet import images, wire
 
 
 # --- image bombs ---------------------------------------------------------------------------------
@@ -121,3 +123,63 @@ def test_an_image_that_does_not_decode_raises_image_error_not_cv2_error():
     cut = data[:data.index(b"\xff\xda") + 2]  # the header is whole, the scan is not
     with pytest.raises(images.ImageError):
         images.decode_gray(cut + bytes(2), width=64, height=48)
+
+
+# --- the wire: the header scan and the arrays --------------------------------------------------
+
+
+def request_with_header(header: bytes, payload: bytes = b"") -> bytes:
+    return wire.PREFIX.pack(wire.MAGIC, wire.VERSION, wire.KIND_REQUEST, len(header)) + header + payload
+
+
+def escaped_quotes_header(size: int) -> bytes:
+    """An opening run of brackets (so that the depth is scanned) and an unterminated string of
+    escaped quotes: the string-blanking regex of old restarted at every quote (64 KB: 30 s)."""
+    return b"[" * 16 + b'"' + b'\\"' * ((size - 17) // 2)
+
+
+def cpu_seconds(function, *args) -> float:
+    """The least CPU time of three calls (process time: other processes on the cores do not count)."""
+    best = math.inf
+    for _ in range(3):
+        start = time.process_time()
+        try:
+            function(*args)
+        except wire.WireError:
+            pass
+        best = min(best, time.process_time() - start)
+    return best
+
+
+def test_the_header_depth_scan_is_linear_in_the_header():
+    large = request_with_header(escaped_quotes_header(wire.MAX_HEADER_BYTES))
+    start = time.process_time()
+    with pytest.raises(wire.WireError, match="nests deeper"):
+        wire.decode_request(large)
+    assert time.process_time() - start < 0.5  # was 30 s
+    small = request_with_header(escaped_quotes_header(wire.MAX_HEADER_BYTES // 8))
+    # Linear: 8 times the bytes costs at most about 8 times the time (slack for the fixed costs).
+    assert cpu_seconds(wire.decode_request, large) <= 8 * 3 * cpu_seconds(wire.decode_request, small) + 0.01
+
+
+@pytest.mark.parametrize("header, deep", [
+    (b'["[[[[[[[[[[[[[[[[[[[[["]', False),  # brackets inside a string do not nest
+    (b'["\\\\"' + b"[" * 20 + b"]" * 20 + b"]", True),  # an escaped backslash escapes no quote: the string ends, the rest nests
+    (b'["\\"[[[[[[[[[[[[[[[[[[[[[[', False),  # an escaped quote keeps the string open to the end
+    (b'{"a":"\\\\\\"}' + b"[" * 20, False),  # an escaped backslash, then an escaped quote: still a string
+])
+def test_the_depth_scan_reads_strings_as_json_does(header, deep):
+    with pytest.raises(wire.WireError, match="nests deeper" if deep else "not JSON|not a JSON object"):
+        wire.decode_request(request_with_header(header))
+
+
+@pytest.mark.parametrize("name", ["decode_request", "peek_request", "decode_camera_frame"])
+def test_an_empty_array_whose_other_dimensions_overflow_int64_is_a_wire_error(name):
+    # 0 x 2**20 x 2**20 x 2**20 of 8-byte numbers holds no bytes, yet numpy's reshape raised ValueError.
+    header = {"robot_id": "r1", "map_id": "m", "seq": 0, "capture_time_ns": 0, "edge_fraction": 0.1,
+              "arrays": {"rows": {"dtype": "<f8", "shape": [0, 2**20, 2**20, 2**20], "offset": 0}}}
+    data = request_with_header(json.dumps(header).encode())
+    if name == "decode_camera_frame":
+        data = data[:6] + struct.pack("<H", wire.KIND_CAMERA_FRAME) + data[8:]
+    with pytest.raises(wire.WireError, match="elements"):
+        getattr(wire, name)(data)

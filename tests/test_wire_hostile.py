@@ -475,8 +475,12 @@ def array_descriptions(draw, kind):
     names = sorted(header["arrays"])
     name = draw(st.sampled_from(names))
     spec = header["arrays"][name]
-    how = draw(st.sampled_from(("dtype", "shape", "offset", "overlap", "too_many", "entry", "arrays")))
-    if how == "dtype":
+    how = draw(st.sampled_from(("dtype", "shape", "offset", "overlap", "too_many", "entry", "arrays", "empty")))
+    if how == "empty":  # no bytes, yet 2**60 elements of 8 bytes: numpy's reshape raised ValueError
+        value = {"dtype": draw(st.sampled_from(("<f8", "<i8", "<u8"))), "offset": 0,
+                 "shape": draw(st.permutations([0, 2**20, 2**20, 2**20]))}
+        path = ("arrays", name)
+    elif how == "dtype":
         value = draw(st.one_of(st.sampled_from(DTYPES), st.text(max_size=6)).filter(lambda d: d != spec["dtype"]))
         path = ("arrays", name, "dtype")
     elif how == "shape":

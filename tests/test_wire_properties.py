@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fleet import wire
@@ -143,3 +143,60 @@ def test_non_finite_request_fields_are_refused(bad):
         frame[wire.PREFIX.size + header_len:]
     with pytest.raises(wire.WireError):
         wire.decode_request(forged)
+
+
+def reference_depth(text: bytes) -> tuple[int, bool]:
+    """The deepest nesting of brackets outside strings, read one character at a time as JSON reads
+    strings, and whether a backslash stands outside a string (where JSON has none, and the
+    decoders' scan may read the text otherwise: the parser refuses it there anyway)."""
+    depth = deepest = 0
+    in_string = escaped = stray_backslash = False
+    for char in text.decode("latin-1"):
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char == "\\":
+            stray_backslash = True
+        elif char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth -= 1
+    return deepest, stray_backslash
+
+
+def depth_of_json(value) -> int:
+    if isinstance(value, (list, dict)):
+        items = value.values() if isinstance(value, dict) else value
+        return 1 + max((depth_of_json(v) for v in items), default=0)
+    return 0
+
+
+@settings(FAST, max_examples=400)
+@given(text=st.text(st.sampled_from('[[{{]}"\\a:,1 '), max_size=80).map(str.encode))
+@example(text=b'"' + b"[" * 12)  # an unterminated string: its brackets do not nest (the old scan counted them)
+@example(text=b'["\\\\"' + b"[" * 12)  # an escaped backslash escapes no quote: the string ends
+@example(text=b'["\\"' + b"[" * 12)  # an escaped quote: the string goes on
+@example(text=b"[" * 9 + b"]" * 9)
+@example(text=b'[["\\\\\\"]"' + b"[" * 7 + b"]" * 9)  # JSON 9 deep behind an escaped quote
+def test_the_header_depth_scan_reads_strings_and_escapes_as_json_does(text):
+    frame = wire.PREFIX.pack(wire.MAGIC, wire.VERSION, wire.KIND_REQUEST, len(text)) + text
+    try:
+        wire.decode_request(frame)
+        deep = False
+    except wire.WireError as error:
+        deep = "nests deeper" in str(error)
+    depth, stray_backslash = reference_depth(text)
+    if not stray_backslash:
+        assert deep == (depth > wire.MAX_JSON_DEPTH), text
+    try:
+        parsed = json.loads(text)
+    except ValueError:
+        return
+    assert deep == (depth_of_json(parsed) > wire.MAX_JSON_DEPTH), text
