@@ -8,14 +8,12 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-from fleet import net, wire
+from fleet import net, service_time, wire
 
 log = logging.getLogger(__name__)
 
 
-# How long past its deadline a request's answer is still waited for: the service's own
-# deadline_exceeded reply comes at the deadline, and then travels back.
-REPLY_MARGIN_S = 0.5
+REPLY_MARGIN_S = service_time.REPLY_MARGIN_S  # how long past its deadline an answer is still waited for
 _RETRIES = None
 _RETRIES_LOCK = threading.Lock()
 
@@ -136,15 +134,18 @@ class LocalizationClient:
         """
         import zenoh
 
-        if isinstance(request, wire.LocalizeRequest) and not request.deadline_ns:
-            # The service's deadline, so that it answers deadline_exceeded before we stop listening.
-            request = dataclasses.replace(request, deadline_ns=time.time_ns() + int(timeout_s * 1e9))
-        elif isinstance(request, wire.LocalizeRequest):
-            timeout_s = max(0.05, (request.deadline_ns - time.time_ns()) / 1e9)  # the request's own deadline
+        listen = timeout_s + REPLY_MARGIN_S  # a frame: its deadline is the service's to read
+        if isinstance(request, wire.LocalizeRequest):
+            if not request.deadline_ns:
+                # The service's deadline, so that it answers deadline_exceeded before we stop listening.
+                request = dataclasses.replace(request, deadline_ns=service_time.deadline_ns_for(timeout_s,
+                                                                                                time.time_ns()))
+            listen = service_time.listen_s(request.deadline_ns, time.time_ns())
+            timeout_s = listen - REPLY_MARGIN_S
         payload = bytes(request) if isinstance(request, (bytes, bytearray)) else wire.encode_request(request)
         echo = request if isinstance(request, wire.LocalizeRequest) else None
         started = time.perf_counter()
-        ends = started + timeout_s + REPLY_MARGIN_S
+        ends = started + listen
 
         def send(key: str, attempt: int) -> None:
             got = []

@@ -346,34 +346,9 @@ def peek_request(data: bytes | bytearray | memoryview) -> dict:
 
 
 # --- forwarding ----------------------------------------------------------------------------------
-# A scheduler forwards a request's frame unchanged, with a Zenoh attachment of 8 bytes: the Unix
-# time in ns (int64, little-endian) after which it no longer waits for the worker's answer (its
-# attempt's end, earlier than the request's deadline when it keeps time for a retry). The worker
-# admits and drops work by it.
-
-_GIVE_UP = struct.Struct("<q")
-# Admission by expected wait, the same rule at the scheduler and the worker: a request is taken
-# when its expected wait and match fit in this share of the time its requester still waits; the
-# rest is for the replies' way back and the estimate's error. Every reply of a worker carries its
-# load in ``timings_ms`` (:data:`LOAD_TIMINGS`): the expected wait of a narrowed and of a global
-# request arriving now, and the planned matching time of 1,000 edges of each.
-ADMIT_SHARE = 0.8
-LOAD_TIMINGS = ("wait_narrowed", "wait_global", "narrowed_per_kedge", "global_per_kedge")
-
-
-def encode_give_up(give_up_ns: int) -> bytes:
-    """The attachment that tells a worker when its answer stops being waited for."""
-    return _GIVE_UP.pack(int(give_up_ns))
-
-
-def decode_give_up(data: bytes) -> int:
-    """The give-up time in ``data`` (Unix ns, > 0); :class:`WireError` if it is not one."""
-    if len(data) != _GIVE_UP.size:
-        raise WireError(f"a give-up attachment is {_GIVE_UP.size} bytes, got {len(data)}")
-    (value,) = _GIVE_UP.unpack(data)
-    if value <= 0:
-        raise WireError(f"a give-up time must be positive, got {value}")
-    return value
+# A scheduler forwards a request's frame unchanged, with a Zenoh attachment that says when it gives
+# up on the worker's answer; that and the rest of the service's time contract (admission by
+# expected wait, the load every reply carries) are :mod:`fleet.service_time`'s.
 
 
 # --- replies -------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ time per narrowed and per global request, and answers ``overloaded`` at once
 (within milliseconds, not at the deadline) a request that could not be matched
 before its requester stops waiting: the request's ``deadline_ns``, or the
 earlier give-up time a scheduler attaches to what it forwards
-(:func:`fleet.wire.encode_give_up`). Work whose requester has given up by the
+(:func:`fleet.service_time.encode_give_up`). Work whose requester has given up by the
 time its turn comes is dropped unmatched.
 
 Global requests (no search window) read every template: half a second on a CPU
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from fleet import net, wire
+from fleet import net, service_time, wire
 from fleet.mapdb import open_map
 from fleet.query import EdgeQuery
 
@@ -79,8 +79,7 @@ class WorkerConfig:
     watch_s: float = 2.0  # how often the map folders are checked for changes
 
 MAP_CHANGED_EXIT = 3
-ADMIT_SHARE = wire.ADMIT_SHARE
-REPLY_MARGIN_NS = 50_000_000  # a batch is planned to end this long before its first member's give-up
+BATCH_MARGIN_NS = int(service_time.BATCH_MARGIN_S * 1e9)  # a batch ends this long before a member's give-up
 SERVICE_TIME_SMOOTHING = 0.3  # weight of the newest batch in the running service-time estimates
 
 
@@ -272,7 +271,7 @@ class Worker:
         if give_up_ns and by_wait:
             left_s = (give_up_ns - time.time_ns()) / 1e9
             wait_s, own_s = self.expected_wait_s(request)
-            if wait_s + own_s > ADMIT_SHARE * left_s:
+            if not service_time.admits(wait_s + own_s, left_s):
                 self.counts["rejected"] += 1
                 self._reply(query, wire.error_reply(
                     "overloaded", f"worker {self.config.worker_id} expects {wait_s * 1e3:.0f} ms of queue and "
@@ -307,20 +306,33 @@ class Worker:
         return wait + times.seconds("global", global_edges) * between / max(globals_, 1), own
 
     def load_ms(self) -> dict[str, float]:
-        """The worker's load as every reply carries it (:data:`fleet.wire.LOAD_TIMINGS`)."""
+        """The worker's load as every reply carries it (:class:`fleet.service_time.WorkerLoad`)."""
         times = self.service_times
-        return {"wait_narrowed": self.expected_wait_s()[0] * 1e3,
-                "wait_global": self.expected_wait_s(_GLOBAL_PROBE)[0] * 1e3,
-                "narrowed_per_kedge": times.seconds("narrowed", 1000) * 1e3,
-                "global_per_kedge": times.seconds("global", 1000) * 1e3}
+        return service_time.WorkerLoad(
+            wait_narrowed_s=self.expected_wait_s()[0], wait_global_s=self.expected_wait_s(_GLOBAL_PROBE)[0],
+            narrowed_s_per_edge=times.seconds("narrowed", 1000) / 1000,
+            global_s_per_edge=times.seconds("global", 1000) / 1000).timings_ms()
 
     def _reply(self, query, reply: wire.LocalizeReply) -> None:
+        """Answers ``query`` with ``reply`` and the worker's load; a reply that cannot be encoded (a
+        bug: a NaN made while matching) is answered ``internal_error`` instead, at WARNING."""
+        reply = dataclasses.replace(reply, timings_ms={**reply.timings_ms, **self.load_ms()})
         try:
-            reply = dataclasses.replace(reply, timings_ms={**reply.timings_ms, **self.load_ms()})
+            payload = wire.encode_reply(reply)
+        except wire.WireError as error:
+            log.warning("worker %s: the %s reply to robot %s #%s cannot be encoded (%s); answered internal_error",
+                        self.config.worker_id, reply.status, reply.robot_id, reply.seq, error)
+            self.counts["internal_error"] += 1
+            payload = wire.encode_reply(dataclasses.replace(
+                reply, status="internal_error", reason=f"worker {self.config.worker_id}: its {reply.status} reply "
+                f"could not be encoded: {error}", pose=None, score=None, covariance=None, ambiguity=None,
+                p_right=None, hypotheses=(), timings_ms={}))
+        try:
             with query:
-                query.reply(query.key_expr, wire.encode_reply(reply))
-        except Exception:  # the asker may be gone; nothing to lose here
-            log.debug("reply failed", exc_info=True)
+                query.reply(query.key_expr, payload)
+        except Exception as error:  # the asker went away: nobody is left to answer
+            log.debug("worker %s: the reply to robot %s #%s could not be sent: %s", self.config.worker_id,
+                     reply.robot_id, reply.seq, error)
 
     # --- batching --------------------------------------------------------------------------------
 
@@ -367,7 +379,7 @@ class Worker:
                 more = edges + ServiceTimes.edges(job.request)
                 ends_ns = time.time_ns() + int(self.service_times.seconds("narrowed", more) * 1e9)
                 give_up_ns = min(filter(None, (earliest_ns, job.give_up_ns)), default=0)
-                if give_up_ns and ends_ns > give_up_ns - REPLY_MARGIN_NS:
+                if give_up_ns and ends_ns > give_up_ns - BATCH_MARGIN_NS:
                     if edges:  # others are in: it starts the next batch
                         return batch, job
                     # Alone it would still be late (admitted on a wait that grew): answer now and
@@ -548,7 +560,7 @@ def _give_up_ns(query) -> int:
     """The give-up time a scheduler attached to ``query`` (0 when none, or unreadable)."""
     try:
         attachment = query.attachment
-        return wire.decode_give_up(attachment.to_bytes()) if attachment is not None else 0
+        return service_time.decode_give_up(attachment.to_bytes()) if attachment is not None else 0
     except (AttributeError, wire.WireError):
         return 0
 

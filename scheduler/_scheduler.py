@@ -18,7 +18,7 @@ deadline. Admission is by expected wait: every reply of a worker carries its loa
 (its queue as time to wait, and its matching time per edge), and a request the
 chosen worker would not match before the deadline is answered ``overloaded``
 here, within a millisecond. The forward carries the time the scheduler gives up
-on it (:func:`fleet.wire.encode_give_up`), and a worker that could not answer by
+on it (:func:`fleet.service_time.encode_give_up`), and a worker that could not answer by
 then says ``overloaded`` at once too. When another worker could take the request, the first
 attempt keeps half the time left for a retry there: after an ``overloaded``
 answer, or no answer at all (the worker died, or hung). Without another worker the
@@ -52,7 +52,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from fleet import net, wire
+from fleet import net, service_time, wire
 from fleet.panorama import wrap_angle
 
 log = logging.getLogger(__name__)
@@ -102,21 +102,16 @@ class _WorkerState:
     served: int = 0
     failed: int = 0
     stats: dict = field(default_factory=dict)
-    load: dict = field(default_factory=dict)  # the load its latest reply carried (fleet.wire.LOAD_TIMINGS)
+    load: service_time.WorkerLoad | None = None  # the load its latest reply carried
     load_at: float = 0.0  # time.monotonic() of that reply
     since: dict = field(default_factory=lambda: {"narrowed": 0, "global": 0})  # edges sent it since
 
     def expected_s(self, kind: str, edges: int, now: float) -> float | None:
         """Seconds a request of ``kind`` and ``edges`` would wait and match on this worker, from its
-        last reported load (which drains as time passes) and what was sent it since; None when that
-        report is over a second old."""
-        if not self.load or now - self.load_at > 1.0:
+        last reported load and what was sent it since; None when that report is stale."""
+        if self.load is None or now - self.load_at > service_time.LOAD_FRESH_S:
             return None
-        per_edge = {k: self.load[f"{k}_per_kedge"] / 1e6 for k in ("narrowed", "global")}
-        ahead = self.since["narrowed"] * per_edge["narrowed"]
-        if kind == "global":
-            ahead += self.since["global"] * per_edge["global"]
-        return max(0.0, self.load[f"wait_{kind}"] / 1e3 - (now - self.load_at)) + ahead + edges * per_edge[kind]
+        return self.load.expected_s(kind, edges, age_s=now - self.load_at, edges_since=self.since)
 
 
 @dataclass
@@ -281,9 +276,8 @@ class Scheduler:
         except wire.WireError as error:
             self._answer(pending, wire.error_reply("bad_request", str(error)))
             return
-        budget = c.default_deadline_ms / 1e3
-        if header["deadline_ns"]:
-            budget = min((header["deadline_ns"] - time.time_ns()) / 1e9, c.max_deadline_ms / 1e3)
+        budget = service_time.budget_s(header["deadline_ns"], time.time_ns(), default_s=c.default_deadline_ms / 1e3,
+                                       max_s=c.max_deadline_ms / 1e3)
         pending.echo = {k: header[k] for k in ("robot_id", "map_id", "seq", "capture_time_ns")}
         if budget <= 0:
             self._answer(pending, wire.LocalizeReply("deadline_exceeded", reason="deadline already passed",
@@ -317,7 +311,7 @@ class Scheduler:
             worker, now = chosen[0][0], time.monotonic()
             with self.lock:
                 expected = worker.expected_s(kind, header["edges"], now)
-                if expected is not None and expected > wire.ADMIT_SHARE * budget:
+                if expected is not None and not service_time.admits(expected, budget):
                     worker.in_flight -= 1
                     self.counts["overloaded_early"] += 1
                     expected_ms = expected * 1e3
@@ -409,14 +403,12 @@ class Scheduler:
         left = pending.deadline - time.monotonic()
         # Keep time for one retry where another worker could take it. A worker that dies ends its
         # gets at once (its session closes); the timeout is for one that hangs.
-        timeout = left
+        others = False
         if len(part.tried) == 1:
             with self.lock:
                 others = bool(self._holders(pending.map_id, part.shard, part.tried))
-            if others:
-                cap = self.config.attempt_timeout_ms
-                timeout = min(left, cap / 1e3) if cap is not None else left / 2
-        timeout = max(timeout, 0.001)
+        cap = self.config.attempt_timeout_ms
+        timeout = service_time.attempt_s(left, others=others, cap_s=cap / 1e3 if cap is not None else None)
         sent = time.monotonic()
         got = []
 
@@ -439,9 +431,9 @@ class Scheduler:
                     worker.served += 1
                 else:
                     worker.failed += 1
-                if reply is not None and all(k in reply.timings_ms for k in wire.LOAD_TIMINGS):
-                    worker.load = {k: reply.timings_ms[k] for k in wire.LOAD_TIMINGS}
-                    worker.load_at, worker.since = time.monotonic(), {"narrowed": 0, "global": 0}
+                load = service_time.WorkerLoad.of_reply(reply.timings_ms) if reply is not None else None
+                if load is not None:
+                    worker.load, worker.load_at, worker.since = load, time.monotonic(), {"narrowed": 0, "global": 0}
             if (not got or overloaded) and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
@@ -463,7 +455,7 @@ class Scheduler:
         give_up_ns = time.time_ns() + int(timeout * 1e9)
         try:
             self.session.get(net.worker_key(self.config.fleet, worker.worker_id, "match"), payload=pending.payload,
-                             attachment=wire.encode_give_up(give_up_ns),
+                             attachment=service_time.encode_give_up(give_up_ns),
                              handler=zenoh.handlers.Callback(on_reply, on_done, indirect=False), timeout=timeout)
         except Exception as error:  # a closing session: the request still gets its one reply
             with self.lock:
@@ -532,7 +524,7 @@ class Scheduler:
             with pending.query as query:
                 query.reply(query.key_expr, payload)
         except Exception as error:  # the robot's session went away: nobody is left to answer
-            log.info("scheduler %s: the reply to robot %s #%s could not be sent: %s", self.config.scheduler_id,
+            log.debug("scheduler %s: the reply to robot %s #%s could not be sent: %s", self.config.scheduler_id,
                      pending.echo.get("robot_id"), pending.echo.get("seq"), error)
 
     def _failed(self, pending: _Pending, error: Exception, where: str) -> None:
