@@ -31,11 +31,18 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
     def ids(text):
         return [i for i in (text or "").split(",") if i]
 
+    namespaces = {}
+    for item in args.ros2_namespace or ():
+        robot, sep, namespace = item.partition("=")
+        if not sep or not robot or robot in namespaces:
+            raise ValueError(f"--ros2-namespace takes ID=/NAMESPACE, once per robot, got {item!r}")
+        namespaces[robot] = namespace
     written = security.write_secure_configs(
         args.out, fleet=args.fleet, robots=ids(args.robots), schedulers=ids(args.schedulers),
         workers=ids(args.workers), simulators=ids(args.simulators), monitors=ids(args.monitors),
-        listen=args.listen or ["tls/0.0.0.0:7447"], connect=args.connect or ["tls/localhost:7447"],
-        hosts=ids(args.hosts), auth=args.auth, dev_certs=args.dev_certs, certs=args.certs)
+        operators=ids(args.operators), listen=args.listen or ["tls/0.0.0.0:7447"],
+        connect=args.connect or ["tls/localhost:7447"], hosts=ids(args.hosts), auth=args.auth,
+        dev_certs=args.dev_certs, certs=args.certs, ros2_domain=args.ros2_domain, ros2_namespaces=namespaces)
     for role, path in written.items():
         print(f"{role}: {path}")
     return 0
@@ -124,14 +131,20 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         commands, "secure-config", cmd_secure_config,
         help="TLS + access-control configs for a fleet (router and one file per process)",
         description="Write OUT/router.json5 (TLS only, client certificates or passwords required, an access-control "
-                    "list: each robot only its own requests and streams, each worker only its own keys) and "
+                    "list: each robot only its own requests and streams, and its ROS 2 namespace's topics and "
+                    "liveliness tokens; each worker only its own keys; /initialpose only the operators') and "
                     "OUT/clients/<role>-<id>.json5 for every identity. Certificates: CERTS/ca.pem, router.pem, "
                     "router-key.pem, <role>-<id>.pem and -key.pem (common name <role>-<id>), or --dev-certs.")
     secure.add_argument("--out", type=Path, required=True, help="folder to write the configurations to")
     secure.add_argument("--fleet", default="default", help="fleet name in the key expressions (default 'default')")
     for role, example in (("robots", "robot-0,robot-1"), ("schedulers", "s0"), ("workers", "w0,w1"),
-                          ("simulators", "sim"), ("monitors", "ops")):
+                          ("simulators", "sim"), ("monitors", "ops"), ("operators", "rviz")):
         secure.add_argument(f"--{role}", default="", metavar="ID,ID", help=f"{role[:-1]} ids, e.g. {example}")
+    secure.add_argument("--ros2-domain", type=int, default=0, metavar="ID",
+                        help="the robots' ROS_DOMAIN_ID, the first part of every ROS 2 key (default 0)")
+    secure.add_argument("--ros2-namespace", action="append", default=None, metavar="ID=/NS",
+                        help="a robot's ROS 2 namespace (repeatable; default / + its id, what ROS names refuse "
+                             "made _: robot-0 -> /robot_0, as vgm agent --source ros2 puts it)")
     secure.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="the router's endpoint (repeatable; default tls/0.0.0.0:7447)")
     secure.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",

@@ -22,7 +22,32 @@ role            may (and nothing else)
                 and truth; receive every robot's ``cmd_vel``
 ``monitor``     read only: schedulers' and workers' stats, robots' poses, liveliness
                 (``vgm status``, dashboards)
+``operator``    ROS 2 only (RViz, the ``ros2`` CLI at the base): see every ROS 2 topic and
+                the whole ROS 2 graph of the domain; publish the global ``/initialpose``
+                and each robot's ``<ns>/initialpose`` (RViz's "2D Pose Estimate")
 ==============  =========================================================================
+
+ROS 2 (rmw_zenoh, :mod:`fleet.ros2`) goes through the same router, so it has rules too. Each
+robot has a ROS 2 namespace (:func:`fleet.ros2.namespace_of` of its id, ``robot-0`` ->
+``/robot_0``, or one given) on a ``ROS_DOMAIN_ID`` ``<d>`` (default 0), and its certificate may,
+beside its ``vgm/...`` keys:
+
+* publish, subscribe, serve and call every topic, service and action of its namespace and below
+  (``<d>/<ns>/**``: rmw_zenoh's keys are ``<domain>/<fully qualified name>/<type>/<hash>``), with
+  the transient-local machinery of those topics (``<d>/<ns>/**/@adv/**``: Zenoh's advanced
+  publisher and subscriber, which rmw_zenoh uses for ``TRANSIENT_LOCAL``);
+* subscribe to the global ``/initialpose`` (``<d>/initialpose/*/*``), which only an operator may
+  publish: a robot's ``/initialpose`` would restart every robot's filter, so no robot may write it;
+* declare liveliness tokens (rmw_zenoh's graph, ``@ros2_lv/<d>/<zid>/<node id>/<entity id>/
+  <kind>/<enclave>/<namespace>/<node>[/<topic>/<type>/<hash>/<qos>]``, each name's ``/`` made ``%``)
+  only for nodes of its namespace (or below), and for their endpoints only on its own topics and
+  services (and a subscription to ``/initialpose``); watch the graph and see only those tokens.
+
+Everything else of the ROS 2 key space is refused: another robot's namespace, global topics
+(``/tf``, ``/rosout``, ``/parameter_events``: a robot's rmw_zenoh nodes still run, and those
+publications reach no one), a wildcard subscription over the domain. A ROS 2 process of a robot
+joins with the robot's client file (``ZENOH_SESSION_CONFIG_URI``); it is a client of the router,
+not a peer of the robot's other processes, since the router is where access is checked.
 
 A session without a certificate, or with one from another CA, is refused in the
 TLS handshake (and so is plain TCP); a known client that steps outside its role sees its message
@@ -51,7 +76,11 @@ from pathlib import Path
 
 from fleet import net
 
-ROLES = ("robot", "scheduler", "worker", "simulator", "monitor")
+ROLES = ("robot", "scheduler", "worker", "simulator", "monitor", "operator")
+# ROS 2 topics outside every robot's namespace that an operator publishes: RViz's "2D Pose Estimate"
+# (a robot's would restart every robot's filter). No robot's namespace may hold one.
+OPERATOR_GLOBAL_TOPICS = ("/initialpose",)
+HINT_TOPIC = "initialpose"  # a robot's own pose hint, relative: in its namespace
 
 
 @dataclass(frozen=True)
@@ -76,13 +105,139 @@ class Identity:
         return f"{self.role}-{self.id}"
 
 
-def identities(*, robots=(), schedulers=(), workers=(), simulators=(), monitors=()) -> list[Identity]:
+def identities(*, robots=(), schedulers=(), workers=(), simulators=(), monitors=(), operators=()) -> list[Identity]:
     out = [Identity(role, i) for role, ids in (("robot", robots), ("scheduler", schedulers), ("worker", workers),
-                                               ("simulator", simulators), ("monitor", monitors)) for i in ids]
+                                               ("simulator", simulators), ("monitor", monitors),
+                                               ("operator", operators)) for i in ids]
     names = [i.name for i in out]
     if len(set(names)) != len(names):
         raise ValueError(f"an identity is listed twice: {sorted(n for n in names if names.count(n) > 1)}")
     return out
+
+
+@dataclass(frozen=True)
+class Ros2Space:
+    """The ROS 2 side of the rules: the ``ROS_DOMAIN_ID`` and each robot's namespace (by robot id)."""
+
+    domain: int
+    namespaces: dict
+
+
+def _inside(name: str, namespace: str) -> bool:
+    return name == namespace or name.startswith(namespace + "/")
+
+
+def ros2_space(robots, *, domain: int = 0, namespaces=None) -> Ros2Space:
+    """Each robot's ROS 2 namespace: ``namespaces[id]`` where given, else :func:`fleet.ros2.namespace_of`.
+
+    Raises:
+        ValueError: a bad domain or namespace, one given for an id that is not a robot, the root
+            ``/``, one that holds an operator's global topic (``/initialpose``), or two robots whose
+            namespaces are the same or one inside the other (the outer one would hold the inner's keys).
+    """
+    from fleet import ros2
+
+    ros2._domain(domain)
+    namespaces = dict(namespaces or {})
+    unknown = sorted(set(namespaces) - set(robots))
+    if unknown:
+        raise ValueError(f"a ROS 2 namespace is given for {', '.join(unknown)}, not a robot of this configuration")
+    out = {}
+    for robot in robots:
+        namespace = namespaces[robot] if robot in namespaces else ros2.namespace_of(robot)
+        try:
+            ros2._namespace(namespace)
+        except ValueError as error:
+            raise ValueError(f"robot {robot}'s ROS 2 namespace: {error}") from None
+        if namespace == "/":
+            raise ValueError(f"robot {robot}'s ROS 2 namespace is the root '/': it would hold every topic")
+        for topic in OPERATOR_GLOBAL_TOPICS:
+            if _inside(topic, namespace):
+                raise ValueError(f"robot {robot}'s ROS 2 namespace {namespace!r} holds the operator's {topic}")
+        out[robot] = namespace
+    for robot, namespace in out.items():
+        for other, theirs in out.items():
+            if other == robot:
+                continue
+            if namespace == theirs and robot < other:
+                raise ValueError(f"robots {robot} and {other} would share the ROS 2 namespace {namespace!r} "
+                                 "(--ros2-namespace ID=/NS gives one of them another)")
+            if namespace != theirs and _inside(namespace, theirs):
+                raise ValueError(f"robot {robot}'s ROS 2 namespace {namespace!r} is inside robot {other}'s "
+                                 f"{theirs!r}: {other} would hold its keys")
+    return Ros2Space(domain, out)
+
+
+def _ros2_keys(domain: int, namespace: str) -> list[str]:
+    """rmw_zenoh's keys of every topic, service and action at or under ``namespace``, and those of
+    their transient-local machinery (Zenoh's advanced pub/sub suffixes ``<key>/@adv/...``, which a
+    ``**`` never matches: a chunk that starts with ``@`` is matched only by itself)."""
+    path = str(domain) if namespace == "/" else f"{domain}/{namespace.strip('/')}"
+    return [f"{path}/**", f"{path}/**/@adv/**"]
+
+
+def _ros2_topic(domain: int, topic: str) -> str:
+    """The keys of one topic (fully qualified), whatever its type: ``<domain>/<name>/<type>/<hash>``."""
+    return f"{domain}/{topic.strip('/')}/*/*"
+
+
+def _ros2_spaces(namespace: str) -> list[str]:
+    """The mangled namespace chunks of ``namespace`` and, but for the root's, those below it."""
+    from fleet import ros2
+
+    mangled = ros2._mangle(namespace)
+    return [mangled] if namespace == "/" else [mangled, f"{mangled}%$*"]
+
+
+def _ros2_node_tokens(domain: int, namespace: str) -> list[str]:
+    """Liveliness tokens (rmw_zenoh's graph) of the nodes in ``namespace``: 9 chunks (:mod:`fleet.ros2`)."""
+    return [f"@ros2_lv/{domain}/*/*/*/NN/*/{space}/*" for space in _ros2_spaces(namespace)]
+
+
+def _ros2_endpoint_tokens(domain: int, namespace: str, kind: str, topics) -> list[str]:
+    """Liveliness tokens of the endpoints of ``kind`` (``MP``, ``MS``, ``SS``, ``SC``; ``*`` any) of the
+    nodes in ``namespace`` on ``topics`` (mangled topic chunks, ``$*`` allowed): 13 chunks, the Zenoh id,
+    node id and entity id any, then the topic's type, hash and QoS any."""
+    return [f"@ros2_lv/{domain}/*/*/*/{kind}/*/{space}/*/{topic}/*/*/*"
+            for space in _ros2_spaces(namespace) for topic in topics]
+
+
+def _ros2_grants(who: Identity, space: Ros2Space) -> list[tuple[str, list[str], list[str]]]:
+    """The ROS 2 part of :func:`_grants` (see the module doc): a robot's namespace, the operator's view."""
+    from fleet import ros2
+
+    d = space.domain
+    graph = [f"@ros2_lv/{d}/**"]  # what rmw_zenoh watches and asks: the whole domain's graph
+    global_hints = [_ros2_topic(d, topic) for topic in OPERATOR_GLOBAL_TOPICS]
+    if who.role == "robot":
+        namespace = space.namespaces[who.id]
+        topics = _ros2_keys(d, namespace)
+        machinery = topics[1:]
+        tokens = (_ros2_node_tokens(d, namespace) +
+                  _ros2_endpoint_tokens(d, namespace, "*", [f"{ros2._mangle(namespace)}%$*"]) +
+                  _ros2_endpoint_tokens(d, namespace, "MS", [ros2._mangle(t) for t in OPERATOR_GLOBAL_TOPICS]))
+        return [("ingress", ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply"], topics),
+                ("egress", ["put", "delete", "query", "reply"], topics),
+                ("ingress", ["declare_subscriber"], global_hints),
+                ("egress", ["put"], global_hints),
+                ("ingress", ["liveliness_token"], tokens + machinery),
+                ("ingress", ["declare_liveliness_subscriber", "liveliness_query"], graph + machinery),
+                ("egress", ["liveliness_token"], tokens + machinery)]
+    if who.role == "operator":  # its nodes in the root namespace (RViz's, the ros2 CLI's)
+        hint_topics = [*OPERATOR_GLOBAL_TOPICS] + [ros2.qualify(ns, HINT_TOPIC) for ns in space.namespaces.values()]
+        reads = _ros2_keys(d, "/")
+        machinery = reads[1:]
+        tokens = (_ros2_node_tokens(d, "/") + _ros2_endpoint_tokens(d, "/", "MS", ["*"]) +
+                  _ros2_endpoint_tokens(d, "/", "MP", [ros2._mangle(t) for t in hint_topics]))
+        return [("ingress", ["put"], [_ros2_topic(d, topic) for topic in hint_topics]),
+                ("ingress", ["declare_subscriber"], reads),
+                ("egress", ["put", "delete"], reads),
+                ("ingress", ["query"], machinery),  # transient-local history (a map, /tf_static)...
+                ("egress", ["reply"], reads),  # ...whose replies carry the topic's own key
+                ("ingress", ["liveliness_token"], tokens + [f"{d}/**/@adv/sub/**"]),
+                ("ingress", ["declare_liveliness_subscriber", "liveliness_query"], graph + machinery),
+                ("egress", ["liveliness_token"], graph + machinery)]
+    return []
 
 
 def _grants(fleet: str, who: Identity) -> list[tuple[str, list[str], list[str]]]:
@@ -129,6 +284,8 @@ def _grants(fleet: str, who: Identity) -> list[tuple[str, list[str], list[str]]]
         return [("ingress", ["put"], [net.robot_key(f, "*", what) for what in ("camera", "odom", "truth")]),
                 ("ingress", ["declare_subscriber"], commands),
                 ("egress", ["put"], commands)]
+    if who.role == "operator":  # ROS 2 only: _ros2_grants
+        return []
     # monitor: read only
     watched = [net.scheduler_stats_key(f), net.worker_key(f, "*", "stats"), net.robot_key(f, "*", "pose"),
                net.robot_key(f, "*", "truth")]
@@ -165,13 +322,16 @@ def _declarations(grants: dict[Identity, list]) -> dict[Identity, list]:
     return out
 
 
-def access_control(fleet: str, who: list[Identity], *, auth: str = "cert") -> dict:
-    """The router's ``access_control`` section: deny by default, each identity its grants."""
+def access_control(fleet: str, who: list[Identity], *, auth: str = "cert", ros2_domain: int = 0,
+                   ros2_namespaces=None) -> dict:
+    """The router's ``access_control`` section: deny by default, each identity its grants, the
+    ROS 2 ones on ``ros2_domain`` with each robot's namespace (:func:`ros2_space`)."""
     if auth not in ("cert", "password"):
         raise ValueError(f"auth is 'cert' or 'password', got {auth!r}")
     by = "cert_common_names" if auth == "cert" else "usernames"
+    space = ros2_space([i.id for i in who if i.role == "robot"], domain=ros2_domain, namespaces=ros2_namespaces)
     rules, subjects, policies = [], [], []
-    grants = _declarations({identity: _grants(fleet, identity) for identity in who})
+    grants = _declarations({identity: _grants(fleet, identity) + _ros2_grants(identity, space) for identity in who})
     for identity in who:
         ids = []
         for n, (flow, messages, keys) in enumerate(grants[identity]):
@@ -191,8 +351,10 @@ def _tls(certs: Path, **files: str) -> dict:
 
 
 def router_config(fleet: str, who: list[Identity], certs: str | Path, *, listen=("tls/0.0.0.0:7447",),
-                  auth: str = "cert", dictionary_file: str | Path | None = None) -> dict:
-    """The router's Zenoh configuration: TLS only, client certificates (or passwords) required, the ACL."""
+                  auth: str = "cert", dictionary_file: str | Path | None = None, ros2_domain: int = 0,
+                  ros2_namespaces=None) -> dict:
+    """The router's Zenoh configuration: TLS only, client certificates (or passwords) required, the ACL
+    (:func:`access_control`)."""
     certs = Path(certs)
     config = {
         "mode": "router",
@@ -201,7 +363,8 @@ def router_config(fleet: str, who: list[Identity], certs: str | Path, *, listen=
         "transport": {"link": {"protocols": ["tls"],
                                "tls": _tls(certs, listen_private_key="router-key.pem",
                                            listen_certificate="router.pem")}},
-        "access_control": access_control(fleet, who, auth=auth),
+        "access_control": access_control(fleet, who, auth=auth, ros2_domain=ros2_domain,
+                                         ros2_namespaces=ros2_namespaces),
     }
     if auth == "password":
         config["transport"]["link"]["tls"]["enable_mtls"] = False
@@ -225,6 +388,10 @@ def client_config(identity: Identity, certs: str | Path, *, connect=("tls/localh
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"protocols": ["tls"], "tls": tls}},
     }
+    if identity.role in ("robot", "operator"):
+        # The file a ROS 2 process joins with: rmw_zenoh's best-effort TRANSIENT_LOCAL publishers (an
+        # advanced publisher with a cache, ordered by timestamp) cannot be made in a client without them.
+        config["timestamping"] = {"enabled": True}
     if auth == "password":
         config["transport"]["auth"] = {"usrpwd": {"user": identity.name, "password": password}}
     return config
@@ -317,33 +484,42 @@ def _json5(path: Path, comment: str, config: dict) -> None:
     path.write_text(lines + json.dumps(config, indent=2) + "\n")
 
 
-def _usage(identity: Identity, fleet: str, path: Path, connect: str) -> str:
+def _usage(identity: Identity, fleet: str, path: Path, connect: str, space: Ros2Space) -> str:
     common = f"--fleet {fleet} --zenoh {path} --connect {connect}"
+    ros2 = f"ZENOH_SESSION_CONFIG_URI={path} RMW_IMPLEMENTATION=rmw_zenoh_cpp ROS_DOMAIN_ID={space.domain}"
     return {"robot": f"vgm agent --source zenoh --robot-id {identity.id} --map MAP {common}\n"
                      f"  or LocalizationClient({identity.id!r}, fleet={fleet!r}, zenoh_config={str(path)!r}, "
-                     f"connect=({connect!r},))",
+                     f"connect=({connect!r},))\n"
+                     f"  or its ROS 2 processes (namespace {space.namespaces.get(identity.id)}): {ros2} ros2 launch",
             "scheduler": f"vgm scheduler --id {identity.id} {common}",
             "worker": f"vgm worker --id {identity.id} --map MAP {common}",
             "simulator": f"vgm sim --map MAP {common}",
-            "monitor": f"vgm status {common}"}[identity.role]
+            "monitor": f"vgm status {common}",
+            "operator": f"{ros2} rviz2"}[identity.role]
 
 
 def write_secure_configs(out: str | Path, *, fleet: str = net.DEFAULT_FLEET, robots=(), schedulers=(), workers=(),
-                         simulators=(), monitors=(), listen=("tls/0.0.0.0:7447",), connect=("tls/localhost:7447",),
-                         hosts=("localhost", "127.0.0.1"), auth: str = "cert", dev_certs: bool = False,
-                         certs: str | Path | None = None) -> dict[str, Path]:
+                         simulators=(), monitors=(), operators=(), listen=("tls/0.0.0.0:7447",),
+                         connect=("tls/localhost:7447",), hosts=("localhost", "127.0.0.1"), auth: str = "cert",
+                         dev_certs: bool = False, certs: str | Path | None = None, ros2_domain: int = 0,
+                         ros2_namespaces=None) -> dict[str, Path]:
     """Writes ``OUT/router.json5`` and ``OUT/clients/<role>-<id>.json5`` for every identity
     (and, with ``dev_certs``, the certificates in ``certs``, default ``OUT/certs/``); returns
     the written files by name (``router``, and each identity's ``<role>-<id>``).
+
+    ``ros2_domain`` is the robots' ``ROS_DOMAIN_ID``; ``ros2_namespaces`` (robot id -> namespace)
+    overrides a robot's default ROS 2 namespace (:func:`ros2_space`, checked before anything is written).
 
     Paths are written as given: relative ones are relative to the directory the fleet's
     processes run in. With ``auth="password"``, each client file holds a fresh random
     password and the router's dictionary (``OUT/passwords.txt``, mode 0600) holds them all.
     """
     out = Path(out)
-    who = identities(robots=robots, schedulers=schedulers, workers=workers, simulators=simulators, monitors=monitors)
+    who = identities(robots=robots, schedulers=schedulers, workers=workers, simulators=simulators, monitors=monitors,
+                     operators=operators)
     if not who:
-        raise ValueError("no identities: name at least one robot, scheduler, worker, simulator or monitor")
+        raise ValueError("no identities: name at least one robot, scheduler, worker, simulator, monitor or operator")
+    space = ros2_space(list(robots), domain=ros2_domain, namespaces=ros2_namespaces)
     if auth not in ("cert", "password"):
         raise ValueError(f"auth is 'cert' or 'password', got {auth!r}")
     certs = Path(certs) if certs is not None else out / "certs"
@@ -368,7 +544,8 @@ def write_secure_configs(out: str | Path, *, fleet: str = net.DEFAULT_FLEET, rob
     _json5(written["router"], f"vgm fleet '{fleet}': the router. TLS only, "
            f"{'client certificates' if auth == 'cert' else 'user names and passwords'} required, deny by default.\n"
            f"Written by `vgm secure-config`.\n  vgm router --zenoh {written['router']}",
-           router_config(fleet, who, certs, listen=listen, auth=auth, dictionary_file=dictionary))
+           router_config(fleet, who, certs, listen=listen, auth=auth, dictionary_file=dictionary,
+                         ros2_domain=ros2_domain, ros2_namespaces=ros2_namespaces))
     for identity in who:
         path = written[identity.name] = out / "clients" / f"{identity.name}.json5"
         if passwords:
@@ -376,6 +553,6 @@ def write_secure_configs(out: str | Path, *, fleet: str = net.DEFAULT_FLEET, rob
             path.chmod(0o600)
         _json5(path, f"vgm fleet '{fleet}': {identity.role} {identity.id}, a client of the router"
                f" ({'holds its password' if passwords else 'names its key'}: keep it private).\n"
-               f"Written by `vgm secure-config`.\n  {_usage(identity, fleet, path, connect[0])}",
+               f"Written by `vgm secure-config`.\n  {_usage(identity, fleet, path, connect[0], space)}",
                client_config(identity, certs, connect=connect, auth=auth, password=passwords.get(identity.name)))
     return written

@@ -7,6 +7,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fleet import net, security, wire
@@ -18,7 +19,7 @@ FLEET = "sec"
 READY_MADE = REPO / "configs" / "zenoh" / "secure"
 # What configs/zenoh/secure/ was written with (its README.md has the command).
 READY_MADE_FLEET = dict(robots=["robot-0", "robot-1", "robot-2"], schedulers=["s0"], workers=["w0", "w1"],
-                        simulators=["sim"], monitors=["ops"])
+                        simulators=["sim"], monitors=["ops"], operators=["rviz"])
 
 
 def _load(path) -> dict:
@@ -336,4 +337,293 @@ def test_bad_identities_are_refused_before_anything_is_written(tmp_path):
         security.write_secure_configs(tmp_path, robots=["r0", "r0"], dev_certs=True)
     with pytest.raises(FileNotFoundError, match="ca.pem"):
         security.write_secure_configs(tmp_path, robots=["r0"])
+    assert not (tmp_path / "router.json5").exists()
+
+
+# --- ROS 2 (rmw_zenoh) through the same router -------------------------------------------------------
+
+DOMAIN = 3  # not the default 0: the rules are written for the configured ROS_DOMAIN_ID
+POSE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+ODOM = "nav_msgs/msg/Odometry"
+TF = "tf2_msgs/msg/TFMessage"
+LISTEN_S = 5.0  # how long a test waits for what must arrive (a sample, a token); a busy machine is slower
+QUIET_S = 0.7  # how long it waits, once the allowed path delivered, before asserting that the refused did not
+
+
+def _wait(condition, seconds: float = LISTEN_S, *, every=None) -> bool:
+    """Polls ``condition`` (calling ``every`` first each time: publish again) until true or ``seconds``."""
+    end = time.monotonic() + seconds
+    while True:
+        if every is not None:
+            every()
+        if condition():
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.1)
+
+
+def _x(message) -> float:
+    """The x a test put in a message: the sender's tag."""
+    if hasattr(message, "transforms"):
+        return message.transforms[0].transform.translation.x
+    return message.pose.pose.position.x
+
+
+def _message(type_name, tag: float):
+    from fleet import ros2
+
+    now = time.time_ns()
+    if type_name == ODOM:
+        return ros2.odometry(now, x=tag, y=0.0, yaw=0.0, vx=0.0, vy=0.0, omega=0.0)
+    if type_name == TF:
+        return ros2.transform(now, x=tag, y=0.0, yaw=0.0)
+    return ros2.pose_with_covariance(now, x=tag, y=0.0, yaw=0.0, covariance_xy_yaw=0.01 * np.eye(3))
+
+
+class _Heard:
+    """The tags each (listener, topic) heard, from Zenoh's threads."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.tags: dict[tuple[str, str], list[float]] = {}
+
+    def subscribe(self, node, who: str, topic: str, type_name: str = POSE) -> None:
+        def on_message(message, attachment):
+            with self.lock:
+                self.tags.setdefault((who, topic), []).append(_x(message))
+        node.subscribe(topic, type_name, on_message)
+
+    def __call__(self, who: str, topic: str) -> set[float]:
+        with self.lock:
+            return set(self.tags.get((who, topic), ()))
+
+
+def _answer_parameters(query) -> None:
+    """A ROS 2 service server as rmw_zenoh makes one: a queryable that replies on the query's key."""
+    with query:
+        query.reply(query.key_expr, b"parameters")
+
+
+def _tokens(session) -> list[str]:
+    """The rmw_zenoh liveliness tokens of the domain that the router lets ``session`` see."""
+    replies = session.liveliness().get(f"@ros2_lv/{DOMAIN}/**", timeout=1.0)
+    return sorted(str(reply.ok.key_expr) for reply in replies if reply.ok is not None)
+
+
+@pytest.fixture(scope="module")
+def ros2_fleet(tmp_path_factory):
+    """`vgm secure-config` for two ROS 2 robots (r0 in its default namespace /r0, r1 in /site_a/r1) and
+    an operator (RViz) on ROS domain 3; the router in this process, every session a TLS client of it,
+    robot r0 with two sessions (two processes of one robot: its base driver and its Nav2)."""
+    import subprocess
+
+    import zenoh
+
+    out = tmp_path_factory.mktemp("secure-ros2")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    args = ["secure-config", "--out", str(out), "--fleet", FLEET, "--robots", "r0,r1", "--operators", "rviz",
+            "--ros2-domain", str(DOMAIN), "--ros2-namespace", "r1=/site_a/r1", "--listen", endpoint,
+            "--connect", endpoint, "--dev-certs"]
+    result = subprocess.run(VGM + args, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    router = zenoh.open(zenoh.Config.from_file(str(out / "router.json5")))
+    sessions = {}
+    try:
+        for name in ("robot-r0", "robot-r0", "robot-r1", "operator-rviz"):
+            label = name if name not in sessions else f"{name} b"
+            sessions[label] = _open(_load(out / "clients" / f"{name}.json5"), timeout_ms=10000)
+        yield {"out": out, "sessions": sessions}
+    finally:
+        for session in sessions.values():
+            session.close()
+        router.close()
+
+
+@pytest.fixture
+def nodes(ros2_fleet):
+    """Makes ROS 2 nodes (fleet.ros2, rmw_zenoh's protocol) on the fleet's sessions; closes them after the test."""
+    from fleet import ros2
+
+    made = []
+
+    def node(session_name, name, namespace):
+        made.append(ros2.Ros2Node(ros2_fleet["sessions"][session_name], name, namespace=namespace, domain=DOMAIN))
+        return made[-1]
+
+    yield node
+    for n in made:
+        n.close()
+
+
+def test_a_ros2_robot_works_in_its_own_namespace(ros2_fleet, nodes):
+    """Two processes of robot r0 (two sessions, one certificate) talk on /r0's topics, services and
+    transient-local topics, and see each other's nodes; the operator sees them too."""
+    import zenoh.ext
+
+    sessions = ros2_fleet["sessions"]
+    heard = _Heard()
+    base, nav = nodes("robot-r0", "base", "/r0"), nodes("robot-r0 b", "nav", "/r0")
+    rviz = nodes("operator-rviz", "rviz", "/")
+    heard.subscribe(nav, "nav", "odom", ODOM)
+    heard.subscribe(base, "base", "amcl_pose")
+    heard.subscribe(base, "base", "tf", TF)
+    heard.subscribe(rviz, "rviz", "/r0/amcl_pose")
+    odom, pose, tf = publishers = (base.publisher("odom", ODOM), nav.publisher("amcl_pose", POSE),
+                                   nav.publisher("tf", TF))
+
+    def publish():
+        for publisher in publishers:
+            publisher.publish(_message(publisher.type_name, 1.0))
+
+    assert _wait(lambda: heard("nav", "odom") and heard("base", "amcl_pose") and heard("base", "tf")
+                 and heard("rviz", "/r0/amcl_pose"), every=publish), heard.tags
+    # Graph: each process sees the other's node and endpoints, and so does the operator.
+    theirs = {base.token_key, odom.token_key, nav.token_key, pose.token_key, tf.token_key}
+    assert _wait(lambda: all(theirs <= set(_tokens(sessions[name]))
+                             for name in ("robot-r0", "robot-r0 b", "operator-rviz")))
+    # A service of its own (rmw_zenoh: a queryable on the service's key) answers the robot's other process.
+    service = f"{DOMAIN}/r0/base/get_parameters/rcl_interfaces::srv::dds_::GetParameters_/RIHS01_{'0' * 64}"
+
+    queryable = sessions["robot-r0"].declare_queryable(service, _answer_parameters)
+    # A transient-local topic (its map, rmw_zenoh's advanced publisher with a cache): a late subscriber
+    # of the robot, and the operator's, get what was published before they came.
+    map_key = f"{DOMAIN}/r0/map/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_{'1' * 64}"
+    latched = zenoh.ext.declare_advanced_publisher(
+        sessions["robot-r0"], map_key, cache=zenoh.ext.CacheConfig(1), publisher_detection=True,
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=0.5))
+    latched.put(b"the map")
+    late = {"nav": [], "rviz": []}
+    subscribers = [zenoh.ext.declare_advanced_subscriber(
+        sessions[name], map_key, lambda sample, who=who: late[who].append(sample.payload.to_bytes()),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        for name, who in (("robot-r0 b", "nav"), ("operator-rviz", "rviz"))]
+    try:
+        assert _wait(lambda: _get(sessions["robot-r0 b"], service) == [service])
+        assert _wait(lambda: late == {"nav": [b"the map"], "rviz": [b"the map"]}), late
+    finally:
+        for entity in [queryable, latched, *subscribers]:
+            entity.undeclare()
+
+
+def test_a_robot_is_refused_on_another_robots_namespace(ros2_fleet, nodes):
+    """r0's certificate publishing into r1's namespace, listening there, declaring r1's nodes or
+    endpoints on r1's topics, or asking r1's services: nothing reaches anyone; r1's own traffic does."""
+    from fleet import ros2
+
+    sessions = ros2_fleet["sessions"]
+    heard = _Heard()
+    r1, rviz = nodes("robot-r1", "base", "/site_a/r1"), nodes("operator-rviz", "rviz", "/")
+    forger = nodes("robot-r0", "base", "/site_a/r1")  # r0 posing as a node of r1
+    own = nodes("robot-r0", "spy", "/r0")  # r0's own node, with endpoints on r1's topics
+    # r0's listeners in its other session: within one session Zenoh delivers without the router.
+    listener = nodes("robot-r0 b", "spy", "/r0")
+    heard.subscribe(r1, "r1", "odom", ODOM)
+    heard.subscribe(rviz, "rviz", "/site_a/r1/odom", ODOM)
+    heard.subscribe(listener, "r0", "/site_a/r1/odom", ODOM)
+    wildcard = []
+    over_all = sessions["robot-r0 b"].declare_subscriber(f"{DOMAIN}/**", lambda s: wildcard.append(str(s.key_expr)))
+    real, forged = r1.publisher("odom", ODOM), forger.publisher("odom", ODOM)
+    aimed = own.publisher("/site_a/r1/odom", ODOM)
+
+    def publish():
+        real.publish(_message(ODOM, 1.0))
+        forged.publish(_message(ODOM, 66.0))
+        aimed.publish(_message(ODOM, 67.0))
+
+    assert _wait(lambda: heard("r1", "odom") and heard("rviz", "/site_a/r1/odom"), every=publish), heard.tags
+    time.sleep(QUIET_S)
+    publish()
+    time.sleep(QUIET_S)
+    assert heard("r1", "odom") == {1.0} and heard("rviz", "/site_a/r1/odom") == {1.0}
+    over_all.undeclare()
+    assert heard("r0", "/site_a/r1/odom") == set() and wildcard == []
+    # The graph: r0's forged node and its endpoint on r1's topic are seen by no one; r0's own node is.
+    assert _wait(lambda: {r1.token_key, real.token_key, own.token_key} <= set(_tokens(sessions["operator-rviz"])))
+    for viewer in ("operator-rviz", "robot-r1", "robot-r0 b"):
+        seen = _tokens(sessions[viewer])
+        assert forger.token_key not in seen and forged.token_key not in seen and aimed.token_key not in seen, viewer
+    assert own.token_key in _tokens(sessions["robot-r0 b"])
+    assert ros2.parse_token(forger.token_key)["namespace"] == "/site_a/r1"  # the forgery was well-formed
+    # r0 sees only its own namespace's graph, not r1's.
+    assert r1.token_key not in _tokens(sessions["robot-r0 b"]) and real.token_key not in _tokens(sessions["robot-r0 b"])
+    # r1's service is not r0's to ask.
+    service = f"{DOMAIN}/site_a/r1/base/get_parameters/rcl_interfaces::srv::dds_::GetParameters_/RIHS01_{'0' * 64}"
+
+    queryable = sessions["robot-r1"].declare_queryable(service, _answer_parameters)
+    try:
+        time.sleep(0.5)
+        assert _get(sessions["robot-r0"], service) == []
+    finally:
+        queryable.undeclare()
+
+
+def test_only_the_operator_writes_the_global_initialpose(ros2_fleet, nodes):
+    """A robot's /initialpose (global: every robot's filter restarts there) or another robot's
+    <ns>/initialpose reaches no one; the operator's (RViz's 2D Pose Estimate) reaches each robot that
+    listens; a robot's global /tf reaches no one."""
+    heard = _Heard()
+    r0, r1, rviz = nodes("robot-r0", "agent", "/r0"), nodes("robot-r1", "agent", "/site_a/r1"), nodes(
+        "operator-rviz", "rviz", "/")
+    for who, node in (("r0", r0), ("r1", r1)):
+        heard.subscribe(node, who, "/initialpose")
+        heard.subscribe(node, who, "initialpose")
+    heard.subscribe(rviz, "rviz", "/tf", TF)
+    # The robots' publishers in sessions of their own (within one session Zenoh delivers without the router).
+    rogue = nodes("robot-r0 b", "rogue", "/r0")
+    from_r0 = rogue.publisher("/initialpose", POSE)
+    into_r0 = r1.publisher("/r0/initialpose", POSE)
+    global_tf = rogue.publisher("/tf", TF)
+    operator_global, operator_r0 = rviz.publisher("/initialpose", POSE), rviz.publisher("/r0/initialpose", POSE)
+
+    def publish():
+        from_r0.publish(_message(POSE, 66.0))
+        into_r0.publish(_message(POSE, 67.0))
+        global_tf.publish(_message(TF, 68.0))
+        operator_global.publish(_message(POSE, 1.0))
+        operator_r0.publish(_message(POSE, 2.0))
+
+    assert _wait(lambda: heard("r0", "/initialpose") and heard("r1", "/initialpose") and heard("r0", "initialpose"),
+                 every=publish), heard.tags
+    time.sleep(QUIET_S)
+    publish()
+    time.sleep(QUIET_S)
+    assert heard("r0", "/initialpose") == {1.0} and heard("r1", "/initialpose") == {1.0}
+    assert heard("r0", "initialpose") == {2.0} and heard("r1", "initialpose") == set()
+    assert heard("rviz", "/tf") == set()
+
+
+def test_without_an_operator_no_one_may_write_the_global_initialpose(tmp_path):
+    """The rules themselves: each robot may listen on /initialpose, no identity may publish it."""
+    import zenoh
+
+    who = security.identities(robots=["r0", "r1"], schedulers=["s0"], workers=["w0"], simulators=["sim"],
+                              monitors=["ops"])
+    acl = security.access_control(FLEET, who)
+    hint = zenoh.KeyExpr(f"0/initialpose/{'geometry_msgs::msg::dds_::PoseWithCovarianceStamped_'}/RIHS01_{'2' * 64}")
+    by_id = {rule["id"]: rule for rule in acl["rules"]}
+
+    def allowed(name, flow, message, key):
+        policy = next(p for p in acl["policies"] if p["id"] == name)
+        return any(flow in by_id[r]["flows"] and message in by_id[r]["messages"]
+                   and any(zenoh.KeyExpr(k).includes(key) for k in by_id[r]["key_exprs"]) for r in policy["rules"])
+
+    assert not any(allowed(i.name, "ingress", "put", hint) for i in who)
+    assert all(allowed(f"robot-{r}", "egress", "put", hint) for r in ("r0", "r1"))
+    assert allowed("robot-r0", "ingress", "put", zenoh.KeyExpr(f"0/r0/initialpose/x/RIHS01_{'2' * 64}"))
+
+
+def test_ros2_namespaces_that_would_share_keys_are_refused(tmp_path):
+    """Two robots in one namespace (``robot-0`` and ``robot_0`` both default to /robot_0), one inside
+    another's, the root, or one that holds the operator's /initialpose would give one robot another's keys."""
+    for robots, namespaces, match in (
+            (["robot-0", "robot_0"], {}, "robot-0 and robot_0 .*'/robot_0'"),
+            (["a", "b"], {"b": "/a/b"}, "inside"),
+            (["a"], {"a": "/"}, "root"),
+            (["initialpose"], {}, "/initialpose"),
+            (["a"], {"a": "/bad name"}, "namespace"),
+            (["a"], {"z": "/z"}, "not a robot")):
+        with pytest.raises(ValueError, match=match):
+            security.write_secure_configs(tmp_path, robots=robots, ros2_namespaces=namespaces, dev_certs=True)
     assert not (tmp_path / "router.json5").exists()
