@@ -45,6 +45,12 @@ it quick to open; the chunk in progress is closed and written every ``flush_s``
 seconds, so a process killed mid-run leaves a file that :func:`read_log` reads
 back up to about that long before the kill. :func:`read_robot_log` reads one
 robot's log into arrays (for drawing and comparing).
+
+A log is read as input from outside: each record within :data:`MAX_RECORD_BYTES`, a
+chunk decompressed only when its declared size is within that and
+:data:`MAX_COMPRESSION_RATIO` times its compressed size, and never past it, its CRC
+checked; each JSON message an object. Anything else before the file's end is a
+:class:`LogFormatError` naming the file and the record (a cut tail is no error).
 """
 
 from __future__ import annotations
@@ -183,14 +189,22 @@ def config_of(metadata: Mapping[str, str]):
     """The :class:`fleet.config.Config` a log's run had (from its :data:`RUN_METADATA`), or None when
     the log does not hold one.
 
+    The logged configuration passes the checks of :func:`fleet.config.load_config` (each key's
+    range included) before anything uses it.
+
     Raises:
-        fleet.config.ConfigError: the logged configuration does not fit this version's schema.
+        fleet.config.ConfigError: the logged configuration is not a JSON object of tables, or does
+            not fit this version's schema or a key's range (the message names the key and range).
     """
-    from fleet.config import load_config
+    from fleet.config import ConfigError, load_config
 
     if "config" not in metadata:
         return None
-    return load_config().replace(**json.loads(metadata["config"]))
+    try:
+        sections = _json_message(metadata["config"], "the run metadata's config")
+    except LogFormatError as error:
+        raise ConfigError(str(error)) from None
+    return load_config().replace(**sections)
 
 
 def stamp(time_ns: int) -> dict[str, int]:
@@ -319,21 +333,129 @@ class LogWriter:
         self.close()
 
 
+class LogFormatError(ValueError):
+    """A log that does not read: a record that breaks the MCAP format or a bound of :func:`read_log`
+    (a bomb of a chunk, a corrupt frame, a message that is not a JSON object); the text names the file
+    and the record."""
+
+
+# What our writer ever writes, with a margin. mcap's Writer closes a chunk at 1 MiB of records
+# (chunk_size), or holds one message larger than that (a camera frame is about 100 KB of base64), and
+# a record is a chunk or smaller: 64 times that is room for any log of ours, and no allocation a
+# 33 KB file may ask for.
+MAX_RECORD_BYTES = 64 << 20  # a record's length field, and a chunk's declared uncompressed size
+# Our chunks compress 11 to 12 times (1,542 chunks of the tests' and the demo's logs, and an idle
+# robot's odometry: 12.2); zstd reaches 32,000 times on runs of one byte, which no log holds. A chunk
+# up to the writer's own 1 MiB may declare any ratio: that much is no bomb.
+MAX_COMPRESSION_RATIO = 100
+ANY_RATIO_BYTES = 1 << 20
+
+
+class _FileReads:
+    """A file whose reads never ask for more than it has left, so that no length field of a corrupt
+    record makes the MCAP reader allocate past the file's size; ``cut`` tells that a read ran into
+    the end (the cut tail of a killed writer's file, where reading stops quietly)."""
+
+    def __init__(self, stream, size: int):
+        self._stream, self._size, self.position, self.cut = stream, size, 0, False
+
+    def read(self, count: int = -1) -> bytes:
+        left = self._size - self.position
+        data = self._stream.read(left if count < 0 else min(count, left))
+        self.position += len(data)
+        self.cut = self.cut or (count > len(data))
+        return data
+
+
 def _records(path: str | Path):
-    """The file's records in order; a file cut short (a killed writer) ends at the cut."""
+    """The file's records in order, chunks opened; a file cut short (a killed writer) ends at the cut.
+
+    Each record is read within bounds: a record's length at most :data:`MAX_RECORD_BYTES`, every
+    length field within what the file holds, a chunk's declared uncompressed size at most
+    :data:`MAX_RECORD_BYTES` and :data:`MAX_COMPRESSION_RATIO` times its compressed size (beyond
+    :data:`ANY_RATIO_BYTES`), its decompression never past that size, its CRC checked.
+
+    Raises:
+        LogFormatError: a record that breaks the format or a bound, before the file's end.
+    """
     from mcap.exceptions import McapError
+    from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
     with open(path, "rb") as stream:
-        records = iter(StreamReader(stream, skip_magic=False).records)
+        source = _FileReads(stream, os.fstat(stream.fileno()).st_size)
+        records = iter(StreamReader(source, skip_magic=False, emit_chunks=True,
+                                    record_size_limit=MAX_RECORD_BYTES).records)
+        index = 0
         while True:
+            at = source.position
             try:
                 record = next(records)
+                inner = _chunk_records(record) if isinstance(record, Chunk) else [record]
             except StopIteration:
                 return
-            except (McapError, EOFError, ValueError, struct.error):
-                return  # the truncated tail of a killed writer's file
-            yield record
+            except (McapError, EOFError, ValueError, struct.error) as error:
+                if source.cut:
+                    return  # the truncated tail of a killed writer's file
+                raise LogFormatError(f"{path}: record {index} (after byte {at}) does not read: "
+                                     f"{str(error)[:200]}") from None
+            index += 1
+            yield from inner
+
+
+def _chunk_records(chunk) -> list:
+    """The records in a chunk, decompressed no further than its declared size allows."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk
+
+    size = chunk.uncompressed_size
+    if size > MAX_RECORD_BYTES or size > max(MAX_COMPRESSION_RATIO * len(chunk.data), ANY_RATIO_BYTES):
+        raise ValueError(f"a chunk of {len(chunk.data)} bytes declares {size} uncompressed, over "
+                         f"{MAX_RECORD_BYTES} bytes or {MAX_COMPRESSION_RATIO} times its size (no log of ours does)")
+    data = _decompress(chunk.compression, chunk.data, size)
+    if len(data) != size:
+        raise ValueError(f"a chunk declares {size} bytes uncompressed and holds {len(data)}")
+    plain = Chunk(compression="", data=data, message_start_time=chunk.message_start_time,
+                  message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
+                  uncompressed_size=size)
+    return breakup_chunk(plain, validate_crc=True)
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    """``data`` decompressed into at most ``size`` bytes (a frame that holds more is an error)."""
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            claimed = zstandard.frame_content_size(data)  # -1: not in the frame's header
+            if claimed > size:  # zstandard allocates what a frame's header claims
+                raise ValueError(f"its zstd frame declares {claimed} bytes")
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        except zstandard.ZstdError as error:
+            raise ValueError(f"its zstd frame does not decompress ({error})") from None
+    if compression == "lz4":
+        import lz4.frame
+
+        try:
+            return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size)
+        except RuntimeError as error:
+            raise ValueError(f"its lz4 frame does not decompress ({error})") from None
+    raise ValueError(f"a chunk's compression {compression[:40]!r} is none of zstd, lz4 or none")
+
+
+def _json_message(data: bytes, where: str) -> dict:
+    """A message's JSON object. Python's parser stops at the interpreter's recursion limit with a
+    RecursionError (linear in what it read), refused here like any other message that is not JSON;
+    our deepest message nests 4 levels (a reply's header, its places, a place)."""
+    try:
+        message = json.loads(data)
+    except (ValueError, RecursionError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise LogFormatError(f"{where}: not JSON ({str(error)[:120]})") from None
+    if not isinstance(message, dict):
+        raise LogFormatError(f"{where}: not a JSON object but {type(message).__name__}")
+    return message
 
 
 def read_metadata(path: str | Path, name: str = RUN_METADATA) -> dict[str, str]:
@@ -350,7 +472,12 @@ def read_metadata(path: str | Path, name: str = RUN_METADATA) -> dict[str, str]:
 def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, str, int, dict]]:
     """``(topic, schema name, log time ns, message)`` of the JSON channels in file order (the order
     they were written); a file cut short (a killed writer) yields what it holds up to the cut. ROS 2
-    (CDR) channels are skipped: :func:`fleet.ros2.read_ros2_log` reads them."""
+    (CDR) channels are skipped: :func:`fleet.ros2.read_ros2_log` reads them.
+
+    Raises:
+        LogFormatError: a record that does not read (see :func:`_records`'s bounds), or a message
+            that is not a JSON object; the text names the file and the record.
+    """
     from mcap.records import Channel, Message, Schema
 
     schemas, channels = {}, {}
@@ -362,7 +489,8 @@ def read_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tupl
         elif isinstance(record, Message) and record.channel_id in channels:
             topic, schema = channels[record.channel_id]
             if topics is None or topic in topics:
-                yield topic, schema, record.log_time, json.loads(record.data)
+                where = f"{path}: the {topic} message of sequence {record.sequence} at {record.log_time} ns"
+                yield topic, schema, record.log_time, _json_message(record.data, where)
 
 
 # --- one robot's log as arrays ------------------------------------------------------------------------

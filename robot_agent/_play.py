@@ -31,6 +31,12 @@ from ._agent import INITIAL_POSE_STD, take_fix
 from ._ekf import DelayedEkf
 
 TOPICS = ["/odom", "/vgm/reply", "/vgm/request", "/vgm/filter", "/vgm/commit", "/robot/fused", "/truth/pose"]
+# The agent logs its fused pose at 10 Hz and odometry at 50 Hz: no log of a run has a minute between
+# two records, and across one the filter would predict 600 steps. A record that far from the one
+# replayed before it is refused (the log's own span is where its records lie).
+MAX_RECORD_GAP_S = 60.0
+# A filter event's t_s and a record's log time come from the same clock (log_time_ns rounds to the ns).
+STAMP_TOLERANCE_S = 1e-3
 
 
 def replay(config: Config | None, path: Path, *, relocalize=None, use_run_config: bool = True,
@@ -52,11 +58,16 @@ def replay(config: Config | None, path: Path, *, relocalize=None, use_run_config
         logged ones; ``departure``: None, or the first ``{"t_s", "log_time_ns", "xy_m", "yaw_rad",
         "why"}`` (``xy_m`` and ``yaw_rad`` None where the replay had no filter yet);
         ``metadata`` (the log's run record), ``config_source`` (``run``, ``given`` or ``default``),
-        ``messages``, ``fixes_accepted``, ``fixes_rejected``, ``commits``, and against the truth
+        ``messages``, ``refused`` (records not replayed, by reason: a stamp outside the log's span,
+        :data:`MAX_RECORD_GAP_S` from the record replayed before it, or a filter event's ``t_s``
+        or a reply's capture time that disagrees with its record's; a malformed message), ``notes``
+        (why the replay may not be the run's: the run's configuration refused, with the key and
+        its range; records refused), ``fixes_accepted``, ``fixes_rejected``, ``commits``, and against the truth
         ``median_xy_error_m``, ``max_xy_error_m``, ``median_yaw_error_rad`` where the log has it.
 
     Raises:
         ValueError: bad tolerances, or a log with nothing to start the filter from.
+        fleet.logs.LogFormatError: a log that does not read (a ValueError; see :func:`fleet.logs.read_log`).
         FileNotFoundError: no file at ``path``.
     """
     if not (tolerance_m >= 0 and tolerance_rad >= 0):
@@ -74,32 +85,49 @@ def replay(config: Config | None, path: Path, *, relocalize=None, use_run_config
     if relocalize is not None:
         notes.append("the replies came from a live scheduler (relocalize), not from the log")
     state = _Replay(config, relocalize, name=f"replay of {metadata.get('robot_id', path.stem)}")
-    truth, rows, departure = [], [], None
+    truth, rows, departure, last_t = [], [], None, None
     for topic, _, t_ns, message in logs.read_log(path, topics=TOPICS):
         t = logs.robot_time_s(start_ns, t_ns)
-        if topic == "/truth/pose":
-            truth.append((t, *logs.planar_pose(message)))
-        elif topic == "/robot/fused":
-            logged = np.array([message["x"], message["y"], message["yaw"]], float)
-            if state.ekf is None and not exact:
-                state.start(logged, t, INITIAL_POSE_STD)
-            if state.ekf is None:
-                if departure is None:
-                    departure = _departure(t, t_ns, None, None, "the log has a fused pose before any "
-                                           "filter start the replay knows of", notes)
-                continue
-            pose = state.ekf.pose
-            xy, yaw = float(np.hypot(*(pose[:2] - logged[:2]))), abs(wrap_angle(pose[2] - logged[2]))
-            rows.append((t, *pose, *logged))
-            if departure is None and (xy > tolerance_m or yaw > tolerance_rad):
-                departure = _departure(t, t_ns, xy, yaw, state.explain(message), notes)
-        else:
-            state.apply(topic, t, message, exact=exact)
+        if last_t is not None and abs(t - last_t) > MAX_RECORD_GAP_S:
+            state.refuse(f"a record more than {MAX_RECORD_GAP_S:g} s from the one replayed before it", t)
+            continue
+        try:
+            if topic == "/truth/pose":
+                truth.append((t, *logs.planar_pose(message)))
+            elif topic == "/robot/fused":
+                logged = np.array([message["x"], message["y"], message["yaw"]], float)
+                if state.ekf is None and not exact:
+                    state.start(logged, t, INITIAL_POSE_STD)
+                if state.ekf is None:
+                    if departure is None:
+                        departure = _departure(t, t_ns, None, None, "the log has a fused pose before any "
+                                               "filter start the replay knows of", notes)
+                else:
+                    pose = state.ekf.pose
+                    xy, yaw = float(np.hypot(*(pose[:2] - logged[:2]))), abs(wrap_angle(pose[2] - logged[2]))
+                    rows.append((t, *pose, *logged))
+                    if departure is None and (xy > tolerance_m or yaw > tolerance_rad):
+                        departure = _departure(t, t_ns, xy, yaw, state.explain(message), notes)
+            else:
+                state.apply(topic, t, message, exact=exact)
+                state.messages += 1
+        except _Refused as refused:
+            state.refuse(f"{topic}: {refused}", t)
+            continue
+        except (KeyError, IndexError, TypeError, ValueError) as error:  # a field missing, of a wrong type or value
+            state.refuse(f"{topic}: malformed ({type(error).__name__})", t)
+            continue
+        last_t = t
+    if state.refused:
+        notes.append("the replay refused " + "; ".join(
+            f"{count} records: {reason} (first at {state.first_refused[reason]:.3f} s)"
+            for reason, count in state.refused.items()))
     if not rows and state.starts == 0:
         raise ValueError(f"{path} holds no filter start and no /robot/fused message to start from")
     rows = np.array(rows, float).reshape(-1, 7)
     trajectory, logged = rows[:, :4], rows[:, [0, 4, 5, 6]]
     result = {"metadata": metadata, "config_source": config_source, "messages": state.messages,
+              "refused": dict(state.refused), "notes": notes,
               "fixes_accepted": state.accepted, "fixes_rejected": state.rejected, "commits": state.commits,
               "trajectory": trajectory, "departure": departure,
               "max_xy_departure_m": float(np.max(np.hypot(*(trajectory[:, 1:3] - logged[:, 1:3]).T)))
@@ -143,6 +171,15 @@ def _departure(t: float, t_ns: int, xy: float | None, yaw: float | None, why: st
             "why": "; ".join([why, *notes]) if why else "; ".join(notes) or "unexplained"}
 
 
+class _Refused(ValueError):
+    """A record the replay does not take; the text says why."""
+
+
+def _check_stamp(stamp_s: float, t: float, what: str, tolerance_s: float) -> None:
+    if not abs(stamp_s - t) <= tolerance_s:  # also refuses NaN
+        raise _Refused(f"{what} more than {tolerance_s:g} s from its record's time")
+
+
 class _Replay:
     """The replayed filter and what the log says happened to it."""
 
@@ -154,15 +191,21 @@ class _Replay:
         self.messages = self.accepted = self.rejected = self.starts = 0
         self.commits: list[dict] = []
         self.differences: list[str] = []  # fixes the replay judged otherwise than the run
+        self.refused: dict[str, int] = {}  # records not replayed, by reason
+        self.first_refused: dict[str, float] = {}  # ... and the robot time of the first of each
+
+    def refuse(self, reason: str, t: float) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        self.first_refused.setdefault(reason, t)
 
     def start(self, pose, t: float, std) -> None:
         self.ekf = DelayedEkf(self.config.ekf, pose, time_s=t, pose_std=tuple(std), name=self.name)
         self.starts += 1
 
     def apply(self, topic: str, t: float, message: dict, *, exact: bool) -> None:
-        self.messages += 1
         if topic == "/vgm/filter":
             event = message["event"]
+            _check_stamp(float(message["t_s"]), t, "a filter event's t_s", STAMP_TOLERANCE_S)
             if event == "start":
                 self.start(message["pose"], float(message["t_s"]), message["std"])
             elif self.ekf is not None and event == "advance":
@@ -192,6 +235,8 @@ class _Replay:
             header = _ask_again(self.relocalize, self.requests[header["seq"]])
         if header.get("status") != "ok" or header.get("pose") is None:
             return
+        _check_stamp(int(header["capture_time_ns"]) / 1e9, self.ekf.time_s, "a reply's capture time",
+                     MAX_RECORD_GAP_S)
         covariance = None if header.get("covariance") is None else np.reshape(header["covariance"], (3, 3))
         if take_fix(self.ekf, self.config.ekf, pose=header["pose"], p_right=header.get("p_right"),
                     capture_time_ns=int(header["capture_time_ns"]), covariance=covariance):
@@ -248,6 +293,7 @@ def describe(result: dict) -> list[str]:
     source = {"run": "run's", "given": "given", "default": "default"}[result["config_source"]]
     lines.append(f"replayed with the {source} configuration: {result['messages']} messages, "
                  f"{result['fixes_accepted']} fixes taken, {result['fixes_rejected']} refused")
+    lines += [f"note: {note}" for note in result["notes"]]
     for c in result["commits"]:
         lines.append(f"search committed at {c['t_s']:.1f} s to ({c['x']:.2f}, {c['y']:.2f}, {c['yaw']:+.3f}) "
                      f"after {c['searched_s']:.1f} s: share {c['share']:.3f} for {c['frames']} frames")
