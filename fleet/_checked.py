@@ -185,12 +185,15 @@ def number(obj: dict, name: str, *, low: float, high: float, required: bool = Tr
     """A finite number in [low, high]; ``where`` names the object it is in, for the message."""
     if not _present(obj, name, required):
         return default
-    value = obj[name]
-    label = f"{where}.{name}" if where else name
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    return in_range(obj[name], f"{where}.{name}" if where else name, low=low, high=high)
+
+
+def in_range(value, label: str, *, low: float, high: float) -> float:
+    """``value``, a finite number (not a bool) in [low, high], as a float; ``label`` names the field."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise WireError(f"field {label!r} must be a number, got {type(value).__name__}")
     if not low <= value <= high:  # also False for NaN
-        raise WireError(f"field {label!r} must be in [{low:g}, {high:g}], got {value:g}")
+        raise WireError(f"field {label!r} must be in [{low:g}, {high:g}], got {float(value):g}")
     return float(value)
 
 
@@ -262,7 +265,12 @@ def symmetric_psd(obj: dict, name: str, *, size: int, max_abs: float) -> np.ndar
         return None
     if len(values) != size * size or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
         raise WireError(f"field {name!r} must hold {size * size} numbers, got {str(values)[:80]}")
-    matrix = np.array(values, np.float64).reshape(size, size)
+    return psd_matrix(np.array(values, np.float64).reshape(size, size), name, max_abs=max_abs)
+
+
+def psd_matrix(matrix: np.ndarray, name: str, *, max_abs: float) -> np.ndarray:
+    """``matrix`` (square, float64), once it is finite, symmetric and positive semi-definite with
+    no entry over ``max_abs``; ``name`` names the field."""
     scale = float(np.abs(matrix).max())
     if not scale < max_abs:
         raise WireError(f"field {name!r} holds {scale:g}, over {max_abs:g}")

@@ -6,10 +6,15 @@
 from __future__ import annotations
 
 import math
+import re
 import struct
 from functools import lru_cache
 
 import numpy as np
+
+from fleet._checked import in_range, psd_matrix
+from fleet.images import MAX_IMAGE_PIXELS, ImageError, decode_image
+from fleet.wire import MAX_COORDINATE_M, MAX_COVARIANCE, MAX_FRAME_SIDE, MAX_SPEED_M_S, MAX_TURN_RAD_S
 
 # Jazzy's definitions: a robot on another distribution has other type hashes (REP-2011), and
 # rmw_zenoh puts the hash in every key, so the distribution is part of the protocol.
@@ -225,6 +230,29 @@ def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: floa
 
 
 # --- reading messages --------------------------------------------------------------------------------
+# What comes in from any node on the domain is bounded as the wire's messages are (fleet.wire): the
+# same physical ranges, the same covariance check. Each reader raises ValueError (the shared
+# checks' WireError is one) naming the field and its range.
+
+# A tf2 frame id is a short name ("robot_7/odom"); the agent echoes the odometry's in every
+# transform it publishes and names the others in its log.
+MAX_FRAME_ID_CHARS = 256
+# A rotation's quaternion is of unit length; one of another norm is normalized before its yaw is
+# read, within these: shorter has no direction to speak of, longer is no rotation a node computed.
+MIN_QUATERNION_NORM = 1e-6
+MAX_QUATERNION_NORM = 1e6
+# Intrinsics of a real camera: a focal length of at least a pixel and at most 100 image sides (a
+# field of view of 0.6 degrees: a telescope, not a robot's camera); the principal point within one
+# image size of the image (a cropped sensor moves it off the centre, not further); plumb-bob
+# coefficients of real lenses are within a few units (k3 of a wide lens: tens), so 1e3 is far past any.
+MIN_FOCAL_PX = 1.0
+MAX_FOCAL_SIDES = 100.0
+PRINCIPAL_POINT_MARGIN = 1.0
+MAX_DISTORTION = 1e3
+# CompressedImage.format: "jpeg" or "png", or image_transport's "<encoding>; jpeg compressed <encoding>".
+MAX_FORMAT_CHARS = 64
+_FORMAT_TOKEN = re.compile(r"[a-z0-9]+")
+_FORMAT_NAMES = {"jpeg": "jpeg", "jpg": "jpeg", "png": "png"}
 
 
 def _expect(message, *type_names: str) -> str:
@@ -234,49 +262,98 @@ def _expect(message, *type_names: str) -> str:
     return got
 
 
+def _integer(value, label: str, low: int, high: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise ValueError(f"field {label!r} must be an integer in {low}..{high}, got {str(value)[:40]}")
+    return int(value)
+
+
 def time_ns_of(time) -> int:
-    """Unix ns of a ``builtin_interfaces/msg/Time``."""
-    if not 0 <= int(time.nanosec) < 10**9:
-        raise ValueError(f"a time's nanosec is 0 .. 999999999, got {time.nanosec}")
-    return int(time.sec) * 10**9 + int(time.nanosec)
+    """Unix ns of a ``builtin_interfaces/msg/Time``: ``sec`` in 0 .. 2**31 - 1 (the message's int32, not
+    before 1970), ``nanosec`` in 0 .. 999999999."""
+    sec = _integer(time.sec, "stamp.sec", 0, MAX_TIME_NS // 10**9)
+    return sec * 10**9 + _integer(time.nanosec, "stamp.nanosec", 0, 10**9 - 1)
+
+
+def _frame_id(value, label: str) -> str:
+    if not isinstance(value, str) or len(value) > MAX_FRAME_ID_CHARS or not value.isprintable() or " " in value:
+        raise ValueError(f"field {label!r} must be a frame name of at most {MAX_FRAME_ID_CHARS} printable "
+                         f"characters without spaces, got {str(value)[:40]!r}")
+    return value
+
+
+def _stamp_of(header) -> int:
+    """The header's time; its frame id checked, so that what the caller reads of it is a name."""
+    _frame_id(header.frame_id, "header.frame_id")
+    return time_ns_of(header.stamp)
 
 
 def yaw_of_quaternion(q) -> float:
-    """The rotation about z of quaternion ``q`` (any norm but 0): what a planar robot's heading is."""
+    """The rotation about z of quaternion ``q``, normalized first (a norm in
+    :data:`MIN_QUATERNION_NORM` .. :data:`MAX_QUATERNION_NORM`): what a planar robot's heading is."""
     x, y, z, w = _finite(q.x, q.y, q.z, q.w, what="a quaternion")
-    if x * x + y * y + z * z + w * w < 1e-12:
-        raise ValueError("a zero quaternion is no rotation")
-    # This form of the usual atan2 holds for any norm: both arguments scale with |q|^2.
+    norm = math.hypot(x, y, z, w)  # without overflow: (1e200) ** 2 is inf
+    if not MIN_QUATERNION_NORM <= norm <= MAX_QUATERNION_NORM:
+        raise ValueError(f"a quaternion's norm must be in [{MIN_QUATERNION_NORM:g}, {MAX_QUATERNION_NORM:g}], got "
+                         f"{norm:g}" + (" (a zero quaternion is no rotation)" if norm == 0 else ""))
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
     return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
-def _planar(pose) -> tuple[float, float, float]:
-    x, y = _finite(pose.position.x, pose.position.y, what="a position")
-    return x, y, yaw_of_quaternion(pose.orientation)
+def _planar(position, orientation, label: str) -> tuple[float, float, float]:
+    """``(x, y, yaw)`` of a position (a Point or Vector3) and an orientation, x and y within
+    ``MAX_COORDINATE_M``; ``label`` names the position's field."""
+    coordinate = dict(low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M)
+    return (in_range(position.x, f"{label}.x", **coordinate), in_range(position.y, f"{label}.y", **coordinate),
+            yaw_of_quaternion(orientation))
 
 
 def odometry_of(message) -> tuple[int, tuple[float, float, float], tuple[float, float, float]]:
     """``(time_ns, (x, y, yaw), (vx, vy, omega))`` of a ``nav_msgs/msg/Odometry``: the pose in its
-    ``header.frame_id``, the twist in its ``child_frame_id`` (the body), as nav_msgs defines them."""
+    ``header.frame_id``, the twist in its ``child_frame_id`` (the body), as nav_msgs defines them.
+    Bounded as the wire's odometry: coordinates within ``MAX_COORDINATE_M``, speeds within
+    ``MAX_SPEED_M_S`` and ``MAX_TURN_RAD_S``; frame ids are names."""
     _expect(message, "nav_msgs/msg/Odometry")
+    time_ns = _stamp_of(message.header)
+    _frame_id(message.child_frame_id, "child_frame_id")
     twist = message.twist.twist
-    vx, vy, omega = _finite(twist.linear.x, twist.linear.y, twist.angular.z, what="a twist")
-    return time_ns_of(message.header.stamp), _planar(message.pose.pose), (vx, vy, omega)
+    speed = dict(low=-MAX_SPEED_M_S, high=MAX_SPEED_M_S)
+    velocity = (in_range(twist.linear.x, "twist.linear.x", **speed),
+                in_range(twist.linear.y, "twist.linear.y", **speed),
+                in_range(twist.angular.z, "twist.angular.z", low=-MAX_TURN_RAD_S, high=MAX_TURN_RAD_S))
+    pose = message.pose.pose
+    return time_ns, _planar(pose.position, pose.orientation, "pose.position"), velocity
 
 
-def image_of(message) -> np.ndarray:
+def image_of(message, *, size: tuple[int, int] | None = None) -> np.ndarray:
     """The pixels of a ``sensor_msgs/msg/Image`` (mono8, bgr8, rgb8) or ``CompressedImage``: (H, W)
-    uint8 gray, or (H, W, 3) uint8 colour in OpenCV's BGR order whatever the encoding."""
+    uint8 gray, or (H, W, 3) uint8 colour in OpenCV's BGR order whatever the encoding.
+
+    A compressed image is a JPEG or PNG whose ``format`` says which (``jpeg``, ``png``, or
+    image_transport's ``bgr8; jpeg compressed bgr8``), checked by its header before it is decoded
+    (:mod:`fleet.images`): ``size`` ``(width, height)`` when known (its CameraInfo's), else at most
+    ``images.MAX_IMAGE_PIXELS``. A raw image too is at most that, and ``size`` when given."""
     kind = _expect(message, "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+    _frame_id(message.header.frame_id, "header.frame_id")
     if kind == "sensor_msgs/msg/CompressedImage":
-        return _decoded(np.asarray(message.data, np.uint8), str(message.format))
+        image_format = _compressed_format(message.format)
+        width, height = (None, None) if size is None else size
+        try:
+            return decode_image(np.asarray(message.data, np.uint8), image_format=image_format, width=width,
+                                height=height)
+        except ImageError as error:
+            raise ValueError(f"a compressed image of format {image_format!r} ({np.size(message.data)} bytes) "
+                             f"does not decode: {error}") from None
     channels = IMAGE_ENCODINGS.get(str(message.encoding))
     if channels is None:
         raise ValueError(f"image encoding {str(message.encoding)[:40]!r} is not read here; "
                          f"one of {', '.join(IMAGE_ENCODINGS)}")
-    height, width, step = int(message.height), int(message.width), int(message.step)
+    width, height = _image_size(message.width, message.height, "image")
+    if size is not None and (width, height) != tuple(size):
+        raise ValueError(f"a {width} x {height} image, expected {size[0]} x {size[1]}")
+    step = _integer(message.step, "step", width * channels, 2**32 - 1)  # at least a row; data.size checks the rest
     data = np.asarray(message.data, np.uint8)
-    if height < 1 or width < 1 or step < width * channels or data.size != height * step:
+    if data.size != height * step:
         raise ValueError(f"a {width} x {height} {message.encoding} image with step {step} cannot hold "
                          f"{data.size} bytes")
     rows = data.reshape(height, step)[:, :width * channels]  # a row may be padded past its pixels
@@ -286,55 +363,88 @@ def image_of(message) -> np.ndarray:
     return np.ascontiguousarray(pixels)
 
 
-def _decoded(data: np.ndarray, image_format: str) -> np.ndarray:
-    import cv2
+def _compressed_format(text) -> str:
+    """``"jpeg"`` or ``"png"``: what a CompressedImage's ``format`` names (exactly one of them)."""
+    if not isinstance(text, str) or len(text) > MAX_FORMAT_CHARS:
+        raise ValueError(f"a compressed image's format must be a string of at most {MAX_FORMAT_CHARS} characters")
+    tokens = _FORMAT_TOKEN.findall(text.lower())
+    named = {_FORMAT_NAMES[t] for t in tokens if t in _FORMAT_NAMES}
+    if len(named) != 1 or "compresseddepth" in tokens:  # a depth image's PNG is behind a header of its own
+        raise ValueError(f"a compressed image's format must name jpeg or png (e.g. 'jpeg', "
+                         f"'bgr8; jpeg compressed bgr8'), got {text[:40]!r}")
+    return named.pop()
 
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None:
-        raise ValueError(f"a compressed image of format {image_format[:40]!r} ({data.size} bytes) does not decode")
-    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
-        raise ValueError(f"a compressed image must decode to 8-bit gray or colour, got {image.dtype} {image.shape}")
-    return image
+
+def _image_size(width, height, what: str) -> tuple[int, int]:
+    width = _integer(width, f"{what}.width", 1, MAX_FRAME_SIDE)
+    height = _integer(height, f"{what}.height", 1, MAX_FRAME_SIDE)
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ValueError(f"a {width} x {height} {what} is over {MAX_IMAGE_PIXELS} pixels")
+    return width, height
 
 
 def camera_of(message) -> tuple[int, int, np.ndarray, np.ndarray]:
     """``(width, height, K (3, 3), distortion (5,))`` of a ``sensor_msgs/msg/CameraInfo`` of a
-    plumb-bob camera (no distortion listed counts as none)."""
+    plumb-bob camera (no distortion listed counts as none), each within the bounds of a real
+    camera: 1 .. ``MAX_FRAME_SIDE`` a side and at most ``images.MAX_IMAGE_PIXELS``; K of the form
+    ``[fx s cx; 0 fy cy; 0 0 1]`` with fx, fy in [:data:`MIN_FOCAL_PX`, :data:`MAX_FOCAL_SIDES`
+    sides], |s| at most that, the principal point within :data:`PRINCIPAL_POINT_MARGIN` image
+    sizes of the image; distortion within :data:`MAX_DISTORTION`."""
     _expect(message, "sensor_msgs/msg/CameraInfo")
+    _frame_id(message.header.frame_id, "header.frame_id")
     distortion = np.asarray(message.d, float)
     if distortion.size == 0:
         distortion = np.zeros(5)
     if str(message.distortion_model) not in ("plumb_bob", "") or distortion.shape != (5,):
         raise ValueError(f"only plumb_bob cameras with 5 coefficients are read here, got "
                          f"{str(message.distortion_model)[:40]!r} with {distortion.size}")
-    matrix = np.asarray(message.k, float).reshape(3, 3)
-    _finite(*matrix.ravel(), *distortion, what="camera intrinsics")
+    width, height = _image_size(message.width, message.height, "camera")
+    matrix = np.asarray(message.k, float)
+    if matrix.shape != (9,):
+        raise ValueError(f"field 'k' must hold 9 numbers, got {matrix.size}")
+    matrix = matrix.reshape(3, 3)
     if matrix[0, 0] <= 0 or matrix[1, 1] <= 0:
         raise ValueError("the camera is not calibrated (its K has no positive focal lengths)")
-    width, height = int(message.width), int(message.height)
-    if width < 1 or height < 1:
-        raise ValueError(f"a camera image is at least 1 x 1, got {width} x {height}")
+    focal = dict(low=MIN_FOCAL_PX, high=MAX_FOCAL_SIDES * max(width, height))
+    in_range(matrix[0, 0], "k.fx", **focal)
+    in_range(matrix[1, 1], "k.fy", **focal)
+    in_range(matrix[0, 1], "k.skew", low=-focal["high"], high=focal["high"])
+    in_range(matrix[0, 2], "k.cx", low=-PRINCIPAL_POINT_MARGIN * width, high=(1 + PRINCIPAL_POINT_MARGIN) * width)
+    in_range(matrix[1, 2], "k.cy", low=-PRINCIPAL_POINT_MARGIN * height, high=(1 + PRINCIPAL_POINT_MARGIN) * height)
+    if not (matrix[1, 0] == 0 and np.array_equal(matrix[2], (0.0, 0.0, 1.0))):
+        raise ValueError(f"field 'k' must be [fx s cx; 0 fy cy; 0 0 1], got a second row starting {matrix[1, 0]:g} "
+                         f"and a third row {matrix[2].tolist()}")
+    for index, value in enumerate(distortion):
+        in_range(value, f"distortion[{index}]", low=-MAX_DISTORTION, high=MAX_DISTORTION)
     return width, height, matrix, distortion
 
 
 def pose_of(message) -> tuple[int, tuple[float, float, float], np.ndarray]:
     """``(time_ns, (x, y, yaw), covariance_xy_yaw (3, 3))`` of a ``PoseWithCovarianceStamped``
-    (e.g. RViz's ``/initialpose``): rows and columns 0, 1, 5 of its 6 x 6 covariance."""
+    (e.g. RViz's ``/initialpose``): rows and columns 0, 1, 5 of its 6 x 6 covariance, which must
+    be symmetric and positive semi-definite with no entry over ``MAX_COVARIANCE`` (as the wire's);
+    coordinates within ``MAX_COORDINATE_M``."""
     _expect(message, "geometry_msgs/msg/PoseWithCovarianceStamped")
-    full = np.asarray(message.pose.covariance, float).reshape(6, 6)
-    covariance = full[np.ix_(_PLANAR, _PLANAR)].copy()
-    _finite(*covariance.ravel(), what="a covariance")
-    return time_ns_of(message.header.stamp), _planar(message.pose.pose), covariance
+    time_ns = _stamp_of(message.header)
+    full = np.asarray(message.pose.covariance, float)
+    if full.shape != (36,):
+        raise ValueError(f"field 'pose.covariance' must hold 36 numbers, got {full.size}")
+    covariance = psd_matrix(full.reshape(6, 6)[np.ix_(_PLANAR, _PLANAR)].copy(), "pose.covariance",
+                            max_abs=MAX_COVARIANCE)
+    pose = message.pose.pose
+    return time_ns, _planar(pose.position, pose.orientation, "pose.position"), covariance
 
 
 def transform_of(message) -> list[tuple[str, str, float, float, float]]:
-    """``(parent, child, x, y, yaw)`` of each transform of a ``tf2_msgs/msg/TFMessage``."""
+    """``(parent, child, x, y, yaw)`` of each transform of a ``tf2_msgs/msg/TFMessage`` (frame ids
+    names, coordinates within ``MAX_COORDINATE_M``)."""
     _expect(message, "tf2_msgs/msg/TFMessage")
     out = []
     for stamped in message.transforms:
         t = stamped.transform
-        x, y = _finite(t.translation.x, t.translation.y, what="a translation")
-        out.append((str(stamped.header.frame_id), str(stamped.child_frame_id), x, y, yaw_of_quaternion(t.rotation)))
+        x, y, yaw = _planar(t.translation, t.rotation, "transform.translation")
+        out.append((_frame_id(stamped.header.frame_id, "header.frame_id"),
+                    _frame_id(stamped.child_frame_id, "child_frame_id"), x, y, yaw))
     return out
 
 

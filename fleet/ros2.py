@@ -192,7 +192,9 @@ _QOS_DEFAULTS = {"reliability": "reliable", "durability": "volatile", "history":
 _RELIABILITY = {"0": "system_default", "1": "reliable", "2": "best_effort", "3": "unknown", "4": "best_available"}
 _DURABILITY = {"0": "system_default", "1": "transient_local", "2": "volatile", "3": "unknown", "4": "best_available"}
 _HISTORY = {"0": "system_default", "1": "keep_last", "2": "keep_all", "3": "unknown"}
-_QOS = re.compile(r"^(\d*):(\d*):(\d*),(\d*):(\d*),(\d*):(\d*),(\d*):(\d*),(\d*),(\d*)$")
+# r:d:h,depth:deadline s,ns:lifespan s,ns:liveliness,lease s,ns (ASCII digits; a depth fits 64 bits)
+_QOS = re.compile(r"^([0-9]*):([0-9]*):([0-9]*),([0-9]{0,20}):" + r"([0-9]*),([0-9]*):" * 2
+                  + r"([0-9]*),([0-9]*),([0-9]*)$")
 
 
 def qos_key(*, depth: int = 10, best_effort: bool = False, transient_local: bool = False,
@@ -290,9 +292,9 @@ def parse_token(key: str) -> dict:
         raise ValueError(f"unknown entity kind {kind[:8]!r}; one of {', '.join(ENTITY_KINDS)}")
     if len(parts) != (9 if kind == "NN" else 13):
         raise ValueError(f"a {kind} token has {9 if kind == 'NN' else 13} parts, got {len(parts)}")
-    if not all(parts[i].isdigit() for i in (1, 3, 4)):
+    if not all(re.fullmatch(r"[0-9]{1,20}", parts[i]) for i in (1, 3, 4)):  # ids are at most 64-bit
         raise ValueError(f"domain, node and entity ids are decimal numbers: {str(key)[:120]!r}")
-    fields = {"kind": kind, "domain": int(parts[1]), "zid": parts[2], "node_id": int(parts[3]),
+    fields = {"kind": kind, "domain": _domain(int(parts[1])), "zid": parts[2], "node_id": int(parts[3]),
               "entity_id": int(parts[4]), "enclave": _demangle(parts[6]), "namespace": _demangle(parts[7]),
               "node_name": _demangle(parts[8])}
     if kind == "NN":

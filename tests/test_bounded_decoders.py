@@ -12,13 +12,14 @@ import json
 import math
 import struct
 import time
+import tracemalloc
 import zlib
 
 import cv2
 import numpy as np
 import pytest
 
-from fleet import images, wire
+from fleet import images, ros2, wire
 
 
 # --- image bombs ---------------------------------------------------------------------------------
@@ -164,7 +165,7 @@ def test_the_header_depth_scan_is_linear_in_the_header():
 
 @pytest.mark.parametrize("header, deep", [
     (b'["[[[[[[[[[[[[[[[[[[[[["]', False),  # brackets inside a string do not nest
-    (b'["\\\\"' + b"[" * 20 + b"]" * 20 + b"]", True),  # an escaped backslash escapes no quote: the string ends, the rest nests
+    (b'["\\\\"' + b"[" * 20 + b"]" * 20 + b"]", True),  # an escaped backslash escapes no quote: the rest nests
     (b'["\\"[[[[[[[[[[[[[[[[[[[[[[', False),  # an escaped quote keeps the string open to the end
     (b'{"a":"\\\\\\"}' + b"[" * 20, False),  # an escaped backslash, then an escaped quote: still a string
 ])
@@ -183,3 +184,172 @@ def test_an_empty_array_whose_other_dimensions_overflow_int64_is_a_wire_error(na
         data = data[:6] + struct.pack("<H", wire.KIND_CAMERA_FRAME) + data[8:]
     with pytest.raises(wire.WireError, match="elements"):
         getattr(wire, name)(data)
+
+
+# --- ROS 2 messages: every field that comes in bounded like the wire -----------------------------
+
+T = 1_700_000_000 * 10**9
+
+
+def ros_odometry(**fields):
+    values = dict(x=1.0, y=2.0, yaw=0.3, vx=0.5, vy=0.0, omega=0.2) | fields
+    return ros2.odometry(T, **values)
+
+
+def set_field(message, path: str, value):
+    """``message`` with the field at dotted ``path`` set to ``value`` (as a hostile node may send it)."""
+    *parents, last = path.split(".")
+    obj = message
+    for name in parents:
+        obj = getattr(obj, name)
+    setattr(obj, last, value)
+    return message
+
+
+def over_cdr(message, type_name):
+    """``message`` as it comes in: serialized to CDR and read back (what a subscription gets)."""
+    return ros2.deserialize(ros2.serialize(message, type_name), type_name)
+
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+CAMERA = "sensor_msgs/msg/CameraInfo"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
+
+
+@pytest.mark.parametrize("path, value, reason", [
+    ("twist.twist.linear.x", 1e300, "twist"), ("twist.twist.linear.y", -101.0, "twist"),
+    ("twist.twist.angular.z", 1e300, "twist"), ("twist.twist.linear.x", math.nan, "twist"),
+    ("pose.pose.position.x", 1e308, "position"), ("pose.pose.position.y", -2e5, "position"),
+    ("pose.pose.orientation.z", 1e200, "quaternion"), ("pose.pose.orientation.w", math.inf, "quaternion"),
+    ("pose.pose.orientation.w", 0.0, "quaternion"),
+    ("header.stamp.sec", -5, "sec"), ("header.stamp.nanosec", 10**9, "nanosec"),
+    ("header.frame_id", "o" * 100_000, "frame_id"), ("header.frame_id", "odom\nx", "frame_id"),
+    ("child_frame_id", "b" * 300, "child_frame_id"),
+])
+def test_odometry_fields_out_of_range_are_refused(path, value, reason):
+    message = ros_odometry()
+    if path != "pose.pose.orientation.w" or value != 0.0:
+        set_field(message, path, value)
+    else:
+        for axis in "xyzw":
+            set_field(message, f"pose.pose.orientation.{axis}", 0.0)
+    with pytest.raises(ValueError, match=reason):
+        ros2.odometry_of(over_cdr(message, ODOMETRY))
+
+
+def test_odometry_within_range_still_decodes():
+    time_ns, pose, twist = ros2.odometry_of(over_cdr(ros_odometry(vx=wire.MAX_SPEED_M_S, omega=-3.0), ODOMETRY))
+    assert time_ns == T and twist == (wire.MAX_SPEED_M_S, 0.0, -3.0)
+    assert pose == pytest.approx((1.0, 2.0, 0.3))
+    message = ros_odometry()  # a quaternion of another length: normalized, as before
+    for axis, v in zip("xyzw", (0.0, 0.0, 1e3 * math.sin(0.15), 1e3 * math.cos(0.15))):
+        set_field(message, f"pose.pose.orientation.{axis}", v)
+    assert ros2.odometry_of(message)[1][2] == pytest.approx(0.3)
+
+
+def ros_initial_pose(x=1.0, covariance=None):
+    return ros2.pose_with_covariance(T, x=x, y=2.0, yaw=0.1, covariance_xy_yaw=np.diag([0.25, 0.25, 0.07])
+                                     if covariance is None else np.asarray(covariance, float))
+
+
+@pytest.mark.parametrize("x, covariance, reason", [
+    (1e300, None, "position"),
+    (1.0, [[0.25, 0.2, 0], [0.0, 0.25, 0], [0, 0, 0.07]], "symmetric"),
+    (1.0, [[1.0, 5.0, 0], [5.0, 1.0, 0], [0, 0, 0.07]], "positive semi-definite"),
+    (1.0, [[1e300, 0, 0], [0, 1, 0], [0, 0, 1]], "over"),
+    (1.0, [[-1.0, 0, 0], [0, 1, 0], [0, 0, 1]], "positive semi-definite"),
+])
+def test_an_initial_pose_out_of_range_is_refused(x, covariance, reason):
+    with pytest.raises(ValueError, match=reason):
+        ros2.pose_of(over_cdr(ros_initial_pose(x, covariance), POSE))
+    assert ros2.pose_of(over_cdr(ros_initial_pose(), POSE))[1] == pytest.approx((1.0, 2.0, 0.1))
+
+
+def test_a_nan_in_an_initial_pose_covariance_is_refused():
+    message = ros_initial_pose()
+    message.pose.covariance[7] = math.nan
+    with pytest.raises(ValueError, match="covariance"):
+        ros2.pose_of(message)
+
+
+def ros_camera(width=640, height=480, matrix=None, distortion=None):
+    matrix = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]) if matrix is None else np.asarray(matrix, float)
+    message = ros2.camera_info(T, "camera", 640, 480, matrix, np.zeros(5) if distortion is None else distortion)
+    message.width, message.height = width, height  # past what the builder allows, as another node may send
+    return message
+
+
+def intrinsics(fx=500.0, fy=500.0, cx=320.0, cy=240.0, skew=0.0, bottom=(0.0, 0.0, 1.0)):
+    return [[fx, skew, cx], [0.0, fy, cy], list(bottom)]
+
+
+@pytest.mark.parametrize("width, height, matrix, distortion, reason", [
+    (40000, 30000, None, None, "width"), (640, 0, None, None, "height"), (8192, 8192, None, None, "pixels"),
+    (640, 480, intrinsics(fx=1e-300), None, "fx"), (640, 480, intrinsics(fy=1e30), None, "fy"),
+    (640, 480, intrinsics(cx=1e9), None, "cx"), (640, 480, intrinsics(cy=-1e4), None, "cy"),
+    (640, 480, intrinsics(skew=1e300), None, "skew"), (640, 480, intrinsics(bottom=(0, 0, 5)), None, "row"),
+    (640, 480, None, [1e300, 0, 0, 0, 0], "distortion"), (640, 480, None, [0, 0, 0, 0, -2e3], "distortion"),
+])
+def test_camera_info_out_of_range_is_refused(width, height, matrix, distortion, reason):
+    with pytest.raises(ValueError, match=reason):
+        ros2.camera_of(over_cdr(ros_camera(width, height, matrix, distortion), CAMERA))
+
+
+def test_camera_info_of_a_real_camera_still_decodes():
+    width, height, matrix, distortion = ros2.camera_of(over_cdr(
+        ros_camera(1920, 1080, intrinsics(fx=1400, fy=1400, cx=960, cy=540), [-0.3, 0.1, 0.001, 0.0, -0.02]), CAMERA))
+    assert (width, height) == (1920, 1080) and matrix[0, 0] == 1400 and distortion[0] == -0.3
+
+
+def ros_compressed(data: bytes, image_format: str = "jpeg"):
+    message = ros2.compressed_image(T, "camera", tiny_jpeg())
+    message.data, message.format = np.frombuffer(data, np.uint8).copy(), image_format
+    return over_cdr(message, COMPRESSED)
+
+
+@pytest.mark.parametrize("data, image_format, reason", [
+    (jpeg_declaring(32768, 32767, colour=True), "jpeg", "outside"),
+    (png_declaring(32768, 32767, colour=True), "png", "outside"),
+    (tiny_png(), "jpeg", "png file, its message says jpeg"),
+    (tiny_jpeg(), "png", "jpeg file, its message says png"),
+    (tiny_jpeg(), "tiff", "format"), (tiny_jpeg(), "", "format"), (tiny_jpeg(), "jpeg png", "format"),
+    (tiny_png(), "16UC1; compressedDepth png", "format"),
+])
+def test_a_compressed_image_is_checked_by_its_format_and_header_before_decoding(data, image_format, reason):
+    start = time.process_time()
+    with pytest.raises(ValueError, match=reason):
+        ros2.image_of(ros_compressed(data, image_format))
+    assert time.process_time() - start < 0.5  # the 32768 x 32767 JPEG decoded to 3.2 GB in 4.7 s
+
+
+@pytest.mark.parametrize("image_format", ["jpeg", "bgr8; jpeg compressed bgr8", "mono8; jpeg compressed mono8"])
+def test_a_compressed_image_whose_format_agrees_decodes(image_format):
+    assert ros2.image_of(ros_compressed(tiny_jpeg(64, 48, colour=True), image_format)).shape == (48, 64, 3)
+    assert ros2.image_of(ros_compressed(tiny_png(64, 48), "png")).shape == (48, 64)
+
+
+def test_a_compressed_image_must_have_its_camera_size_when_that_is_known():
+    message = ros_compressed(tiny_jpeg(64, 48))
+    assert ros2.image_of(message, size=(64, 48)).shape == (48, 64)
+    with pytest.raises(ValueError, match="expected 640 x 480"):
+        ros2.image_of(message, size=(640, 480))
+
+
+def test_a_raw_image_over_the_side_bound_is_refused():
+    wide = ros2.image_mono8(T, "camera", np.zeros((1, 100_000), np.uint8))
+    with pytest.raises(ValueError, match="width"):
+        ros2.image_of(over_cdr(wide, "sensor_msgs/msg/Image"))
+
+
+def test_a_cdr_sequence_longer_than_the_bytes_left_is_refused_before_allocating():
+    data = ros2.serialize(ros2.compressed_image(T, "c", tiny_jpeg()), COMPRESSED)
+    length_at = len(data) - len(tiny_jpeg()) - 4
+    hostile = data[:length_at] + struct.pack("<I", 2**32 - 1) + bytes(10)
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match="sequence length"):
+            ros2.deserialize(hostile, COMPRESSED)
+        assert tracemalloc.get_traced_memory()[1] < 1 << 20
+    finally:
+        tracemalloc.stop()
