@@ -52,6 +52,8 @@ _EXPORTS = {
     "astar_cells": "_navigation",
     "take_fix": "_agent",
     "describe_replay": "_play",
+    "stamp_refusal": "_ranges",
+    "count_refusal": "_ranges",
     "write_recording": "_rerun",
     "default_rrd_path": "_rerun",
     "robot_ids": "_rerun",

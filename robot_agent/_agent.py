@@ -20,10 +20,19 @@ predictions), the requests in flight and the counts (:class:`AgentStats`), and h
 
 Time is the owner's clock in seconds since its run began (``epoch_ns``, Unix ns); capture
 times go on the wire in ns of that clock.
+
+What comes from outside is checked before it is used (:mod:`._ranges`): a twist beyond a ground
+robot's speeds, a pose hint beyond the map's coordinates, off its floor or with a covariance that
+is not one, are refused and counted in ``AgentStats.refused`` by reason (so are a driver's
+errors on an input: :meth:`RobotAgent.refuse`). Should the filter's state turn non-finite all the
+same (:attr:`._ekf.DelayedEkf.fault`), the robot says why (a WARNING, ``filter_failures``), drops
+the filter and searches.
 """
 
 from __future__ import annotations
 
+import collections
+import logging
 import math
 import queue
 from dataclasses import dataclass, field
@@ -39,11 +48,14 @@ from ._driving import Driver
 from ._ekf import DelayedEkf
 from ._hypotheses import Places
 from ._query import Camera, TooFewEdges, edge_query
+from ._ranges import count_refusal, pose_refusal, twist_refusal
 from ._recording import Recorder
 from ._requests import TRACK, Purpose, localize_request
 from ._search import Commit, Search
 
 INITIAL_POSE_STD = (0.2, 0.2, 0.1)  # m, m, rad: the spread of a known start
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -55,6 +67,8 @@ class AgentStats:
     fixes_accepted: int = 0
     fixes_rejected: int = 0
     commits: list[dict] = field(default_factory=list)  # each time a search settled on a place: when, where, why
+    refused: collections.Counter = field(default_factory=collections.Counter)  # inputs refused, by reason
+    filter_failures: int = 0  # filters dropped because their state was not finite (the robot searched)
 
 
 def take_fix(ekf: DelayedEkf, config: EkfConfig, *, pose, p_right: float | None, capture_time_ns: int,
@@ -153,13 +167,47 @@ class RobotAgent:
         (:func:`._live.run_live`); only before the agent has logged anything."""
         self.recorder.set_epoch(epoch_ns)
 
-    def restart_at(self, time_s: float, pose, std) -> None:
+    def restart_at(self, time_s: float, pose, std) -> bool:
         """The filter starts again at ``pose`` with spread ``std`` (x, y, yaw: m, m, rad), and a search
-        in progress ends: an operator's hint (ROS 2's ``/initialpose``). Logged as a filter start, so
+        in progress ends: an operator's hint (ROS 2's ``initialpose``). Logged as a filter start, so
         ``vgm play`` restarts there too; fixes that follow confirm it or, if the hint was wrong, are
-        refused until the robot is lost and searches again."""
+        refused until the robot is lost and searches again. A hint beyond the map's coordinates or
+        off its floor's grid is refused (counted): False."""
+        reason = pose_refusal("hint", pose) or self._off_the_map(pose)
+        if reason is not None:
+            self.refuse(reason)
+            return False
         self._start_filter(pose, time_s, std)
         self.search = None
+        self.driver.route = None
+        return True
+
+    def _off_the_map(self, pose) -> str | None:
+        grid = self.db.occupancy
+        rows, cols = grid.codes.shape
+        (x0, y0), size = grid.origin_xy, grid.resolution_m
+        x1, y1 = x0 + cols * size, y0 + rows * size
+        if x0 <= pose[0] <= x1 and y0 <= pose[1] <= y1:
+            return None
+        return (f"hint off the map: ({pose[0]:.3g}, {pose[1]:.3g}) is outside map {self.db.map_id}'s floor "
+                f"(x {x0:g}..{x1:g}, y {y0:g}..{y1:g} m)")
+
+    def refuse(self, reason: str, error: BaseException | None = None) -> None:
+        """Counts (and logs, :func:`._ranges.count_refusal`) an input refused, or an ``error`` a driver
+        met handing one over: a message must not end the robot's loop."""
+        count_refusal(self.stats.refused, reason, who=self.robot_id, error=error)
+
+    def _check_filter(self, time_s: float) -> None:
+        """Drops a filter whose state is not finite (:attr:`._ekf.DelayedEkf.fault`): the robot says why
+        and searches, without the lost filter's estimate (it has none)."""
+        fault = None if self.ekf is None else self.ekf.fault
+        if fault is None:
+            return
+        self.stats.filter_failures += 1
+        log.warning("%s: t=%.1f s: the filter failed (%s): it is dropped and the robot searches (%d such failures)",
+                    self.robot_id, time_s, fault, self.stats.filter_failures)
+        self.recorder.filter_event("failed", time_s, reason=fault)
+        self.ekf, self.search = None, None
         self.driver.route = None
 
     def _start_filter(self, pose, time_s: float, std) -> None:
@@ -176,11 +224,16 @@ class RobotAgent:
             return
         self.ekf.advance_to(time_s)
         self.recorder.filter_event("advance", time_s)
+        self._check_filter(time_s)
 
     # --- inputs ----------------------------------------------------------------------------------
 
     def on_odometry(self, time_s: float, twist) -> None:
-        """Body velocity measured at ``time_s``; also applies the replies that came in."""
+        """Body velocity measured at ``time_s``; also applies the replies that came in. A twist beyond a
+        ground robot's speeds is refused (counted) before the search or the filter sees it."""
+        if (reason := twist_refusal(twist)) is not None:
+            self.refuse(reason)
+            return
         self._apply_replies(time_s)
         dt = 0.0 if self.last_odometry_s is None else time_s - self.last_odometry_s
         self.last_odometry_s = time_s
@@ -191,6 +244,7 @@ class RobotAgent:
         self.ekf.advance_to(time_s)
         self.ekf.update_twist(twist)
         self.recorder.odometry(time_s, twist)
+        self._check_filter(time_s)
 
     def on_frame(self, time_s: float, frame) -> None:
         """A camera frame captured at ``time_s`` (a rig: a list of one frame per camera, in the order
@@ -265,6 +319,7 @@ class RobotAgent:
     def control(self, time_s: float) -> np.ndarray:
         """The body velocity to command now (zeros while the robot has no trustworthy pose)."""
         self._apply_replies(time_s)
+        self._check_filter(time_s)
         if self.searching:
             return self.driver.hold(self.search.command() if self.search is not None else np.zeros(3))
         return self.driver.command(time_s, self.ekf)
@@ -319,8 +374,9 @@ class RobotAgent:
 
     def summary(self, *, xy_errors_m=None) -> dict:
         """The numbers every driver reports of this robot's run: requests, replies by status, fixes
-        taken and refused (by reason), search commits, the final pose and whether it is lost, goals
-        left; with ``xy_errors_m`` (the fused pose's x-y errors against the truth, where the driver
+        taken and refused (by reason), inputs refused (``refused``: the agent's, by reason;
+        ``ekf_refused``: its filter's), filters dropped as not finite, search commits, the final pose
+        and whether it is lost, goals left; with ``xy_errors_m`` (the fused pose's x-y errors against the truth, where the driver
         knows it) also their median and max (NaN when there are none)."""
         ekf, stats = self.ekf, self.stats
         summary = {
@@ -329,6 +385,8 @@ class RobotAgent:
             "fixes_accepted": stats.fixes_accepted, "fixes_rejected": stats.fixes_rejected,
             "rejected_by": None if ekf is None else ekf.diagnostics.rejections(),
             "ellipse_warnings": 0 if ekf is None else ekf.diagnostics.ellipse_warnings,
+            "refused": dict(stats.refused), "filter_failures": stats.filter_failures,
+            "ekf_refused": {} if ekf is None else dict(ekf.diagnostics.refused),
             "commits": list(stats.commits),
             "final_pose": None if ekf is None else [float(v) for v in ekf.pose],
             "lost": None if ekf is None else bool(ekf.lost), "goals_left": len(self.driver.goals)}

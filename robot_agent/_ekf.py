@@ -30,10 +30,19 @@ the lost bound ``lost_xy_std_m``, which the ellipse crosses before sqrt(C_xx + C
 does), a warning is counted in :class:`EkfDiagnostics` and logged (at most once per
 30 s of filter time, with the count); it is armed again once the axis is back under
 80 % of the bound.
+
+Inputs from outside are checked before they are used (:mod:`._ranges`): a twist beyond a ground
+robot's speeds, a fix beyond the map's coordinates or with a covariance that is not a bounded
+positive semi-definite matrix is refused and counted (``EkfDiagnostics.refused``), as is an update
+whose result would not be finite. Time is bounded too: :meth:`DelayedEkf.advance_to` takes at most
+:data:`MAX_ADVANCE_STEPS` steps a call, and a jump past them restarts the filter's time base there
+(logged) instead of stepping to it. Should the state turn non-finite anyway, :attr:`DelayedEkf.fault`
+says why and :attr:`DelayedEkf.lost` is True: its owner drops the filter and searches.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from dataclasses import dataclass, field
@@ -47,12 +56,23 @@ from fleet.query import SearchWindow
 
 from . import _models as models
 from ._models import OMEGA, STATE_SIZE, THETA, VX, X, Y
+from ._ranges import covariance_refusal, pose_refusal, twist_refusal
 
 N = STATE_SIZE
 ELLIPSE_PROBABILITY = 0.95
 ELLIPSE_REARM = 0.8  # the warning is armed again below this share of the bound
 MAX_WARNINGS = 20  # the diagnostics keep the latest this many warning texts
 ELLIPSE_LOG_EVERY_S = 30.0  # a filter logs its ellipse warnings at most this often
+# advance_to takes at most this many prediction steps a call: a minute at the default 10 Hz, longer than
+# any pause of a live agent's loop (it steps every robot's filter at 10 Hz) or gap in its log, and about
+# 50 ms of CPU on the thread all robots of a process share. A longer jump (a stamp far ahead: an hour
+# was 36,000 steps, 1.8 s; the largest ROS 2 stamp 72 h of CPU) restarts the filter's time base instead.
+MAX_ADVANCE_STEPS = 600
+# After such a jump the pose and velocities have random-walked for the gap (the process noise over it,
+# of at most a day: beyond, the numbers only grow), and the pose is at least this many times the lost
+# bound uncertain: the filter knows nothing of where the robot went meanwhile, so it is lost.
+JUMP_NOISE_MAX_S = 86_400.0
+JUMP_LOST_FACTOR = 2.0
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +101,9 @@ class EkfDiagnostics:
     # The latest accepted fix: (pose (3,), its measurement noise R (3, 3), capture time), for a
     # consistency check against the truth (NEES) where a simulator knows it.
     last_fix: tuple[np.ndarray, np.ndarray, float] | None = None
+    # Inputs refused before use, by reason: out of range, or an update whose result would not be finite.
+    refused: collections.Counter = field(default_factory=collections.Counter)
+    time_restarts: int = 0  # jumps past MAX_ADVANCE_STEPS that restarted the time base
 
     def rejections(self) -> dict[str, int]:
         """Refused fixes by reason, as run summaries report them."""
@@ -161,6 +184,7 @@ class DelayedEkf:
         self._odometry_information = np.zeros((3, 3))
         self._odometry_weighted = np.zeros(3)
         self._present_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self.failed: str | None = None  # why a prediction would have turned the state non-finite
 
     # The whole stack, fused with the odometry received so far (reads of the present need not be).
 
@@ -217,9 +241,19 @@ class DelayedEkf:
         return math.sqrt(max(p[X, X] + p[Y, Y], 0.0))
 
     @property
+    def fault(self) -> str | None:
+        """Why the filter cannot be trusted at all (its state or covariance not finite), or None."""
+        if self.failed is not None:
+            return self.failed
+        x, p = self._present()
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+            return "its state or covariance is not finite"
+        return None
+
+    @property
     def lost(self) -> bool:
-        """Too uncertain, or too many fixes refused in a row, to trust the pose."""
-        return (self.xy_std > self.config.lost_xy_std_m
+        """Too uncertain, or too many fixes refused in a row, to trust the pose (or :attr:`fault`)."""
+        return (self.failed is not None or not self.xy_std <= self.config.lost_xy_std_m
                 or self.diagnostics.rejected_in_a_row >= self.config.lost_after_rejects
                 or self.diagnostics.refused_in_a_row >= self.config.lost_after_refused)
 
@@ -245,9 +279,14 @@ class DelayedEkf:
         predicted, a = models.motion(self._state[:N], self.dt)
         predicted[THETA] = wrap_angle(predicted[THETA])
         p = self._covariance
+        block = a @ p[:N, :N] @ a.T
+        if not (np.all(np.isfinite(predicted)) and np.all(np.isfinite(block))):
+            # Only the present is new: the past slots are the last step's. Kept as they were, time goes on.
+            self.failed = self.failed or f"t={self.time_s:.1f} s: the prediction is not finite"
+            self.time_s += self.dt
+            return
         moved = np.empty_like(p)
         moved[N:, N:] = p[:-N, :-N]
-        block = a @ p[:N, :N] @ a.T
         # Exactly symmetric, as the rest of the stack stays (the updates subtract W' W).
         moved[:N, :N] = 0.5 * (block + block.T) + self._q
         moved[:N, N:] = a @ p[:N, :-N]
@@ -284,26 +323,67 @@ class DelayedEkf:
             self._ellipse_armed = True
 
     def advance_to(self, time_s: float) -> int:
-        """Steps until the filter's time reaches ``time_s``; returns the steps taken."""
+        """Steps until the filter's time reaches ``time_s``; returns the steps taken (at most
+        :data:`MAX_ADVANCE_STEPS`: a jump past them restarts the time base at ``time_s``, :meth:`_jump`)."""
+        time_s = float(time_s)
+        if not math.isfinite(time_s):
+            raise ValueError(f"time must be finite, got {time_s}")
+        if (time_s - self.time_s) / self.dt > MAX_ADVANCE_STEPS + 1:
+            self._jump(time_s)
+            return 0
         steps = 0
         while self.time_s + self.dt <= time_s + 1e-9:
             self.step()
             steps += 1
         return steps
 
+    def _jump(self, time_s: float) -> None:
+        """The filter's time moves to ``time_s`` at once: the pose and velocities stay, their uncertainty
+        grows by the process noise of the gap and the pose's past the lost bound; the past slots become
+        copies of the present (fully correlated, as at the start) and queued fixes are dropped."""
+        gap = time_s - self.time_s
+        self._fuse_odometry()
+        present, p = self._state[:N].copy(), self._covariance[:N, :N].copy()
+        p += models.process_noise(min(gap, JUMP_NOISE_MAX_S), self.config.process_accel_std,
+                                  self.config.process_yaw_accel_std)
+        lost_variance = (JUMP_LOST_FACTOR * self.config.lost_xy_std_m) ** 2
+        p[X, X], p[Y, Y] = max(p[X, X], lost_variance), max(p[Y, Y], lost_variance)
+        self._state = np.tile(present, self.slots)
+        self._covariance = np.kron(np.ones((self.slots, self.slots)), p)
+        self.queue = []
+        self._present_cache = None
+        self.diagnostics.time_restarts += 1
+        log.warning("%s: asked to step %.3g s ahead at t=%.1f s, more than %d steps: its time restarts at "
+                    "%.1f s, the pose kept and lost (%d such restarts)", self.name, gap, self.time_s,
+                    MAX_ADVANCE_STEPS, time_s, self.diagnostics.time_restarts)
+        self.time_s = time_s
+        self._check_ellipse()
+
     # --- measurements ----------------------------------------------------------------------------
 
-    def update_twist(self, twist, *, std: float | None = None) -> None:
-        """Odometry ``[vx, vy, omega]`` (body frame) at the present."""
+    def update_twist(self, twist, *, std: float | None = None) -> bool:
+        """Odometry ``[vx, vy, omega]`` (body frame) at the present; False (counted) when it is beyond a
+        ground robot's speeds (:func:`._ranges.twist_refusal`).
+
+        Raises:
+            ValueError: not 3 finite numbers, or ``std`` not a positive number (no decoder gives them).
+        """
         twist = np.asarray(twist, np.float64)
         if twist.shape != (3,) or not np.all(np.isfinite(twist)):
             raise ValueError(f"twist must be 3 finite numbers, got {twist}")
         if std is not None and not (math.isfinite(std) and std > 0):
             raise ValueError(f"odometry std must be a positive number, got {std}")
+        if (reason := twist_refusal(twist)) is not None:
+            return self._refuse(reason)
         information = self._twist_information if std is None else np.eye(3) / std**2
         self._odometry_information += information
         self._odometry_weighted += information @ twist
         self._present_cache = None
+        return True
+
+    def _refuse(self, reason: str) -> bool:
+        self.diagnostics.refused[reason.split(":")[0]] += 1
+        return False
 
     def _pending_odometry(self) -> tuple[np.ndarray, np.ndarray]:
         """(3, 3) noise and (3,) twist of the odometry not fused yet, as one sample."""
@@ -317,7 +397,8 @@ class DelayedEkf:
         noise, twist = self._pending_odometry()
         self._odometry_information = np.zeros((3, 3))
         self._odometry_weighted = np.zeros(3)
-        self._update(0, twist - self._twist_h @ self._state[:N], self._twist_h, noise)
+        if not self._update(0, twist - self._twist_h @ self._state[:N], self._twist_h, noise):
+            self._refuse("odometry update not finite")
 
     def update_pose(self, pose, capture_time_s: float, *, covariance=None) -> bool:
         """A VGM fix ``[x, y, theta]`` captured at ``capture_time_s``; True if accepted.
@@ -325,10 +406,19 @@ class DelayedEkf:
         ``covariance`` (3, 3) is the reply's: with ``use_reply_covariance`` the noise R is the
         larger of it and Table IV's fixed noise (:func:`noise_at_least`), never below the latter:
         the matcher's softmax covariance is far tighter than its fixes are right (issue 14).
+        A fix beyond the map's coordinates (:func:`._ranges.pose_refusal`) or whose covariance is not a
+        bounded positive semi-definite matrix is refused and counted, not toward lost.
+
+        Raises:
+            ValueError: not 3 finite numbers with a finite time (no decoder gives them).
         """
         pose = np.asarray(pose, np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)) or not math.isfinite(capture_time_s):
             raise ValueError(f"fix must be 3 finite numbers with a finite time, got {pose} at {capture_time_s}")
+        reason = pose_refusal("fix", pose) or (None if covariance is None else
+                                               covariance_refusal("fix covariance out of range", covariance))
+        if reason is not None:
+            return self._refuse(reason)
         c = self.config
         noise = fix_noise(c, covariance)
         slot = self._slot(capture_time_s)
@@ -396,25 +486,36 @@ class DelayedEkf:
             if slot is None:
                 continue  # fell off the stack
             residual, h = self._pose_residual(fix.pose, slot)
-            self._update(slot, residual, h, fix.noise)
+            if not self._update(slot, residual, h, fix.noise):
+                self._refuse("fix update not finite")
+                continue
             fix.steps_left -= 1
             if fix.steps_left > 0:
                 kept.append(fix)
         self.queue = kept
 
-    def _update(self, slot: int, residual: np.ndarray, h_slot: np.ndarray, noise: np.ndarray) -> None:
-        """EKF update of the whole stack with an observation of one slot (``h_slot`` is (m, 6))."""
+    def _update(self, slot: int, residual: np.ndarray, h_slot: np.ndarray, noise: np.ndarray) -> bool:
+        """EKF update of the whole stack with an observation of one slot (``h_slot`` is (m, 6)); False,
+        the filter unchanged, when its result would not be finite."""
         cols = self._cols(slot)
         p_ht = self._covariance[:, cols] @ h_slot.T  # (6K, m)
         s = h_slot @ p_ht[cols] + noise
         # With S = L L' and W = L^-1 H P: the gain is W' L^-1 and P H' S^-1 H P is W' W, which numpy
         # computes as an exactly symmetric product, subtracted in place (the stack is 6K x 6K).
-        chol = np.linalg.cholesky(s)
+        try:
+            chol = np.linalg.cholesky(s)
+        except np.linalg.LinAlgError:  # S not positive definite: NaN in it, or no longer a covariance
+            return False
         w = np.linalg.solve(chol, p_ht.T)  # (m, 6K)
-        self._state = self._state + w.T @ np.linalg.solve(chol, residual)
-        self._covariance -= w.T @ w
+        state = self._state + w.T @ np.linalg.solve(chol, residual)
+        product = w.T @ w
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(product))):
+            return False
+        self._state = state
+        self._covariance -= product
         self._state[THETA::N] = wrap_angle(self._state[THETA::N])
         self._present_cache = None
+        return True
 
 
 def allowed_speed(ekf: DelayedEkf, max_speed: float) -> float:

@@ -5,7 +5,14 @@ cameras (:func:`rig_of`: several ``camera.toml`` files, or the map's camera at `
 its source then gives one frame per camera each moment, and its agent one query of them all.
 
 Time: :func:`run_live` hands each agent seconds since the run's epoch (and tells it the epoch,
-for its log's Unix times), so requests carry capture times on one clock with the odometry.
+for its log's Unix times), so requests carry capture times on one clock with the odometry. An
+event stamped outside a window of this host's clock (:func:`._ranges.stamp_refusal`: a second
+ahead, ten behind) is refused and counted in its source's ``bad_reasons``.
+
+No robot's message may end the loop: all the robots of a process share it. Whatever a source's
+poll, an agent's handling of one event or one robot's control step raises is counted (the
+source's ``bad_reasons``, the agent's ``refused``) and logged with its traceback once per reason,
+and the loop goes on.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from fleet import net
 from fleet.panorama import intrinsics
 
 from ._query import Camera, check_mount_height, load_camera
+from ._ranges import stamp_refusal
 from ._ros2 import namespace_of, restart_at
 from ._sources import Ros2Source, Source, VideoSource, ZenohSource
 
@@ -39,9 +47,10 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
     once a second); at ``control_hz`` each agent's command goes to its source's base, its pose
     to the log and to Zenoh. Where no odometry came for ``odometry_timeout_s`` the loop steps
     the EKF itself (prediction alone: the constant-velocity model between fixes). Events
-    stamped before the run began (queued while it set up) are dropped. When
-    every source has finished, replies still in flight get ``drain_s`` to land. All agent
-    calls happen on this thread.
+    stamped before the run began (queued while it set up) are dropped; those stamped outside
+    the window of this host's clock are refused and counted. A pose hint holds from when it is
+    taken. When every source has finished, replies still in flight get ``drain_s`` to land. All
+    agent calls happen on this thread, each robot's under its own guard (see the module's doc).
     """
     pairs = list(pairs)
     epoch_ns = time.time_ns()
@@ -63,34 +72,23 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
         if ended_at is not None and (t - ended_at > drain_s or not any(a.in_flight for a, _ in pairs)):
             break
         for i, (agent, source) in enumerate(pairs):
-            for event in source.poll():
-                if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo)
-                    agent.camera = event.value
-                    continue
-                at = (event.time_ns - epoch_ns) / 1e9
-                if event.kind == "initial_pose":  # a pose hint (ROS 2 /initialpose) holds from when it came
-                    restart_at(agent, max(at, 0.0), *event.value)
-                elif event.time_ns < epoch_ns:
-                    continue  # queued before the run began (or a clock behind ours): not on the agent's time line
-                elif event.kind == "odom":
-                    agent.on_odometry(at, event.value)
-                    last_odometry[i] = t
-                else:
-                    agent.on_frame(at, event.value)
+            for event in _polled(source):
+                try:
+                    if _deliver(agent, source, event, t, epoch_ns):
+                        last_odometry[i] = t
+                except Exception as error:  # noqa: BLE001 (see the module's doc)
+                    agent.refuse(f"{event.kind} event", error)
         if t >= next_control:
             next_control = max(next_control + control_dt, t)
             now_ns = epoch_ns + int(t * 1e9)
             for i, (agent, source) in enumerate(pairs):
-                if agent.ekf is not None and t - last_odometry[i] > odometry_timeout_s:
-                    agent.predict_to(t)  # fixes alone: the EKF's prediction carries the pose
-                velocity = agent.control(t)  # also applies the replies that came in
-                if source.has_base:
-                    source.command(now_ns, velocity)  # zeros while the robot has no pose
-                if agent.ekf is None:
+                try:
+                    if (pose := _control(agent, source, t, now_ns, odometry_late=t - last_odometry[i] >
+                                         odometry_timeout_s)) is None:
+                        continue
+                except Exception as error:  # noqa: BLE001 (see the module's doc)
+                    agent.refuse("control step", error)
                     continue
-                agent.ekf.name = agent.robot_id
-                pose = agent.ekf.pose
-                source.publish_pose(now_ns, pose, agent.ekf.pose_covariance)
                 tracks[i].append((t, *map(float, pose)))
                 truth = source.truth if abs(now_ns - source.truth_time_ns) < 0.5e9 else None
                 agent.log_pose(t, truth)
@@ -100,6 +98,52 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
     elapsed = (time.time_ns() - epoch_ns) / 1e9
     return [_summary(agent, source, err, np.array(track).reshape(-1, 4), elapsed)
             for (agent, source), err, track in zip(pairs, errors, tracks)]
+
+
+def _polled(source: Source) -> list:
+    """``source.poll()``; nothing (counted) where it raises: a bug, which must not end the other robots."""
+    try:
+        return source.poll()
+    except Exception as error:  # noqa: BLE001
+        source.bad(f"{source.kind} source's poll", error)
+        return []
+
+
+def _deliver(agent, source: Source, event, t: float, epoch_ns: int) -> bool:
+    """Hands one ``event`` of ``source`` to ``agent`` at loop time ``t``; True if it was odometry taken."""
+    if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo)
+        agent.camera = event.value
+        return False
+    if (reason := stamp_refusal(event.kind, event.time_ns, time.time_ns())) is not None:
+        source.bad(reason)
+        return False
+    if event.kind == "initial_pose":  # a pose hint (ROS 2 initialpose) holds from now
+        restart_at(agent, t, *event.value)
+        return False
+    if event.time_ns < epoch_ns:
+        return False  # queued before the run began: not on the agent's time line
+    at = (event.time_ns - epoch_ns) / 1e9
+    if event.kind == "odom":
+        agent.on_odometry(at, event.value)
+        return True
+    agent.on_frame(at, event.value)
+    return False
+
+
+def _control(agent, source: Source, t: float, now_ns: int, *, odometry_late: bool):
+    """One robot's control step at ``t``: the filter predicted where odometry is late, the command to its
+    base, its fused pose published; the (3,) pose, or None without a filter."""
+    if agent.ekf is not None and odometry_late:
+        agent.predict_to(t)  # fixes alone: the EKF's prediction carries the pose
+    velocity = agent.control(t)  # also applies the replies that came in
+    if source.has_base:
+        source.command(now_ns, velocity)  # zeros while the robot has no pose
+    if agent.ekf is None:
+        return None
+    agent.ekf.name = agent.robot_id
+    pose = agent.ekf.pose
+    source.publish_pose(now_ns, pose, agent.ekf.pose_covariance)
+    return pose
 
 
 def _summary(agent, source: Source, errors: list[float], track: np.ndarray, seconds: float) -> dict:

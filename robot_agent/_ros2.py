@@ -7,15 +7,21 @@ the robot's namespace. :class:`Ros2Link` is that node for one robot:
 * in: ``<ns>/odom`` (nav_msgs/Odometry: its twist feeds the EKF at its stamp, its pose is
   ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
   ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
-  and distortion; frames before the first one are dropped and counted) and ``/initialpose``
-  (a pose hint: the filter restarts there, :func:`restart_at`);
+  and distortion; frames before the first one are dropped and counted) and ``<ns>/initialpose``
+  (a pose hint: the filter restarts there, :func:`restart_at`; in the robot's namespace, as a
+  multi-robot Nav2 has it, so that no other robot's or node's hint restarts this one: the global
+  ``/initialpose`` only where ``initial_pose_topic`` says so);
 * out, each time the runner publishes the fused pose (its control rate, 10 Hz):
   ``<ns>/amcl_pose`` (PoseWithCovarianceStamped in ``map``, the EKF's x/y/yaw covariance in
   the 6 x 6) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
   inverse(odom -> base_link)``, with the latest Odometry's pose). Topics and frames are options.
 
 It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
-made gray at the calibration's size there). Stamps are Unix ns, as every source's.
+made gray at the calibration's size there). Stamps are Unix ns, as every source's; a hint stamped
+0 (``ros2 topic pub`` sends it so) is stamped when it came. What no real robot sends is refused
+and counted (:mod:`._ranges`): a CameraInfo that is not a real pinhole camera of a size the agent
+can take (every frame is resized to it), an Odometry whose pose or twist is beyond the wire's
+bounds (``map -> odom`` is composed with its pose).
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from fleet import ros2
 from fleet.panorama import compose_pose, invert_pose
 
 from ._query import Camera
+from ._ranges import camera_refusal, covariance_refusal, pose_refusal, twist_refusal
 
 NODE_NAME = "vgm_localization"
 IMAGE_TOPIC = "camera/image_raw"  # relative: in the robot's namespace
@@ -38,7 +45,10 @@ TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/Ca
              "initial_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # AMCL's name: Nav2 knows it
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
-INITIAL_POSE_TOPIC = "/initialpose"  # global, where RViz's "2D Pose Estimate" publishes it by default
+# Relative: <ns>/initialpose, where a namespaced RViz (nav2_bringup's multi-robot launch) publishes its
+# "2D Pose Estimate". The global /initialpose (a single robot's RViz) only where configured: any node on
+# the domain may publish on it, and it would restart every robot's filter at once.
+INITIAL_POSE_TOPIC = "initialpose"
 KEEP = {"odom": 512, "image": 4, "compressed": 4, "camera_info": 1, "initial_pose": 4}  # kept between two polls
 HINT_STD_MIN = (0.05, 0.05, 0.02)  # m, m, rad: a hint is never taken as exact
 HINT_STD_DEFAULT = (0.5, 0.5, 0.26)  # RViz's 2D Pose Estimate spread, for a hint without a covariance
@@ -71,15 +81,19 @@ def hint_std(covariance) -> tuple[float, float, float]:
     return tuple(float(max(math.sqrt(max(v, 0.0)), low)) for v, low in zip(variances, HINT_STD_MIN))
 
 
-def restart_at(agent, time_s: float, pose, covariance) -> None:
-    """``/initialpose``: the agent's filter starts again at ``pose`` with the hint's spread, as AMCL's
+def restart_at(agent, time_s: float, pose, covariance) -> bool:
+    """``initialpose``: the agent's filter starts again at ``pose`` with the hint's spread, as AMCL's
     does, and a search in progress ends. The fixes that follow confirm it or, if the hint was wrong,
     are refused until the robot is lost and searches globally (its estimate kept as one place).
 
     Through :meth:`RobotAgent.restart_at`, so the log gets a ``/vgm/filter`` start that ``vgm play``
-    replays.
+    replays. False (counted by the agent) for a covariance that is not one (finite, symmetric,
+    positive semi-definite, bounded), a pose beyond the map's coordinates or off its floor.
     """
-    agent.restart_at(time_s, pose, hint_std(covariance))
+    if (reason := covariance_refusal("hint covariance", covariance)) is not None:
+        agent.refuse(reason)
+        return False
+    return agent.restart_at(time_s, pose, hint_std(covariance))
 
 
 # --- the node ------------------------------------------------------------------------------------
@@ -101,8 +115,10 @@ class Ros2Link:
         node_name: this node's name in the graph.
         image_topic: the raw image topic (relative names are in ``namespace``); ``/compressed`` is
             added for the compressed one, ``camera_info`` is its sibling.
-        tf_topic, initial_pose_topic: ``/tf`` and ``/initialpose`` by default; relative (``tf``) in a
-            namespaced Nav2, whose bringup remaps ``/tf`` to ``<ns>/tf``.
+        tf_topic: ``/tf`` by default; relative (``tf``) in a namespaced Nav2, whose bringup remaps
+            ``/tf`` to ``<ns>/tf``.
+        initial_pose_topic: ``initialpose`` (relative: ``<ns>/initialpose``) by default; ``/initialpose``
+            for a robot alone on its domain whose RViz sends hints there.
         map_frame: the fused pose's frame and the transform's parent.
         odom_frame: the transform's child; default each Odometry's ``header.frame_id``.
         transform_tolerance_s: the transform is stamped this far ahead, as AMCL's is, so that tf
@@ -159,7 +175,7 @@ class Ros2Link:
         # Images first, then CameraInfo: one sent just before its image is then always read with it.
         images = [*self._take("image"), *self._take("compressed")]
         for message in self._take("camera_info"):
-            camera = self._read(ros2.camera_of, message, "camera_info")
+            camera = self._read(_checked_camera, message, "camera_info")
             if camera is None:
                 continue
             stamp = ros2.time_ns_of(message.header.stamp)
@@ -168,7 +184,7 @@ class Ros2Link:
                 self.camera = Camera(*camera)
         events = []
         for message in self._take("odom"):
-            odometry = self._read(ros2.odometry_of, message, "odometry")
+            odometry = self._read(_checked_odometry, message, "odometry")
             if odometry is not None:
                 time_ns, pose, twist = odometry
                 self.odom_pose, self.odom_frame_seen = pose, message.header.frame_id or "odom"
@@ -181,8 +197,8 @@ class Ros2Link:
             hint = self._read(ros2.pose_of, message, "initial pose")
             if hint is not None and message.header.frame_id not in (self.map_frame, ""):
                 self.on_bad(f"initial pose in frame {message.header.frame_id!r}, not {self.map_frame!r}")
-            elif hint is not None:
-                events.append(("initial_pose", time.time_ns(), hint[1:]))
+            elif hint is not None:  # a stamp of 0 is "now" in ROS 2 (ros2 topic pub sends it)
+                events.append(("initial_pose", hint[0] or time.time_ns(), hint[1:]))
         for _ in range(self.node.bad_samples - self._bad_seen):  # samples that were not their topic's message
             self.on_bad(f"malformed ros2 sample: {self.node.last_bad_reason}")
         self._bad_seen = self.node.bad_samples
@@ -195,7 +211,9 @@ class Ros2Link:
             return reader(message)
         except ValueError as error:
             self.on_bad(f"bad {what}: {error}")
-            return None
+        except Exception as error:  # noqa: BLE001 (a bug on one message must not end every robot's loop)
+            self.on_bad(what, error)
+        return None
 
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         """The fused ``map -> base_link`` at ``time_ns``: ``amcl_pose``, and ``map -> odom`` on ``/tf`` once an
@@ -213,3 +231,21 @@ class Ros2Link:
 
     def close(self) -> None:
         self.node.close()
+
+
+def _checked_camera(message) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """:func:`fleet.ros2.camera_of`, refused (ValueError) unless a real pinhole camera of a size the agent
+    can take (:func:`._ranges.camera_refusal`): every frame is resized to it before anything else."""
+    camera = ros2.camera_of(message)
+    if (reason := camera_refusal(*camera)) is not None:
+        raise ValueError(reason)
+    return camera
+
+
+def _checked_odometry(message):
+    """:func:`fleet.ros2.odometry_of`, refused (ValueError) where its pose or twist is beyond the wire's
+    bounds: its pose is ``odom -> base_link`` of the ``map -> odom`` transform (1e308 made it inf)."""
+    time_ns, pose, twist = ros2.odometry_of(message)
+    if (reason := pose_refusal("odometry pose", pose) or twist_refusal(twist)) is not None:
+        raise ValueError(reason)
+    return time_ns, pose, twist

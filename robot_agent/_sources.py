@@ -15,13 +15,18 @@ Sources (each one robot's; several run in one process, one thread: :func:`._live
   the 95 % ellipse passes 2 m between 1 Hz fixes, so the gate lets a look-alike view in
   (``tests/test_sources.py`` measures it); give the odometry of a base where there is one.
   Several cameras on one robot (a rig) are one :class:`._rig.RigSource` over one reader each.
-* :class:`Ros2Source`: a ROS 2 robot over rmw_zenoh (:mod:`._ros2`): Odometry, Image and
-  CameraInfo in its namespace, ``/initialpose``; the fused pose out as ``amcl_pose`` and ``/tf``.
+* :class:`Ros2Source`: a ROS 2 robot over rmw_zenoh (:mod:`._ros2`): Odometry, Image,
+  CameraInfo and ``initialpose`` in its namespace; the fused pose out as ``amcl_pose`` and ``/tf``.
 * ``vgm agent --source sim`` (everything in one process) stays in :mod:`sim_fleet._drive`.
 
 Time: every source stamps in Unix ns (a file's frames: the run's start plus the frame's
-position in the file, paced in real time). Bad
-messages and unreadable frames are logged (the first few, then every 100th) and dropped.
+position in the file, paced in real time); the agent's loop refuses events stamped outside a
+window of this host's clock (:func:`._ranges.stamp_refusal`). Bad messages and unreadable frames
+are dropped and counted by reason (``SourceStats.reasons``), logged (the first few, then every
+100th). No message may raise out of a source: each is decoded under its decoder's own error type,
+and anything else it raises (a bug) is counted as ``internal error (<type>)``, its traceback logged
+the first time (:func:`._ranges.count_refusal`). Compressed frames are decoded only once their
+header says the size their message says (:func:`fleet.images.decode_gray`).
 """
 
 from __future__ import annotations
@@ -37,14 +42,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fleet import net, wire
+from fleet import images, net, wire
 
 from ._query import Camera, load_camera
+from ._ranges import LOG_FIRST, STAMP_AHEAD_S, count_refusal
 from ._ros2 import Ros2Link
 
 log = logging.getLogger(__name__)
 
-LOG_FIRST_BAD = 5  # bad messages logged one by one; after that every 100th
 RING = {"camera": 4, "odom": 512, "truth": 16}  # samples kept per subscriber between two polls
 RIG_PENDING = 8  # a rig's moments waiting for their last cameras
 
@@ -62,9 +67,9 @@ class SourceStats:
     frames: int = 0
     odometry: int = 0
     commands: int = 0
-    bad_messages: int = 0
+    bad_messages: int = 0  # messages refused, of every reason
     dropped_frames: int = 0
-    reasons: collections.Counter = field(default_factory=collections.Counter)
+    reasons: collections.Counter = field(default_factory=collections.Counter)  # refused messages by reason
 
 
 class Source:
@@ -102,13 +107,11 @@ class Source:
     def close(self) -> None:
         pass
 
-    def bad(self, reason: str) -> None:
-        """Counts and logs (the first few, then every 100th) a message or frame that was dropped."""
-        s = self.stats
-        s.bad_messages += 1
-        s.reasons[reason.split(":")[0]] += 1
-        if s.bad_messages <= LOG_FIRST_BAD or s.bad_messages % 100 == 0:
-            log.warning("%s: dropped (%d so far): %s", self.robot_id, s.bad_messages, reason)
+    def bad(self, reason: str, error: BaseException | None = None) -> None:
+        """Counts under its reason and logs (the first few, then every 100th; an unexpected ``error``
+        once per reason, with its traceback) a message or frame that was dropped."""
+        self.stats.bad_messages = count_refusal(self.stats.reasons, reason, who=self.robot_id, error=error,
+                                                logger=log)
 
 
 class _RobotStreams:
@@ -143,11 +146,17 @@ class _RobotStreams:
 
 
 def _decode(source: Source, decode, payload: bytes):
-    """``decode(payload)`` for ``source``'s robot, or None (counted and logged) when it is bad."""
+    """``decode(payload)`` for ``source``'s robot, or None (counted and logged) when it is bad: the
+    decoder's :class:`~fleet.wire.WireError`, or whatever else it raises (a bug: one message must not
+    end every robot's loop)."""
+    what = decode.__name__.removeprefix("decode_")
     try:
         message = decode(payload)
     except wire.WireError as error:
-        source.bad(f"malformed {decode.__name__.removeprefix('decode_')}: {error}")
+        source.bad(f"malformed {what}: {error}")
+        return None
+    except Exception as error:  # noqa: BLE001 (see the docstring)
+        source.bad(f"decoding a {what}", error)
         return None
     if message.robot_id != source.robot_id:
         source.bad(f"robot mismatch: a message of {message.robot_id!r} on {source.robot_id!r}'s key")
@@ -193,11 +202,12 @@ def check_frame_size(width: int, height: int, camera: Camera, where: str) -> boo
 
 
 def to_gray(image: np.ndarray, camera: Camera, where: str) -> np.ndarray:
-    """A BGR or gray uint8 frame -> gray at the calibration size; ValueError on a size that does not fit."""
+    """A BGR(A) or gray uint8 frame -> gray at the calibration size; ValueError on a size that does not
+    fit, or another kind of image."""
+    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
+        raise ValueError(f"{where}: frames must be 8-bit gray, BGR or BGRA, got {image.dtype} {image.shape}")
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    if image.dtype != np.uint8 or image.ndim != 2:
-        raise ValueError(f"{where}: frames must be 8-bit gray or BGR, got {image.dtype} {image.shape}")
     if check_frame_size(image.shape[1], image.shape[0], camera, where):
         image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
     return image
@@ -250,7 +260,10 @@ class ZenohSource(_ZenohOdometry, Source):
         events += self._rig_events()
         for payload in self.streams.drain("truth"):
             truth = _decode(self, wire.decode_pose, payload)
-            if truth is not None and truth.time_ns >= self.truth_time_ns:
+            if truth is not None and (ahead_s := (truth.time_ns - time.time_ns()) / 1e9) > STAMP_AHEAD_S:
+                self.bad(f"truth ahead: a truth stamped {ahead_s:.3g} s ahead of this host's clock would hide "
+                         f"every later one (at most {STAMP_AHEAD_S:g} s)")
+            elif truth is not None and truth.time_ns >= self.truth_time_ns:
                 self.truth, self.truth_time_ns = np.array(truth.pose), truth.time_ns
         events.sort(key=lambda e: e.time_ns)
         return events
@@ -266,7 +279,7 @@ class ZenohSource(_ZenohOdometry, Source):
             got = self.moments.pop(t)
             if len(got) < len(self.cameras):
                 self.stats.dropped_frames += 1
-                if self.stats.dropped_frames <= LOG_FIRST_BAD or self.stats.dropped_frames % 100 == 0:
+                if self.stats.dropped_frames <= LOG_FIRST or self.stats.dropped_frames % 100 == 0:
                     log.warning("%s: a rig moment without all its %d cameras (got %s): dropped", self.robot_id,
                                 len(self.cameras), sorted(got))
                 continue
@@ -276,10 +289,11 @@ class ZenohSource(_ZenohOdometry, Source):
 
     def _image(self, frame: wire.CameraFrame) -> np.ndarray | None:
         image = frame.data
-        if frame.encoding == "jpeg":
-            image = cv2.imdecode(frame.data, cv2.IMREAD_GRAYSCALE)
-            if image is None or image.shape != (frame.height, frame.width):
-                self.bad(f"bad jpeg: does not decode to {frame.width} x {frame.height}")
+        if frame.encoding == "jpeg":  # decoded only once its header says the frame's size (a bomb's does not)
+            try:
+                image = images.decode_gray(frame.data, width=frame.width, height=frame.height)
+            except images.ImageError as error:
+                self.bad(f"bad jpeg: {error}")
                 return None
         try:
             return to_gray(image, self.cameras[frame.camera], f"{self.robot_id} camera topic")
@@ -397,6 +411,12 @@ class VideoSource(_ZenohOdometry, Source):
                 except ValueError as error:  # a stream that changed its size on the way
                     self.bad(f"frame size: {error}")
                     continue
+                except cv2.error as error:
+                    self.bad(f"unreadable frame: {self.name} frame {index}: {str(error).strip()[:200]}")
+                    continue
+                except Exception as error:  # noqa: BLE001 (one frame must not end the camera: counted)
+                    self.bad(f"{self.name} frame {index}", error)
+                    continue
                 if self.is_file:  # real time: wait until the frame's moment has come
                     while not self._stop.is_set() and time.time_ns() < stamp:
                         time.sleep(min(0.05, (stamp - time.time_ns()) / 1e9))
@@ -452,7 +472,12 @@ class Ros2Source(Source):
 
     def poll(self) -> list[Event]:
         events, now = [], time.monotonic()
-        for kind, time_ns, value in self.link.drain():
+        try:
+            drained = self.link.drain()
+        except Exception as error:  # noqa: BLE001 (the link reads each message under its own guard; a bug)
+            self.bad(f"{self.link.namespace} topics", error)
+            drained = []
+        for kind, time_ns, value in drained:
             if kind == "frame":
                 self.held.append((time_ns, value, now))
             else:
@@ -471,6 +496,9 @@ class Ros2Source(Source):
                 events.append(Event("frame", time_ns, to_gray(frame, self.camera, f"{self.link.namespace} image")))
             except ValueError as error:
                 self.bad(f"frame size: {error}")
+                continue
+            except cv2.error as error:  # the camera's size is bounded (._ranges.camera_refusal): a bug
+                self.bad(f"{self.link.namespace} image", error)
                 continue
             self.stats.frames += 1
         events.sort(key=lambda event: event.time_ns)  # held frames before newer odometry

@@ -8,7 +8,11 @@ noisy odometry at ``ekf.odometry_hz`` (50 Hz), a frame rendered at its true pose
 10 Hz, and takes the velocity commands its agent publishes (``vgm agent --source zenoh``,
 :class:`robot_agent._sources.ZenohSource`). Keys: :func:`fleet.net.robot_key`; messages:
 wire kinds 3-6. A robot whose commands stop for ``command_timeout_s`` stops; a command over
-the base's limits is clipped; a bad command is logged and dropped. The odometry is the
+the base's limits is clipped; a bad command (malformed, misaddressed, stamped outside a window
+of this host's clock: :func:`robot_agent.stamp_refusal`) is dropped and counted by reason
+(``refused_commands``). Any robot's own ``cmd_vel`` feeds the world, so nothing one command holds
+may end it: whatever else decoding or taking a command raises (a bug) is counted too, its
+traceback logged once (:func:`robot_agent.count_refusal`). The odometry is the
 command plus Gaussian noise, as in ``--source sim``. With a rig (``vgm sim --cameras``) each
 robot's frame moment is one message per camera, its ``camera`` index set, all of one stamp
 (:class:`robot_agent._sources.ZenohSource` joins them again).
@@ -21,6 +25,7 @@ without sleeping and reports the worst lag.
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -128,6 +133,7 @@ class World:
         self.session = session
         self.counters = {robot_id: RobotCounters() for robot_id in self.robot_ids}
         self.bad_commands = 0
+        self.refused = collections.Counter()  # bad commands by reason
         self.publishers = {(r, what): session.declare_publisher(net.robot_key(fleet, r, what))
                            for r in self.robot_ids for what in ("camera", "odom", "truth")}
         self.commands_in = session.declare_subscriber(net.robot_key(fleet, "*", "cmd_vel"),
@@ -136,30 +142,41 @@ class World:
 
     # --- commands in -----------------------------------------------------------------------------
 
-    def _bad(self, reason: str) -> None:
-        self.bad_commands += 1
-        if self.bad_commands <= 5 or self.bad_commands % 100 == 0:
-            log.warning("dropped a command (%d so far): %s", self.bad_commands, reason)
+    def _bad(self, reason: str, error: BaseException | None = None) -> None:
+        from robot_agent import count_refusal
+
+        self.bad_commands = count_refusal(self.refused, reason, who="world", error=error, logger=log)
 
     def _take_commands(self, now_s: float) -> None:
         while (sample := self.commands_in.try_recv()) is not None:
-            robot_id = net.robot_of(sample.key_expr)
             try:
-                command = wire.decode_velocity_command(sample.payload.to_bytes())
-            except wire.WireError as error:
-                self._bad(f"malformed command on {sample.key_expr}: {error}")
-                continue
-            counters = self.counters.get(robot_id)
-            if counters is None or command.robot_id != robot_id:
-                self._bad(f"a command of {command.robot_id!r} on {sample.key_expr}: no such robot here")
-                continue
-            twist = np.array(command.twist)
-            speed = math.hypot(twist[0], twist[1])
-            if speed > self.max_speed:
-                twist[:2] *= self.max_speed / speed
-            twist[2] = np.clip(twist[2], -self.max_yaw_rate, self.max_yaw_rate)
-            counters.command, counters.last_command_s = twist, now_s
-            counters.commands += 1
+                self._take_command(sample, now_s)
+            except Exception as error:  # noqa: BLE001 (see the module's doc)
+                self._bad(f"a command on {sample.key_expr}", error)
+
+    def _take_command(self, sample, now_s: float) -> None:
+        from robot_agent import stamp_refusal
+
+        robot_id = net.robot_of(sample.key_expr)
+        try:
+            command = wire.decode_velocity_command(sample.payload.to_bytes())
+        except wire.WireError as error:
+            self._bad(f"malformed command on {sample.key_expr}: {error}")
+            return
+        counters = self.counters.get(robot_id)
+        if counters is None or command.robot_id != robot_id:
+            self._bad(f"a command of {command.robot_id!r} on {sample.key_expr}: no such robot here")
+            return
+        if (reason := stamp_refusal("command", command.time_ns, time.time_ns())) is not None:
+            self._bad(reason)
+            return
+        twist = np.array(command.twist)
+        speed = math.hypot(twist[0], twist[1])
+        if speed > self.max_speed:
+            twist[:2] *= self.max_speed / speed
+        twist[2] = np.clip(twist[2], -self.max_yaw_rate, self.max_yaw_rate)
+        counters.command, counters.last_command_s = twist, now_s
+        counters.commands += 1
 
     def commands(self, now_s: float) -> np.ndarray:
         """(N, 3) the latest command of each robot, zeros where none came for ``command_timeout_s``."""
@@ -221,7 +238,8 @@ class World:
                    "collisions": int(k), "final_truth": [round(float(v), 4) for v in pose]}
                   for (r, c), d, k, pose in zip(self.counters.items(), b.distance, b.collisions, b.poses)]
         return {"seconds": round(seconds, 3), "robots": robots, "published": dict(self.published),
-                "bad_commands": self.bad_commands, "worst_lag_ms": round(worst_lag_s * 1e3, 1)}
+                "bad_commands": self.bad_commands, "refused_commands": dict(self.refused),
+                "worst_lag_ms": round(worst_lag_s * 1e3, 1)}
 
     def close(self) -> None:
         for publisher in self.publishers.values():

@@ -375,7 +375,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                       help="raw image topic, relative to the namespace (default camera/image_raw; also /compressed, "
                            "and camera_info beside it)")
     ros2.add_argument("--tf-topic", default="/tf", help="map -> odom goes here (default /tf; tf in a namespaced Nav2)")
-    ros2.add_argument("--initialpose-topic", default="/initialpose", help="pose hints (default /initialpose)")
+    ros2.add_argument("--initialpose-topic", default="initialpose",
+                      help="pose hints (default initialpose: the robot's own, <ns>/initialpose; /initialpose, "
+                           "which any node may publish on, only for a robot alone on its domain)")
     ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")
     ros2.add_argument("--odom-frame", default=None, help="the tf's child (default: the Odometry's frame_id)")
     agent.add_argument("--goal", type=cli.point, action="append", default=None, metavar="X,Y",

@@ -67,7 +67,7 @@ class Robot:
     TYPES = {"odom": "nav_msgs/msg/Odometry", "camera/image_raw": "sensor_msgs/msg/Image",
              "camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
              "camera/camera_info": "sensor_msgs/msg/CameraInfo",
-             "/initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+             "initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped"}  # the robot's own: <ns>/initialpose
 
     def __init__(self, session):
         self.publishers = {topic: session.declare_publisher(ros2.topic_key(ros2.qualify(NAMESPACE, topic), type_name,
@@ -127,15 +127,16 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
             ("MS", f"{NAMESPACE}/camera/image_raw", "sensor_msgs/msg/Image"),
             ("MS", f"{NAMESPACE}/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
             ("MS", f"{NAMESPACE}/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
-            ("MS", "/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+            ("MS", f"{NAMESPACE}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", "/tf", "tf2_msgs/msg/TFMessage")}, endpoints
 
-        # A rough /initialpose (as RViz sends it, again until the agent answers: discovery takes a moment).
+        # A rough initialpose (as a namespaced RViz sends it, again until the agent answers: discovery takes
+        # a moment).
         hint = START + HINT_OFFSET
         deadline = time.monotonic() + 20
         while not poses and time.monotonic() < deadline:
-            robot.put("/initialpose", ros2.pose_with_covariance(time.time_ns(), x=hint[0], y=hint[1], yaw=hint[2],
+            robot.put("initialpose", ros2.pose_with_covariance(time.time_ns(), x=hint[0], y=hint[1], yaw=hint[2],
                                                                 covariance_xy_yaw=np.diag([0.25, 0.25, 0.07])))
             time.sleep(0.5)
         assert poses, "no amcl_pose after the initial pose"
@@ -256,11 +257,11 @@ def test_bad_ros2_inputs_are_dropped_and_counted(small_floor):
         put("camera/camera_info", info)
         put("camera/camera_info", ros2.camera_info(3, "camera", 64, 48, matrix, np.zeros(5)))
         put("camera/image_raw", ros2.image_mono8(4, "camera", np.zeros((48, 50), np.uint8)))  # 25:24, not 4:3
-        put("/initialpose", ros2.pose_with_covariance(5, frame_id="odom", x=1.0, y=2.0, yaw=0.0,
-                                                      covariance_xy_yaw=np.eye(3)))
+        put("initialpose", ros2.pose_with_covariance(5, frame_id="odom", x=1.0, y=2.0, yaw=0.0,
+                                                     covariance_xy_yaw=np.eye(3)))
         put("camera/image_raw", ros2.image_mono8(6, "camera", image))
         put("odom", ros2.odometry(7, x=1.0, y=0.0, yaw=0.0, vx=0.1, vy=0.0, omega=0.0))
-        put("/initialpose", ros2.pose_with_covariance(8, x=1.0, y=2.0, yaw=0.5, covariance_xy_yaw=np.eye(3)))
+        put("initialpose", ros2.pose_with_covariance(8, x=1.0, y=2.0, yaw=0.5, covariance_xy_yaw=np.eye(3)))
         deadline = time.monotonic() + 5
         while len(events) < 4 and time.monotonic() < deadline:
             events += source.poll()

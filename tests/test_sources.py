@@ -286,7 +286,8 @@ def test_bad_stream_messages_are_dropped_and_counted(small_floor):
         time.sleep(0.3)
         commands.put(b"VGMW")
         stranger.put(wire.encode_velocity_command(wire.VelocityCommand("ghost", 1, (0.5, 0, 0))))
-        commands.put(wire.encode_velocity_command(wire.VelocityCommand("robot-0", 1, (5.0, 0, 0))))
+        # Stamped now: the world refuses a command stamped outside a window of its clock.
+        commands.put(wire.encode_velocity_command(wire.VelocityCommand("robot-0", time.time_ns(), (5.0, 0, 0))))
         time.sleep(0.2)
         summary = world.run(0.4)
         world.close()
