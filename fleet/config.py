@@ -189,7 +189,8 @@ class EkfConfig(_Section):
     # Past states kept for late fixes (Autoware's extend_state_step). Their joint covariance is
     # (6 x slots)² doubles per robot, updated at every step: 200 slots is 11.5 MB, 20 s at 10 Hz.
     delay_slots: int = _key(1, 200)
-    pose_smoothing_steps: int = _key(1, 100)  # a fix is applied over this many steps, each with its noise times the steps
+    # A fix is applied over this many steps, each with its noise times the steps
+    pose_smoothing_steps: int = _key(1, 100)
     gate_probability: float = _key(0.5, 1.0, "()")  # chi-square gate: fixes outside this probability mass are rejected
     use_reply_covariance: bool  # R widens to the reply's covariance where it exceeds the fixed VGM noise
     window_base_m: float = _key(0.0, 100.0)  # m_bd of Eq. 20
@@ -197,7 +198,8 @@ class EkfConfig(_Section):
     lost_xy_std_m: float = _key(0.0, 1000.0, "(]")  # beyond this position std the robot is lost: stop, search globally
     lost_after_rejects: int = _key(1, 1000)  # this many rejected fixes in a row also mean lost
     lost_after_refused: int = _key(1, 1000)  # ... and this many fixes in a row refused for their p_right or by the gate
-    min_p_right: float = _key(0.0, 1.0, "[)")  # a fix whose p_right (the matcher's calibrated confidence) is below this is refused
+    # A fix whose p_right (the matcher's calibrated confidence) is below this is refused
+    min_p_right: float = _key(0.0, 1.0, "[)")
     # A lost robot's global searches that fail back off from 1 / request_hz up to this
     lost_retry_max_s: float = _key(0.0, 3600.0, "(]")
 
@@ -214,19 +216,24 @@ class RelocalizeConfig(_Section):
 
     section = "relocalize"
     top_k: int = _key(1, MAX_TOP_K)  # places asked of a global search, and kept at most (the wire's limit)
-    null_weight: float = _key(0.0, 1.0, "()")  # share of belief that the truth is none of the places, at each (re)seeding
-    prior_right: float = _key(0.0, 1.0, "()")  # the share of right fixes p_right was calibrated on: its odds are the neutral evidence
+    # Share of belief that the truth is none of the places, at each (re)seeding
+    null_weight: float = _key(0.0, 1.0, "()")
+    # The share of right fixes p_right was calibrated on: its odds are the neutral evidence
+    prior_right: float = _key(0.0, 1.0, "()")
     commit_share: float = _key(0.5, 1.0, "()")  # a place's share of the weight that commits to it ...
     commit_frames: int = _key(1, 1000)  # ... held over this many frames in a row
-    same_place_m: float = _key(0.0, 100.0, "(]")  # places this near the leader count toward its share (neighbouring templates)
+    # Places this near the leader count toward its share (neighbouring templates)
+    same_place_m: float = _key(0.0, 100.0, "(]")
     reseed_s: float = _key(0.0, 3600.0, "(]")  # without a commit this long, a new global search adds places
     place_xy_std_m: float = _key(0.0, 100.0, "(]")  # a new place's position uncertainty
     place_yaw_std_rad: float = _key(0.0, 10.0, "(]")
     turn_rad_s: float = _key(0.0, 10.0, "(]")  # the exploratory motion: a full turn in place at this rate ...
     explore_m: float = _key(0.0, 100.0)  # ... then this far straight along the freest direction under every live place
     explore_speed: float = _key(0.0, 5.0, "(]")  # m/s
-    turn_deg: float = _key(0.0, 720.0)  # a robot without a pose first turns in place until its frames cover this much of the view ...
-    stitch_search_deg: float = _key(0.0, 45.0)  # ... and stitches them, each frame's odometry yaw refined by up to this much
+    # A robot without a pose first turns in place until its frames cover this much of the view ...
+    turn_deg: float = _key(0.0, 720.0)
+    # ... and stitches them, each frame's odometry yaw refined by up to this much
+    stitch_search_deg: float = _key(0.0, 45.0)
     ask_at_once: bool  # its first frame asks a global search already, while the turn goes on
 
 
@@ -235,11 +242,14 @@ class SimConfig(_Section):
     """The simulated robot's wheel odometry and the accelerated clock's reply delays (not in the paper)."""
 
     section = "sim"
-    odometry_speed_noise: float = _key(0.0, 1.0)  # white noise on each 50 Hz sample: this fraction of |v| on vx, vy, of |omega| on omega
+    # White noise on each 50 Hz sample: this fraction of |v| on vx, vy, of |omega| on omega
+    odometry_speed_noise: float = _key(0.0, 1.0)
     odometry_scale_std: float = _key(0.0, 0.5, "[)")  # scale error of vx, vy and omega (each its own), a fraction
     odometry_yaw_bias_std: float = _key(0.0, 1.0)  # rad/s: yaw-rate bias while the wheels turn
-    odometry_bias_time_s: float = _key(0.0, 1e6, "(]")  # the biases wander (Ornstein-Uhlenbeck) with this correlation time
-    reply_latency_s: float = _key(0.0, 60.0)  # accelerated time: a narrowed request's reply arrives this long after capture
+    # The biases wander (Ornstein-Uhlenbeck) with this correlation time
+    odometry_bias_time_s: float = _key(0.0, 1e6, "(]")
+    # Accelerated time: a narrowed request's reply arrives this long after capture
+    reply_latency_s: float = _key(0.0, 60.0)
     global_reply_latency_s: float = _key(0.0, 60.0)  # ... and a global one's
 
     def __post_init__(self) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import time
@@ -33,7 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from fleet._checked import WireError, json_list, json_object, parse_header, string
+from fleet.config import MAX_TEMPLATE_BYTES, RANGES, Range
 from fleet.panorama import Cylinder
+from fleet.wire import MAX_COORDINATE_M, is_valid_name
 
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
@@ -41,6 +45,14 @@ TEMPLATES_FILE = "templates.npy"
 POSITIONS_FILE = "positions.npy"
 OCCUPANCY_FILE = "occupancy.npy"
 MODEL_FILE = "model.glb"
+
+# What open_map accepts of a meta.json. The largest real one is 9 KB (the duplex's storey and its
+# IfcSpace outlines); a storey of 10,000 spaces would be about 10 MB.
+MAX_META_BYTES = 16 << 20
+MAX_META_DEPTH = 16  # the deepest field nests 7: floor_plan, its spaces, one, its outline, a ring, a point
+MAX_TEMPLATES = 1 << 24  # a 0.1 m grid over 160,000 m² of floor
+MAX_GRID_SIDE = 1 << 16  # occupancy cells along a side: 3.3 km at 5 cm
+MAX_FILES = 64  # files a map lists (it writes five)
 
 
 class MapFormatError(ValueError):
@@ -239,9 +251,115 @@ def _check_array(path: Path, expected_shape: tuple[int, ...], dtype: np.dtype, m
             f"{path}: holds {found_dtype}{list(shape)}, meta.json says {np.dtype(dtype)}{list(expected_shape)}"
         )
     size = path.stat().st_size
-    expected = header + int(np.prod(expected_shape)) * np.dtype(dtype).itemsize
+    expected = header + math.prod(expected_shape) * np.dtype(dtype).itemsize
     if size != expected or size != meta_bytes:
         raise MapFormatError(f"{path}: {size} bytes, expected {expected} (truncated or overwritten?)")
+
+
+def _read_meta(meta_path: Path) -> dict[str, Any]:
+    """``meta.json``, every field :func:`open_map` and the map's users read checked for type and range.
+
+    Raises:
+        MapFormatError: the file is over :data:`MAX_META_BYTES`, not JSON (or nested deeper than
+            :data:`MAX_META_DEPTH`, or holding NaN), of another format version, or a field is
+            missing or outside its range; the message names the field.
+    """
+    try:
+        with open(meta_path, "rb") as stream:
+            text = stream.read(MAX_META_BYTES + 1)
+    except OSError as error:
+        raise MapFormatError(f"{meta_path}: unreadable ({error})") from None
+    if len(text) > MAX_META_BYTES:
+        raise MapFormatError(f"{meta_path}: over {MAX_META_BYTES} bytes, no map's meta.json")
+    try:
+        meta = parse_header(text, max_depth=MAX_META_DEPTH)
+    except WireError as error:
+        raise MapFormatError(f"{meta_path}: unreadable ({str(error).replace('header', 'meta.json')})") from None
+    found = meta.get("format_version")
+    if isinstance(found, bool) or found != FORMAT_VERSION:
+        raise MapFormatError(f"{meta_path.parent}: map format version {found!r}, this software reads {FORMAT_VERSION}")
+    try:
+        _check_meta(meta)
+    except WireError as error:
+        raise MapFormatError(f"{meta_path}: {error}") from None
+    return meta
+
+
+def _check_meta(meta: dict[str, Any]) -> None:
+    """Raises WireError (the field named, dotted) for the first field of ``meta`` out of its type or range."""
+    map_id = string(meta, "map_id", max_chars=64)
+    if not _plain_name(map_id):
+        raise WireError(f"field 'map_id' must be 1-64 of A-Z a-z 0-9 _ . - and not dots alone, got {map_id!r}")
+    _ranged(meta, "grid_m", RANGES["map.grid_m"])
+    _ranged(json_object(meta, "counts"), "templates", Range(1, MAX_TEMPLATES), where="counts", whole=True)
+    camera = json_object(meta, "camera")
+    for name in ("width", "height", "hfov_deg", "mount_height_m"):
+        _ranged(camera, name, RANGES[f"camera.{name}"], where="camera", whole=name in ("width", "height"))
+    cylinder = json_object(meta, "cylinder")
+    for name in ("width", "height"):
+        _ranged(cylinder, name, Range(1, MAX_TEMPLATE_BYTES), where="cylinder", whole=True)
+    for name in ("reference_radius", "radius"):
+        _ranged(cylinder, name, Range(0.0, MAX_TEMPLATE_BYTES, "(]"), where="cylinder")
+    if cylinder["width"] * cylinder["height"] > MAX_TEMPLATE_BYTES:
+        raise WireError(f"field 'cylinder' makes templates of {cylinder['width']} x {cylinder['height']} bytes, "
+                        f"over {MAX_TEMPLATE_BYTES}")
+    expected = Cylinder.from_camera(camera["width"], camera["height"], math.radians(camera["hfov_deg"]))
+    if Cylinder(**{k: cylinder[k] for k in ("reference_radius", "width", "radius", "height")}) != expected:
+        raise WireError(f"field 'cylinder' {cylinder} is not the camera's (Eqs. 4, 12, 13: {expected})")
+    occupancy = json_object(meta, "occupancy")
+    shape = json_list(occupancy, "shape", max_items=2)
+    if len(shape) != 2:
+        raise WireError(f"field 'occupancy.shape' must be [rows, cols], got {shape}")
+    for index in range(2):
+        _ranged(shape, index, Range(1, MAX_GRID_SIDE), where="occupancy.shape", whole=True)
+    _coordinates(occupancy, "origin_xy", where="occupancy")
+    _ranged(occupancy, "resolution_m", RANGES["occupancy.resolution_m"], where="occupancy")
+    _ranged(json_object(meta, "model"), "floor_z_m", Range(-MAX_COORDINATE_M, MAX_COORDINATE_M), where="model")
+    if meta.get("robot") is not None:
+        for name in ("radius_m", "height_m"):
+            _ranged(json_object(meta, "robot"), name, RANGES[f"robot.{name}"], where="robot")
+    if meta.get("start_xy") is not None:
+        _coordinates(meta, "start_xy")
+    for name in ("build", "render", "floor_plan"):
+        json_object(meta, name, required=name == "build")
+    files = json_object(meta, "files")
+    if len(files) > MAX_FILES or not {TEMPLATES_FILE, POSITIONS_FILE, OCCUPANCY_FILE} <= set(files):
+        raise WireError(f"field 'files' must list {TEMPLATES_FILE}, {POSITIONS_FILE} and {OCCUPANCY_FILE} "
+                        f"(at most {MAX_FILES} files), got {sorted(files)[:8]}")
+    for name, entry in files.items():
+        if not _plain_name(name):  # a file of the folder: no path may lead out of it
+            raise WireError(f"field 'files' names {name[:80]!r}, not a file name inside the map's folder")
+        _ranged(json_object(files, name), "bytes", Range(0, 1 << 50), where=f"files.{name}", whole=True)
+        digest = string(entry, "sha256", max_chars=64)
+        if len(digest) != 64 or digest.strip("0123456789abcdef"):
+            raise WireError(f"field 'files.{name}.sha256' must be 64 hex digits, got {digest[:70]!r}")
+
+
+def _plain_name(text: str) -> bool:
+    """A map id or a file name: :func:`fleet.wire.is_valid_name`, and not ``.`` or ``..``."""
+    return is_valid_name(text) and bool(text.strip("."))
+
+
+def _ranged(obj, key, bounds: Range, *, where: str = "", whole: bool = False) -> None:
+    """``obj[key]`` (a dict's field or a list's item) is a number (an integer if ``whole``) in ``bounds``."""
+    label = f"{where}.{key}" if where else str(key)
+    value = obj[key] if isinstance(obj, list) else obj.get(key)
+    if value is None:
+        raise WireError(f"field {label!r} is missing")
+    if isinstance(value, bool) or not isinstance(value, int if whole else (int, float)):
+        raise WireError(f"field {label!r} must be {'an integer' if whole else 'a number'}, got {str(value)[:40]}")
+    if value not in bounds:
+        raise WireError(f"field {label!r} must be in {bounds}, got {value!r}")
+
+
+def _coordinates(obj: dict, key: str, *, where: str = "") -> None:
+    """``obj[key]`` is ``[x, y]``, each within the wire's coordinates."""
+    label = f"{where}.{key}" if where else key
+    values = obj.get(key)
+    if not isinstance(values, list) or len(values) != 2:
+        raise WireError(f"field {label!r} must be [x, y], got {str(values)[:60]}")
+    for index in range(2):
+        _ranged(values, index, Range(-MAX_COORDINATE_M, MAX_COORDINATE_M), where=label)
 
 
 def open_map(path: str | os.PathLike, *, mmap: bool = True, verify: bool = False) -> MapDatabase:
@@ -253,8 +371,11 @@ def open_map(path: str | os.PathLike, *, mmap: bool = True, verify: bool = False
         verify: also check the templates' SHA-256 (reads every byte).
 
     Raises:
-        MapFormatError: missing files, another format version, shapes or sizes
-            that disagree with ``meta.json``, a failed checksum.
+        MapFormatError: missing files, another format version, a field of ``meta.json`` missing
+            or outside its range (:func:`_read_meta`: ``map_id`` a valid name, ``grid_m`` and the
+            occupancy's resolution in the configuration's ranges, the cylinder the camera's, every
+            listed file a name inside the folder), shapes or sizes that disagree with
+            ``meta.json``, a failed checksum.
     """
     root = Path(path)
     meta_path = root / META_FILE
@@ -262,28 +383,16 @@ def open_map(path: str | os.PathLike, *, mmap: bool = True, verify: bool = False
         raise MapFormatError(f"no map at {root}: not a folder")
     if not meta_path.is_file():
         raise MapFormatError(f"no map at {root}: {META_FILE} is missing (an interrupted build?)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise MapFormatError(f"{meta_path}: unreadable ({error})") from None
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        found = meta.get("format_version") if isinstance(meta, dict) else None
-        raise MapFormatError(f"{root}: map format version {found!r}, this software reads {FORMAT_VERSION}")
-    try:
-        count = int(meta["counts"]["templates"])
-        cylinder = Cylinder(**meta["cylinder"])
-        occ_meta = meta["occupancy"]
-        occ_shape = tuple(occ_meta["shape"])
-        files = meta["files"]
-        checks = [
-            (TEMPLATES_FILE, (count, cylinder.height, cylinder.width), np.dtype(np.uint8)),
-            (POSITIONS_FILE, (count, 2), np.dtype("<f8")),
-            (OCCUPANCY_FILE, occ_shape, np.dtype(np.uint8)),
-        ]
-        for name, shape, dtype in checks:
-            _check_array(root / name, shape, dtype, int(files[name]["bytes"]))
-    except (KeyError, TypeError) as error:
-        raise MapFormatError(f"{meta_path}: incomplete ({error!r} missing or malformed)") from None
+    meta = _read_meta(meta_path)
+    cylinder, files = Cylinder(**meta["cylinder"]), meta["files"]
+    occ_meta, count = meta["occupancy"], meta["counts"]["templates"]
+    checks = [
+        (TEMPLATES_FILE, (count, cylinder.height, cylinder.width), np.dtype(np.uint8)),
+        (POSITIONS_FILE, (count, 2), np.dtype("<f8")),
+        (OCCUPANCY_FILE, tuple(occ_meta["shape"]), np.dtype(np.uint8)),
+    ]
+    for name, shape, dtype in checks:
+        _check_array(root / name, shape, dtype, files[name]["bytes"])
     for name in (POSITIONS_FILE, OCCUPANCY_FILE):
         if _sha256(root / name) != files[name]["sha256"]:
             raise MapFormatError(f"{root / name}: checksum differs from meta.json (corrupted)")

@@ -1,7 +1,9 @@
 """The database folder: atomic writes, and loads that refuse anything incomplete."""
 
 import json
+import math
 import os
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -18,7 +20,8 @@ from fleet.mapdb import (
 )
 from fleet.panorama import Cylinder
 
-CYL = Cylinder(reference_radius=10.5, width=66, radius=66 / (2 * np.pi), height=12)
+CAMERA = {"width": 16, "height": 12, "hfov_deg": 70.0, "mount_height_m": 0.75}
+CYL = Cylinder.from_camera(CAMERA["width"], CAMERA["height"], math.radians(CAMERA["hfov_deg"]))
 
 
 def _write(target, *, count=5, seed=0, force=False):
@@ -29,7 +32,8 @@ def _write(target, *, count=5, seed=0, force=False):
     with MapWriter(target, CYL, count, force=force) as writer:
         writer.append(templates[:2])
         writer.append(templates[2:])
-        writer.commit({"map_id": target.name, "grid_m": 0.2, "camera": {}, "model": {}, "build": {}}, positions, occupancy)
+        writer.commit({"map_id": target.name, "grid_m": 0.2, "camera": CAMERA, "model": {"floor_z_m": 0.0},
+                       "build": {}}, positions, occupancy)
     return templates, positions, occupancy
 
 
@@ -43,7 +47,7 @@ def test_round_trip(tmp_path):
     assert isinstance(db.templates, np.memmap)
     assert db.cylinder == CYL
     info = db.summary()
-    assert info["templates"] == 5 and info["bytes"] == 5 * 12 * 66
+    assert info["templates"] == 5 and info["bytes"] == 5 * CYL.height * CYL.width
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
 
 
@@ -133,3 +137,73 @@ def test_writer_checks_counts(tmp_path):
         with pytest.raises(ValueError, match="only 2 of 3"):
             writer.commit({}, np.zeros((3, 2)), Occupancy(np.zeros((2, 2), np.uint8), (0.0, 0.0), 0.05))
     assert not (tmp_path / "m").exists()
+
+
+# --- hostile meta.json (issue 25): every field checked, the message names it ---
+
+
+def _set(*path_and_value):
+    """An edit of meta.json: the keys down to a field, then its value (``...`` deletes it)."""
+    *parents, last, value = path_and_value
+
+    def edit(meta):
+        for key in parents:
+            meta = meta[key]
+        if value is ...:
+            del meta[last]
+        else:
+            meta[last] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, field", [
+    (_set("map_id", ...), "'map_id' is missing"),  # open_map took it
+    (_set("map_id", "../../x"), "'map_id' must be"),  # open_map took it: a map id becomes a folder and a Zenoh key
+    (_set("map_id", ".."), "'map_id' must be"),
+    (_set("occupancy", "resolution_m", 0), r"'occupancy.resolution_m' must be in \[0.005, 1\], got 0"),  # open_map took it
+    (_set("grid_m", 1e-300), r"'grid_m' must be in \[0.01, 10\]"),  # open_map took it
+    (_set("format_version", True), "format version True"),  # open_map took it: True == 1
+    (_set("occupancy", "origin_xy", "ab"), "'occupancy.origin_xy' must be"),  # open_map took it
+    (_set("occupancy", "origin_xy", [1e308, 0.0]), r"'occupancy.origin_xy.0' must be in \[-100000, 100000\]"),
+    (_set("occupancy", "shape", [20]), r"'occupancy.shape' must be \[rows, cols\]"),
+    (_set("counts", "templates", "5"), "'counts.templates' must be an integer"),
+    (_set("camera", "width", 2**40), r"'camera.width' must be in \[8, 4096\]"),
+    (_set("cylinder", "radius", 1.0), "'cylinder' .* is not the camera's"),
+    (_set("model", "floor_z_m", "low"), "'model.floor_z_m' must be a number"),
+    (_set("start_xy", [0.0, "x"]), "'start_xy.1' must be a number"),
+    (_set("files", []), "'files' must be an object"),  # was a TypeError, reported as incomplete
+    (_set("files", "../../../etc/passwd", {"bytes": 1, "sha256": "0" * 64}), "not a file name inside the map's folder"),
+    (_set("files", "positions.npy", "sha256", "xyz"), "'files.positions.npy.sha256' must be 64 hex digits"),
+    (_set("files", "positions.npy", "bytes", -1), r"'files.positions.npy.bytes' must be in \[0,"),
+])
+def test_every_field_of_meta_json_is_checked_and_named(tmp_path, edit, field):
+    _write(tmp_path / "m")
+    meta_path = tmp_path / "m" / META_FILE
+    meta = json.loads(meta_path.read_text())
+    edit(meta)
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(MapFormatError, match=field):
+        open_map(tmp_path / "m")
+
+
+def test_a_meta_json_nested_deep_huge_or_with_nan_is_refused_with_little_memory(tmp_path):
+    _write(tmp_path / "m")
+    meta_path = tmp_path / "m" / META_FILE
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "build": {"notes": "[" * 200_000}}))
+    open_map(tmp_path / "m")  # brackets inside a string do not nest
+    meta_path.write_text("[" * 200_000 + "]" * 200_000)  # was RecursionError
+    with pytest.raises(MapFormatError, match="unreadable .*nests deeper than 16"):
+        open_map(tmp_path / "m")
+    meta_path.write_text(json.dumps({**meta, "grid_m": float("nan")}))
+    with pytest.raises(MapFormatError, match="NaN"):
+        open_map(tmp_path / "m")
+    meta_path.write_text(json.dumps({**meta, "build": {"log": "x" * (40 << 20)}}))  # was read and parsed
+    tracemalloc.start()
+    try:
+        with pytest.raises(MapFormatError, match="over 16777216 bytes"):
+            open_map(tmp_path / "m")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 40 << 20, peak  # the bound's read, not the file
