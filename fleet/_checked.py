@@ -62,20 +62,24 @@ def _nesting_depth(text: bytes) -> int:
     every byte below 0x80 for its ASCII character, so the bytes can be read as they are.
     """
     chars = np.frombuffer(text, np.uint8)
-    if not chars.size:
+    size = chars.size
+    if not size:
         return 0
-    position = np.arange(chars.size, dtype=np.int32)  # a header is far under 2 GB
-    backslash = chars == ord("\\")
-    # The position of the last character up to each one that is not a backslash, so the run of
-    # backslashes just before character i is (i - 1) - that position at i - 1.
-    last_other = np.maximum.accumulate(np.where(backslash, np.int32(-1), position))
-    run_before = np.zeros(chars.size, np.int32)
-    run_before[1:] = position[:-1] - last_other[:-1]
-    quote = (chars == ord('"')) & (run_before % 2 == 0)
-    in_string = np.cumsum(quote, dtype=np.int32) % 2 == 1  # a bracket is never a quote: inside or out
-    steps = (np.isin(chars, (ord("["), ord("{"))).astype(np.int32)
-             - np.isin(chars, (ord("]"), ord("}")))) * ~in_string
-    return int(np.cumsum(steps).max())
+    # run[i]: the length of the run of backslashes that ends at character i (0 for any other):
+    # i minus the position of the last character up to i that is not a backslash.
+    run = np.where(chars == ord("\\"), np.int32(-1), np.arange(size, dtype=np.int32))  # a header is under 2 GB
+    np.maximum.accumulate(run, out=run)
+    np.subtract(np.arange(size, dtype=np.int32), run, out=run)
+    quote = chars == ord('"')
+    quote[1:] &= (run[:-1] & 1) == 0  # escaped: an odd run just before it
+    del run
+    in_string = np.cumsum(quote, dtype=np.int32) & 1  # a bracket is never a quote: inside or out
+    steps = np.zeros(size, np.int8)
+    steps[(chars == ord("[")) | (chars == ord("{"))] = 1
+    steps[(chars == ord("]")) | (chars == ord("}"))] = -1
+    steps[in_string.astype(bool)] = 0
+    del in_string
+    return int(np.cumsum(steps, dtype=np.int32).max())
 
 
 def _reject_constant(name: str):
