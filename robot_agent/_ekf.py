@@ -509,7 +509,8 @@ class DelayedEkf:
         w = np.linalg.solve(chol, p_ht.T)  # (m, 6K)
         state = self._state + w.T @ np.linalg.solve(chol, residual)
         product = w.T @ w
-        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(product))):
+        # |(W'W)_ij| <= sqrt((W'W)_ii (W'W)_jj): the diagonal is finite only if the whole product is.
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(product.diagonal()))):
             return False
         self._state = state
         self._covariance -= product
