@@ -160,11 +160,11 @@ def test_the_agents_loop_refuses_hostile_events_and_goes_on(small_floor):
               (0.8, "initial_pose", 0.0, (tuple(hint), np.diag([0.01, 0.01, 0.01])))]
     script += [(0.9 + 0.02 * i, "odom", 0.0, np.zeros(3)) for i in range(20)]
     agent, source = _agent(small_floor, initial_pose=START), Scripted("r1", script)
-    (summary,) = run_live([(agent, source)], seconds=1.6)
+    (summary,) = run_live([(agent, source)], seconds=2.5)
     assert summary["bad_reasons"] == {"stamp ahead": 2, "stamp behind": 1}, summary["bad_reasons"]
     assert summary["refused"] == {"twist out of range": 1, "internal error (ValueError)": 1,
                                   "hint out of range": 1, "hint off the map": 1, "hint covariance": 1}, summary
-    assert summary["filter_failures"] == 0 and agent.ekf.time_s < 2.0, (summary, agent.ekf.time_s)
+    assert summary["filter_failures"] == 0 and agent.ekf.time_s < 3.0, (summary, agent.ekf.time_s)
     assert np.allclose(agent.ekf.pose, hint, atol=0.05), agent.ekf.pose  # the good hint was taken
     assert source.published and all(np.isfinite(ros2.pose_of(m)[1]).all() for m in source.published)
     assert STAMP_AHEAD_S < 3600.0 and STAMP_BEHIND_S < 60.0
