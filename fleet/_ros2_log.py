@@ -22,7 +22,12 @@ def _is_ros2(channel, schema) -> bool:
 def read_ros2_log(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, str, int, object]]:
     """``(topic, type name, log time ns, message)`` of a log's ROS 2 channels in file order, decoded
     (rosbags' Jazzy classes); a message that does not decode is skipped with a warning, and so is a
-    channel of a type Jazzy does not know. A file cut short yields what it holds up to the cut."""
+    channel of a type Jazzy does not know. A file cut short yields what it holds up to the cut.
+
+    Raises:
+        fleet.logs.LogFormatError: a record that does not read within :func:`fleet.logs.read_log`'s
+            bounds (a chunk's declared size, a corrupt frame, a record's length).
+    """
     from mcap.records import Channel, Message, Schema
 
     schemas, channels = {}, {}
@@ -52,6 +57,7 @@ def export_ros2_bag(log_path: str | Path, out_path: str | Path) -> dict[str, int
     Raises:
         FileNotFoundError: no file at ``log_path``.
         ValueError: ``out_path`` is the log itself.
+        fleet.logs.LogFormatError: a record of the log that does not read (see :func:`read_ros2_log`).
     """
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer

@@ -556,8 +556,11 @@ def start_time_of(metadata: Mapping[str, str]) -> int:
 def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> RobotLog:
     """Reads what a drawing of one robot needs from its MCAP log (a killed writer's file too).
 
+    A message of a wrong form (a field missing or of a wrong type) is skipped with a warning.
+
     Raises:
         FileNotFoundError: no file at ``path``.
+        LogFormatError: a record that does not read (see :func:`read_log`).
     """
     path = Path(path)
     if not path.is_file():
@@ -580,11 +583,11 @@ def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> Robo
             elif topic == "/robot/pose":
                 poses.append((t, *planar_pose(message)))
             elif topic == "/vgm/request":
-                header = message["header"]
+                header = _header(message)
                 robot.requests[int(header["seq"])] = (t, header, b64_array(message["rows"]),
                                                       b64_array(message["offsets"]))
             elif topic == "/vgm/reply":
-                robot.replies.append((t, message["header"]))
+                robot.replies.append((t, _header(message)))
             elif topic == "/camera/image" and message.get("format", "jpeg") in ("jpeg", "jpg"):
                 robot.camera.append((t, base64.b64decode(message["data"])))
             elif topic == "/nav/goal":
@@ -611,6 +614,14 @@ def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> Robo
         robot.fused_cov, robot.fused_counts = np.array(cov, float), np.array(counts, np.int64)
         robot.fused_lost = np.array(lost, bool)
     return robot
+
+
+def _header(message: dict) -> dict:
+    """A request's or reply's logged header (a TypeError, a malformed message, when it is no object)."""
+    header = message["header"]
+    if not isinstance(header, dict):
+        raise TypeError(f"a header is an object, not {type(header).__name__}")
+    return header
 
 
 def planar_pose(message: dict) -> tuple[float, float, float]:
@@ -641,11 +652,14 @@ def find_map(log_path: str | os.PathLike | None, map_dir: str | os.PathLike | No
     Raises:
         MapFormatError: ``map_dir`` is not a readable map.
     """
-    from fleet.mapdb import MapFormatError, open_map
+    from fleet.mapdb import MapFormatError, is_plain_name, open_map
 
     if map_dir is not None:
         return open_map(map_dir)
     map_id = None if log_path is None else map_id_of(log_path)
+    if map_id is not None and not is_plain_name(map_id):  # it would lead out of the maps' folder
+        log.warning("%s: the log's map id %r is not a map's name; no map looked for", log_path, str(map_id)[:80])
+        map_id = None
     if search is None:
         search = [Path("maps")] + ([] if log_path is None else
                                    [Path(log_path).parent / "maps", Path(log_path).parent.parent / "maps"])
@@ -664,4 +678,5 @@ def map_id_of(log_path: str | os.PathLike) -> str | None:
     map_id = read_metadata(log_path).get("map_id")
     if map_id:
         return map_id
-    return next((m["header"].get("map_id") for _, _, _, m in read_log(log_path, topics=["/vgm/request"])), None)
+    headers = (m.get("header") for _, _, _, m in read_log(log_path, topics=["/vgm/request"]))
+    return next((h.get("map_id") for h in headers if isinstance(h, dict)), None)

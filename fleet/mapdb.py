@@ -36,7 +36,7 @@ import numpy as np
 
 from fleet._checked import WireError, json_list, json_object, parse_header, string
 from fleet.config import MAX_TEMPLATE_BYTES, RANGES, Range
-from fleet.panorama import Cylinder
+from fleet.panorama import Cylinder, panorama_radius
 from fleet.wire import MAX_COORDINATE_M, is_valid_name
 
 FORMAT_VERSION = 1
@@ -288,13 +288,10 @@ def _read_meta(meta_path: Path) -> dict[str, Any]:
 def _check_meta(meta: dict[str, Any]) -> None:
     """Raises WireError (the field named, dotted) for the first field of ``meta`` out of its type or range."""
     map_id = string(meta, "map_id", max_chars=64)
-    if not _plain_name(map_id):
+    if not is_plain_name(map_id):
         raise WireError(f"field 'map_id' must be 1-64 of A-Z a-z 0-9 _ . - and not dots alone, got {map_id!r}")
     _ranged(meta, "grid_m", RANGES["map.grid_m"])
     _ranged(json_object(meta, "counts"), "templates", Range(1, MAX_TEMPLATES), where="counts", whole=True)
-    camera = json_object(meta, "camera")
-    for name in ("width", "height", "hfov_deg", "mount_height_m"):
-        _ranged(camera, name, RANGES[f"camera.{name}"], where="camera", whole=name in ("width", "height"))
     cylinder = json_object(meta, "cylinder")
     for name in ("width", "height"):
         _ranged(cylinder, name, Range(1, MAX_TEMPLATE_BYTES), where="cylinder", whole=True)
@@ -303,9 +300,15 @@ def _check_meta(meta: dict[str, Any]) -> None:
     if cylinder["width"] * cylinder["height"] > MAX_TEMPLATE_BYTES:
         raise WireError(f"field 'cylinder' makes templates of {cylinder['width']} x {cylinder['height']} bytes, "
                         f"over {MAX_TEMPLATE_BYTES}")
-    expected = Cylinder.from_camera(camera["width"], camera["height"], math.radians(camera["hfov_deg"]))
-    if Cylinder(**{k: cylinder[k] for k in ("reference_radius", "width", "radius", "height")}) != expected:
-        raise WireError(f"field 'cylinder' {cylinder} is not the camera's (Eqs. 4, 12, 13: {expected})")
+    if not math.isclose(cylinder["radius"], panorama_radius(cylinder["width"]), rel_tol=1e-9):
+        raise WireError(f"field 'cylinder.radius' must be its width / 2 pi (Eq. 13), got {cylinder['radius']}")
+    camera = json_object(meta, "camera", required=False)  # maps made by hand in tests have none
+    if camera is not None:
+        for name in ("width", "height", "hfov_deg", "mount_height_m"):
+            _ranged(camera, name, RANGES[f"camera.{name}"], where="camera", whole=name in ("width", "height"))
+        expected = Cylinder.from_camera(camera["width"], camera["height"], math.radians(camera["hfov_deg"]))
+        if Cylinder(**{k: cylinder[k] for k in ("reference_radius", "width", "radius", "height")}) != expected:
+            raise WireError(f"field 'cylinder' {cylinder} is not the camera's (Eqs. 4, 12, 13: {expected})")
     occupancy = json_object(meta, "occupancy")
     shape = json_list(occupancy, "shape", max_items=2)
     if len(shape) != 2:
@@ -314,20 +317,22 @@ def _check_meta(meta: dict[str, Any]) -> None:
         _ranged(shape, index, Range(1, MAX_GRID_SIDE), where="occupancy.shape", whole=True)
     _coordinates(occupancy, "origin_xy", where="occupancy")
     _ranged(occupancy, "resolution_m", RANGES["occupancy.resolution_m"], where="occupancy")
-    _ranged(json_object(meta, "model"), "floor_z_m", Range(-MAX_COORDINATE_M, MAX_COORDINATE_M), where="model")
+    # What a built map also holds (the builder writes it all; the maps tests make by hand may not).
+    if meta.get("model") is not None:
+        _ranged(json_object(meta, "model"), "floor_z_m", Range(-MAX_COORDINATE_M, MAX_COORDINATE_M), where="model")
     if meta.get("robot") is not None:
         for name in ("radius_m", "height_m"):
             _ranged(json_object(meta, "robot"), name, RANGES[f"robot.{name}"], where="robot")
     if meta.get("start_xy") is not None:
         _coordinates(meta, "start_xy")
     for name in ("build", "render", "floor_plan"):
-        json_object(meta, name, required=name == "build")
+        json_object(meta, name, required=False)
     files = json_object(meta, "files")
     if len(files) > MAX_FILES or not {TEMPLATES_FILE, POSITIONS_FILE, OCCUPANCY_FILE} <= set(files):
         raise WireError(f"field 'files' must list {TEMPLATES_FILE}, {POSITIONS_FILE} and {OCCUPANCY_FILE} "
                         f"(at most {MAX_FILES} files), got {sorted(files)[:8]}")
     for name, entry in files.items():
-        if not _plain_name(name):  # a file of the folder: no path may lead out of it
+        if not is_plain_name(name):  # a file of the folder: no path may lead out of it
             raise WireError(f"field 'files' names {name[:80]!r}, not a file name inside the map's folder")
         _ranged(json_object(files, name), "bytes", Range(0, 1 << 50), where=f"files.{name}", whole=True)
         digest = string(entry, "sha256", max_chars=64)
@@ -335,8 +340,9 @@ def _check_meta(meta: dict[str, Any]) -> None:
             raise WireError(f"field 'files.{name}.sha256' must be 64 hex digits, got {digest[:70]!r}")
 
 
-def _plain_name(text: str) -> bool:
-    """A map id or a file name: :func:`fleet.wire.is_valid_name`, and not ``.`` or ``..``."""
+def is_plain_name(text: str) -> bool:
+    """A map id or a file name in a map's folder: :func:`fleet.wire.is_valid_name`, and not ``.`` or
+    ``..`` (a map id names the folder ``maps/<map_id>``)."""
     return is_valid_name(text) and bool(text.strip("."))
 
 

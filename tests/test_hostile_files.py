@@ -8,7 +8,7 @@ import tracemalloc
 
 import pytest
 
-from fleet import logs
+from fleet import logs, ros2
 from fleet.config import load_config
 from robot_agent import describe_replay, replay
 
@@ -99,6 +99,8 @@ def test_a_chunk_that_declares_a_gigabyte_is_refused_before_it_is_decompressed(t
     assert peak < 4 << 20, peak
     with pytest.raises(logs.LogFormatError):
         replay(None, bomb)  # vgm play refuses it the same way
+    with pytest.raises(logs.LogFormatError):
+        list(ros2.read_ros2_log(bomb))  # and so does the ROS 2 channels' reader
 
 
 def test_a_zstd_frame_that_declares_more_than_its_chunk_is_not_decompressed(tmp_path):
@@ -203,3 +205,18 @@ def test_a_replay_refuses_records_outside_the_logs_span_and_malformed_ones_with_
     }, refused
     assert len(played["trajectory"]) == 20  # the log's own fused poses are compared, the refused one not
     assert any("refused 1 records: a record more than 60 s" in line for line in describe_replay(played))
+
+
+def test_a_logs_map_id_that_leads_out_of_the_maps_folder_is_not_followed(tmp_path, caplog):
+    """find_map looks for ``<folder>/<map_id>``: a log's ``../elsewhere`` opened a map beside the folder."""
+    from test_mapdb import _write
+
+    _write(tmp_path / "elsewhere")
+    (tmp_path / "maps").mkdir()
+    path = tmp_path / "logs" / "r.mcap"
+    with logs.LogWriter(path) as log:
+        log.add_metadata(logs.RUN_METADATA, {"map_id": "../elsewhere"})
+    assert logs.find_map(path, search=[tmp_path / "maps"]) is None
+    assert "not a map's name" in caplog.text
+    reply = _write_log(tmp_path / "reply.mcap", extra=[("/vgm/reply", 2.1, {"header": [1, 2]})])
+    assert logs.read_robot_log(reply).replies == []  # skipped with a warning, not kept for the drawing

@@ -168,7 +168,8 @@ def _set(*path_and_value):
     (_set("occupancy", "shape", [20]), r"'occupancy.shape' must be \[rows, cols\]"),
     (_set("counts", "templates", "5"), "'counts.templates' must be an integer"),
     (_set("camera", "width", 2**40), r"'camera.width' must be in \[8, 4096\]"),
-    (_set("cylinder", "radius", 1.0), "'cylinder' .* is not the camera's"),
+    (_set("cylinder", "radius", 1.0), r"'cylinder.radius' must be its width / 2 pi \(Eq. 13\)"),
+    (_set("cylinder", "reference_radius", 1.0), "'cylinder' .* is not the camera's"),
     (_set("model", "floor_z_m", "low"), "'model.floor_z_m' must be a number"),
     (_set("start_xy", [0.0, "x"]), "'start_xy.1' must be a number"),
     (_set("files", []), "'files' must be an object"),  # was a TypeError, reported as incomplete
