@@ -376,8 +376,8 @@ class RobotAgent:
         """The numbers every driver reports of this robot's run: requests, replies by status, fixes
         taken and refused (by reason), inputs refused (``refused``: the agent's, by reason;
         ``ekf_refused``: its filter's), filters dropped as not finite, search commits, the final pose
-        and whether it is lost, goals left; with ``xy_errors_m`` (the fused pose's x-y errors against the truth, where the driver
-        knows it) also their median and max (NaN when there are none)."""
+        and whether it is lost, goals left; with ``xy_errors_m`` (the fused pose's x-y errors against
+        the truth, where the driver knows it) also their median and max (NaN when there are none)."""
         ekf, stats = self.ekf, self.stats
         summary = {
             "robot_id": self.robot_id, "requests": stats.requests, "global_requests": stats.global_requests,

@@ -83,15 +83,15 @@ def run_live(pairs, *, seconds: float, control_hz: float = 10.0, stop: threading
             now_ns = epoch_ns + int(t * 1e9)
             for i, (agent, source) in enumerate(pairs):
                 try:
-                    if (pose := _control(agent, source, t, now_ns, odometry_late=t - last_odometry[i] >
-                                         odometry_timeout_s)) is None:
+                    pose = _control(agent, source, t, now_ns, odometry_late=t - last_odometry[i] > odometry_timeout_s)
+                    if pose is None:
                         continue
+                    truth = source.truth if abs(now_ns - source.truth_time_ns) < 0.5e9 else None
+                    agent.log_pose(t, truth)
                 except Exception as error:  # noqa: BLE001 (see the module's doc)
                     agent.refuse("control step", error)
                     continue
                 tracks[i].append((t, *map(float, pose)))
-                truth = source.truth if abs(now_ns - source.truth_time_ns) < 0.5e9 else None
-                agent.log_pose(t, truth)
                 if truth is not None:
                     errors[i].append(math.hypot(*(pose[:2] - truth[:2])))
         time.sleep(poll_s)

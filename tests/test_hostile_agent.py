@@ -256,7 +256,8 @@ def test_a_zenoh_source_counts_what_its_decoders_refuse_or_raise_and_goes_on(sma
     fleet = "hostile-agent"
     camera = map_reference_camera(small_floor)
     source = ZenohSource(there, fleet, "r1", camera)
-    publishers = {what: here.declare_publisher(net.robot_key(fleet, "r1", what)) for what in ("camera", "odom", "truth")}
+    publishers = {what: here.declare_publisher(net.robot_key(fleet, "r1", what))
+                  for what in ("camera", "odom", "truth")}
     decoded = []
     real_imdecode = cv2.imdecode
 
