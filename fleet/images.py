@@ -33,8 +33,9 @@ from fleet.wire import MAX_FRAME_SIDE
 # bigger is a fault or an attack. Decoded it is 16.7 MB gray, 50 MB BGR.
 MAX_IMAGE_PIXELS = 4096 * 4096
 # Scans of one JPEG: libjpeg's progressive script has 10 (6 for gray), a baseline file 1 per
-# component, and libjpeg decodes every scan over the whole image, so a small file of thousands
-# of empty scans would cost thousands of passes (TurboJPEG's own scan limit is for this attack).
+# component, and libjpeg passes over the whole image for every scan: 90,000 empty scans of 10
+# bytes (under 1 MB) took 21 s of CPU at 2048 x 2048. Counted as the bytes FF DA, which an
+# entropy-coded segment never holds (a marker inside an APPn segment counts too: stricter).
 MAX_JPEG_SCANS = 64
 FORMATS = ("jpeg", "png")
 
