@@ -12,8 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from fleet._checked import in_range, psd_matrix
-from fleet.images import MAX_IMAGE_PIXELS, ImageError, decode_image
+from fleet._checked import WireError, in_range, psd_matrix
+from fleet.images import MAX_IMAGE_PIXELS, ImageError, camera_refusal, decode_image
 from fleet.wire import MAX_COORDINATE_M, MAX_COVARIANCE, MAX_FRAME_SIDE, MAX_SPEED_M_S, MAX_TURN_RAD_S
 
 # Jazzy's definitions: a robot on another distribution has other type hashes (REP-2011), and
@@ -241,14 +241,6 @@ MAX_FRAME_ID_CHARS = 256
 # read, within these: shorter has no direction to speak of, longer is no rotation a node computed.
 MIN_QUATERNION_NORM = 1e-6
 MAX_QUATERNION_NORM = 1e6
-# Intrinsics of a real camera: a focal length of at least a pixel and at most 100 image sides (a
-# field of view of 0.6 degrees: a telescope, not a robot's camera); the principal point within one
-# image size of the image (a cropped sensor moves it off the centre, not further); plumb-bob
-# coefficients of real lenses are within a few units (k3 of a wide lens: tens), so 1e3 is far past any.
-MIN_FOCAL_PX = 1.0
-MAX_FOCAL_SIDES = 100.0
-PRINCIPAL_POINT_MARGIN = 1.0
-MAX_DISTORTION = 1e3
 # CompressedImage.format: "jpeg" or "png", or image_transport's "<encoding>; jpeg compressed <encoding>".
 MAX_FORMAT_CHARS = 64
 _FORMAT_TOKEN = re.compile(r"[a-z0-9]+")
@@ -386,10 +378,8 @@ def _image_size(width, height, what: str) -> tuple[int, int]:
 def camera_of(message) -> tuple[int, int, np.ndarray, np.ndarray]:
     """``(width, height, K (3, 3), distortion (5,))`` of a ``sensor_msgs/msg/CameraInfo`` of a
     plumb-bob camera (no distortion listed counts as none), each within the bounds of a real
-    camera: 1 .. ``MAX_FRAME_SIDE`` a side and at most ``images.MAX_IMAGE_PIXELS``; K of the form
-    ``[fx s cx; 0 fy cy; 0 0 1]`` with fx, fy in [:data:`MIN_FOCAL_PX`, :data:`MAX_FOCAL_SIDES`
-    sides], |s| at most that, the principal point within :data:`PRINCIPAL_POINT_MARGIN` image
-    sizes of the image; distortion within :data:`MAX_DISTORTION`."""
+    camera (:func:`fleet.images.camera_refusal`: its size, K of the form ``[fx s cx; 0 fy cy; 0 0 1]``
+    with a real lens's focal length and the principal point in the image, distortion bounded)."""
     _expect(message, "sensor_msgs/msg/CameraInfo")
     _frame_id(message.header.frame_id, "header.frame_id")
     distortion = np.asarray(message.d, float)
@@ -405,17 +395,8 @@ def camera_of(message) -> tuple[int, int, np.ndarray, np.ndarray]:
     matrix = matrix.reshape(3, 3)
     if matrix[0, 0] <= 0 or matrix[1, 1] <= 0:
         raise ValueError("the camera is not calibrated (its K has no positive focal lengths)")
-    focal = dict(low=MIN_FOCAL_PX, high=MAX_FOCAL_SIDES * max(width, height))
-    in_range(matrix[0, 0], "k.fx", **focal)
-    in_range(matrix[1, 1], "k.fy", **focal)
-    in_range(matrix[0, 1], "k.skew", low=-focal["high"], high=focal["high"])
-    in_range(matrix[0, 2], "k.cx", low=-PRINCIPAL_POINT_MARGIN * width, high=(1 + PRINCIPAL_POINT_MARGIN) * width)
-    in_range(matrix[1, 2], "k.cy", low=-PRINCIPAL_POINT_MARGIN * height, high=(1 + PRINCIPAL_POINT_MARGIN) * height)
-    if not (matrix[1, 0] == 0 and np.array_equal(matrix[2], (0.0, 0.0, 1.0))):
-        raise ValueError(f"field 'k' must be [fx s cx; 0 fy cy; 0 0 1], got a second row starting {matrix[1, 0]:g} "
-                         f"and a third row {matrix[2].tolist()}")
-    for index, value in enumerate(distortion):
-        in_range(value, f"distortion[{index}]", low=-MAX_DISTORTION, high=MAX_DISTORTION)
+    if (reason := camera_refusal(width, height, matrix, distortion)) is not None:
+        raise WireError(reason)
     return width, height, matrix, distortion
 
 

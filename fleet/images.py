@@ -12,6 +12,8 @@ then bounded by the pixels the caller expects, not by what the sender wrote.
   calibrated camera) as (height, width) uint8 gray.
 * :func:`decode_image`: an image whose size may not be known in advance (a ROS 2
   ``CompressedImage`` before its ``CameraInfo``), bounded by a pixel count; gray or BGR.
+* :func:`camera_refusal`: why a camera calibration (size, intrinsics, distortion) is not a real
+  pinhole camera's, or None: checked before any frame is resized to it.
 
 Everything refused raises :class:`ImageError` (a ValueError, so that callers that already catch
 ValueError for a bad message keep doing so), whose text says what is wrong; ``cv2.error`` never
@@ -178,3 +180,39 @@ def decode_image(data, *, image_format: str | None = None, width: int | None = N
     if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
         raise ImageError(f"the {found} decoded to {image.dtype} {image.shape}, not 8-bit gray or BGR")
     return image
+
+
+# --- calibrations -------------------------------------------------------------------------------------
+# A camera's calibration from outside (a ROS 2 CameraInfo, a camera file). Its size: the wire's frame
+# bound a side, and the pixel bound above (twice a 4K camera): every frame is resized to it and its
+# edges computed there, so a calibration of 40000 x 30000 made every frame a 1.2 GB resize.
+MAX_CAMERA_SIDE = MAX_FRAME_SIDE
+MAX_CAMERA_PIXELS = MAX_IMAGE_PIXELS
+# A pinhole camera's focal length in pixels over its image width: 0.05 is a 170-degree view (beyond
+# what plumb_bob's model describes), 50 a 1-degree telephoto; fx = 1e-300 is no lens.
+FOCAL_PER_WIDTH = (0.05, 50.0)
+# Plumb-bob coefficients (k1, k2, p1, p2, k3) of real lenses are within a few units (a wide lens: k1
+# about -0.4, k3 a few); beyond this the undistortion's polynomial is meaningless.
+MAX_DISTORTION = 100.0
+
+
+def camera_refusal(width: int, height: int, matrix, distortion) -> str | None:
+    """Why a camera of ``width`` x ``height`` px with intrinsics ``matrix`` (3, 3) and plumb-bob
+    ``distortion`` (5,) is refused (not a real pinhole camera of a size the agent can take), or None."""
+    if not (1 <= width <= MAX_CAMERA_SIDE and 1 <= height <= MAX_CAMERA_SIDE) or width * height > MAX_CAMERA_PIXELS:
+        return (f"camera size: {width} x {height} px is outside 1..{MAX_CAMERA_SIDE} a side and "
+                f"{MAX_CAMERA_PIXELS} pixels")
+    k, d = np.asarray(matrix, np.float64), np.asarray(distortion, np.float64)
+    if k.shape != (3, 3) or d.shape != (5,) or not (np.all(np.isfinite(k)) and np.all(np.isfinite(d))):
+        return "camera intrinsics: a 3 x 3 matrix and 5 distortion coefficients, all finite"
+    low, high = (bound * width for bound in FOCAL_PER_WIDTH)
+    if not (low <= k[0, 0] <= high and low <= k[1, 1] <= high):
+        return (f"camera focal length: fx {k[0, 0]:.3g}, fy {k[1, 1]:.3g} px must be within {FOCAL_PER_WIDTH[0]:g}"
+                f"-{FOCAL_PER_WIDTH[1]:g} times the width ({low:.3g}-{high:.3g} px)")
+    if not (0 <= k[0, 2] <= width and 0 <= k[1, 2] <= height):
+        return f"camera principal point: ({k[0, 2]:.3g}, {k[1, 2]:.3g}) is outside the {width} x {height} image"
+    if abs(k[0, 1]) > k[0, 0] or np.any(k[1, 0] != 0) or not np.allclose(k[2], [0.0, 0.0, 1.0]):
+        return "camera matrix: not [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with |s| <= fx"
+    if np.abs(d).max() > MAX_DISTORTION:
+        return f"camera distortion: coefficients within {MAX_DISTORTION:g}, got {np.abs(d).max():.3g}"
+    return None

@@ -9,7 +9,8 @@ before they reach the filter or a resize:
 * speeds and poses within :mod:`fleet.wire`'s physical bounds (:func:`twist_refusal`,
   :func:`pose_refusal`), a covariance symmetric positive semi-definite and bounded
   (:func:`covariance_refusal`, the wire's own check);
-* a camera's size and intrinsics those of a real pinhole camera (:func:`camera_refusal`).
+* a camera's size and intrinsics those of a real pinhole camera (:func:`camera_refusal`, which is
+  :func:`fleet.images.camera_refusal`).
 
 Each check returns None for a value in range, else the reason it is refused: its text up to the
 first ``:`` is the reason it is counted under (:func:`count_refusal`), the rest says what and why.
@@ -89,39 +90,9 @@ def covariance_refusal(what: str, covariance) -> str | None:
 
 
 # --- cameras -------------------------------------------------------------------------------------
-# A camera's calibrated size: the wire's frame bound a side, and fleet.images' pixel bound (twice a
-# 4K camera): every frame is resized to it and its edges computed there, so a calibration of 40000 x
-# 30000 made every frame a 1.2 GB resize.
-MAX_CAMERA_SIDE = wire.MAX_FRAME_SIDE
-MAX_CAMERA_PIXELS = images.MAX_IMAGE_PIXELS
-# A pinhole camera's focal length in pixels over its image width: 0.05 is a 170-degree view (beyond
-# what plumb_bob's model describes), 50 a 1-degree telephoto; fx = 1e-300 is no lens.
-FOCAL_PER_WIDTH = (0.05, 50.0)
-# Plumb-bob coefficients (k1, k2, p1, p2, k3) of real lenses are within a few units (a wide lens: k1
-# about -0.4, k3 a few); beyond this the undistortion's polynomial is meaningless.
-MAX_DISTORTION = 100.0
-
-
-def camera_refusal(width: int, height: int, matrix, distortion) -> str | None:
-    """Why a camera of ``width`` x ``height`` px with intrinsics ``matrix`` (3, 3) and plumb-bob
-    ``distortion`` (5,) is refused (not a real pinhole camera of a size the agent can take), or None."""
-    if not (1 <= width <= MAX_CAMERA_SIDE and 1 <= height <= MAX_CAMERA_SIDE) or width * height > MAX_CAMERA_PIXELS:
-        return (f"camera size: {width} x {height} px is outside 1..{MAX_CAMERA_SIDE} a side and "
-                f"{MAX_CAMERA_PIXELS} pixels")
-    k, d = np.asarray(matrix, np.float64), np.asarray(distortion, np.float64)
-    if k.shape != (3, 3) or d.shape != (5,) or not (np.all(np.isfinite(k)) and np.all(np.isfinite(d))):
-        return "camera intrinsics: a 3 x 3 matrix and 5 distortion coefficients, all finite"
-    low, high = (bound * width for bound in FOCAL_PER_WIDTH)
-    if not (low <= k[0, 0] <= high and low <= k[1, 1] <= high):
-        return (f"camera focal length: fx {k[0, 0]:.3g}, fy {k[1, 1]:.3g} px must be within {FOCAL_PER_WIDTH[0]:g}"
-                f"-{FOCAL_PER_WIDTH[1]:g} times the width ({low:.3g}-{high:.3g} px)")
-    if not (0 <= k[0, 2] <= width and 0 <= k[1, 2] <= height):
-        return f"camera principal point: ({k[0, 2]:.3g}, {k[1, 2]:.3g}) is outside the {width} x {height} image"
-    if abs(k[0, 1]) > k[0, 0] or np.any(k[1, 0] != 0) or not np.allclose(k[2], [0.0, 0.0, 1.0]):
-        return "camera matrix: not [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with |s| <= fx"
-    if np.abs(d).max() > MAX_DISTORTION:
-        return f"camera distortion: coefficients within {MAX_DISTORTION:g}, got {np.abs(d).max():.3g}"
-    return None
+# A calibration's size and intrinsics are checked where any calibration from outside is read, in
+# fleet.images (a ROS 2 CameraInfo's reader calls it too): one set of bounds.
+camera_refusal = images.camera_refusal
 
 
 # --- counting --------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ from fleet import ros2
 from fleet.panorama import compose_pose, invert_pose
 
 from ._query import Camera
-from ._ranges import camera_refusal, covariance_refusal, pose_refusal, twist_refusal
+from ._ranges import covariance_refusal, pose_refusal, twist_refusal
 
 NODE_NAME = "vgm_localization"
 IMAGE_TOPIC = "camera/image_raw"  # relative: in the robot's namespace
@@ -175,7 +175,7 @@ class Ros2Link:
         # Images first, then CameraInfo: one sent just before its image is then always read with it.
         images = [*self._take("image"), *self._take("compressed")]
         for message in self._take("camera_info"):
-            camera = self._read(_checked_camera, message, "camera_info")
+            camera = self._read(ros2.camera_of, message, "camera_info")  # checked as a real camera's
             if camera is None:
                 continue
             stamp = ros2.time_ns_of(message.header.stamp)
@@ -231,15 +231,6 @@ class Ros2Link:
 
     def close(self) -> None:
         self.node.close()
-
-
-def _checked_camera(message) -> tuple[int, int, np.ndarray, np.ndarray]:
-    """:func:`fleet.ros2.camera_of`, refused (ValueError) unless a real pinhole camera of a size the agent
-    can take (:func:`._ranges.camera_refusal`): every frame is resized to it before anything else."""
-    camera = ros2.camera_of(message)
-    if (reason := camera_refusal(*camera)) is not None:
-        raise ValueError(reason)
-    return camera
 
 
 def _checked_odometry(message):

@@ -302,8 +302,9 @@ def intrinsics(fx=500.0, fy=500.0, cx=320.0, cy=240.0, skew=0.0, bottom=(0.0, 0.
 @pytest.mark.parametrize("width, height, matrix, distortion, reason", [
     (40000, 30000, None, None, "width"), (640, 0, None, None, "height"), (8192, 8192, None, None, "pixels"),
     (640, 480, intrinsics(fx=1e-300), None, "fx"), (640, 480, intrinsics(fy=1e30), None, "fy"),
-    (640, 480, intrinsics(cx=1e9), None, "cx"), (640, 480, intrinsics(cy=-1e4), None, "cy"),
-    (640, 480, intrinsics(skew=1e300), None, "skew"), (640, 480, intrinsics(bottom=(0, 0, 5)), None, "row"),
+    (640, 480, intrinsics(cx=1e9), None, "principal point"), (640, 480, intrinsics(cy=-1e4), None, "principal point"),
+    (640, 480, intrinsics(skew=1e300), None, "camera matrix"),
+    (640, 480, intrinsics(bottom=(0, 0, 5)), None, "camera matrix"),
     (640, 480, None, [1e300, 0, 0, 0, 0], "distortion"), (640, 480, None, [0, 0, 0, 0, -2e3], "distortion"),
 ])
 def test_camera_info_out_of_range_is_refused(width, height, matrix, distortion, reason):

@@ -177,10 +177,17 @@ def test_a_worker_that_cannot_keep_up_says_overloaded_at_once(small_map):
     endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "busy"
     procs = [spawn(["scheduler", "--listen", endpoint, "--fleet", fleet]),
              spawn(["worker", "--id", "w0", "--map", str(small_map.path), "--connect", endpoint, "--fleet", fleet])]
-    deadline_s = 1.5
     try:
         wait_for_workers(endpoint, fleet, 1)
         with LocalizationClient("r5", fleet=fleet, connect=(endpoint,)) as client:
+            # The burst's deadline from this machine's speed now: a lone global search first. On a busy
+            # machine a search takes longer and the worker's estimates say so: with a fixed deadline
+            # it rightly refused all 24. Six searches' time: some fit, most cannot.
+            lone = client.localize(_request(small_map, 99, robot="lone", window=False, deadline_s=30.0),
+                                   timeout_s=30.0)
+            assert lone.status == "ok", (lone.status, lone.reason)
+            deadline_s = max(1.5, 6 * lone.timings_ms["match"] / 1e3)
+
             def ask(i):
                 started = time.perf_counter()
                 reply = client.localize(_request(small_map, i, robot=f"g{i}", window=False, deadline_s=deadline_s))
