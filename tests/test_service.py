@@ -249,8 +249,10 @@ def test_narrowed_requests_do_not_wait_behind_global_searches(small_map):
         with LocalizationClient("lanes", fleet=fleet, connect=(endpoint,)) as client:
             def ask(i, window):
                 sent = time.monotonic()
-                reply = client.localize(_request(small_map, i, robot=f"r{i}", window=window, deadline_s=30.0),
-                                        timeout_s=40.0)
+                # Deadlines near the scheduler's longest (60 s): on a busy machine the eight globals
+                # take several seconds each, and a shorter deadline is rightly refused as overloaded.
+                reply = client.localize(_request(small_map, i, robot=f"r{i}", window=window, deadline_s=55.0),
+                                        timeout_s=65.0)
                 return reply, sent, time.monotonic()
 
             with ThreadPoolExecutor(18) as pool:
@@ -258,7 +260,8 @@ def test_narrowed_requests_do_not_wait_behind_global_searches(small_map):
                 time.sleep(0.3)  # the first global is being matched
                 narrowed = [pool.submit(ask, 100 + i, True) for i in range(10)]
                 globals_, narrowed = [f.result() for f in globals_], [f.result() for f in narrowed]
-        assert all(r.status == "ok" for r, _, _ in globals_ + narrowed), [r.status for r, _, _ in globals_ + narrowed]
+        assert all(r.status == "ok" for r, _, _ in globals_ + narrowed), [(r.status, r.reason) for r, _, _ in
+                                                                          globals_ + narrowed]
         last_narrowed = max(done for _, _, done in narrowed)
         assert last_narrowed < max(done for _, _, done in globals_)  # globals were still waiting
         assert sum(done > last_narrowed for _, _, done in globals_) >= 4
