@@ -1,15 +1,20 @@
-"""``vgm fuzz``: hostile requests against a live scheduler and worker, and hostile replies to a client.
+"""``vgm fuzz``: hostile requests against a live scheduler and worker, hostile replies to a client,
+and hostile input to every other decoder, each family's time and memory measured.
 
 Each message is made from one valid request by one of the mutations in
 :data:`MUTATIONS` and sent like a robot's request. The first twelve break the
 frame (random, cut, flipped, oversized bytes, a wrong prefix, NaN, broken arrays,
-an unknown map, edges off the cylinder). The others change the header JSON with
+an unknown map, edges off the cylinder). The next twelve change the header JSON with
 its structure in mind, one field at a time, writing raw JSON text where
 ``json.dumps`` cannot (:class:`Raw`, :class:`Pairs`): nesting thousands of levels
 deep, numbers that overflow a double or an int64 or underflow to zero, a value of
 the wrong type, a key twice, non-ASCII text, lone surrogates and invalid UTF-8,
 unknown extra fields, a field left out, and bad array descriptions (dtype,
-shape, offset, overlapping arrays).
+shape, offset, overlapping arrays). The last four bound the work per message
+(``_fuzz_bounds``): a header whose depth scan would be quadratic (brackets and an
+unterminated string of escaped quotes, 8 to 64 KB), an array whose shape multiplies past
+int64 around a zero, finite but absurd values in every numeric field, stamps far ahead of or
+behind the clock.
 
 The rules every answer is held to:
 
@@ -21,7 +26,9 @@ The rules every answer is held to:
 * a message this side's decoder accepts whose window lies on a template of the map
   is never answered ``worker_failed``, ``internal_error`` or not at all
   (``valid_failed``: a bad batch-mate must not take it down);
-* this side's decoder raises nothing but ``WireError`` (``escaped_here``).
+* this side's decoder raises nothing but ``WireError`` (``escaped_here``), and no message is
+  answered ``internal_error`` (something the service's checks let through raised there):
+  both are escapes.
 
 Then the other direction, "replies to clients" (:func:`run_reply_fuzz`): a
 hostile queryable in this process answers a :class:`fleet.client.LocalizationClient`'s
@@ -29,9 +36,17 @@ valid requests with replies mutated by :data:`REPLY_MUTATIONS`; the client must 
 back a reply every time, without raising or hanging, and an unreadable one as
 ``bad_reply``.
 
-The report counts messages per mutation and replies per status. This module runs the requests
-and the command; the mutations are in ``_fuzz_mutations`` (the contract they are judged by in
-``_fuzz_contract``, the raw JSON they write in ``_fuzz_json``), the reply run in ``_fuzz_replies``.
+Then the in-process families (``_fuzz_measure``: robot streams, ROS 2 messages, MCAP logs,
+configuration files, map folders), each in a child process of its own with every message's time
+and allocation measured (:data:`FAMILIES`, ``--families``).
+
+The report counts messages per mutation and replies per status, the reasons of the refusals, the
+escapes, the slowest answer of each mutation and the service's peak resident memory (``VmHWM``)
+before and after; per in-process family the same with the slowest message and the largest
+allocation; and one summary row per family. This module runs the requests and the command; the
+mutations are in ``_fuzz_mutations`` and ``_fuzz_bounds`` (the contract they are judged by in
+``_fuzz_contract``, the raw JSON they write in ``_fuzz_json``), the reply run in ``_fuzz_replies``,
+the in-process families in ``_fuzz_measure`` and the modules it names.
 """
 
 from __future__ import annotations
@@ -48,12 +63,17 @@ from fleet import net, wire
 from fleet.mapdb import MapDatabase, open_map
 
 from ._fuzz_contract import decode_here
+from ._fuzz_measure import (DIRECT_FAMILIES, MESSAGE_TIMEOUT_S, bold, family_table, markdown_table, reason_class,
+                            run_family, summary_table)
 from ._fuzz_mutations import MUTATIONS, ROBOTS, WEIGHTS, mutate_described, valid_request
 from ._fuzz_replies import run_reply_fuzz
 
 # What must answer a message narrowed to a window on a template of the map, if anything but
 # these: a worker that failed on it (or on a batch-mate), or nothing at all.
 FAILED = ("worker_failed", "internal_error", "no_reply", "lost")
+# Reason labels kept per mutation (status and the reason without its numbers); the rest are "other".
+MAX_REASON_LABELS = 40
+REASON_SHOWN = 70  # characters of a reason in the table (the JSON report has them whole)
 
 
 def _on_a_template(request, db: MapDatabase) -> bool:
@@ -82,6 +102,10 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
     lock = threading.Lock()
     sent, statuses, per_kind, rules = Counter(), Counter(), Counter(), Counter()
     escaped, problems, examples = Counter(), [], {}
+    reasons: dict[str, Counter] = {}
+    escapes = Counter()  # messages of each kind that raised past a decoder, here or in the service
+    slowest: dict[str, tuple[float, str]] = {}  # kind -> (the slowest answer's ms, what it was)
+    slowest_decode: dict[str, tuple[float, str]] = {}  # ... and this side's slowest decode of it
     answered = [0]
     started = time.perf_counter()
     for i in range(count):
@@ -90,7 +114,11 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
             break
         kind = only or MUTATIONS[int(rng.choice(len(MUTATIONS), p=WEIGHTS))]
         payload, what, contract_refuses = mutate_described(kind, valid_request(db, rng, i), rng)
+        decode_started = time.perf_counter()
         decoded, error = decode_here(payload)
+        decode_ms = (time.perf_counter() - decode_started) * 1e3
+        if decode_ms > slowest_decode.get(kind, (-1.0, ""))[0]:
+            slowest_decode[kind] = (decode_ms, what)
         if error not in (None, "WireError"):
             escaped[f"{kind}/{error}"] += 1
             rules["escaped_here"] += 1
@@ -105,15 +133,20 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
             if reply.ok is not None and not got:
                 got.append(reply.ok.payload.to_bytes())
 
-        def on_done(got=got, kind=kind, what=what, must_fail=must_fail, must_ok=must_ok, must_not_fail=must_not_fail):
-            broken = []
+        def on_done(got=got, kind=kind, what=what, must_fail=must_fail, must_ok=must_ok, must_not_fail=must_not_fail,
+                    asked=time.perf_counter(), escaped_here=error not in (None, "WireError")):
+            latency_ms = (time.perf_counter() - asked) * 1e3
+            broken, reason = [], ""
             try:  # the whole reply: the service must never send one its own clients refuse
-                status = wire.decode_reply(got[0]).status if got else "lost"
+                reply = wire.decode_reply(got[0]) if got else None
+                status, reason = ("lost", "") if reply is None else (reply.status, reply.reason)
             except Exception as error:
                 status = "unreadable"
                 broken.append(("unreadable_reply", f"unreadable reply: {str(error)[:80]}"))
             if status == "lost":
                 broken.append(("lost", "lost"))
+            if status == "internal_error":  # something the service's checks let through raised
+                broken.append(("internal_error", f"internal_error: {reason[:160]}"))
             if status == "ok" and must_fail:
                 broken.append(("ok_although_refused", "ok although refused"))
             # A valid request is answered ok, or overloaded: the worker's true answer when it could not
@@ -126,6 +159,13 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
                 statuses[status] += 1
                 per_kind[(kind, status)] += 1
                 answered[0] += status != "lost"
+                escapes[kind] += escaped_here or status == "internal_error"
+                if status not in ("ok", "lost"):
+                    counts = reasons.setdefault(kind, Counter())
+                    label = f"{status}: {reason_class(reason)}" if reason else status
+                    counts[label if label in counts or len(counts) < MAX_REASON_LABELS else "other"] += 1
+                if latency_ms > slowest.get(kind, (-1.0, ""))[0]:
+                    slowest[kind] = (latency_ms, what)
                 if broken:
                     problems.append(f"{kind} [{what}]: " + "; ".join(text for _, text in broken))
                 for rule, text in broken:
@@ -147,6 +187,12 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
     return {"messages": count, "seconds": elapsed, "per_second": count / elapsed, "sent_per_mutation": dict(sent),
             "replies_per_status": dict(statuses), "lost": statuses.get("lost", 0),
             "per_mutation_and_status": {f"{k}/{s}": n for (k, s), n in sorted(per_kind.items())},
+            "refused_per_mutation": {k: dict(c.most_common()) for k, c in reasons.items()},
+            "slowest_ms_per_mutation": {k: round(ms, 3) for k, (ms, _) in slowest.items()},
+            "slowest_per_mutation": {k: w for k, (_, w) in slowest.items()},
+            "slowest_decode_ms_per_mutation": {k: round(ms, 3) for k, (ms, _) in slowest_decode.items()},
+            "internal_errors": rules.get("internal_error", 0),
+            "escapes_per_mutation": {k: n for k, n in escapes.items() if n}, "escapes": sum(escapes.values()),
             "valid_failed": rules.get("valid_failed", 0), "escaped_here": dict(escaped),
             "problems_per_rule": dict(rules), "examples_per_rule": {r: e[:8] for r, e in examples.items()},
             "problems": len(problems), "first_problems": problems[:20]}
@@ -154,78 +200,179 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
 
 # --- the command ---------------------------------------------------------------------------------
 
+# The families of a run: the live ones (requests to the service, replies to a client), then the
+# in-process ones (``_fuzz_measure``), each in a child process with its time and memory measured.
+LIVE_FAMILIES = ("requests", "replies")
+FAMILIES = LIVE_FAMILIES + DIRECT_FAMILIES
+
 
 def _statuses(counts: dict) -> str:
     return ", ".join(f"{s} {n:,}" for s, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))) or "-"
 
 
+def _of_kind(counts: dict, kind: str) -> dict:
+    """The entries ``kind/<name>`` of ``counts``, by name."""
+    return {k.split("/", 1)[1]: n for k, n in counts.items() if k.split("/", 1)[0] == kind}
+
+
 def table(report: dict) -> str:
-    """The request run's report as a Markdown table, one row per mutation (as in docs/reliability.md)."""
-    rows = ["| mutation | sent | answered | status of the answers |", "|---|---:|---:|---|"]
+    """The request run's report as a Markdown table, one row per mutation (as in docs/reliability.md):
+    the answers by status, the reasons of the refusals (the two most frequent), the escapes and
+    the slowest answer."""
+    rows = []
     for kind in MUTATIONS:
-        sent = report["sent_per_mutation"].get(kind, 0)
-        got = {k.split("/", 1)[1]: n for k, n in report["per_mutation_and_status"].items()
-               if k.split("/", 1)[0] == kind}
-        rows.append(f"| {kind} | {sent:,} | {sum(n for s, n in got.items() if s != 'lost'):,} | {_statuses(got)} |")
-    rows.append(f"| **all** | **{report['messages']:,}** | **{report['messages'] - report['lost']:,}** | "
-                f"**{report['lost']:,} lost, {report['problems']:,} problems, {report['valid_failed']:,} valid "
-                f"requests failed** |")
-    return "\n".join(rows)
+        got = _of_kind(report["per_mutation_and_status"], kind)
+        reasons = report["refused_per_mutation"].get(kind, {})
+        top = "; ".join(f"{r[:REASON_SHOWN]} {n:,}" for r, n in list(reasons.items())[:2]) or "-"
+        rows.append([kind, f"{report['sent_per_mutation'].get(kind, 0):,}",
+                     f"{sum(n for s, n in got.items() if s != 'lost'):,}", _statuses(got), top,
+                     f"{report['escapes_per_mutation'].get(kind, 0):,}",
+                     f"{report['slowest_ms_per_mutation'].get(kind, 0):,.1f}"])
+    slowest = max(report["slowest_ms_per_mutation"].values(), default=0.0)
+    rows.append(bold(["all", f"{report['messages']:,}", f"{report['messages'] - report['lost']:,}",
+                      f"{report['lost']:,} lost, {report['problems']:,} problems, {report['valid_failed']:,} valid "
+                      "requests failed", "", f"{report['escapes']:,}", f"{slowest:,.1f}"]))
+    return markdown_table(["mutation", "sent", "answered", "status of the answers", "top reasons refused", "escapes",
+                           "slowest ms"], rows, align="lrrllrr")
 
 
 def reply_table(report: dict) -> str:
     """The reply run's report as a Markdown table, one row per reply mutation."""
-    rows = ["| reply mutation | sent | returned | statuses the client returned | raised | hung | problems |",
-            "|---|---:|---:|---|---:|---:|---:|"]
-    for kind, row in report["per_mutation"].items():
-        rows.append(f"| {kind} | {row['sent']:,} | {sum(row['returned'].values()):,} | {_statuses(row['returned'])} | "
-                    f"{row['raised']:,} | {row['hung']:,} | {row['problems']:,} |")
-    rows.append(f"| **all** | **{report['sent']:,}** | **{sum(report['returned_per_status'].values()):,}** | "
-                f"{_statuses(report['returned_per_status'])} | **{report['raised']:,}** | **{report['hung']:,}** | "
-                f"**{report['problems']:,}** |")
-    return "\n".join(rows)
+    rows = [[kind, f"{row['sent']:,}", f"{sum(row['returned'].values()):,}", _statuses(row["returned"]),
+             f"{row['raised']:,}", f"{row['hung']:,}", f"{row['problems']:,}"]
+            for kind, row in report["per_mutation"].items()]
+    totals = bold(["all", f"{report['sent']:,}", f"{sum(report['returned_per_status'].values()):,}", "",
+                   f"{report['raised']:,}", f"{report['hung']:,}", f"{report['problems']:,}"])
+    totals[3] = _statuses(report["returned_per_status"])
+    return markdown_table(["reply mutation", "sent", "returned", "statuses the client returned", "raised", "hung",
+                           "problems"], rows + [totals], align="lrrlrrr")
 
 
-def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: str = "cpu") -> int:
-    """Starts a scheduler and a worker, fuzzes them, checks they survived, then fuzzes a client
-    with hostile replies; prints the tables and returns 1 on any problem."""
+def peak_rss_kb(procs: dict) -> dict[str, int]:
+    """Each live process's peak resident memory (``VmHWM`` of ``/proc/<pid>/status``, kB), by name."""
+    peaks = {}
+    for name, proc in procs.items():
+        try:
+            with open(f"/proc/{proc.pid}/status") as status:
+                peaks[name] = next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+        except (OSError, StopIteration):  # ended, or not Linux
+            continue
+    return peaks
+
+
+def _requests_row(report: dict, rss: dict) -> dict:
+    """The request run as one row of the summary table: its refusals (answers other than ok) by
+    reason, escapes (this side's and internal_error answers), lost answers as hangs, the slowest
+    answer, and the service's peak resident memory before and after it (VmHWM)."""
+    reasons = Counter()
+    for counts in report["refused_per_mutation"].values():
+        reasons.update(counts)
+    growth = ", ".join(f"{n} {b / 1024:,.0f} -> {rss['after_kb'].get(n, b) / 1024:,.0f} MB"
+                       for n, b in rss["before_kb"].items())
+    return {"family": "requests (live)", "messages": report["messages"],
+            "refused": sum(reasons.values()), "refused_by_reason": dict(reasons.most_common()),
+            "escapes": report["escapes"], "hangs": report["lost"],
+            "problems": report["problems"], "slowest_ms": max(report["slowest_ms_per_mutation"].values(), default=0.0),
+            "largest_bytes": None, "largest_text": f"peak RSS {growth}" if growth else "-"}
+
+
+def _replies_row(report: dict) -> dict:
+    refused = {status: n for status, n in report["returned_per_status"].items() if status != "ok"}
+    escaped = sum(row["escaped_here"] for row in report["per_mutation"].values())
+    return {"family": "replies (live)", "messages": report["sent"], "refused": sum(refused.values()),
+            "refused_by_reason": refused, "escapes": report["raised"] + escaped, "hangs": report["hung"],
+            "problems": report["problems"], "slowest_ms": report.get("slowest_ms", 0.0), "largest_bytes": None}
+
+
+def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: str = "cpu",
+         families=FAMILIES, family_count: int | None = None, message_timeout_s: float = MESSAGE_TIMEOUT_S,
+         config_preset: str | None = None) -> int:
+    """Runs ``families`` (default all): starts a scheduler and a worker and fuzzes them with
+    ``count`` requests, checks they survived, fuzzes a client with hostile replies, then each
+    in-process family with ``family_count`` messages (default ``count // 20``, at least 200); prints
+    the tables and returns 1 on any problem."""
     from ._services import Service
     from ._stopping import stop_on_signals
 
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"unknown fuzz families {', '.join(unknown)}; the families are {', '.join(FAMILIES)}")
+    family_count = max(200, count // 20) if family_count is None else family_count
     db = open_map(map_dir)
+    report, rows, failed = {}, [], False
     # SIGINT or SIGTERM ends the sending; the answers still out come back, the service stops in
     # order, and the report of what was sent is written, marked interrupted.
-    with stop_on_signals() as stop, Service([db.path], workers=1, device=device, fleet="fuzz") as service:
-        report = run_fuzz(service.session, "fuzz", db, count=count, seed=seed, progress=True, stop=stop)
-        alive = {f"pid {p.pid}": p.poll() is None for p in service.procs}
-        check = run_fuzz(service.session, "fuzz", db, count=0 if stop.is_set() else 20, seed=seed + 1, only="valid")
-        replies = run_reply_fuzz(service.session, "fuzz", db, count=0 if stop.is_set() else max(200, count // 20),
-                                 seed=seed)
+    with stop_on_signals() as stop:
+        if "requests" in families or "replies" in families:
+            with Service([db.path], workers=1, device=device, fleet="fuzz") as service:
+                names = {f"s{i}": p for i, p in enumerate(service.scheduler_procs)}
+                names.update({f"w{i}": p for i, p in enumerate(service.worker_procs)})
+                rss = {"before_kb": peak_rss_kb(names)}
+                if "requests" in families:
+                    report = run_fuzz(service.session, "fuzz", db, count=count, seed=seed, progress=True, stop=stop)
+                    alive = {f"pid {p.pid}": p.poll() is None for p in service.procs}
+                    check = run_fuzz(service.session, "fuzz", db, count=0 if stop.is_set() else 20, seed=seed + 1,
+                                     only="valid")
+                    report["processes_alive_after"] = alive
+                    report["valid_after"] = check["per_mutation_and_status"].get("valid/ok", 0)
+                    rss["after_kb"] = peak_rss_kb(names)
+                    report["service_peak_rss"] = rss
+                    failed |= bool(report["problems"]) or not all(alive.values()) or (
+                        report["valid_after"] < 20 and not stop.is_set())
+                    rows.append(_requests_row(report, rss))
+                if "replies" in families:
+                    replies = run_reply_fuzz(service.session, "fuzz", db,
+                                             count=0 if stop.is_set() else max(200, count // 20), seed=seed)
+                    report["replies_to_clients"] = replies
+                    failed |= bool(replies["problems"])
+                    rows.append(_replies_row(replies))
+        direct = {}
+        options = {"map_dir": str(db.path), "config": config_preset}
+        for name in (f for f in DIRECT_FAMILIES if f in families):
+            if stop.is_set():
+                break
+            direct[name] = run_family(name, count=family_count, seed=seed, options=options,
+                                      timeout_s=message_timeout_s, progress=True, stop=stop)
+            failed |= bool(direct[name]["problems"])
+            rows.append(direct[name])
     report["interrupted"] = stop.is_set()
-    report["processes_alive_after"] = alive
-    report["valid_after"] = check["per_mutation_and_status"].get("valid/ok", 0)
-    report["replies_to_clients"] = replies
-    failed = report["problems"] or replies["problems"] or not all(alive.values()) or (
-        report["valid_after"] < 20 and not stop.is_set())
+    report["families"] = direct
+    report["summary"] = rows
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(table(report))
-    print()
-    print(f"{report['messages']:,} messages in {report['seconds']:.0f} s ({report['per_second']:.0f}/s): "
-          f"{'interrupted; ' if stop.is_set() else ''}lost {report['lost']}; "
-          f"problems {report['problems']} {report['problems_per_rule']}; valid requests failed "
-          f"{report['valid_failed']}; escaped this side's decoder {sum(report['escaped_here'].values())}; "
-          f"processes alive {all(alive.values())}; valid requests after it: {report['valid_after']} ok")
-    for rule, shown in report["examples_per_rule"].items():
-        print(f"  {rule}: " + " | ".join(shown[:3]))
-    print()
-    print("Replies to clients:")
-    print(reply_table(replies))
-    print(f"{replies['sent']:,} replies in {replies['seconds']:.0f} s: problems {replies['problems']} "
-          f"{replies['problems_per_rule']}")
-    for rule, shown in replies["examples_per_rule"].items():
-        print(f"  {rule}: " + " | ".join(shown[:3]))
+    if "requests" in families:
+        print(table(report))
+        print()
+        print(f"{report['messages']:,} messages in {report['seconds']:.0f} s ({report['per_second']:.0f}/s): "
+              f"{'interrupted; ' if stop.is_set() else ''}lost {report['lost']}; "
+              f"problems {report['problems']} {report['problems_per_rule']}; valid requests failed "
+              f"{report['valid_failed']}; escaped this side's decoder {sum(report['escaped_here'].values())}; "
+              f"processes alive {all(report['processes_alive_after'].values())}; valid requests after it: "
+              f"{report['valid_after']} ok")
+        _print_examples(report["examples_per_rule"])
+        print()
+    if "replies" in families and "replies_to_clients" in report:
+        replies = report["replies_to_clients"]
+        print("Replies to clients:")
+        print(reply_table(replies))
+        print(f"{replies['sent']:,} replies in {replies['seconds']:.0f} s: problems {replies['problems']} "
+              f"{replies['problems_per_rule']}")
+        _print_examples(replies["examples_per_rule"])
+        print()
+    for name, family_report in direct.items():
+        print(f"In-process family {name} ({family_report['messages']:,} messages in "
+              f"{family_report['seconds']:.0f} s; {'; '.join(family_report['notes'])}):")
+        print(family_table(family_report))
+        _print_examples(family_report["examples_per_rule"])
+        print()
+    print("Per family:")
+    print(summary_table(rows))
     if stop.is_set():
         return stop.exit_code
     return 1 if failed else 0
+
+
+def _print_examples(examples: dict) -> None:
+    for rule, shown in examples.items():
+        print(f"  {rule}: " + " | ".join(shown[:3]))

@@ -2,7 +2,9 @@
 :data:`MUTATIONS`. The first twelve break the frame (random, cut, flipped, oversized bytes, a
 wrong prefix, NaN, broken arrays, an unknown map, edges off the cylinder); the structure-aware
 families (:data:`STRUCTURED`, for replies too) change the header JSON one field at a time, each
-knowing whether the contract refuses what it made.
+knowing whether the contract refuses what it made; the last four (``_fuzz_bounds``) test that the
+work per message is bounded: a quadratic header, an array shape past int64, absurd magnitudes in
+every field, far stamps.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from fleet import wire
 from fleet.mapdb import MapDatabase
 from fleet.query import EdgeQuery, SearchWindow
 
+from ._fuzz_bounds import BOUNDED, BOUNDED_MUTATIONS
 from ._fuzz_contract import REMOVABLE, REQUIRED, judge, lookup, message_of
 from ._fuzz_json import (INT64, Pairs, Raw, at, dotted, dumps, is_number, join_frame, json_type, outside_int64, pick,
                          reframe, removed, replaced, show, split_frame, walk)
@@ -28,12 +31,13 @@ FRAME_MUTATIONS = ("random_bytes", "truncated", "bit_flips", "nan_field", "overs
 HEADER_MUTATIONS = ("deep_nesting", "huge_numbers", "tiny_numbers", "wrong_types", "duplicate_keys", "unicode",
                     "extra_fields", "missing_fields")
 ARRAY_MUTATIONS = ("array_dtype", "array_shape", "array_offset", "array_overlap")
-MUTATIONS = FRAME_MUTATIONS + HEADER_MUTATIONS + ARRAY_MUTATIONS
+MUTATIONS = FRAME_MUTATIONS + HEADER_MUTATIONS + ARRAY_MUTATIONS + BOUNDED_MUTATIONS
 # Senders the messages are spread over: each stays far below the scheduler's per-robot rate limit.
 ROBOTS = 1000
-# How often each is drawn: an oversized message is a megabyte on the wire, so it is drawn rarely.
-WEIGHTS = np.array([0.1 if kind == "oversized" else 1.0 for kind in MUTATIONS]) / \
-    sum(0.1 if kind == "oversized" else 1.0 for kind in MUTATIONS)
+# How often each is drawn: an oversized message is a megabyte on the wire, so it is drawn rarely;
+# a quadratic header is up to 64 KB, drawn at a quarter of the others' rate.
+RATES = {"oversized": 0.1, "quadratic_header": 0.25}
+WEIGHTS = np.array([RATES.get(kind, 1.0) for kind in MUTATIONS]) / sum(RATES.get(kind, 1.0) for kind in MUTATIONS)
 
 
 # --- valid messages ------------------------------------------------------------------------------
@@ -279,7 +283,7 @@ def array_overlap(header, payload, message, rng):
 STRUCTURED = {"deep_nesting": deep_nesting, "huge_numbers": huge_numbers, "tiny_numbers": tiny_numbers,
               "wrong_types": wrong_types, "duplicate_keys": duplicate_keys, "unicode": unicode,
               "extra_fields": extra_fields, "missing_fields": missing_fields, "array_dtype": array_dtype,
-              "array_shape": array_shape, "array_offset": array_offset, "array_overlap": array_overlap}
+              "array_shape": array_shape, "array_offset": array_offset, "array_overlap": array_overlap, **BOUNDED}
 
 
 def structured(kind: str, frame: bytes, rng: np.random.Generator) -> tuple[bytes, str, bool | None]:

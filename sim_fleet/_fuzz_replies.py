@@ -18,12 +18,13 @@ from fleet import net, wire
 from fleet.mapdb import MapDatabase
 from fleet.query import SearchWindow
 
+from ._fuzz_bounds import BOUNDED_MUTATIONS
 from ._fuzz_contract import decode_here
 from ._fuzz_json import Raw, join_frame, pick, replaced, show, split_frame
 from ._fuzz_mutations import HEADER_MUTATIONS, STRUCTURED, structured, valid_request
 
-REPLY_MUTATIONS = ("random_bytes", "truncated", "wrong_kind") + HEADER_MUTATIONS + ("bad_covariance",
-                                                                                    "ok_without_pose", "valid")
+REPLY_MUTATIONS = ("random_bytes", "truncated", "wrong_kind") + HEADER_MUTATIONS + BOUNDED_MUTATIONS + (
+    "bad_covariance", "ok_without_pose", "valid")
 # What a client reports for a reply it cannot read.
 UNREADABLE = ("bad_reply",)
 
@@ -156,6 +157,7 @@ def run_reply_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: in
                    "done": threading.Event(), "raised": None}
 
             def on_reply(answer, job=job):
+                job.setdefault("returned_s", time.perf_counter() - job["sent"])
                 job["replies"].append(answer)
                 if not job["done"].is_set():
                     job["done"].set()
@@ -220,7 +222,10 @@ def run_reply_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: in
     for row in per_kind.values():
         returned.update(row["returned"])
         row["returned"] = dict(row["returned"])
+    slowest = max((job for job in jobs if "returned_s" in job), key=lambda job: job["returned_s"], default=None)
     return {"sent": len(jobs), "seconds": time.perf_counter() - started, "queries_answered": queries["answered"],
+            "slowest_ms": 0.0 if slowest is None else round(slowest["returned_s"] * 1e3, 3),
+            "slowest": "" if slowest is None else f"{slowest['kind']} [{slowest['what']}]",
             "returned_per_status": dict(returned), "raised": totals.get("raised", 0), "hung": totals.get("hung", 0),
             "per_mutation": {k: v for k, v in per_kind.items() if v["sent"]}, "problems_per_rule": dict(totals),
             "examples_per_rule": {r: e[:8] for r, e in examples.items()},

@@ -284,7 +284,23 @@ def cmd_soak(args: argparse.Namespace) -> int:
 def cmd_fuzz(args: argparse.Namespace) -> int:
     from sim_fleet._fuzz import main
 
-    return main(map_dir(args), count=args.messages, out=args.out, seed=args.seed, device=args.device)
+    return main(map_dir(args), count=args.messages, out=args.out, seed=args.seed, device=args.device,
+                families=args.families, family_count=args.family_messages, message_timeout_s=args.message_timeout,
+                config_preset=args.config)
+
+
+def fuzz_families(text: str) -> tuple[str, ...]:
+    """``--families A,B,...``: some of ``vgm fuzz``'s families (``all``: every one)."""
+    from sim_fleet._fuzz import FAMILIES
+
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    if names == ("all",):
+        return FAMILIES
+    unknown = [name for name in names if name not in FAMILIES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown fuzz families {', '.join(unknown) or text!r}; "
+                                         f"the families are {', '.join(FAMILIES)} (or all)")
+    return names
 
 
 def rig_option(parser: argparse.ArgumentParser, who: str) -> None:
@@ -457,12 +473,23 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     soak.add_argument("--out", type=Path, default=Path("out/soak"), help="results folder (default out/soak)")
 
     fuzz = add_command(commands, "fuzz", cmd_fuzz,
-                       help="malformed requests against a live scheduler and worker",
-                       description="Send random, truncated, oversized and NaN-filled requests to a scheduler "
-                                   "and worker it starts; exits 1 if one is lost, one that should fail is "
-                                   "answered ok, or a process dies.")
-    map_option(fuzz, "map folder the worker loads")
-    fuzz.add_argument("--messages", type=int, default=100_000, help="messages to send (default 100000)")
+                       help="hostile messages against a live scheduler and worker, and every decoder",
+                       description="Send random, truncated, oversized, NaN-filled, deeply nested, quadratic, "
+                                   "absurd and far-stamped requests to a scheduler and worker it starts, hostile "
+                                   "replies to a client, then feed the in-process families (robot streams, ROS 2 "
+                                   "messages, MCAP logs, configuration files, map folders) to their decoders, each "
+                                   "message with its time and memory measured; exits 1 if a request is lost, one "
+                                   "that should fail is answered ok, a process dies, or a decoder lets another "
+                                   "error out, hangs, or accepts what it must refuse.")
+    map_option(fuzz, "map folder the worker loads (and the in-process families' robot and map)")
+    fuzz.add_argument("--messages", type=int, default=100_000, help="requests to send (default 100000)")
+    fuzz.add_argument("--families", type=fuzz_families, default="all", metavar="NAME,...",
+                      help="the families to run: requests, replies (live), streams, ros2, logs, config, maps "
+                           "(in process); default all")
+    fuzz.add_argument("--family-messages", type=cli.positive_int, default=None, metavar="N",
+                      help="messages of each in-process family (default: --messages / 20, at least 200)")
+    fuzz.add_argument("--message-timeout", type=float, default=10.0, metavar="S",
+                      help="an in-process message still running after S seconds is a hang (default 10)")
     fuzz.add_argument("--seed", type=int, default=0)
     fuzz.add_argument("--device", default="cpu", help="the worker's Warp device (default cpu)")
     fuzz.add_argument("--out", type=Path, default=Path("out/fuzz"), help="results folder (default out/fuzz)")

@@ -94,8 +94,11 @@ def test_bad_requests_get_bad_request_and_everything_still_serves(service, small
 
 
 def test_fuzzed_requests_each_get_an_error_reply_and_nothing_dies(service, small_map):
-    """A short `vgm fuzz`: random, cut, flipped, NaN, oversized requests; none lost, none refused here is ok."""
+    """A short `vgm fuzz`: random, cut, flipped, NaN, oversized requests, quadratic headers, shapes past
+    int64, absurd magnitudes and far stamps; none lost, none refused here is ok, none raised past a
+    decoder (here or in the service: internal_error), each family's slowest answer measured."""
     from sim_fleet._fuzz import MUTATIONS, run_fuzz
+    from sim_fleet._fuzz_bounds import BOUNDED_MUTATIONS
 
     endpoint, fleet, procs = service
     session = net.open_session(connect=(endpoint,))
@@ -105,7 +108,12 @@ def test_fuzzed_requests_each_get_an_error_reply_and_nothing_dies(service, small
     finally:
         session.close()
     assert report["problems"] == 0 and report["lost"] == 0, report["first_problems"]
-    assert set(report["sent_per_mutation"]) == set(MUTATIONS)
+    assert report["internal_errors"] == 0 and not report["escaped_here"]
+    assert set(report["sent_per_mutation"]) == set(MUTATIONS) == set(report["slowest_ms_per_mutation"])
+    assert all(0 < ms < 10_000 for ms in report["slowest_ms_per_mutation"].values())
+    for kind in set(BOUNDED_MUTATIONS) - {"far_stamps"}:  # refused, each with its reason
+        assert report["per_mutation_and_status"].get(f"{kind}/bad_request") == report["sent_per_mutation"][kind]
+        assert all(reason.startswith("bad_request: ") for reason in report["refused_per_mutation"][kind])
     assert report["replies_per_status"]["bad_request"] > 1000
     assert valid["replies_per_status"] == {"ok": 10}
     assert all(proc.poll() is None for proc in procs.values())
