@@ -240,10 +240,8 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
         literal = pick(rng, ("1e400", "-1e400", "9" * 5000, "NaN", "Infinity"))
         marker = "\u2603fuzz\u2603"
         written = text(replaced(meta, path, marker)).replace(json.dumps(marker).encode(), literal.encode())
-        # A number that is no number refuses the map where the map needs it; elsewhere (the build's
-        # timings) whether it refuses it is the reader's.
-        needed = path[0] in ("counts", "cylinder", "occupancy", "files", "format_version")
-        return written, f"{dotted(path)} = {literal[:12]}", True if needed else None
+        # Past a double or int64 anywhere, the JSON is no longer the format's.
+        return written, f"{dotted(path)} = {literal[:12]}", True
     if kind == "deep_json":
         levels = pick(rng, DEEP_LEVELS)
         deep = b"[" * levels + b"]" * levels
@@ -253,8 +251,7 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
     if kind == "wrong_types":
         path = pick(rng, [p for p, _ in walk(meta)])
         value = pick(rng, ("text", [], {}, None, True, 1.5))
-        needed = path[0] in ("map_id", "counts", "cylinder", "occupancy", "files", "format_version")
-        return text(replaced(meta, path, value)), f"{dotted(path)} = {value!r}", True if needed else None
+        return text(replaced(meta, path, value)), f"{dotted(path)} = {value!r}", True if _read(path) else None
     if kind == "format_version":
         value = pick(rng, (2, 0, "1", None, 10**30))
         return text({**meta, "format_version": value}), f"format_version {value!r}", True
@@ -268,10 +265,17 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
         name = pick(rng, list(meta["files"]))
         value = pick(rng, (0, -1, 10**30, meta["files"][name]["bytes"] + 1))
         return text(replaced(meta, ("files", name, "bytes"), value)), f"files.{name}.bytes {value!r}", \
-            True if name != "model.glb" else None
+            True if _read(("files", name)) else None
     if kind == "extra_fields":
         return text({**meta, "zz_future": {"a": [1, 2, 3]}, "notes": "ロボット"}), "unknown extra fields", False
     return text(meta), "the map's own meta.json", False
+
+
+def _read(path: tuple) -> bool:
+    """Whether ``open_map`` reads the field at ``path`` (the rest, a build's record, is for people)."""
+    return path[:1] in (("map_id",), ("format_version",), ("counts",), ("cylinder",)) or path[:2] in (
+        ("occupancy", "shape"), ("occupancy", "origin_xy"), ("occupancy", "resolution_m"), ("files", "templates.npy"),
+        ("files", "positions.npy"), ("files", "occupancy.npy")) or path == ("files",)
 
 
 def _make_map(kind: str, rng, context: MapContext) -> Case:

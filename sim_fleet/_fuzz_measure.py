@@ -19,7 +19,10 @@ What counts against a family (its ``problems``): an **escape** (an exception oth
 decoder's own error type, or a child that died), a **hang**, an input the contract refuses but
 the code accepted or a result nobody could use (**accepted_bad**: :class:`Harm`), a valid input
 refused (**valid_refused**), a message over :data:`SLOW_S` (**slow**) or over its memory budget
-(**over_memory**: :func:`memory_budget`).
+(**over_memory**: :func:`memory_budget`), a message after which the family could not be reset to
+go on (**left_broken**: its process is replaced). A refusal whose reason says a catch-all caught
+an unexpected exception (``internal error``) is an escape too: the process lived, but the
+decoder let something other than its own error out.
 """
 
 from __future__ import annotations
@@ -241,7 +244,11 @@ def _child(conn, name: str, options: dict, seed: int, start: int, count: int, on
             conn.send(("start", i, kind, case.what, case.size))
             outcome = judged(case, measure(lambda: fam.feed(case, context)), own)
             conn.send(("done", i, outcome))
-            fam.reset(context)
+            try:
+                fam.reset(context)
+            except Exception as error:  # the message left the family unusable: a fresh process goes on
+                conn.send(("broken", i, f"{type(error).__name__}: {str(error)[:300]}"))
+                return
     finally:
         fam.close(context)
     conn.send(("end",))
@@ -326,6 +333,14 @@ class Tally:
             self.largest[kind] = (outcome["peak_bytes"], label)
         self.largest_rss = max(self.largest_rss, outcome["rss_bytes"])
 
+    def broke(self, reason: str) -> None:
+        """The last message left the family's process unusable (its reset raised): a problem of its own."""
+        self.rules["left_broken"] += 1
+        self.examples.setdefault("left_broken", [])
+        if len(self.examples["left_broken"]) < EXAMPLES:
+            self.examples["left_broken"].append(f"after message {sum(r['sent'] for r in self.rows.values())}: "
+                                                f"{reason}")
+
     def report(self, seconds: float) -> dict:
         """The family's report (JSON-ready): ``messages``, ``returned`` (accepted), ``refused`` and
         ``refused_by_reason`` (the :data:`REASON_CLASSES` most frequent classes, :func:`reason_class`),
@@ -345,7 +360,8 @@ class Tally:
             "returned": total["returned"], "refused": total["refused"],
             "refused_by_reason": dict(top + ([("other", other)] if other else [])),
             "escapes": total["escaped"] + total["died"], "escapes_by_error": dict(self.escapes),
-            "hangs": total["hung"], "problems": total["problems"], "problems_per_rule": dict(self.rules),
+            "hangs": total["hung"], "problems": total["problems"] + self.rules["left_broken"],
+            "problems_per_rule": dict(self.rules),
             "examples_per_rule": self.examples,
             "slowest_ms": round(slowest[0], 3), "slowest": slowest[1],
             "largest_bytes": largest[0], "largest": largest[1], "largest_rss_bytes": self.largest_rss,
@@ -420,6 +436,9 @@ def run_family(name: str, *, count: int, seed: int = 0, options: dict | None = N
                     if progress and i % 100 == 0:
                         print(f"\r{name}: {i:,} / {count:,}", end="", flush=True)
                     deadline = time.monotonic() + timeout_s
+                elif message[0] == "broken":
+                    tally.broke(message[2])
+                    break
                 elif message[0] == "end":
                     i = count
                     break
