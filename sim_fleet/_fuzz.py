@@ -36,6 +36,10 @@ valid requests with replies mutated by :data:`REPLY_MUTATIONS`; the client must 
 back a reply every time, without raising or hanging, and an unreadable one as
 ``bad_reply``.
 
+Then workers that answer the scheduler with hostile replies (:func:`run_worker_fuzz`): two in this
+process claim the two halves of a map of their own, so that each request is split between them
+and merged; every request must still get exactly one reply that its client reads.
+
 Then the in-process families (``_fuzz_measure``: robot streams, ROS 2 messages, MCAP logs,
 configuration files, map folders), each in a child process of its own with every message's time
 and allocation measured (:data:`FAMILIES`, ``--families``).
@@ -63,10 +67,11 @@ from fleet import net, wire
 from fleet.mapdb import MapDatabase, open_map
 
 from ._fuzz_contract import decode_here
-from ._fuzz_measure import (DIRECT_FAMILIES, MESSAGE_TIMEOUT_S, bold, family_table, markdown_table, reason_class,
-                            run_family, summary_table)
+from ._fuzz_measure import (DIRECT_FAMILIES, MESSAGE_TIMEOUT_S, bold, count_bounded, family_table, markdown_table,
+                            note_problems, reason_class, run_family, summary_table)
 from ._fuzz_mutations import MUTATIONS, ROBOTS, WEIGHTS, mutate_described, valid_request
 from ._fuzz_replies import run_reply_fuzz
+from ._fuzz_workers import run_worker_fuzz
 
 # What must answer a message narrowed to a window on a template of the map, if anything but
 # these: a worker that failed on it (or on a batch-mate), or nothing at all.
@@ -161,16 +166,11 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
                 answered[0] += status != "lost"
                 escapes[kind] += escaped_here or status == "internal_error"
                 if status not in ("ok", "lost"):
-                    counts = reasons.setdefault(kind, Counter())
-                    label = f"{status}: {reason_class(reason)}" if reason else status
-                    counts[label if label in counts or len(counts) < MAX_REASON_LABELS else "other"] += 1
+                    count_bounded(reasons.setdefault(kind, Counter()),
+                                  f"{status}: {reason_class(reason)}" if reason else status, MAX_REASON_LABELS)
                 if latency_ms > slowest.get(kind, (-1.0, ""))[0]:
                     slowest[kind] = (latency_ms, what)
-                if broken:
-                    problems.append(f"{kind} [{what}]: " + "; ".join(text for _, text in broken))
-                for rule, text in broken:
-                    rules[rule] += 1
-                    examples.setdefault(rule, []).append(problems[-1])
+                note_problems(broken, f"{kind} [{what}]", problems, rules, examples)
             slots.release()
 
         slots.acquire()
@@ -202,7 +202,7 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
 
 # The families of a run: the live ones (requests to the service, replies to a client), then the
 # in-process ones (``_fuzz_measure``), each in a child process with its time and memory measured.
-LIVE_FAMILIES = ("requests", "replies")
+LIVE_FAMILIES = ("requests", "replies", "workers")
 FAMILIES = LIVE_FAMILIES + DIRECT_FAMILIES
 
 
@@ -284,13 +284,21 @@ def _replies_row(report: dict) -> dict:
             "problems": report["problems"], "slowest_ms": report.get("slowest_ms", 0.0), "largest_bytes": None}
 
 
+def _workers_row(report: dict) -> dict:
+    refused = Counter(report["refused_by_reason"])
+    return {"family": "workers (live)", "messages": report["messages"], "refused": sum(refused.values()),
+            "refused_by_reason": dict(refused.most_common()), "escapes": report["problems_per_rule"].get(
+                "internal_error", 0), "hangs": report["lost"], "problems": report["problems"],
+            "slowest_ms": report["slowest_ms"], "largest_bytes": None}
+
+
 def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: str = "cpu",
          families=FAMILIES, family_count: int | None = None, message_timeout_s: float = MESSAGE_TIMEOUT_S,
          config_preset: str | None = None) -> int:
     """Runs ``families`` (default all): starts a scheduler and a worker and fuzzes them with
-    ``count`` requests, checks they survived, fuzzes a client with hostile replies, then each
-    in-process family with ``family_count`` messages (default ``count // 20``, at least 200); prints
-    the tables and returns 1 on any problem."""
+    ``count`` requests, checks they survived, fuzzes a client with hostile replies and the scheduler
+    with hostile workers, then each in-process family with ``family_count`` messages (default
+    ``count // 20``, at least 200); prints the tables and returns 1 on any problem."""
     from ._services import Service
     from ._stopping import stop_on_signals
 
@@ -303,7 +311,7 @@ def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: 
     # SIGINT or SIGTERM ends the sending; the answers still out come back, the service stops in
     # order, and the report of what was sent is written, marked interrupted.
     with stop_on_signals() as stop:
-        if "requests" in families or "replies" in families:
+        if any(f in families for f in LIVE_FAMILIES):
             with Service([db.path], workers=1, device=device, fleet="fuzz") as service:
                 names = {f"s{i}": p for i, p in enumerate(service.scheduler_procs)}
                 names.update({f"w{i}": p for i, p in enumerate(service.worker_procs)})
@@ -326,6 +334,12 @@ def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: 
                     report["replies_to_clients"] = replies
                     failed |= bool(replies["problems"])
                     rows.append(_replies_row(replies))
+                if "workers" in families and not stop.is_set():
+                    workers = run_worker_fuzz(service.session, "fuzz", db, count=max(200, count // 20), seed=seed,
+                                              stop=stop)
+                    report["hostile_workers"] = workers
+                    failed |= bool(workers["problems"])
+                    rows.append(_workers_row(workers))
         direct = {}
         options = {"map_dir": str(db.path), "config": config_preset}
         for name in (f for f in DIRECT_FAMILIES if f in families):
@@ -359,6 +373,14 @@ def main(map_dir: Path, *, count: int, out: Path | None, seed: int = 0, device: 
         print(f"{replies['sent']:,} replies in {replies['seconds']:.0f} s: problems {replies['problems']} "
               f"{replies['problems_per_rule']}")
         _print_examples(replies["examples_per_rule"])
+        print()
+    if "hostile_workers" in report:
+        workers = report["hostile_workers"]
+        print(f"Hostile workers ({workers['messages']:,} requests on a map of two shards in "
+              f"{workers['seconds']:.0f} s, parts asked {workers['parts_asked']}): "
+              f"{_statuses(workers['replies_per_status'])}; lost "
+              f"{workers['lost']}; problems {workers['problems']} {workers['problems_per_rule']}")
+        _print_examples(workers["examples_per_rule"])
         print()
     for name, family_report in direct.items():
         print(f"In-process family {name} ({family_report['messages']:,} messages in "

@@ -67,8 +67,9 @@ SETUP_TIMEOUT_S = 180.0
 # Refusal reasons kept per family (the rest counted as "other"), and the characters of each.
 REASON_CLASSES = 12
 REASON_CHARS = 90
-# Examples kept per rule.
+# Examples kept per rule, and distinct labels (reasons, errors) counted before the rest are "other".
 EXAMPLES = 8
+MAX_LABELS = 200
 # A refusal that says a catch-all caught an unexpected exception (the process lives on, but the
 # decoder let something other than its own error out): an escape all the same.
 CAUGHT_BUG = re.compile(r"\binternal[ _]error\b", re.IGNORECASE)
@@ -292,6 +293,24 @@ def reason_class(text: str) -> str:
     return text[:REASON_CHARS]
 
 
+def count_bounded(counts: Counter, label: str, limit: int = MAX_LABELS) -> None:
+    """Counts ``label`` in ``counts``; once ``limit`` labels are there, a new one counts as ``other``
+    (a report's size stays bounded whatever the messages said)."""
+    counts[label if label in counts or len(counts) < limit else "other"] += 1
+
+
+def note_problems(broken: list[tuple[str, str]], label: str, problems: list[str], rules: Counter,
+                  examples: dict[str, list[str]]) -> None:
+    """Records a message's broken rules (``(rule, what)`` pairs): one line in ``problems``, each rule
+    counted in ``rules`` with the line among its ``examples``."""
+    if not broken:
+        return
+    problems.append(f"{label}: " + "; ".join(text for _, text in broken))
+    for rule, _ in broken:
+        rules[rule] += 1
+        examples.setdefault(rule, []).append(problems[-1])
+
+
 class Tally:
     """The counts of one family: per mutation and in all, by outcome, reason class and problem rule,
     and the slowest and largest message."""
@@ -315,7 +334,7 @@ class Tally:
         label = f"{kind} [{what}]"
         if outcome["outcome"] == "refused":
             reason = reason_class(outcome["reason"] or outcome["error"] or "")
-            self.reasons[reason if reason in self.reasons or len(self.reasons) < 200 else "other"] += 1
+            count_bounded(self.reasons, reason)
         if outcome["outcome"] in ("escaped", "hung", "died"):
             self.escapes[f"{kind}/{outcome['error'] or outcome['outcome']}"] += 1
         rule = outcome.get("problem")

@@ -484,8 +484,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     map_option(fuzz, "map folder the worker loads (and the in-process families' robot and map)")
     fuzz.add_argument("--messages", type=int, default=100_000, help="requests to send (default 100000)")
     fuzz.add_argument("--families", type=fuzz_families, default="all", metavar="NAME,...",
-                      help="the families to run: requests, replies (live), streams, ros2, logs, config, maps "
-                           "(in process); default all")
+                      help="the families to run: requests, replies, workers (live), streams, ros2, logs, config, "
+                           "maps (in process); default all")
     fuzz.add_argument("--family-messages", type=cli.positive_int, default=None, metavar="N",
                       help="messages of each in-process family (default: --messages / 20, at least 200)")
     fuzz.add_argument("--message-timeout", type=float, default=10.0, metavar="S",

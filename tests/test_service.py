@@ -119,6 +119,24 @@ def test_fuzzed_requests_each_get_an_error_reply_and_nothing_dies(service, small
     assert all(proc.poll() is None for proc in procs.values())
 
 
+def test_hostile_workers_of_a_sharded_map_cost_no_request_its_one_readable_reply(service, small_map):
+    """Two workers that claim the halves of a map and answer the scheduler with hostile parts (garbage,
+    ``ok`` without a score, absurd numbers, nothing, twice, another request's answer): each request
+    still gets exactly one reply that its client reads as its answer, never ``internal_error``."""
+    from sim_fleet._fuzz_workers import SHARDS, run_worker_fuzz
+
+    endpoint, fleet, procs = service
+    session = net.open_session(connect=(endpoint,))
+    try:
+        report = run_worker_fuzz(session, fleet, small_map, count=300, seed=5)
+    finally:
+        session.close()
+    assert report["problems"] == 0 and report["lost"] == 0, report["examples_per_rule"]
+    assert set(report["parts_asked"]) == set(SHARDS) and min(report["parts_asked"].values()) >= 300
+    assert {"ok", "worker_failed"} <= set(report["replies_per_status"])
+    assert all(proc.poll() is None for proc in procs.values())
+
+
 def test_a_flooding_robot_is_rate_limited_and_cannot_starve_the_others(small_map):
     """One robot sends as fast as it can; four send at 2 Hz: theirs are all ok, its excess is rate_limited."""
     endpoint, fleet = f"tcp/127.0.0.1:{free_port()}", "fair"
