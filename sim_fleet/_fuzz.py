@@ -28,7 +28,8 @@ The rules every answer is held to:
   (``valid_failed``: a bad batch-mate must not take it down);
 * this side's decoder raises nothing but ``WireError`` (``escaped_here``), and no message is
   answered ``internal_error`` (something the service's checks let through raised there):
-  both are escapes.
+  both are escapes; nor does it take longer than ``SLOW_S`` on one message (``slow_decode``: the
+  scheduler's decoder is the same, on the thread that routes every robot's requests).
 
 Then the other direction, "replies to clients" (:func:`run_reply_fuzz`): a
 hostile queryable in this process answers a :class:`fleet.client.LocalizationClient`'s
@@ -67,8 +68,8 @@ from fleet import net, wire
 from fleet.mapdb import MapDatabase, open_map
 
 from ._fuzz_contract import decode_here
-from ._fuzz_measure import (DIRECT_FAMILIES, MESSAGE_TIMEOUT_S, bold, count_bounded, family_table, markdown_table,
-                            note_problems, reason_class, run_family, summary_table)
+from ._fuzz_measure import (DIRECT_FAMILIES, MESSAGE_TIMEOUT_S, SLOW_S, bold, count_bounded, family_table,
+                            markdown_table, note_problems, reason_class, run_family, summary_table)
 from ._fuzz_mutations import MUTATIONS, ROBOTS, WEIGHTS, mutate_described, valid_request
 from ._fuzz_replies import run_reply_fuzz
 from ._fuzz_workers import run_worker_fuzz
@@ -126,9 +127,11 @@ def run_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: int = 0,
             slowest_decode[kind] = (decode_ms, what)
         if error not in (None, "WireError"):
             escaped[f"{kind}/{error}"] += 1
-            rules["escaped_here"] += 1
-            problems.append(f"{kind} [{what}]: {error} escaped this side's decoder")
-            examples.setdefault("escaped_here", []).append(problems[-1])
+        with lock:
+            note_problems(([("escaped_here", f"{error} escaped this side's decoder")]
+                           if error not in (None, "WireError") else [])
+                          + ([("slow_decode", f"this side's decoder took {decode_ms:,.0f} ms")]
+                             if decode_ms > SLOW_S * 1e3 else []), f"{kind} [{what}]", problems, rules, examples)
         must_fail = decoded is None or contract_refuses is True or kind in ("unknown_map", "edges_off_the_cylinder")
         must_ok = kind == "valid" or (kind == "extra_fields" and decoded is not None)
         must_not_fail = decoded is not None and _on_a_template(decoded, db)

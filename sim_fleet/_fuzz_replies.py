@@ -21,6 +21,7 @@ from fleet.query import SearchWindow
 from ._fuzz_bounds import BOUNDED_MUTATIONS
 from ._fuzz_contract import decode_here
 from ._fuzz_json import Raw, join_frame, pick, replaced, show, split_frame
+from ._fuzz_measure import SLOW_S
 from ._fuzz_mutations import HEADER_MUTATIONS, STRUCTURED, structured, valid_request
 
 REPLY_MUTATIONS = ("random_bytes", "truncated", "wrong_kind") + HEADER_MUTATIONS + BOUNDED_MUTATIONS + (
@@ -182,11 +183,15 @@ def run_reply_fuzz(session, fleet: str, db: MapDatabase, *, count: int, seed: in
     for job in jobs:
         row, kind, what = per_kind[job["kind"]], job["kind"], job["what"]
         row["sent"] += 1
+        decode_started = time.perf_counter()
         _, error = decode_here(job["data"], wire.decode_reply)
+        decode_s = time.perf_counter() - decode_started
         broken = []
         if error not in (None, "WireError"):
             row["escaped_here"] += 1
             broken.append(("escaped_here", f"{error} escaped this side's decode_reply"))
+        if decode_s > SLOW_S:  # the client's decoder is the same, on the Zenoh thread of every robot's replies
+            broken.append(("slow_decode", f"decode_reply took {decode_s * 1e3:,.0f} ms"))
         if job["raised"]:
             row["raised"] += 1
             broken.append(("raised", f"the client raised {job['raised']}"))
