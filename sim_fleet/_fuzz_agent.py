@@ -95,6 +95,9 @@ class Robot:
         self.agent_class = watched_agent_class()
         self.start = (float(db.positions[0][0]), float(db.positions[0][1]), 0.0)
         self.requests = 0
+        # Once with nothing: the first agent and loop import and build what they need (a second or
+        # more), which would otherwise fall between the first message's stamp and the loop's start.
+        self.drive(lambda: None)
 
     def _send(self, request, on_reply) -> None:
         self.requests += 1  # never answered: the families fuzz what comes in, not the service
