@@ -272,8 +272,11 @@ def _start_child(args: dict, log) -> tuple[subprocess.Popen, Connection]:
     read, write = os.pipe()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (_SOURCE_ROOT, os.environ.get("PYTHONPATH")))))
     try:
+        # In its own process group: a terminal's Ctrl-C reaches the run, which stops after the message
+        # in progress, not the child in the middle of it.
         child = subprocess.Popen([sys.executable, "-m", __name__, str(write), json.dumps(args)], pass_fds=(write,),
-                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log, env=env)
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log, env=env,
+                                 process_group=0)
     finally:
         os.close(write)
     return child, Connection(read, writable=False)
