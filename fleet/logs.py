@@ -546,11 +546,19 @@ class RobotLog:
 
 
 def start_time_of(metadata: Mapping[str, str]) -> int:
-    """The log time of the robot's time 0: the metadata's ``start_time_ns``, 0 for an older log."""
+    """The log time of the robot's time 0: the metadata's ``start_time_ns``, 0 for an older log.
+
+    Raises:
+        LogFormatError: it is not an integer of Unix ns (0 .. 2**63 - 1).
+    """
+    text = metadata.get("start_time_ns", 0)
     try:
-        return int(metadata.get("start_time_ns", 0))
-    except ValueError:
-        raise ValueError(f"the log's start_time_ns is not an integer: {metadata['start_time_ns']!r}") from None
+        value = int(text)
+    except (TypeError, ValueError):
+        value = -1
+    if not 0 <= value < 1 << 63:
+        raise LogFormatError(f"the log's start_time_ns is not a time in Unix ns: {str(text)[:40]!r}")
+    return value
 
 
 def read_robot_log(path: str | os.PathLike, robot_id: str | None = None) -> RobotLog:

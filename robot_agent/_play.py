@@ -160,10 +160,15 @@ def _choose_config(config: Config | None, metadata: dict, use_run_config: bool) 
 
 
 def _format(metadata: dict) -> int:
+    """The log's format number (1 when not said); :class:`fleet.logs.LogFormatError` when it is not one."""
+    text = metadata.get("log_format", "1")
     try:
-        return int(metadata.get("log_format", "1"))
-    except ValueError:
-        raise ValueError(f"the log's log_format is not an integer: {metadata['log_format']!r}") from None
+        value = int(text)
+    except (TypeError, ValueError):
+        value = 0
+    if not 1 <= value <= 1000:  # a small version number; a log of another program otherwise
+        raise logs.LogFormatError(f"the log's log_format is not a format number: {str(text)[:40]!r}")
+    return value
 
 
 def _departure(t: float, t_ns: int, xy: float | None, yaw: float | None, why: str, notes: list[str]) -> dict:

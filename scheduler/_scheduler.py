@@ -423,30 +423,33 @@ class Scheduler:
                 self._failed(pending, error, "after the worker's answer")
 
         def finish() -> None:
-            reply = _readable(got[0]) if got else None
+            # What the worker said, if it can be used: read, and answering this request. A broken or
+            # hostile worker's garbage, or its answer to another request, is as good as no answer.
+            reply = _reply_to(got[0], pending.echo) if got else None
             overloaded = reply is not None and reply.status == "overloaded"
             with self.lock:
                 worker.in_flight = max(0, worker.in_flight - 1)
-                if got:
+                if reply is not None:
                     worker.served += 1
                 else:
                     worker.failed += 1
                 load = service_time.WorkerLoad.of_reply(reply.timings_ms) if reply is not None else None
                 if load is not None:
                     worker.load, worker.load_at, worker.since = load, time.monotonic(), {"narrowed": 0, "global": 0}
-            if (not got or overloaded) and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
+            if (reply is None or overloaded) and time.monotonic() < pending.deadline - 0.005 and len(part.tried) < 2:
                 retry, _ = self._pick(pending.map_id, part.shard, part.tried)
                 if retry is not None:
                     self._count("retries")
                     if self._hand_off(pending, self._send, pending, part, retry):
                         return  # else closing: answer as things stand
-            if got:
-                part.reply, part.status = got[0], reply.status if reply is not None else "other"
+            if reply is not None:
+                part.reply, part.status = got[0], reply.status
             else:
                 late = time.monotonic() >= pending.deadline - 0.005
-                hung = time.monotonic() - sent >= timeout - 0.005
+                hung = not got and time.monotonic() - sent >= timeout - 0.005
                 status = "deadline_exceeded" if late else "overloaded" if hung else "worker_failed"
-                why = ("did not answer within its share of the deadline" if hung else "went away before answering")
+                why = ("answered what cannot be read, or another request's answer" if got else
+                       "did not answer within its share of the deadline" if hung else "went away before answering")
                 part.answer(wire.LocalizeReply(status, reason=f"worker(s) {', '.join(part.tried)}: {why}",
                                                **pending.echo))
             if not self._hand_off(pending, self._part_done, pending, part):
@@ -590,11 +593,19 @@ def _shard_reply(payload: bytes | None) -> wire.LocalizeReply:
     return reply
 
 
-def _readable(payload: bytes) -> wire.LocalizeReply | None:
+def _reply_to(payload: bytes, echo: dict) -> wire.LocalizeReply | None:
+    """A worker's reply to the request of ``echo``, read; None when it cannot be read or answers
+    another request (one that echoes nothing may only be a refusal: a worker's ``bad_request`` of
+    a frame it could not read)."""
     try:
-        return wire.decode_reply(payload)
+        reply = wire.decode_reply(payload)
     except wire.WireError:
         return None
+    if not reply.robot_id:
+        return reply if reply.status != "ok" else None
+    if (reply.robot_id, reply.seq, reply.capture_time_ns) != (echo["robot_id"], echo["seq"], echo["capture_time_ns"]):
+        return None
+    return reply
 
 
 def _same_place(a: wire.LocalizeReply, b: wire.LocalizeReply) -> bool:

@@ -149,5 +149,6 @@ def test_an_older_log_has_no_metadata_and_bad_metadata_is_refused(tmp_path):
             log.add_metadata("", {})
     assert logs.read_metadata(path) == {} and logs.config_of({}) is None
     assert logs.read_robot_log(path).start_time_ns == 0  # an older log's clock began at 0
-    with pytest.raises(ValueError, match="start_time_ns is not an integer"):
-        logs.start_time_of({"start_time_ns": "soon"})
+    for bad in ("soon", "-5", str(1 << 63), "1" * 5000):
+        with pytest.raises(logs.LogFormatError, match="start_time_ns is not a time in Unix ns"):
+            logs.start_time_of({"start_time_ns": bad})

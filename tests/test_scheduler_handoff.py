@@ -112,12 +112,13 @@ def _answered_once_each(scheduler: Scheduler, sent: int) -> None:
 
 
 def test_a_shards_bad_part_and_an_ok_part_without_a_score_still_give_each_request_its_reply(sharded_service):
-    """Left answers garbage, or ``ok`` with a null score (it broke ``max`` in the merge: the reply
-    was lost, the robot's place in flight never freed); right answers ``ok``. More requests than
+    """Left answers garbage, ``ok`` with a null score (it broke ``max`` in the merge: the reply was
+    lost, the robot's place in flight never freed) or another request's answer (the merge took it
+    for the best, and the robot's client read it as ``bad_reply``); right answers ``ok``. More requests than
     ``robot_in_flight``: each is answered with right's fix, none ``no_reply`` or ``rate_limited``."""
-    garbage = [b"", b"\x00" * 40]
-    answers = {"left": lambda h: (garbage[h["seq"] % 3] if h["seq"] % 3 < 2 else _ok(h, "left", score=None)),
-               "right": lambda h: _ok(h, "right")}
+    broken = [lambda h: b"", lambda h: b"\x00" * 40, lambda h: _ok(h, "left", score=None),
+              lambda h: _ok({**h, "seq": h["seq"] + 1000}, "left", score=0.99)]  # another request's answer
+    answers = {"left": lambda h: broken[h["seq"] % len(broken)](h), "right": lambda h: _ok(h, "right")}
     scheduler, client = sharded_service(answers, robot_in_flight=8, robot_burst=40, robot_rate_hz=100.0)
     replies = [client.localize(_request(seq), timeout_s=1.0) for seq in range(12)]
     assert [r.status for r in replies] == ["ok"] * 12, [(r.status, r.reason) for r in replies]
