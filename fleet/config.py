@@ -177,10 +177,13 @@ class EkfConfig(_Section):
     information (1 / std²) stays a number."""
 
     section = "ekf"
-    odometry_hz: float = _key(0.0, 1000.0, "(]")  # odometry (twist) updates; IMUs publish up to a kHz
+    # Rates have a floor as well as a ceiling: 1e-300 Hz is a step of 1e300 s. Odometry (twist)
+    # updates: a wheel encoder's 1 Hz is the slowest that dead-reckons between fixes; IMUs publish
+    # up to a kHz.
+    odometry_hz: float = _key(1.0, 1000.0)
     # EKF prediction steps; the delay slots are this far apart. Each step updates the whole delay stack.
-    predict_hz: float = _key(0.0, 100.0, "(]")
-    request_hz: float = _key(0.0, 30.0, "(]")  # VGM requests; a camera's frame rate
+    predict_hz: float = _key(1.0, 100.0)
+    request_hz: float = _key(0.01, 30.0)  # VGM requests: one a 100 s at the least; at most a camera's frame rate
     vgm_xy_std_m: float = _key(1e-4, 100.0)  # VGM fix noise in x and y
     vgm_yaw_std_rad: float = _key(1e-4, 10.0)  # VGM fix noise in yaw
     odometry_velocity_std: float = _key(1e-4, 100.0)  # odometry noise: m/s for vx and vy, rad/s for the yaw rate

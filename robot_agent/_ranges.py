@@ -46,10 +46,10 @@ def stamp_refusal(what: str, time_ns: int, now_ns: int) -> str | None:
     """Why a ``what`` stamped ``time_ns`` is refused on a host whose clock reads ``now_ns``, or None."""
     ahead_s = (int(time_ns) - int(now_ns)) / 1e9
     if ahead_s > STAMP_AHEAD_S:
-        return (f"stamp ahead: a {what} stamped {ahead_s:.3g} s ahead of this host's clock (at most "
+        return (f"stamp ahead: {what} stamped {ahead_s:.3g} s ahead of this host's clock (at most "
                 f"{STAMP_AHEAD_S:g} s: are the clocks synchronized?)")
     if -ahead_s > STAMP_BEHIND_S:
-        return (f"stamp behind: a {what} stamped {-ahead_s:.3g} s behind this host's clock (at most "
+        return (f"stamp behind: {what} stamped {-ahead_s:.3g} s behind this host's clock (at most "
                 f"{STAMP_BEHIND_S:g} s: too late to use, or the clocks are not synchronized)")
     return None
 

@@ -249,8 +249,9 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
             return deep, f"meta.json is {levels:,} lists deep", True
         return text(meta)[:-1] + b',"zz_deep":' + deep + b"}", f"a field {levels:,} lists deep", True
     if kind == "wrong_types":
-        path = pick(rng, [p for p, _ in walk(meta)])
-        value = pick(rng, ("text", [], {}, None, True, 1.5))
+        path, original = pick(rng, list(walk(meta)))
+        # A value of another JSON type than the field's (a map id "text" or an origin 1.5 is not one).
+        value = pick(rng, [v for v in ("text", [], {}, None, True, 1.5) if _json_type(v) != _json_type(original)])
         return text(replaced(meta, path, value)), f"{dotted(path)} = {value!r}", True if _read(path) else None
     if kind == "format_version":
         value = pick(rng, (2, 0, "1", None, 10**30))
@@ -269,6 +270,11 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
     if kind == "extra_fields":
         return text({**meta, "zz_future": {"a": [1, 2, 3]}, "notes": "ロボット"}), "unknown extra fields", False
     return text(meta), "the map's own meta.json", False
+
+
+def _json_type(value) -> str:
+    """A JSON value's type: ``number`` for ints and floats alike, ``boolean`` apart from them."""
+    return "boolean" if isinstance(value, bool) else "number" if is_number(value) else type(value).__name__
 
 
 def _read(path: tuple) -> bool:

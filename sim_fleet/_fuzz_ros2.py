@@ -200,7 +200,7 @@ def _messages(kind: str, context: Context, rng) -> tuple[list[tuple[str, bytes]]
         change = pick(rng, ({"width": 40000, "height": 30000}, {"width": 2**31 - 1, "height": 1},
                             {"width": 8192, "height": 8192}, {"k": _k(k, 0, 1e-300)}, {"k": _k(k, 0, 1e300)},
                             {"k": _k(k, 2, 1e300)}, {"k": np.zeros(9)}, {"d": np.full(5, 1e300)},
-                            {"d": np.array([1e-300, 0, 0, 0, 0])}))
+                            {"d": np.array([-2e3, 0, 0, 0, 0])}))  # past any lens's (1e-300 is none: taken)
         shown = ", ".join(f"{n}={v if np.ndim(v) == 0 else np.asarray(v)[np.flatnonzero(np.asarray(v))[:1]]}"
                           for n, v in change.items())
         return [("camera_info", _camera_info(context, **change)), ("image", _image(context, rng))], \

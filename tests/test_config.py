@@ -61,7 +61,9 @@ def test_bad_files(tmp_path):
     "overrides, message",
     [
         ({"ekf": {"delay_slots": 10**6}}, r"ekf\.delay_slots: must be in \[1, 200\], got 1000000"),  # was 7 TiB
-        ({"ekf": {"predict_hz": 1e9}}, r"ekf\.predict_hz: must be in \(0, 100\]"),
+        ({"ekf": {"predict_hz": 1e9}}, r"ekf\.predict_hz: must be in \[1, 100\]"),
+        ({"ekf": {"predict_hz": 1e-300}}, r"ekf\.predict_hz: must be in \[1, 100\]"),  # a step of 1e300 s
+        ({"ekf": {"odometry_hz": 5e-324}}, r"ekf\.odometry_hz: must be in \[1, 1000\]"),
         ({"camera": {"width": 2**40}}, r"camera\.width: must be in \[8, 4096\]"),
         ({"map": {"grid_m": 1e-300}}, r"map\.grid_m: must be in \[0\.01, 10\]"),
         ({"ekf": {"vgm_xy_std_m": 1e-300}}, r"ekf\.vgm_xy_std_m: must be in \[0\.0001, 100\]"),
