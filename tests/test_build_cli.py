@@ -124,7 +124,11 @@ def test_an_interrupted_build_removes_its_temporary_folder_at_once(tmp_path, sto
         [sys.executable, "-m", "fleet.cli", "-c", "test-small", "map", "build", "--grid", "0.2",
          "--out", str(target), "--no-progress", "-q"],
         env={**os.environ, "PYTHONPATH": REPO}, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-        text=True, start_new_session=True,  # a session of its own: Ctrl-C is not ignored as in a background job
+        text=True, start_new_session=True,
+        # Ctrl-C reaches a foreground command with SIGINT at its default. A command started from a
+        # background job of a shell without job control (`make test &` in a script) inherits SIGINT
+        # ignored, which neither exec nor a new session undoes, and Python then keeps ignoring it.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not list(tmp_path.glob(".stopped.tmp-*/templates.npy")):
