@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._fuzz_json import dotted, is_number, pick, removed, replaced, walk
+from ._fuzz_json import dotted, is_number, json_type, pick, removed, replaced, walk
 from ._fuzz_measure import Case, Family, Harm
 
 DEEP_LEVELS = (5000, 200_000)
@@ -251,7 +251,7 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
     if kind == "wrong_types":
         path, original = pick(rng, list(walk(meta)))
         # A value of another JSON type than the field's (a map id "text" or an origin 1.5 is not one).
-        value = pick(rng, [v for v in ("text", [], {}, None, True, 1.5) if _json_type(v) != _json_type(original)])
+        value = pick(rng, [v for v in ("text", [], {}, None, True, 1.5) if json_type(v) != json_type(original)])
         return text(replaced(meta, path, value)), f"{dotted(path)} = {value!r}", True if _read(path) else None
     if kind == "format_version":
         value = pick(rng, (2, 0, "1", None, 10**30))
@@ -270,11 +270,6 @@ def _map_case(kind: str, rng, context: MapContext) -> tuple[bytes, str, bool | N
     if kind == "extra_fields":
         return text({**meta, "zz_future": {"a": [1, 2, 3]}, "notes": "ロボット"}), "unknown extra fields", False
     return text(meta), "the map's own meta.json", False
-
-
-def _json_type(value) -> str:
-    """A JSON value's type: ``number`` for ints and floats alike, ``boolean`` apart from them."""
-    return "boolean" if isinstance(value, bool) else "number" if is_number(value) else type(value).__name__
 
 
 def _read(path: tuple) -> bool:
