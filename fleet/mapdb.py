@@ -21,12 +21,16 @@ that :func:`open_map` accepts.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import shutil
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -443,16 +447,28 @@ class MapWriter:
         self.target.parent.mkdir(parents=True, exist_ok=True)
         _remove_stale_temporaries(self.target)
         self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}-{time.monotonic_ns()}"
-        self.tmp.mkdir()
         self._digest = hashlib.sha256()
 
     def __enter__(self) -> "MapWriter":
+        # The folder is made here, not at construction, and taken back if Ctrl-C lands before the
+        # block starts: then no __exit__ would run (a filesystem without sparse files zero-fills
+        # the templates' file, which can take seconds).
         shape = (self.count, self.cylinder.height, self.cylinder.width)
-        self.templates = np.lib.format.open_memmap(self.tmp / TEMPLATES_FILE, mode="w+", dtype=np.uint8, shape=shape)
+        try:
+            self.tmp.mkdir()
+            self.templates = np.lib.format.open_memmap(self.tmp / TEMPLATES_FILE, mode="w+", dtype=np.uint8,
+                                                       shape=shape)
+        except BaseException:
+            self._discard()
+            raise
         return self
 
     def __exit__(self, *exc_info) -> None:
-        if self.tmp.exists():
+        self._discard()
+
+    def _discard(self) -> None:
+        """Deletes the temporary folder; a second Ctrl-C waits till it is gone."""
+        with _signals_deferred():
             shutil.rmtree(self.tmp, ignore_errors=True)
 
     def append(self, batch: np.ndarray) -> None:
@@ -512,13 +528,36 @@ class MapWriter:
                 os.fsync(stream.fileno())
         os.replace(meta_tmp, self.tmp / META_FILE)
         previous = None
-        if self.target.exists():
-            previous = self.target.parent / f".{self.target.name}.old-{os.getpid()}-{time.monotonic_ns()}"
-            os.replace(self.target, previous)
-        os.replace(self.tmp, self.target)
-        if previous is not None:
-            shutil.rmtree(previous, ignore_errors=True)
+        with _signals_deferred():  # between the two renames no map stands at target; then the old one goes
+            if self.target.exists():
+                previous = self.target.parent / f".{self.target.name}.old-{os.getpid()}-{time.monotonic_ns()}"
+                os.replace(self.target, previous)
+            os.replace(self.tmp, self.target)
+            if previous is not None:
+                shutil.rmtree(previous, ignore_errors=True)
         return self.target
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Holds SIGINT and SIGTERM back till the block ends, then handles them as they would have been.
+
+    For steps that a signal must not cut in half. Python runs signal handlers in the main thread
+    only, so elsewhere this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if caught:
+            signal.raise_signal(caught[0])
 
 
 def _remove_stale_temporaries(target: Path) -> None:

@@ -138,7 +138,7 @@ def test_an_interrupted_build_removes_its_temporary_folder_at_once(tmp_path, sto
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
     assert "interrupted; nothing partial was left behind" in stderr
-    assert not list(tmp_path.iterdir())
+    assert not list(tmp_path.iterdir()), sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
 
 
 def _space_footprints(ifc_path, storey_elevation):

@@ -3,7 +3,9 @@
 import json
 import math
 import os
+import signal
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,6 +114,50 @@ def test_interrupted_write_leaves_nothing(tmp_path):
             raise RuntimeError("render failed")
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_while_the_writer_opens_leaves_nothing(tmp_path, monkeypatch):
+    """Ctrl-C after the folder and the templates' file exist but before the block starts (no __exit__ then)."""
+    real_open_memmap = np.lib.format.open_memmap
+
+    def interrupted(path, **kwargs):
+        real_open_memmap(path, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np.lib.format, "open_memmap", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with MapWriter(tmp_path / "m", CYL, 3):
+            pytest.fail("the block must not start")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_the_swap_waits_till_the_new_map_stands(tmp_path, monkeypatch, stop):
+    """SIGINT or SIGTERM between moving the old map aside and the new one in: handled after both renames."""
+    target = tmp_path / "m"
+    _write(target)
+    real_replace, renames = os.replace, []
+
+    def signalled_replace(source, destination):
+        renames.append(Path(destination).name)
+        if renames[-1].startswith(".m.old-"):
+            signal.raise_signal(stop)  # the old map is aside, the new one not yet in
+        real_replace(source, destination)
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", signalled_replace)
+    previous_handler = signal.signal(stop, interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _write(target, seed=1, force=True)
+    finally:
+        signal.signal(stop, previous_handler)
+    assert renames[-3:-1] == ["meta.json", renames[-2]] and renames[-1] == "m", renames
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+    replaced = np.random.default_rng(1).integers(0, 256, (5, CYL.height, CYL.width), dtype=np.uint8)
+    np.testing.assert_array_equal(open_map(target, verify=True).templates, replaced)
 
 
 def test_existing_map_is_kept_until_a_new_one_commits(tmp_path):

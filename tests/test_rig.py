@@ -164,7 +164,9 @@ def test_rig_frames_over_zenoh_are_joined_by_their_stamp(small_floor):
         assert summary["published"]["frames"] == 8, summary
         events, singles = [], []
         deadline = time.monotonic() + 5
-        while len([e for e in events if e.kind == "frame"]) < 2 and time.monotonic() < deadline:
+        # Zenoh delivers each camera's frames in order, but the two sources' subscribers run independently.
+        while time.monotonic() < deadline and (len([e for e in events if e.kind == "frame"]) < 2
+                                               or single.stats.reasons.get("camera index", 0) < 2):
             events += rig_source.poll()
             singles += single.poll()
             time.sleep(0.05)
@@ -184,8 +186,9 @@ def test_rig_frames_over_zenoh_are_joined_by_their_stamp(small_floor):
             publisher.put(wire.encode_camera_frame(wire.CameraFrame("robot-0", stamp, camera.width, camera.height,
                                                                     "gray8", image, camera=k)))
         got, deadline = [], time.monotonic() + 5
-        while not got and time.monotonic() < deadline:
-            got = [e for e in rig_source.poll() if e.kind == "frame"]
+        # The moment at 20 is complete once its second frame is in; camera 2's frame may come a poll later.
+        while (not got or "camera index" not in rig_source.stats.reasons) and time.monotonic() < deadline:
+            got += [e for e in rig_source.poll() if e.kind == "frame"]
             time.sleep(0.05)
         assert [e.time_ns for e in got] == [20] and rig_source.stats.dropped_frames == 1, rig_source.stats
         assert rig_source.stats.reasons.get("camera index") == 1, rig_source.stats  # camera 2 of two
