@@ -93,6 +93,30 @@ def read_share(matcher: Matcher, queries: list[EdgeQuery], count: int, width: in
     return reads / (count * width * sum(q.size for q in queries))
 
 
+def check_on_cpu(model, cylinder, config, positions, templates, occupancy, renderer, half_width, device) -> None:
+    """The same templates and global searches on the CPU: the GPU's kernels must agree, or the run stops."""
+    started = time.perf_counter()
+    on_cpu = PanoramaRenderer(model, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map,
+                              device="cpu")
+    cpu_templates = on_cpu.templates(positions)
+    same_pixels = float(np.mean(cpu_templates == templates))
+    rng = np.random.default_rng(1)
+    truth_yaw = rng.uniform(-math.pi, math.pi, len(positions))
+    edges = renderer.edges(positions + rng.uniform(-0.05, 0.05, positions.shape))
+    queries = [view_query(e, int(round(yaw2column(yaw, cylinder.width))) % cylinder.width, half_width)
+               for e, yaw in zip(edges, truth_yaw)]
+    db = MapDatabase(Path("."), {"map_id": "cpu-check", "grid_m": 0.1, "cylinder": vars(cylinder)},
+                     positions.astype(np.float64), templates, occupancy)
+    gpu_best = [r.best for r in Matcher(db, device=device).match(queries)]
+    cpu_best = [r.best for r in Matcher(db, device="cpu").match(queries)]
+    same = [abs(g.score - c.score) <= 1e-5 * max(1.0, abs(c.score)) and (g.x, g.y) == (c.x, c.y)
+            for g, c in zip(gpu_best, cpu_best)]
+    print(f"CPU reference: {same_pixels:.4%} of the template pixels equal, same best on {sum(same)} of "
+          f"{len(same)} global searches ({time.perf_counter() - started:.0f} s)", flush=True)
+    if not all(same) or same_pixels < 0.999:
+        raise SystemExit("the GPU disagrees with the CPU")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -106,6 +130,12 @@ def main() -> int:
                         help="also global search of queries stitched from K views of a full turn (default none)")
     parser.add_argument("--turn-noise-deg", type=float, default=1.0,
                         help="odometry's yaw error per view of a turn, standard deviation (default 1)")
+    parser.add_argument("--brute-max", type=int, default=None, metavar="COUNT",
+                        help="no brute force above this many templates: neither its times nor the agreement "
+                             "(brute force of 50,722 templates takes seconds per query; default: every count)")
+    parser.add_argument("--check-cpu", type=int, default=0, metavar="N",
+                        help="first, on a GPU: N templates rendered and N global searches over them made on "
+                             "the CPU as well, which must give the same (default 0: no check)")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
     if args.turn < 0 or args.turn == 1:
@@ -133,6 +163,10 @@ def main() -> int:
     templates = np.concatenate([renderer.templates(part[i : i + batch]) for i in range(0, len(part), batch)])
     print(f"rendered {len(part)} templates in {time.perf_counter() - started:.1f} s")
 
+    half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
+    if gpu and args.check_cpu:
+        check_on_cpu(model, cylinder, config, part[: args.check_cpu], templates[: args.check_cpu], occupancy,
+                     renderer, half_width, args.device)
     rng = np.random.default_rng(0)
     half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
     rows, seconds = [], {}
@@ -160,12 +194,15 @@ def main() -> int:
         db = MapDatabase(Path("."), meta, positions.astype(np.float64), templates[:count], occupancy)
         for bits, score in [(int(b), s) for b in args.bits.split(",") for s in args.scores.split(",")]:
             matcher = Matcher(db, device=args.device, bits=bits, score=score)
-            brute = Matcher(db, device=args.device, bits=bits, global_search="brute", score=score)
+            with_brute = args.brute_max is None or count <= args.brute_max
+            brute = Matcher(db, device=args.device, bits=bits, global_search="brute", score=score) if with_brute else None
             for views, kind in kinds:
                 # Same run, same poses: does branch and bound find brute force's best, and how close is it?
                 fast = matcher.match(kind)
-                slow = brute.match(kind)
-                agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
+                agree = None
+                if brute is not None:
+                    slow = brute.match(kind)
+                    agree = float(np.mean([f.best.score == s.best.score for f, s in zip(fast, slow)]))
                 xy_error = float(np.median([math.hypot(f.best.x - x, f.best.y - y)
                                             for f, (x, y) in zip(fast, truth_xy)]))
                 common = dict(templates=count, bits=bits, score=score, frames=views,
@@ -192,10 +229,13 @@ def main() -> int:
                     if b <= 16:
                         t = timed(lambda: run(matcher, False), args.repeat)
                         rows.append(dict(common, batch=b, search="global, branch and bound", ms=t / per_query))
-                        t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
-                        rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query, reads=None))
+                        if brute is not None and (views == 1 or b == 1):  # a turn's brute force: seconds per query
+                            t = timed(lambda: run(brute, False), max(1, args.repeat // 2))
+                            rows.append(dict(common, batch=b, search="global, brute force", ms=t / per_query,
+                                             reads=None))
+                agreement = "not checked" if agree is None else f"{agree:.0%}"
                 print(f"{count} templates, {bits}-bit, {score}, {views} view{'s' * (views > 1)} per query "
-                      f"(~{common['edges']} edges): bound = brute on {agree:.0%} of {len(kind)} queries, "
+                      f"(~{common['edges']} edges): bound = brute on {agreement} of {len(kind)} queries, "
                       f"median x-y error {xy_error:.3f} m, bound reads {common['reads']:.2%} of brute force's",
                       flush=True)
             matcher = brute = None  # their device memory goes before the next pair is built
@@ -216,7 +256,8 @@ def main() -> int:
         reads = "" if r["reads"] is None else f"{100 * r['reads']:.2f}"
         print(f"| {r['templates']:,} | {'uint8' if r['bits'] == 8 else '2-bit'} | {r['score']} | {r['frames']} | "
               f"{r['edges']:,} | {r['batch']} | {r['search']} | "
-              f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {r['agree']:.0%} | {r['xy_error_m']:.3f} | {reads} | "
+              f"{r['ms']:.3f} | {1e3 / r['ms']:,.1f} | {'-' if r['agree'] is None else format(r['agree'], '.0%')} | "
+              f"{r['xy_error_m']:.3f} | {reads} | "
               f"{r['device_mb']:,.0f} ({r['template_mb']:,.0f}) |")
     return 0
 

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Issue 26's GPU measurements, on the device machine (../shared/gpu/README.md; tqdm's wheel in .whl/).
+# Each part fits one 10-minute call and writes its JSON as it goes, so a call cut short keeps what
+# it measured; the tables are printed last.
+#
+#   bash bench/issue26_gpu.sh match OUT_DIR     # bench/match.py: CPU reference check, oriented and paper
+#                                               # score at 1,379 / 5,109 templates (one frame and a full
+#                                               # turn, batch 1 / 16 / 256), oriented at 20,000 / 50,722
+#   bash bench/issue26_gpu.sh fleet OUT_DIR     # the 0.4 m floor built on the GPU, the worker's capacity
+#                                               # ramp, vgm loadtest at 1,000 / 5,000 / 10,000 robots
+#   bash bench/issue26_gpu.sh build OUT_DIR     # the 0.1 m floor (50,722 templates) built end to end
+set -euo pipefail
+part=$1 out=$2
+mkdir -p "$out"
+vgm() { python -m fleet.cli -q "$@"; }
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+echo "cores: $(nproc), commit: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+if [ "$part" = match ]; then
+  python bench/match.py --device cuda:0 --check-cpu 12 --counts 1379,5109 --batches 1,16,256 --bits 8 \
+    --scores oriented,paper --turn 6 --queries 32 --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
+    || echo "match-small: exit $?"
+  grep -v '^|' "$out/match-small.txt" | tail -12
+  timeout "${BIG_TIMEOUT_S:-330}" python bench/match.py --device cuda:0 --counts 20000,50722 --batches 1,16,256 \
+    --bits 8 --scores oriented --brute-max 20000 --queries 16 --repeat 2 --json "$out/match-big.json" \
+    > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
+  grep -v '^|' "$out/match-big.txt" | tail -8
+  grep '^|' "$out/match-small.txt" || true
+  grep '^|' "$out/match-big.txt" || true
+elif [ "$part" = fleet ]; then
+  map=/tmp/issue26-maps/floor-g0.4
+  [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
+  timeout 150 python bench/worker_capacity.py --map "$map" --device cuda:0 --robots "${CAPACITY_ROBOTS:-1000,2000,3000}" \
+    --seconds 10 --json "$out/capacity.json" > "$out/capacity.txt" 2>&1 || echo "capacity: exit $?"
+  for robots in ${ROBOTS:-1000 5000 10000}; do
+    workers=$(( robots >= 5000 ? 6 : 2 )); schedulers=$(( robots >= 5000 ? 6 : 2 )); generators=$(( robots / 1500 + 1 ))
+    timeout 120 vgm loadtest --map "$map" --device cuda:0 --robots "$robots" --seconds "${SECONDS_PER_RUN:-20}" \
+      --workers "$workers" --schedulers "$schedulers" --generators "$generators" --out "$out/loadtest-$robots" \
+      > "$out/loadtest-$robots.txt" 2>&1 || echo "loadtest $robots: exit $?"
+  done
+  tail -20 "$out/capacity.txt" || true
+  for robots in ${ROBOTS:-1000 5000 10000}; do echo "== $robots robots"; tail -6 "$out/loadtest-$robots.txt" || true; done
+elif [ "$part" = build ]; then
+  python bench/map_build.py --help > /dev/null
+  /usr/bin/time -v python -m fleet.cli map build --device cuda:0 --no-progress --grid 0.1 \
+    --out /tmp/issue26-maps/floor-g0.1 > "$out/build-g0.1.txt" 2>&1 || echo "build: exit $?"
+  grep -E "built|Elapsed|Maximum resident" "$out/build-g0.1.txt" || tail -5 "$out/build-g0.1.txt"
+fi
