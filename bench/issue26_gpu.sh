@@ -3,9 +3,14 @@
 # Each part fits one 10-minute call and writes its JSON as it goes, so a call cut short keeps what
 # it measured; the tables are printed last.
 #
-#   bash bench/issue26_gpu.sh match OUT_DIR     # bench/match.py: CPU reference check, oriented and paper
-#                                               # score at 1,379 / 5,109 templates (one frame and a full
-#                                               # turn, batch 1 / 16 / 256), oriented at 20,000 / 50,722
+#   bash bench/issue26_gpu.sh match OUT_DIR     # bench/match.py: oriented and paper score at 1,379 / 5,109
+#                                               # templates (one frame and a full turn, batch 1 / 16 / 256),
+#                                               # oriented at 20,000 / 50,722 (no brute force)
+#   bash bench/issue26_gpu.sh all OUT_DIR       # match, then 5,000 and 10,000 robots (ROBOTS) for 15 s each
+#
+# The GPU bundle's Warp has no CPU compiler, so the CPU reference check runs on the CPU machine
+# afterwards: python bench/match.py --counts 1379 --batches 1 --scores oriented,paper --turn 6
+#   --queries 32 --bits 8 --brute-max 0 --compare-with OUT_DIR/match-small.json
 #   bash bench/issue26_gpu.sh fleet OUT_DIR     # the 0.4 m floor built on the GPU, the worker's capacity
 #                                               # ramp, vgm loadtest at 1,000 / 5,000 / 10,000 robots
 #   bash bench/issue26_gpu.sh build OUT_DIR     # the 0.1 m floor (50,722 templates) built end to end
@@ -14,18 +19,29 @@ part=$1 out=$2
 mkdir -p "$out"
 vgm() { python -m fleet.cli -q "$@"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-echo "cores: $(nproc), commit: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
-if [ "$part" = match ]; then
-  python bench/match.py --device cuda:0 --check-cpu 12 --counts 1379,5109 --batches 1,16,256 --bits 8 \
+echo "cores: $(nproc), commit: ${COMMIT:-unknown}"
+if [ "$part" = match ] || [ "$part" = all ]; then
+  timeout "${SMALL_TIMEOUT_S:-240}" python bench/match.py --device cuda:0 --counts 1379,5109 --batches 1,16,256 --bits 8 \
     --scores oriented,paper --turn 6 --queries 32 --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
     || echo "match-small: exit $?"
   grep -v '^|' "$out/match-small.txt" | tail -12
-  timeout "${BIG_TIMEOUT_S:-330}" python bench/match.py --device cuda:0 --counts 20000,50722 --batches 1,16,256 \
-    --bits 8 --scores oriented --brute-max 20000 --queries 16 --repeat 2 --json "$out/match-big.json" \
+  timeout "${BIG_TIMEOUT_S:-330}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-20000,50722} --batches 1,16,256 \
+    --bits 8 --scores oriented --brute-max 5109 --queries 16 --repeat 2 --json "$out/match-big.json" \
     > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
   grep -v '^|' "$out/match-big.txt" | tail -8
-  grep '^|' "$out/match-small.txt" || true
-  grep '^|' "$out/match-big.txt" || true
+  if [ "$part" = match ]; then grep '^|' "$out/match-small.txt" "$out/match-big.txt" || true; fi
+fi
+if [ "$part" = all ]; then
+  map=/tmp/issue26-maps/floor-g0.4
+  [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
+  for robots in ${ROBOTS:-5000 10000}; do
+    workers=$(( robots >= 10000 ? 8 : 5 )); generators=$(( robots / 1500 + 1 ))
+    timeout "${LOAD_TIMEOUT_S:-100}" vgm loadtest --map "$map" --device cuda:0 --robots "$robots" --seconds 15 \
+      --workers "$workers" --schedulers "$workers" --generators "$generators" --out "$out/loadtest-$robots" \
+      > "$out/loadtest-$robots.txt" 2>&1 || echo "loadtest $robots: exit $?"
+  done
+  grep '^|' "$out/match-small.txt" "$out/match-big.txt" || true
+  for robots in ${ROBOTS:-5000 10000}; do echo "== $robots robots"; tail -8 "$out/loadtest-$robots.txt" || true; done
 elif [ "$part" = fleet ]; then
   map=/tmp/issue26-maps/floor-g0.4
   [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"

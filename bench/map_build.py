@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from _timing import timed  # noqa: E402
 import warp as wp  # noqa: E402
 
-from fleet import panorama  # noqa: E402
+from fleet import panorama, parallel  # noqa: E402
 from fleet.config import load_config  # noqa: E402
 from map_builder import PanoramaRenderer, build_occupancy, generate_floor, template_positions  # noqa: E402
 
@@ -159,7 +159,7 @@ def main() -> int:
         entry["templates_per_s"] = per_batch
         renderer.caster.threads = 1
         stages = stage_times(renderer, floor_positions(model, min(batches), seed=3), args.repeat)
-        renderer.caster.threads = (os.cpu_count() or 1) if not on_gpu else 1
+        renderer.caster.threads = parallel.usable_cpus() if not on_gpu else 1
         entry["stage_ms_per_template_one_thread"] = {k: v * 1e3 for k, v in stages.items()}
         # 3. The paper's database size in one go.
         count = args.paper_count or (PAPER_TEMPLATES if on_gpu else 64)

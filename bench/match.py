@@ -93,30 +93,6 @@ def read_share(matcher: Matcher, queries: list[EdgeQuery], count: int, width: in
     return reads / (count * width * sum(q.size for q in queries))
 
 
-def check_on_cpu(model, cylinder, config, positions, templates, occupancy, renderer, half_width, device) -> None:
-    """The same templates and global searches on the CPU: the GPU's kernels must agree, or the run stops."""
-    started = time.perf_counter()
-    on_cpu = PanoramaRenderer(model, cylinder, camera_height_m=config.camera.mount_height_m, config=config.map,
-                              device="cpu")
-    cpu_templates = on_cpu.templates(positions)
-    same_pixels = float(np.mean(cpu_templates == templates))
-    rng = np.random.default_rng(1)
-    truth_yaw = rng.uniform(-math.pi, math.pi, len(positions))
-    edges = renderer.edges(positions + rng.uniform(-0.05, 0.05, positions.shape))
-    queries = [view_query(e, int(round(yaw2column(yaw, cylinder.width))) % cylinder.width, half_width)
-               for e, yaw in zip(edges, truth_yaw)]
-    db = MapDatabase(Path("."), {"map_id": "cpu-check", "grid_m": 0.1, "cylinder": vars(cylinder)},
-                     positions.astype(np.float64), templates, occupancy)
-    gpu_best = [r.best for r in Matcher(db, device=device).match(queries)]
-    cpu_best = [r.best for r in Matcher(db, device="cpu").match(queries)]
-    same = [abs(g.score - c.score) <= 1e-5 * max(1.0, abs(c.score)) and (g.x, g.y) == (c.x, c.y)
-            for g, c in zip(gpu_best, cpu_best)]
-    print(f"CPU reference: {same_pixels:.4%} of the template pixels equal, same best on {sum(same)} of "
-          f"{len(same)} global searches ({time.perf_counter() - started:.0f} s)", flush=True)
-    if not all(same) or same_pixels < 0.999:
-        raise SystemExit("the GPU disagrees with the CPU")
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -133,9 +109,9 @@ def main() -> int:
     parser.add_argument("--brute-max", type=int, default=None, metavar="COUNT",
                         help="no brute force above this many templates: neither its times nor the agreement "
                              "(brute force of 50,722 templates takes seconds per query; default: every count)")
-    parser.add_argument("--check-cpu", type=int, default=0, metavar="N",
-                        help="first, on a GPU: N templates rendered and N global searches over them made on "
-                             "the CPU as well, which must give the same (default 0: no check)")
+    parser.add_argument("--compare-with", type=Path, metavar="JSON",
+                        help="another run's --json (a GPU's, say): how many of the same queries found the same "
+                             "best template and shift, per count, storage, score and views")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
     if args.turn < 0 or args.turn == 1:
@@ -163,13 +139,10 @@ def main() -> int:
     templates = np.concatenate([renderer.templates(part[i : i + batch]) for i in range(0, len(part), batch)])
     print(f"rendered {len(part)} templates in {time.perf_counter() - started:.1f} s")
 
-    half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
-    if gpu and args.check_cpu:
-        check_on_cpu(model, cylinder, config, part[: args.check_cpu], templates[: args.check_cpu], occupancy,
-                     renderer, half_width, args.device)
+    other = json.loads(args.compare_with.read_text())["best"] if args.compare_with else {}
     rng = np.random.default_rng(0)
     half_width = int(round(math.radians(config.camera.hfov_deg) / 2 * cylinder.width / (2 * math.pi)))
-    rows, seconds = [], {}
+    rows, seconds, bests, compared = [], {}, {}, []
     for count in counts:
         count_started = time.perf_counter()
         positions = part[:count]
@@ -199,6 +172,14 @@ def main() -> int:
             for views, kind in kinds:
                 # Same run, same poses: does branch and bound find brute force's best, and how close is it?
                 fast = matcher.match(kind)
+                key = f"{count}/{bits}/{score}/{views}"
+                bests[key] = [[f.best.template, f.best.column, round(f.best.score, 6)] for f in fast]
+                if key in other:
+                    same = sum(a[:2] == b[:2] for a, b in zip(bests[key], other[key]))
+                    compared.append(f"{key}: same best template and shift on {same} of {len(fast)} queries, "
+                                    f"largest score difference "
+                                    f"{max(abs(a[2] - b[2]) for a, b in zip(bests[key], other[key])):.2e}")
+                    print(compared[-1], flush=True)
                 agree = None
                 if brute is not None:
                     slow = brute.match(kind)
@@ -243,9 +224,11 @@ def main() -> int:
         print(f"{count} templates: {seconds[count]:.0f} s", flush=True)
         if args.json:  # after every size: a run cut short keeps what it measured
             args.json.write_text(json.dumps({"device": device.name, "turn": args.turn,
-                                             "turn_noise_deg": args.turn_noise_deg, "seconds": seconds, "rows": rows},
-                                            indent=2) + "\n")
+                                             "turn_noise_deg": args.turn_noise_deg, "seconds": seconds, "rows": rows,
+                                             "best": bests}, indent=2) + "\n")
     print()
+    for line in compared:
+        print(f"against {args.compare_with}: {line}")
     turned = f"; turns of {args.turn} views, {args.turn_noise_deg:g}° yaw noise" if args.turn else ""
     print(f"Matching on {device.name} ({args.device}), {len(queries)} queries of ~{n_edges} edges{turned}; "
           f"seconds per size: {', '.join(f'{c:,} {s:.0f} s' for c, s in seconds.items())}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing
 import os
 import re
 import tempfile
@@ -14,6 +13,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from fleet import parallel
 
 from ._model import BuildingModel, Element, ModelError, Space, file_sha256, merge_parts
 
@@ -325,7 +326,7 @@ def _ifc_parts(ifc: ifcopenshell.file, path: Path) -> tuple[list[tuple[Element, 
     # IfcSpace is read for the rooms it states, never rendered (see IFC_EXCLUDED_CLASSES).
     excluded = [kind for kind in IFC_EXCLUDED_CLASSES if kind != "IfcSpace"]
     try:
-        iterator = ifcopenshell.geom.iterator(settings, ifc, _worker_count(), exclude=excluded)
+        iterator = ifcopenshell.geom.iterator(settings, ifc, parallel.usable_cpus(), exclude=excluded)
         has_shapes = iterator.initialize()
     except Exception as exc:
         raise ModelError(f"cannot read IFC file {path}: geometry failed: {type(exc).__name__}: {exc}") from exc
@@ -363,15 +364,6 @@ def _space(product, vertices: np.ndarray, faces: np.ndarray) -> Space:
         z_max=float(vertices[:, 2].max()),
         guid=product.GlobalId,
     )
-
-
-def _worker_count() -> int:
-    # The CPUs this process may run on: in a container cpu_count() reports the
-    # host's cores, and one OpenCASCADE thread per host core only thrashes.
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, multiprocessing.cpu_count())
 
 
 # -------------------------------------------------------------------------- meshes

@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
 
-from fleet import panorama
+from fleet import panorama, parallel
 from fleet.config import MapConfig
 
 from ._model import BuildingModel, face_planes, separate_coincident_faces
@@ -306,7 +304,7 @@ class RayCaster:
             self.face_normal = wp.array(normal.astype(np.float32), dtype=wp.vec3)
             self.face_offset = wp.array(offset.astype(np.float32), dtype=wp.float32)
             self.face_kind = wp.array(face_kinds(model), dtype=wp.int32)
-        self.threads = (os.cpu_count() or 1) if self.device.is_cpu else 1
+        self.threads = parallel.usable_cpus() if self.device.is_cpu else 1
 
     def cast(self, origins: wp.array, rotations: wp.array, local_rays: wp.array) -> tuple[wp.array, wp.array]:
         """Face id (-1: miss) and distance of every ray, each (B, h, w)."""
@@ -378,20 +376,9 @@ class RayCaster:
         )
         return out
 
-    def split(self, count: int) -> list[slice]:
-        """Slices of a batch of ``count``, one per CPU thread (one on a GPU)."""
-        parts = min(self.threads, count) or 1
-        bounds = np.linspace(0, count, parts + 1).astype(int)
-        return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-
     def map_batch(self, fn, count: int) -> list:
-        """Runs ``fn(slice)`` over the batch split; on the CPU in parallel threads."""
-        parts = self.split(count)
-        if len(parts) == 1:
-            return [fn(parts[0])]
-        # Warp releases the GIL inside a CPU launch, so threads run launches on all cores.
-        with ThreadPoolExecutor(max_workers=len(parts)) as pool:
-            return list(pool.map(fn, parts))
+        """Runs ``fn(slice)`` over the batch split; on the CPU in parallel threads (:func:`fleet.parallel.run_split`)."""
+        return parallel.run_split(fn, count, threads=self.threads)
 
 
 class PanoramaRenderer:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from fleet import parallel
 from fleet.mapdb import MapDatabase
 from fleet.panorama import column2yaw, wrap_angle
 from fleet.query import ANY_ORIENTATION, OTHER, EdgeQuery, SearchWindow
@@ -94,6 +95,8 @@ class Matcher:
         confidence: the model that turns a result's evidence into ``p_right``: a
             :class:`ConfidenceModel`, a path to one, or None for the one shipped for ``score``
             (``confidence-<score>.json``); ``False`` for none (``p_right`` stays None).
+        threads: on a CPU, the threads each scoring launch is split over (default: every core
+            this process may use); a GPU launch is never split.
 
     Raises:
         ValueError: the device does not exist, the templates do not fit in its
@@ -101,7 +104,8 @@ class Matcher:
     """
 
     def __init__(self, db: MapDatabase, *, device: str = "cpu", bits: int = 8, global_search: str = "bound",
-                 score: str = "oriented", confidence: ConfidenceModel | str | None | bool = None):
+                 score: str = "oriented", confidence: ConfidenceModel | str | None | bool = None,
+                 threads: int | None = None):
         wp.init()
         present = [str(d) for d in wp.get_devices()]
         if device not in present:
@@ -110,6 +114,8 @@ class Matcher:
             raise ValueError(f"global_search must be 'bound' or 'brute', got {global_search!r}")
         if score not in SCORES:
             raise ValueError(f"score must be one of {', '.join(SCORES)}, got {score!r}")
+        if threads is not None and (not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a whole number of at least 1, got {threads!r}")
         self.score = score
         channels = 2 if score == "oriented" else 1
         if confidence is None:
@@ -133,6 +139,7 @@ class Matcher:
                 f"{self.device.free_memory / 2**30:.2f} GiB free"
             )
         self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits, channels=channels)
+        self.store.threads = (threads or parallel.usable_cpus()) if self.device.is_cpu else 1
         self.device_bytes = self.store.device_bytes
         # Template values read by the global searches by branch and bound so far, for benchmarks:
         # "queries" searched, "bound" reads on the bound levels, "exact" reads of exact scores
@@ -246,7 +253,8 @@ class Matcher:
     def _exact(self, edges, pair_query, pair_template, first, count, *, full=False):
         return score(self.store.values, bits=self.store.bits, levels=self.store.levels, channels=self.store.channels,
                      width=self.width, edges=edges,
-                     pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full)
+                     pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full,
+                     threads=self.store.threads)
 
     def _turned(self, results, queries, edges, windows, top_k) -> dict[tuple[int, int], float]:
         """Per global query: its best place turned round joins the hypotheses (when it ranks in the

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from fleet import parallel
+
 from ._kernels import best_shift, count_children, score_pairs, write_children
 from ._store import TemplateStore
 
@@ -61,15 +63,32 @@ def query_cells(rows: np.ndarray, offsets: np.ndarray, orientation: np.ndarray, 
     return cell_keys // 1_000_000, cell_keys % 1_000_000 - 500_000, counts, orientation
 
 
+# A CPU launch is split only into parts of at least this many edge reads (about a millisecond):
+# below it, handing a part to another thread costs more than it saves.
+MIN_READS_PER_THREAD = 250_000
+
+
 def launch_scores(source: wp.array, *, bits: int, levels: wp.array, channels: int, width: int, edges: EdgeSet,
                   pair_query: wp.array, pair_template: wp.array, pair_first: wp.array, pair_count: wp.array,
-                  span: int) -> wp.array:
-    """(pairs, span) int32 scores on the device, for pair arrays already there."""
-    scores = wp.empty((pair_query.shape[0], span), dtype=wp.int32, device=source.device)
-    if pair_query.shape[0]:
-        wp.launch(score_pairs, dim=scores.shape, device=source.device, outputs=[scores], inputs=[
-            source, bits, levels, channels, width, edges.rows, edges.offsets, edges.weights, edges.orientation,
-            edges.start, pair_query, pair_template, pair_first, pair_count])
+                  span: int, threads: int = 1) -> wp.array:
+    """(pairs, span) int32 scores on the device, for pair arrays already there.
+
+    On a CPU with ``threads`` > 1 the pairs are split into parts launched from as many threads.
+    """
+    pairs = pair_query.shape[0]
+    scores = wp.empty((pairs, span), dtype=wp.int32, device=source.device)
+    if not pairs:
+        return scores
+    reads = pairs * span * max(1, edges.rows.shape[0] // max(1, edges.start.shape[0] - 1))
+    parts = min(threads, max(1, reads // MIN_READS_PER_THREAD)) if source.device.is_cpu else 1
+
+    def launch(part: slice) -> None:
+        wp.launch(score_pairs, dim=(part.stop - part.start, span), device=source.device, outputs=[scores[part]],
+                  inputs=[source, bits, levels, channels, width, edges.rows, edges.offsets, edges.weights,
+                          edges.orientation, edges.start, pair_query[part], pair_template[part], pair_first[part],
+                          pair_count[part]])
+
+    parallel.run_split(launch, pairs, threads=parts)
     return scores
 
 
@@ -86,12 +105,15 @@ def score(
     pair_first: np.ndarray,
     pair_count: np.ndarray,
     full: bool = False,
+    threads: int = 1,
 ):
-    """One launch over all pairs: per pair its best score and shift index, or (``full``) all its scores."""
+    """One launch over all pairs (split over ``threads`` on a CPU): per pair its best score and
+    shift index, or (``full``) all its scores."""
     device = source.device
     pairs = len(pair_query)
     span = int(np.max(pair_count)) if pairs else 1
     scores = launch_scores(source, bits=bits, levels=levels, channels=channels, width=width, edges=edges, span=span,
+                           threads=threads,
                            **{name: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device) for name, a in
                               (("pair_query", pair_query), ("pair_template", pair_template),
                                ("pair_first", pair_first), ("pair_count", pair_count))})
@@ -167,7 +189,7 @@ class _Search:
         scores = score(level.pooled, bits=8, levels=self.store.levels, channels=self.store.channels,
                        width=self.store.width // level.block,
                        edges=self.edges[l], pair_query=query, pair_template=group, pair_first=first,
-                       pair_count=count, full=True)
+                       pair_count=count, full=True, threads=self.store.threads)
         self.bound_reads += int(np.sum(self.cell_counts[l][query] * count))
         row, rank = _expand(count)
         return query[row], group[row], first[row] + rank, scores[row, rank].astype(np.int64)
@@ -189,7 +211,7 @@ class _Search:
         best, where = score(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
                             width=store.width,
                             edges=self.exact_edges, pair_query=query, pair_template=template, pair_first=first,
-                            pair_count=count)
+                            pair_count=count, threads=store.threads)
         self.exact_reads += int(np.sum(self.edge_counts[query] * count))
         return query, template, (first + where) % store.width, best.astype(np.int64)
 
@@ -255,7 +277,8 @@ def global_search(
                                width=blocks,
                                edges=search.edges[0], pair_query=pairs[0], pair_template=pairs[1],
                                pair_first=pairs[2], pair_count=wp.full(len(query), blocks, dtype=wp.int32,
-                                                                        device=device), span=blocks)
+                                                                        device=device), span=blocks,
+                               threads=store.threads)
     search.bound_reads += int(np.sum(search.cell_counts[0][query]) * blocks)
 
     # A first lower bound: follow each level's best few blocks down to exact scores (on the host: few rows).
@@ -301,13 +324,13 @@ def global_search(
             scores = launch_scores(finer.pooled, bits=8, levels=store.levels, channels=store.channels,
                                    width=store.width // finer.block,
                                    edges=search.edges[l + 1], pair_query=pairs[0], pair_template=pairs[1],
-                                   pair_first=pairs[2], pair_count=count, span=ratio)
+                                   pair_first=pairs[2], pair_count=count, span=ratio, threads=store.threads)
             search.bound_reads += int(total * ratio * np.mean(search.cell_counts[l + 1]))
         else:
             scores = launch_scores(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
                                    width=store.width,
                                    edges=search.exact_edges, pair_query=pairs[0], pair_template=pairs[1],
-                                   pair_first=pairs[2], pair_count=count, span=ratio)
+                                   pair_first=pairs[2], pair_count=count, span=ratio, threads=store.threads)
             search.exact_reads += int(total * ratio * mean_edges)
             best, where = _best(scores)
             q, t, first = (a.numpy().astype(np.int64) for a in pairs)

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from fleet import parallel
+
 from ._kernels import group_max, pack_codes, pool_shifts
 
 log = logging.getLogger(__name__)
@@ -98,16 +100,20 @@ def orientation_channels(templates: np.ndarray) -> np.ndarray:
     pad = STRUCTURE_WINDOW_PX // 2 + 1
     window = (STRUCTURE_WINDOW_PX, STRUCTURE_WINDOW_PX)
     out = np.empty((count, height, width, 2), np.uint8)
-    for i in range(count):
-        t = np.asarray(templates[i])
-        wrapped = np.pad(t, ((0, 0), (pad, pad)), mode="wrap").astype(np.float32)
-        gx = cv2.Sobel(wrapped, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(wrapped, cv2.CV_32F, 0, 1, ksize=3)
-        jxx = cv2.boxFilter(gx * gx, -1, window)[:, pad:-pad]
-        jyy = cv2.boxFilter(gy * gy, -1, window)[:, pad:-pad]
-        share = jxx / np.maximum(jxx + jyy, 1e-6)
-        out[i, :, :, 0] = np.where(share > VERTICAL_SHARE, t, 0)
-        out[i, :, :, 1] = np.where(share < OTHER_SHARE, t, 0)
+
+    def split_part(part: slice) -> None:  # OpenCV and numpy's large operations release the GIL
+        for i in range(part.start, part.stop):
+            t = np.asarray(templates[i])
+            wrapped = np.pad(t, ((0, 0), (pad, pad)), mode="wrap").astype(np.float32)
+            gx = cv2.Sobel(wrapped, cv2.CV_32F, 1, 0, ksize=3)
+            gy = cv2.Sobel(wrapped, cv2.CV_32F, 0, 1, ksize=3)
+            jxx = cv2.boxFilter(gx * gx, -1, window)[:, pad:-pad]
+            jyy = cv2.boxFilter(gy * gy, -1, window)[:, pad:-pad]
+            share = jxx / np.maximum(jxx + jyy, 1e-6)
+            out[i, :, :, 0] = np.where(share > VERTICAL_SHARE, t, 0)
+            out[i, :, :, 1] = np.where(share < OTHER_SHARE, t, 0)
+
+    parallel.run_split(split_part, count, threads=parallel.usable_cpus())
     return out.reshape(count, height, 2 * width)
 
 
@@ -191,6 +197,8 @@ class TemplateStore:
             at 2 bits; a perfect match sums to ``full_value`` per query edge.
         bounds: the bound levels, coarse to fine; each level's groups and blocks
             nest in the previous level's.
+        threads: the CPU threads each scoring launch is split over (1 on a GPU): Warp runs a
+            CPU kernel on one thread (:mod:`fleet.parallel`).
     """
 
     values: wp.array
@@ -201,6 +209,7 @@ class TemplateStore:
     full_value: int = 255
     channels: int = 1
     row_means: np.ndarray | None = None
+    threads: int = 1
 
     @property
     def device_bytes(self) -> int:
