@@ -21,12 +21,12 @@ vgm() { python -m fleet.cli -q "$@"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 echo "cores: $(nproc), commit: ${COMMIT:-unknown}"
 if [ "$part" = match ] || [ "$part" = all ]; then
-  timeout "${SMALL_TIMEOUT_S:-240}" python bench/match.py --device cuda:0 --counts 1379,5109 --batches 1,16,256 --bits 8 \
-    --scores oriented,paper --turn 6 --queries 32 --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
+  timeout "${SMALL_TIMEOUT_S:-240}" python bench/match.py --device cuda:0 --counts ${SMALL_COUNTS:-1379,5109} --batches 1,16,256 --bits 8 \
+    --scores oriented,paper --turn 6 --queries ${QUERIES:-32} --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
     || echo "match-small: exit $?"
   grep -v '^|' "$out/match-small.txt" | tail -12
-  timeout "${BIG_TIMEOUT_S:-330}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-20000,50722} --batches 1,16,256 \
-    --bits 8 --scores oriented --brute-max 5109 --queries 16 --repeat 2 --json "$out/match-big.json" \
+  timeout "${BIG_TIMEOUT_S:-330}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-20000,50722} \
+    --bits 8 --scores oriented --brute-max 5109 --queries 16 --repeat 2 --batches ${BIG_BATCHES:-1,16,256} --json "$out/match-big.json" \
     > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
   grep -v '^|' "$out/match-big.txt" | tail -8
   if [ "$part" = match ]; then grep '^|' "$out/match-small.txt" "$out/match-big.txt" || true; fi

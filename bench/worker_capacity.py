@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--frames-file", type=Path,
                         help="edge sets from `vgm loadtest --save-frames` (no OpenCV needed)")
+    parser.add_argument("--threads", default=None,
+                        help="CPU threads per scoring launch, comma-separated: the ramp once per value on a "
+                             "fresh service (before and after in one run; default: the worker's default)")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--plot", type=Path)
     args = parser.parse_args()
@@ -61,40 +64,46 @@ def main() -> None:
     print(f"map {db.map_id}: {db.template_count} templates, {len(frames)} frames of median {edges} edges; "
           f"worker on {args.device} ({device_name(args.device)})", flush=True)
     rows = []
-    with Service([db.path], workers=1, device=args.device, fleet="capacity") as service:
-        for robots in counts:
-            outcomes, sent_for = run_load(service.session, "capacity", db.map_id, frames, robots=robots, rate_hz=1.0,
-                                          seconds=args.seconds, deadline_s=args.deadline_ms / 1e3,
-                                          window=(max(0.5, db.grid_m), 0.3))
-            report = summarize_load(outcomes, sent_for, robots=robots, rate_hz=1.0)
-            statuses = report["status_counts"]
-            by_status = report["latency_ms_by_status"]
-            row = {"robots": robots, "sent": report["sent"], "ok": statuses.get("ok", 0),
-                   "overloaded": statuses.get("overloaded", 0),
-                   "other": {k: v for k, v in statuses.items() if k not in ("ok", "overloaded")},
-                   "ok_per_s": report["ok_per_s"],
-                   "ok_p50_ms": by_status.get("ok", {}).get("p50"), "ok_p99_ms": by_status.get("ok", {}).get("p99"),
-                   "overloaded_p50_ms": by_status.get("overloaded", {}).get("p50"),
-                   "overloaded_p99_ms": by_status.get("overloaded", {}).get("p99")}
-            rows.append(row)
-            print(f"  {robots} robots: {statuses}", flush=True)
-    sustained = [r for r in rows if r["ok"] == r["sent"]]
-    capacity = max((r["ok_per_s"] for r in sustained), default=None)
+    for threads in (args.threads.split(",") if args.threads else [None]):
+        worker_args = ("--threads", threads) if threads else ()
+        with Service([db.path], workers=1, device=args.device, fleet="capacity", worker_args=worker_args) as service:
+            for robots in counts:
+                outcomes, sent_for = run_load(service.session, "capacity", db.map_id, frames, robots=robots,
+                                              rate_hz=1.0, seconds=args.seconds, deadline_s=args.deadline_ms / 1e3,
+                                              window=(max(0.5, db.grid_m), 0.3))
+                report = summarize_load(outcomes, sent_for, robots=robots, rate_hz=1.0)
+                statuses = report["status_counts"]
+                by_status = report["latency_ms_by_status"]
+                row = {"threads": threads or "default", "robots": robots, "sent": report["sent"],
+                       "ok": statuses.get("ok", 0), "overloaded": statuses.get("overloaded", 0),
+                       "other": {k: v for k, v in statuses.items() if k not in ("ok", "overloaded")},
+                       "ok_per_s": report["ok_per_s"],
+                       "ok_p50_ms": by_status.get("ok", {}).get("p50"),
+                       "ok_p99_ms": by_status.get("ok", {}).get("p99"),
+                       "overloaded_p50_ms": by_status.get("overloaded", {}).get("p50"),
+                       "overloaded_p99_ms": by_status.get("overloaded", {}).get("p99")}
+                rows.append(row)
+                print(f"  threads {row['threads']}, {robots} robots: {statuses}", flush=True)
+    capacity = {}
+    for threads in dict.fromkeys(r["threads"] for r in rows):
+        sustained = [r["ok_per_s"] for r in rows if r["threads"] == threads and r["ok"] == r["sent"]]
+        capacity[threads] = max(sustained, default=None)
 
     def ms(value):
         return "-" if value is None else f"{value:.1f}"
 
     print(f"\n1 worker on {args.device} ({device_name(args.device)}), map {db.map_id}, median {edges} edges, "
           f"deadline {args.deadline_ms:g} ms, {args.seconds:g} s per row")
-    print("| robots at 1 Hz | sent | ok | overloaded | other | ok/s | ok p50 / p99 ms | overloaded p50 / p99 ms |")
-    print("|---:|---:|---:|---:|---|---:|---:|---:|")
+    print("| threads | robots at 1 Hz | sent | ok | overloaded | other | ok/s | ok p50 / p99 ms | overloaded p50 / p99 ms |")
+    print("|---|---:|---:|---:|---:|---|---:|---:|---:|")
     for r in rows:
         other = ", ".join(f"{k} {v}" for k, v in r["other"].items()) or "0"
-        print(f"| {r['robots']} | {r['sent']:,} | {r['ok']:,} | {r['overloaded']:,} | {other} | {r['ok_per_s']:.1f} | "
-              f"{ms(r['ok_p50_ms'])} / {ms(r['ok_p99_ms'])} | {ms(r['overloaded_p50_ms'])} / "
+        print(f"| {r['threads']} | {r['robots']} | {r['sent']:,} | {r['ok']:,} | {r['overloaded']:,} | {other} | "
+              f"{r['ok_per_s']:.1f} | {ms(r['ok_p50_ms'])} / {ms(r['ok_p99_ms'])} | {ms(r['overloaded_p50_ms'])} / "
               f"{ms(r['overloaded_p99_ms'])} |")
-    print(f"capacity: {'not reached' if capacity is None else f'{capacity:.1f} ok/s'} "
-          f"(the ok rate of the largest count answered all ok)")
+    for threads, ok in capacity.items():
+        print(f"capacity, threads {threads}: {'not reached' if ok is None else f'{ok:.1f} ok/s'} "
+              f"(the ok rate of the largest count answered all ok)")
     if args.json:
         args.json.write_text(json.dumps({"device": device_name(args.device), "map": db.map_id, "median_edges": edges,
                                          "capacity_ok_per_s": capacity, "rows": rows}, indent=2) + "\n")
@@ -105,12 +114,16 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 4))
-        offered = [r["sent"] / args.seconds for r in rows]
-        ax.plot(offered, [r["ok_per_s"] for r in rows], "o-", label="ok")
-        ax.plot(offered, [r["overloaded"] / args.seconds for r in rows], "s-", label="overloaded")
-        ax.plot(offered, [sum(r["other"].values()) / args.seconds for r in rows], "x-", label="anything else")
-        if capacity:
-            ax.axhline(capacity, color="grey", ls=":", label=f"capacity {capacity:.0f}/s")
+        for threads, ok in capacity.items():
+            mine = [r for r in rows if r["threads"] == threads]
+            offered = [r["sent"] / args.seconds for r in mine]
+            tag = "" if len(capacity) == 1 else f", {threads} thread(s)"
+            ax.plot(offered, [r["ok_per_s"] for r in mine], "o-", label=f"ok{tag}")
+            ax.plot(offered, [r["overloaded"] / args.seconds for r in mine], "s--", label=f"overloaded{tag}")
+            ax.plot(offered, [sum(r["other"].values()) / args.seconds for r in mine], "x:",
+                    label=f"anything else{tag}")
+            if ok:
+                ax.axhline(ok, color="grey", ls=":", lw=0.8)
         ax.set_xlabel("offered requests/s (robots at 1 Hz)")
         ax.set_ylabel("answers/s")
         ax.set_title(f"one worker on {args.device}, {db.map_id}")

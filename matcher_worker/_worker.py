@@ -77,6 +77,7 @@ class WorkerConfig:
     shard: tuple[float, float, float, float] | None = None  # serve only this x0, y0, x1, y1 box of each map
     verify: bool = True  # check the templates' SHA-256 on load (reads every byte once)
     watch_s: float = 2.0  # how often the map folders are checked for changes
+    threads: int | None = None  # on a CPU, threads per scoring launch (default: every core this process may use)
 
 MAP_CHANGED_EXIT = 3
 BATCH_MARGIN_NS = int(service_time.BATCH_MARGIN_S * 1e9)  # a batch ends this long before a member's give-up
@@ -145,7 +146,8 @@ class Worker:
             self.disk_states[db.map_id] = (db, db.disk_state())
             if config.shard is not None:
                 db = db.shard(config.shard)
-            self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits, score=config.score)
+            self.matchers[db.map_id] = Matcher(db, device=config.device, bits=config.bits, score=config.score,
+                                               threads=config.threads)
             log.info("worker %s holds map %s (%d templates)", config.worker_id, db.map_id, db.template_count)
         self.inbox: queue.Queue = queue.Queue(maxsize=config.queue_bound)
         self.backlog: deque[_Job] = deque()  # global requests, oldest first

@@ -18,7 +18,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
                              zenoh_config=args.zenoh,
                              shard=args.shard,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
-                             queue_bound=args.queue_bound, verify=not args.no_verify))
+                             queue_bound=args.queue_bound, verify=not args.no_verify, threads=args.threads))
 
 
 def cmd_pool(args: argparse.Namespace) -> int:
@@ -42,6 +42,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     worker.add_argument("--batch-window-ms", type=float, default=2.0,
                         help="how long to gather requests into one launch (default 2 ms)")
     worker.add_argument("--queue-bound", type=int, default=256, help="queued requests before 'overloaded'")
+    worker.add_argument("--threads", type=cli.positive_int, default=None,
+                        help="on a CPU, the threads each scoring launch is split over (default: every core)")
     worker.add_argument("--no-verify", action="store_true",
                         help="skip the templates' SHA-256 check on load (sizes and the small files are still checked)")
     worker.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")

@@ -141,14 +141,15 @@ class Service:
 
     The first scheduler listens on ``endpoint`` (a free one if None); the others and the workers
     connect to it. ``worker_command(worker_id, endpoint, fleet)`` replaces the worker's command
-    (a stand-in). ``log_dir``: each process's output to ``<log_dir>/<id>.log`` instead of the
+    (a stand-in); ``worker_args`` are added to each ``vgm worker`` command. ``log_dir``: each process's output to ``<log_dir>/<id>.log`` instead of the
     terminal. Raises TimeoutError (or RuntimeError: a process ended) if it does not serve within
     ``timeout_s``; then nothing is left running.
     """
 
     def __init__(self, map_dirs: list[Path], *, workers: int, device: str = "cpu", fleet: str = "loadtest",
                  endpoint: str | None = None, worker_queue_bound: int = 256, worker_command=None,
-                 schedulers: int = 1, log_dir: Path | None = None, timeout_s: float = 180.0):
+                 schedulers: int = 1, log_dir: Path | None = None, timeout_s: float = 180.0,
+                 worker_args: tuple[str, ...] = ()):
         self.endpoint = endpoint or free_endpoint()
         self.fleet = fleet
         if log_dir is not None:
@@ -165,7 +166,7 @@ class Service:
         for i in range(workers):
             command = (worker_command(f"w{i}", self.endpoint, fleet) if worker_command else
                        vgm_command("worker", "--id", f"w{i}", "--device", device, "--connect", self.endpoint,
-                                   "--fleet", fleet, *[a for m in map_dirs for a in ("--map", m)]))
+                                   "--fleet", fleet, *[a for m in map_dirs for a in ("--map", m)], *worker_args))
             self.worker_procs.append(start(f"w{i}", command))
         self.procs = self.scheduler_procs + self.worker_procs
         self.session = self.stats = None

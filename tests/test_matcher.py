@@ -352,3 +352,50 @@ def test_a_place_that_looks_the_same_turned_round_is_ambiguous(tmp_path, device)
     yaw = float(column2yaw(found.best.column, width))
     (narrowed,) = matcher.match([query], [SearchWindow(positions[4][0], positions[4][1], yaw, 0.5, 0.3)])
     assert narrowed.best.template == 4 and narrowed.ambiguity < 0.9
+
+
+def test_orientation_channels_split_over_threads_equal_one_template_at_a_time(box_map):
+    from matcher_worker import orientation_channels
+
+    db, _ = box_map
+    templates = np.asarray(db.templates[:9])
+    together = orientation_channels(templates)
+    alone = np.concatenate([orientation_channels(templates[i : i + 1]) for i in range(len(templates))])
+    np.testing.assert_array_equal(together, alone)
+
+
+def test_a_matcher_split_over_threads_answers_exactly_as_one_thread(box_map, monkeypatch):
+    """Global and narrowed search with every launch split (none too small to split) give the same
+    hypotheses, scores and poses as one thread."""
+    import matcher_worker._search as search
+    from fleet import parallel
+
+    db, edges = box_map
+    rng = np.random.default_rng(5)
+    queries, windows = [], []
+    for template in rng.choice(db.template_count, 5, replace=False):
+        queries.append(_view_query(edges[template], int(rng.integers(db.cylinder.width)), 35))
+        x, y = db.positions[template]
+        windows.append(SearchWindow(float(x) + 0.05, float(y), 0.0, 0.5, 3.0))
+    one = Matcher(db, threads=1)
+    several = Matcher(db, threads=3)
+    parts = []
+    real = parallel.run_split
+    monkeypatch.setattr(search, "MIN_READS_PER_THREAD", 1)
+    monkeypatch.setattr(parallel, "run_split", lambda fn, count, *, threads: parts.append(threads) or
+                        real(fn, count, threads=threads))
+    for these in (None, windows):
+        expected, got = one.match(queries, these), several.match(queries, these)
+        for a, b in zip(expected, got):
+            assert a.status == b.status == "ok"
+            assert a.hypotheses == b.hypotheses
+            np.testing.assert_array_equal(a.pose, b.pose)
+            np.testing.assert_array_equal(a.covariance, b.covariance)
+    assert max(parts) == 3 and min(parts) == 1  # the split ran, and one thread did not split
+
+
+def test_threads_must_be_a_positive_whole_number(box_map):
+    db, _ = box_map
+    for bad in (0, -2, 1.5):
+        with pytest.raises(ValueError, match="threads"):
+            Matcher(db, threads=bad)
