@@ -114,16 +114,18 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 4))
-        for threads, ok in capacity.items():
+        for i, (threads, ok) in enumerate(capacity.items()):  # a colour per thread count, a line style per answer
             mine = [r for r in rows if r["threads"] == threads]
             offered = [r["sent"] / args.seconds for r in mine]
-            tag = "" if len(capacity) == 1 else f", {threads} thread(s)"
-            ax.plot(offered, [r["ok_per_s"] for r in mine], "o-", label=f"ok{tag}")
-            ax.plot(offered, [r["overloaded"] / args.seconds for r in mine], "s--", label=f"overloaded{tag}")
-            ax.plot(offered, [sum(r["other"].values()) / args.seconds for r in mine], "x:",
+            tag = "" if len(capacity) == 1 else f", threads {threads}"
+            colour = f"C{i}"
+            ax.plot(offered, [r["ok_per_s"] for r in mine], "o-", color=colour, label=f"ok{tag}")
+            ax.plot(offered, [r["overloaded"] / args.seconds for r in mine], "s--", color=colour,
+                    label=f"overloaded{tag}")
+            ax.plot(offered, [sum(r["other"].values()) / args.seconds for r in mine], "x:", color=colour,
                     label=f"anything else{tag}")
             if ok:
-                ax.axhline(ok, color="grey", ls=":", lw=0.8)
+                ax.axhline(ok, color=colour, ls=":", lw=0.8)
         ax.set_xlabel("offered requests/s (robots at 1 Hz)")
         ax.set_ylabel("answers/s")
         ax.set_title(f"one worker on {args.device}, {db.map_id}")

@@ -9,6 +9,7 @@ import platform
 import re
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,10 +90,17 @@ def render_templates(
     started = time.perf_counter()
     interactive = progress and sys.stderr.isatty()
     next_report = 0.1
-    with tqdm(total=len(positions), unit="tpl", desc="rendering", disable=not interactive, file=sys.stderr) as bar:
+    # One thread writes and hashes each batch while the next one renders (hashlib and numpy's
+    # copies release the GIL): on a GPU the SHA-256 of 420 kB a template is as slow as its rendering.
+    with (tqdm(total=len(positions), unit="tpl", desc="rendering", disable=not interactive, file=sys.stderr) as bar,
+          ThreadPoolExecutor(max_workers=1, thread_name_prefix="map-writer") as writing):
+        written = None
         for start in range(0, len(positions), batch_size):
             batch = positions[start : start + batch_size]
-            writer.append(renderer.templates(batch))
+            templates = renderer.templates(batch)
+            if written is not None:
+                written.result()  # in order, and at most one batch waiting: the memory stays two batches
+            written = writing.submit(writer.append, templates)
             bar.update(len(batch))
             done = (start + len(batch)) / len(positions)
             if progress and not interactive and done >= next_report:
@@ -100,6 +108,8 @@ def render_templates(
                 log.info("rendered %d of %d templates (%.0f %%, %.1f templates/s)",
                          start + len(batch), len(positions), 100 * done, (start + len(batch)) / elapsed)
                 next_report = math.floor(done * 10 + 1e-9) / 10 + 0.1
+        if written is not None:
+            written.result()
     return time.perf_counter() - started
 
 

@@ -13,7 +13,7 @@ import warp as wp
 from fleet import parallel
 from fleet.mapdb import MapDatabase
 from fleet.panorama import column2yaw, wrap_angle
-from fleet.query import ANY_ORIENTATION, OTHER, EdgeQuery, SearchWindow
+from fleet.query import ANY_ORIENTATION, OTHER, VERTICAL, EdgeQuery, SearchWindow
 
 from ._confidence import ConfidenceModel, load_confidence, model_path
 from ._search import EdgeSet, global_search, score
@@ -312,16 +312,17 @@ class Matcher:
         first = np.concatenate([np.full(len(near), (results[q].hypotheses[h].column - span) % self.width)
                                 for q, h, near in jobs])
         scores = self._exact(edges, pair_query, pair_template, first, np.full(len(first), 2 * span + 1), full=True)
+        corrected = self._corrected([queries[q] for q, _, _ in jobs], [results[q].hypotheses[h] for q, h, _ in jobs])
         offset = 0
         refined: dict[int, list[Hypothesis]] = {}
-        for q, h, near in jobs:
+        for (q, h, near), job_corrected in zip(jobs, corrected):
             surface = scores[offset : offset + len(near)].astype(np.float64) / (self.store.full_value * queries[q].size)
             offset += len(near)
             hypotheses = results[q].hypotheses
             rival = max([o.score for i, o in enumerate(hypotheses) if i != h] + [turned.get((q, h), 0.0)])
             pose, covariance, ambiguity, features = self._peak(queries[q], hypotheses[h], near, surface, rival,
-                                                               refine_xy=refine_xy, span=span, temperature=temperature,
-                                                               narrowed=windows[q] is not None)
+                                                               float(job_corrected), refine_xy=refine_xy, span=span,
+                                                               temperature=temperature, narrowed=windows[q] is not None)
             p_right = self.confidence.p_right(features) if self.confidence is not None else None
             refined.setdefault(q, list(hypotheses))[h] = replace(hypotheses[h], p_right=p_right)
             if h == 0:
@@ -331,10 +332,11 @@ class Matcher:
             results[q] = replace(results[q], hypotheses=tuple(hypotheses))
         return results
 
-    def _peak(self, query: EdgeQuery, best: Hypothesis, near: np.ndarray, surface: np.ndarray, rival: float, *,
-              refine_xy: bool, span: int, temperature: float, narrowed: bool):
+    def _peak(self, query: EdgeQuery, best: Hypothesis, near: np.ndarray, surface: np.ndarray, rival: float,
+              corrected: float, *, refine_xy: bool, span: int, temperature: float, narrowed: bool):
         """One hypothesis's pose, covariance, ambiguity and confidence features from ``surface``
-        ((len(near), 2 span + 1): the scores of its lattice neighbours ``near`` around its shift)."""
+        ((len(near), 2 span + 1): the scores of its lattice neighbours ``near`` around its shift)
+        and its ``corrected`` score (:meth:`_corrected`)."""
         grid = self.db.grid_m
         step = 2 * math.pi / self.width
         dxy = self.positions[near] - self.positions[best.template]
@@ -368,7 +370,7 @@ class Matcher:
         neighbours = np.delete(peak, centre)
         features = {
             "score": best.score,
-            "corrected": self._corrected(query, best),
+            "corrected": corrected,
             "ambiguity": float(ambiguity),
             "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
             "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
@@ -377,15 +379,24 @@ class Matcher:
         }
         return (float(x), float(y), yaw), covariance, float(ambiguity), features
 
-    def _corrected(self, query: EdgeQuery, best: Hypothesis) -> float:
-        """The best score less what the query's edges would score at random places of their rows
-        (each in its channel) in the best template: ``(s - e) / (1 - e)``, 0 at chance, 1 if perfect."""
-        means = self.store.row_means[best.template][query.rows.astype(np.int64)]  # (n, C)
+    def _corrected(self, queries: list[EdgeQuery], hypotheses: list[Hypothesis]) -> np.ndarray:
+        """(len(queries),) each hypothesis's score less what its query's edges would score at random
+        places of their rows (each in its channel) in its template: ``(s - e) / (1 - e)``, 0 at
+        chance, 1 if perfect. All of a batch at once, from each query's edge count per row and
+        orientation: per edge and query it cost more than the scoring."""
+        height = self.store.row_means.shape[1]
+        sizes = np.array([q.size for q in queries], np.int64)
+        rows = np.concatenate([q.rows for q in queries] + [np.zeros(0, np.int16)]).astype(np.int64)
+        orientation = np.concatenate([q.orientations() for q in queries] + [np.zeros(0, np.uint8)]).astype(np.int64)
+        job = np.repeat(np.arange(len(queries)), sizes)
+        counts = np.bincount((job * height + rows) * 3 + np.minimum(orientation, ANY_ORIENTATION),
+                             minlength=len(queries) * height * 3).reshape(len(queries), height, 3)
+        means = self.store.row_means[[h.template for h in hypotheses]].astype(np.float64)  # (J, H, C)
         if self.store.channels == 1:
-            chance = means[:, 0]
-        else:
-            orientation = query.orientations()
-            own = means[np.arange(query.size), np.minimum(orientation, OTHER)]  # ANY's index is clipped, then replaced
-            chance = np.where(orientation == ANY_ORIENTATION, means.max(axis=1), own)
-        e = float(chance.sum()) / (self.store.full_value * query.size)
-        return (best.score - e) / (1.0 - e) if e < 1.0 else 0.0
+            chance = (counts.sum(axis=2) * means[:, :, 0]).sum(axis=1)
+        else:  # vertical, other, and an edge of either orientation the larger of the two
+            chance = (counts[:, :, VERTICAL] * means[:, :, VERTICAL] + counts[:, :, OTHER] * means[:, :, OTHER]
+                      + counts[:, :, ANY_ORIENTATION] * means.max(axis=2)).sum(axis=1)
+        e = chance / (self.store.full_value * np.maximum(sizes, 1))
+        score = np.array([h.score for h in hypotheses])
+        return np.where(e < 1.0, (score - e) / np.where(e < 1.0, 1.0 - e, 1.0), 0.0)

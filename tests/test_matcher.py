@@ -399,3 +399,30 @@ def test_threads_must_be_a_positive_whole_number(box_map):
     for bad in (0, -2, 1.5):
         with pytest.raises(ValueError, match="threads"):
             Matcher(db, threads=bad)
+
+
+@pytest.mark.parametrize("score", ["oriented", "paper"])
+def test_the_corrected_score_is_the_score_over_its_chance_level(box_map, score):
+    """features["corrected"] = (s - e) / (1 - e), e the mean template value of each edge's row (in
+    its channel; an edge of either orientation the larger) over a full value: here from the edges
+    one by one, against the matcher's per-row counts of a whole batch."""
+    from matcher_worker import orientation_channels
+
+    db, edges = box_map
+    rng = np.random.default_rng(11)
+    matcher = Matcher(db, score=score)
+    queries = [_oriented(rng, _view_query(edges[t], int(rng.integers(db.cylinder.width)), 35))
+               for t in rng.choice(db.template_count, 4, replace=False)]
+    windows = [None, None] + [SearchWindow(*db.positions[7], 0.0, 0.5, 3.0)] * 2
+    values = np.asarray(db.templates, np.float64)
+    if score == "oriented":
+        values = orientation_channels(np.asarray(db.templates)).reshape(*db.templates.shape, 2).astype(np.float64)
+    for query, result in zip(queries, matcher.match(queries, windows)):
+        row_means = values[result.best.template].mean(axis=1)  # (H,) or (H, 2)
+        if score == "oriented":
+            either = np.concatenate([row_means, row_means.max(axis=1, keepdims=True)], axis=1)
+            chance = either[query.rows, query.orientations()].sum()
+        else:
+            chance = row_means[query.rows].sum()
+        e = chance / (255 * query.size)
+        assert result.features["corrected"] == pytest.approx((result.best.score - e) / (1 - e), abs=1e-6)
