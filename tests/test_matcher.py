@@ -426,3 +426,20 @@ def test_the_corrected_score_is_the_score_over_its_chance_level(box_map, score):
             chance = row_means[query.rows].sum()
         e = chance / (255 * query.size)
         assert result.features["corrected"] == pytest.approx((result.best.score - e) / (1 - e), abs=1e-6)
+
+
+def test_best_per_template_keeps_each_pairs_highest_score_and_the_first_column_of_a_tie():
+    from matcher_worker._search import _best_per_template
+
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        n = int(rng.integers(0, 80))
+        query, template = rng.integers(0, 4, n), rng.integers(0, 6, n)
+        best, column = rng.integers(-1, 5, n), rng.integers(0, 50, n)
+        expected = {}
+        for q, t, b, c in zip(query, template, best, column):
+            if (q, t) not in expected or b > expected[(q, t)][0]:
+                expected[(q, t)] = (b, c)
+        got = _best_per_template(query, template, best, column)
+        assert [(q, t) for q, t in zip(got[0], got[1])] == sorted(expected)
+        assert [(b, c) for b, c in zip(got[2], got[3])] == [expected[k] for k in sorted(expected)]
