@@ -6,7 +6,8 @@ types (:mod:`fleet.query`), the wire protocol (:mod:`fleet.wire`), the service's
 (:mod:`fleet.service_time`: deadlines, admission, the load replies carry), key expressions
 and Zenoh session helpers (:mod:`fleet.net`), the client robots ask with
 (:mod:`fleet.client`), MCAP logs, written and read (:mod:`fleet.logs`), ROS 2 over Zenoh
-as rmw_zenoh speaks it (:mod:`fleet.ros2`: keys, attachments, liveliness, CDR), and the ``vgm``
+as rmw_zenoh speaks it (:mod:`fleet.ros2`: keys, attachments, liveliness, CDR), work split over
+the CPU cores (:mod:`fleet.parallel`), and the ``vgm``
 entry point (:mod:`fleet.cli`) with the base's own commands (:mod:`fleet.commands`).
 
 ``fleet`` imports none of the other packages: ``vgm`` finds each package's ``commands``

@@ -177,7 +177,8 @@ class Worker:
         self._thread.start()
         self._stats_thread = threading.Thread(target=self._publish_stats, name="stats", daemon=True)
         self._stats_thread.start()
-        threading.Thread(target=self._watch_maps, name="map-watch", daemon=True).start()
+        self._watch_thread = threading.Thread(target=self._watch_maps, name="map-watch", daemon=True)
+        self._watch_thread.start()
         self._warm_up()
         # Announce last: the scheduler may route to us as soon as it sees the token.
         self._token = self.session.liveliness().declare_token(net.alive_key(c.fleet, c.worker_id))
@@ -546,6 +547,11 @@ class Worker:
         self._token.undeclare()
         self.stopping.set()
         self.done.wait(timeout)
+        # Each thread ends once done is set. Joined before the session closes and the interpreter
+        # exits: a daemon thread still inside Zenoh's Rust code then aborts the process at exit
+        # ("FATAL: exception not rethrown", seen once in 8 runs of a worker stopped under load).
+        for thread in (self._thread, self._stats_thread, self._watch_thread):
+            thread.join(timeout=5.0)
         self._match.undeclare()
         self._info.undeclare()
         self.session.close()
