@@ -14,13 +14,18 @@ import subprocess
 import sys
 import time
 
+from fleet import parallel
+
 log = logging.getLogger(__name__)
 
 
 def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, connect: list[str],
-                   bits: int, score: str = "oriented", zenoh_config: str | None = None) -> list[str]:
+                   bits: int, score: str = "oriented", zenoh_config: str | None = None,
+                   threads: int | None = None) -> list[str]:
     command = [sys.executable, "-m", "fleet.cli", "worker", "--id", worker_id, "--device", device,
                "--fleet", fleet, "--bits", str(bits), "--score", score]
+    if threads is not None:
+        command += ["--threads", str(threads)]
     if zenoh_config:
         command += ["--zenoh", str(zenoh_config)]
     for m in maps:
@@ -31,10 +36,17 @@ def worker_command(worker_id: str, maps: list[str], *, device: str, fleet: str, 
 
 
 def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: list[str], bits: int = 8,
-         score: str = "oriented", prefix: str = "w", restart_delay_s: float = 1.0, zenoh_config: str | None = None) -> int:
-    """Runs ``workers`` worker processes until SIGTERM or SIGINT, restarting any that exit."""
+         score: str = "oriented", prefix: str = "w", restart_delay_s: float = 1.0, zenoh_config: str | None = None,
+         threads: int | None = None) -> int:
+    """Runs ``workers`` worker processes until SIGTERM or SIGINT, restarting any that exit.
+
+    On a CPU each worker splits its launches over ``threads`` (default: this machine's usable
+    cores shared out, at least one each), so that the pool does not ask for more than there are.
+    """
     if workers < 1:
         raise ValueError(f"--workers must be at least 1, got {workers}")
+    if device == "cpu" and threads is None:
+        threads = max(1, parallel.usable_cpus() // workers)
     stopping = False
 
     def stop(*_):
@@ -47,7 +59,8 @@ def main(*, workers: int, maps: list[str], device: str, fleet: str, connect: lis
 
     def spawn(worker_id):
         return subprocess.Popen(worker_command(worker_id, maps, device=device, fleet=fleet, connect=connect,
-                                               bits=bits, score=score, zenoh_config=zenoh_config))
+                                               bits=bits, score=score, zenoh_config=zenoh_config,
+                                               threads=threads))
 
     procs = {i: spawn(i) for i in ids}
     log.info("pool: %d workers (%s) on %s", workers, ", ".join(ids), device)

@@ -26,7 +26,7 @@ def cmd_pool(args: argparse.Namespace) -> int:
 
     return main(workers=args.workers, maps=[str(m) for m in args.map], device=args.device, fleet=args.fleet,
                 connect=args.connect or [], bits=args.bits, score=cli.score(args), prefix=args.prefix,
-                zenoh_config=args.zenoh)
+                zenoh_config=args.zenoh, threads=args.threads)
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -60,4 +60,6 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     pool.add_argument("--bits", type=int, choices=(8, 2), default=8, help="template storage (default 8)")
     cli.score_option(pool)
     pool.add_argument("--prefix", default="w", help="worker ids are PREFIX0, PREFIX1, ... (default w)")
+    pool.add_argument("--threads", type=cli.positive_int, default=None,
+                      help="on a CPU, each worker's threads per scoring launch (default: the cores shared out)")
     cli.fleet_options(pool)

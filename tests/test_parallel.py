@@ -47,3 +47,12 @@ def test_a_failing_part_raises_to_the_caller():
 
     with pytest.raises(RuntimeError, match="part failed"):
         parallel.run_split(part, 4, threads=2)
+
+
+def test_a_pool_passes_each_worker_its_threads():
+    """`vgm pool` tells each worker its threads (on a CPU its share of the cores); a GPU worker none."""
+    from matcher_worker._pool import worker_command
+
+    command = worker_command("w0", ["maps/m"], device="cpu", fleet="f", connect=[], bits=8, threads=3)
+    assert command[command.index("--threads") + 1] == "3"
+    assert "--threads" not in worker_command("w0", ["maps/m"], device="cuda:0", fleet="f", connect=[], bits=8)
