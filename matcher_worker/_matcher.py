@@ -96,7 +96,8 @@ class Matcher:
             :class:`ConfidenceModel`, a path to one, or None for the one shipped for ``score``
             (``confidence-<score>.json``); ``False`` for none (``p_right`` stays None).
         threads: on a CPU, the threads each scoring launch is split over (default: every core
-            this process may use); a GPU launch is never split.
+            this process may use); a GPU launch is never split. The orientation split at load
+            uses as many on either device.
 
     Raises:
         ValueError: the device does not exist, the templates do not fit in its
@@ -138,8 +139,8 @@ class Matcher:
                 f"map {db.map_id} needs {need / 2**30:.2f} GiB on the device; {device} has "
                 f"{self.device.free_memory / 2**30:.2f} GiB free"
             )
-        self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits, channels=channels)
-        self.store.threads = (threads or parallel.usable_cpus()) if self.device.is_cpu else 1
+        self.store = upload(db.templates, self.positions, db.grid_m, device=self.device, bits=bits, channels=channels,
+                            threads=threads or parallel.usable_cpus())
         self.device_bytes = self.store.device_bytes
         # Template values read by the global searches by branch and bound so far, for benchmarks:
         # "queries" searched, "bound" reads on the bound levels, "exact" reads of exact scores
@@ -386,8 +387,8 @@ class Matcher:
         orientation: per edge and query it cost more than the scoring."""
         height = self.store.row_means.shape[1]
         sizes = np.array([q.size for q in queries], np.int64)
-        rows = np.concatenate([q.rows for q in queries] + [np.zeros(0, np.int16)]).astype(np.int64)
-        orientation = np.concatenate([q.orientations() for q in queries] + [np.zeros(0, np.uint8)]).astype(np.int64)
+        rows = np.concatenate([q.rows for q in queries]).astype(np.int64)
+        orientation = np.concatenate([q.orientations() for q in queries]).astype(np.int64)
         job = np.repeat(np.arange(len(queries)), sizes)
         counts = np.bincount((job * height + rows) * 3 + np.minimum(orientation, ANY_ORIENTATION),
                              minlength=len(queries) * height * 3).reshape(len(queries), height, 3)

@@ -85,7 +85,7 @@ VERTICAL_SHARE, OTHER_SHARE = 0.35, 0.65
 STRUCTURE_WINDOW_PX = 7
 
 
-def orientation_channels(templates: np.ndarray) -> np.ndarray:
+def orientation_channels(templates: np.ndarray, *, threads: int | None = None) -> np.ndarray:
     """(N, H, W) dilated templates -> (N, H, 2 W) uint8: each pixel's value in its near-vertical
     channel (even columns) and its other-orientation channel (odd columns), 0 in a channel it is not in.
 
@@ -93,6 +93,7 @@ def orientation_channels(templates: np.ndarray) -> np.ndarray:
     7 x 7 window), which says which way the nearest edge runs; the columns wrap around the seam.
     Edges of a query are split alike by their image gradient (:mod:`robot_agent`), so a floor tile's
     joint or a ceiling grid's line, slanted on the cylinder, no longer scores on a door frame.
+    The templates are shared out over ``threads`` (default: every usable core).
     """
     import cv2  # only for this score: a worker with the paper's score runs without OpenCV
 
@@ -113,7 +114,7 @@ def orientation_channels(templates: np.ndarray) -> np.ndarray:
             out[i, :, :, 0] = np.where(share > VERTICAL_SHARE, t, 0)
             out[i, :, :, 1] = np.where(share < OTHER_SHARE, t, 0)
 
-    parallel.run_split(split_part, count, threads=parallel.usable_cpus())
+    parallel.run_split(split_part, count, threads=threads or parallel.usable_cpus())
     return out.reshape(count, height, 2 * width)
 
 
@@ -246,12 +247,15 @@ def upload(
     bits: int = 8,
     channels: int = 1,
     levels=DEFAULT_LEVELS,
+    threads: int = 1,
 ) -> TemplateStore:
     """Copies ``templates`` (N, H, W) uint8 to ``device`` in the chosen form and builds the bound levels.
 
     Args:
         channels: 1 keeps the templates as they are (the paper's score); 2 splits them into
             orientation channels (:func:`orientation_channels`) chunk by chunk on the host.
+        threads: CPU threads for that split and, on a CPU device, for each scoring launch
+            (:attr:`TemplateStore.threads`; 1 on a GPU).
 
     Raises:
         ValueError: ``bits`` is not 8 or 2, ``channels`` not 1 or 2, or a level's side does
@@ -285,7 +289,7 @@ def upload(
     for first in range(0, count, UPLOAD_CHUNK):
         host = np.ascontiguousarray(templates[first : first + UPLOAD_CHUNK])
         if channels == 2:
-            host = orientation_channels(host)
+            host = orientation_channels(host, threads=threads)
         chunk = wp.array(host, dtype=wp.uint8, device=device)
         n, row = chunk.shape[0], chunk.shape[2]
         if bits == 8:
@@ -322,4 +326,5 @@ def upload(
         level.children_on_device = tuple(wp.array(a.astype(np.int32), dtype=wp.int32, device=device)
                                          for a in level.children)
     return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds,
-                         full_value=int(value_of[255]), channels=channels, row_means=row_means)
+                         full_value=int(value_of[255]), channels=channels, row_means=row_means,
+                         threads=threads if device.is_cpu else 1)
