@@ -14,12 +14,38 @@
 #   bash bench/issue26_gpu.sh fleet OUT_DIR     # the 0.4 m floor built on the GPU, the worker's capacity
 #                                               # ramp, vgm loadtest at 1,000 / 5,000 / 10,000 robots
 #   bash bench/issue26_gpu.sh build OUT_DIR     # the 0.1 m floor (50,722 templates) built end to end
+#   bash bench/issue26_gpu.sh after OUT_DIR     # one call after a kernel change: the profile of a global batch
+#                                               # (bench/profile_search.py, EDGE_CHUNKS), match at SMALL_COUNTS
+#                                               # (oriented, with brute force) and 50,722 templates, then
+#                                               # vgm loadtest at ROBOTS, each step within its *_TIMEOUT_S
 set -euo pipefail
 part=$1 out=$2
 mkdir -p "$out"
 vgm() { python -m fleet.cli -q "$@"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 echo "cores: $(nproc), commit: ${COMMIT:-unknown}"
+if [ "$part" = after ]; then
+  timeout "${PROFILE_TIMEOUT_S:-90}" python bench/profile_search.py --device cuda:0 --count 5109 --batch 16 \
+    --edge-chunks "${EDGE_CHUNKS:-32,128}" --json "$out/profile-16.json" > "$out/profile-16.txt" 2>&1 || echo "profile: exit $?"
+  tail -14 "$out/profile-16.txt"
+  timeout "${SMALL_TIMEOUT_S:-170}" python bench/match.py --device cuda:0 --counts ${SMALL_COUNTS:-5109} --batches 1,16,256 \
+    --bits 8 --scores oriented --turn 6 --queries ${QUERIES:-16} --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
+    || echo "match-small: exit $?"
+  timeout "${BIG_TIMEOUT_S:-200}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-50722} --bits 8 \
+    --scores oriented --brute-max 0 --queries 16 --repeat 2 --batches ${BIG_BATCHES:-16,256} --json "$out/match-big.json" \
+    > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
+  grep -v '^|' "$out/match-big.txt" | tail -4
+  map=/tmp/issue26-maps/floor-g0.4
+  for robots in ${ROBOTS:-}; do
+    [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
+    workers=$(( robots >= 5000 ? 6 : 2 )); generators=$(( robots / 1500 + 1 ))
+    timeout "${LOAD_TIMEOUT_S:-90}" vgm loadtest --map "$map" --device cuda:0 --robots "$robots" --seconds 10 \
+      --workers "$workers" --schedulers "$workers" --generators "$generators" --out "$out/loadtest-$robots" \
+      > "$out/loadtest-$robots.txt" 2>&1 || echo "loadtest $robots: exit $?"
+    tail -6 "$out/loadtest-$robots.txt"
+  done
+  grep '^|' "$out/match-small.txt" "$out/match-big.txt" || true
+fi
 if [ "$part" = match ] || [ "$part" = all ]; then
   timeout "${SMALL_TIMEOUT_S:-240}" python bench/match.py --device cuda:0 --counts ${SMALL_COUNTS:-1379,5109} --batches 1,16,256 --bits 8 \
     --scores oriented,paper --turn 6 --queries ${QUERIES:-32} --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \

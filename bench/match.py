@@ -166,7 +166,10 @@ def main() -> int:
         meta = {"map_id": f"floor-part-{count}", "grid_m": 0.1, "cylinder": vars(cylinder)}
         db = MapDatabase(Path("."), meta, positions.astype(np.float64), templates[:count], occupancy)
         for bits, score in [(int(b), s) for b in args.bits.split(",") for s in args.scores.split(",")]:
+            loading = time.perf_counter()
             matcher = Matcher(db, device=args.device, bits=bits, score=score)
+            print(f"{count} templates, {bits}-bit, {score}: on the device in {time.perf_counter() - loading:.1f} s",
+                  flush=True)
             with_brute = args.brute_max is None or count <= args.brute_max
             brute = Matcher(db, device=args.device, bits=bits, global_search="brute", score=score) if with_brute else None
             for views, kind in kinds:

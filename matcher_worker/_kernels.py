@@ -72,27 +72,40 @@ def score_pairs(
     pair_template: wp.array(dtype=wp.int32),
     pair_first: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
+    edge_chunk: int,
     scores: wp.array2d(dtype=wp.int32),
 ):
     """scores[p, s]: pair p's template at shift ``pair_first[p] + s``; -1 past the pair's count.
 
     ``width`` is the number of columns (pixels, not bytes) of a template row, each of
-    ``channels`` values; edge offsets lie in (-width, width).
+    ``channels`` values; edge offsets lie in (-width, width). Thread ``(p, c, s)`` sums the
+    query's edges ``c edge_chunk .. (c + 1) edge_chunk``: with one chunk (``edge_chunk`` at
+    least the longest query) it writes the score, with more it adds its part to ``scores``,
+    which must then start at zero. Chunks let a GPU run thousands of edges in parallel; one
+    thread walking them all in turn waits on each read.
     """
-    p, s = wp.tid()
+    p, c, s = wp.tid()
     if s >= pair_count[p]:
-        scores[p, s] = -1
+        if c == 0:
+            scores[p, s] = -1
+        return
+    q = pair_query[p]
+    lo = edge_start[q] + c * edge_chunk
+    hi = wp.min(lo + edge_chunk, edge_start[q + 1])
+    if lo >= hi and c > 0:
         return
     k = (pair_first[p] + s) % width
-    q = pair_query[p]
     t = pair_template[p]
     total = int(0)
-    for e in range(edge_start[q], edge_start[q + 1]):
+    for e in range(lo, hi):
         # offsets lie in (-W, W): one added W keeps the index non-negative.
         column = (k + edge_offsets[e] + width) % width
         total += edge_weights[e] * template_value(templates, bits, levels, channels, t, edge_rows[e], column,
                                                   edge_orientation[e])
-    scores[p, s] = total
+    if c == 0 and edge_start[q] + edge_chunk >= edge_start[q + 1]:
+        scores[p, s] = total  # the only chunk: a plain store (the CPU path, and short queries)
+    else:
+        wp.atomic_add(scores, p, s, total)
 
 
 @wp.kernel
@@ -112,6 +125,28 @@ def best_shift(
             where = s
     best_score[p] = top
     best_index[p] = where
+
+
+@wp.kernel
+def query_maximum(scores: wp.array2d(dtype=wp.int32), pair_query: wp.array(dtype=wp.int32),
+                  maxima: wp.array(dtype=wp.int32)):
+    """maxima[q]: the highest of query q's pairs' scores (``maxima`` starts at -1)."""
+    p, s = wp.tid()
+    wp.atomic_max(maxima, pair_query[p], scores[p, s])
+
+
+@wp.kernel
+def query_histogram(scores: wp.array2d(dtype=wp.int32), pair_query: wp.array(dtype=wp.int32),
+                    maxima: wp.array(dtype=wp.int32), histogram: wp.array2d(dtype=wp.int32)):
+    """histogram[q, b]: how many of query q's scores lie in bin b of [0, maxima[q]] cut into
+    ``histogram.shape[1]`` equal bins (-1, past a pair's count, in none)."""
+    p, s = wp.tid()
+    value = scores[p, s]
+    if value < 0:
+        return
+    q = pair_query[p]
+    bins = histogram.shape[1]
+    wp.atomic_add(histogram, q, int(wp.int64(value) * wp.int64(bins) // wp.int64(maxima[q] + 1)), 1)
 
 
 @wp.kernel
@@ -148,7 +183,7 @@ def write_children(
     out_group: wp.array(dtype=wp.int32),
     out_first: wp.array(dtype=wp.int32),
 ):
-    """Writes the surviving blocks' children at their ``offsets`` (an exclusive scan of ``counts``).
+    """Writes the surviving blocks' children, block ``i``'s ending at ``offsets[i]`` (an inclusive scan of ``counts``).
 
     A child covers its parent's block ``pair_first[p] + s`` as ``ratio`` finer blocks from
     ``(pair_first[p] + s) * ratio``.
@@ -160,10 +195,11 @@ def write_children(
     p = i // shifts_per_pair
     g = pair_group[p]
     first = (pair_first[p] + i % shifts_per_pair) * ratio
+    start = offsets[i] - n
     for c in range(n):
-        out_query[offsets[i] + c] = pair_query[p]
-        out_group[offsets[i] + c] = children[child_start[g] + c]
-        out_first[offsets[i] + c] = first
+        out_query[start + c] = pair_query[p]
+        out_group[start + c] = children[child_start[g] + c]
+        out_first[start + c] = first
 
 
 @wp.kernel

@@ -255,7 +255,7 @@ class Matcher:
         return score(self.store.values, bits=self.store.bits, levels=self.store.levels, channels=self.store.channels,
                      width=self.width, edges=edges,
                      pair_query=pair_query, pair_template=pair_template, pair_first=first, pair_count=count, full=full,
-                     threads=self.store.threads)
+                     threads=self.store.threads, edge_chunk=self.store.edge_chunk)
 
     def _turned(self, results, queries, edges, windows, top_k) -> dict[tuple[int, int], float]:
         """Per global query: its best place turned round joins the hypotheses (when it ranks in the
@@ -314,16 +314,20 @@ class Matcher:
                                 for q, h, near in jobs])
         scores = self._exact(edges, pair_query, pair_template, first, np.full(len(first), 2 * span + 1), full=True)
         corrected = self._corrected([queries[q] for q, _, _ in jobs], [results[q].hypotheses[h] for q, h, _ in jobs])
-        offset = 0
-        refined: dict[int, list[Hypothesis]] = {}
-        for (q, h, near), job_corrected in zip(jobs, corrected):
-            surface = scores[offset : offset + len(near)].astype(np.float64) / (self.store.full_value * queries[q].size)
-            offset += len(near)
+        surfaces = np.split(scores.astype(np.float64), np.cumsum([len(near) for _, _, near in jobs])[:-1])
+        rivals = []
+        for q, h, _ in jobs:
             hypotheses = results[q].hypotheses
-            rival = max([o.score for i, o in enumerate(hypotheses) if i != h] + [turned.get((q, h), 0.0)])
-            pose, covariance, ambiguity, features = self._peak(queries[q], hypotheses[h], near, surface, rival,
-                                                               float(job_corrected), refine_xy=refine_xy, span=span,
-                                                               temperature=temperature, narrowed=windows[q] is not None)
+            rivals.append(max([o.score for i, o in enumerate(hypotheses) if i != h] + [turned.get((q, h), 0.0)]))
+        peaks = self._peaks([queries[q] for q, _, _ in jobs], [results[q].hypotheses[h] for q, h, _ in jobs],
+                            [near for _, _, near in jobs],
+                            [surface / (self.store.full_value * queries[q].size) for (q, _, _), surface
+                             in zip(jobs, surfaces)],
+                            np.array(rivals), corrected, refine_xy=refine_xy, span=span, temperature=temperature,
+                            narrowed=np.array([windows[q] is not None for q, _, _ in jobs]))
+        refined: dict[int, list[Hypothesis]] = {}
+        for (q, h, _), (pose, covariance, ambiguity, features) in zip(jobs, peaks):
+            hypotheses = results[q].hypotheses
             p_right = self.confidence.p_right(features) if self.confidence is not None else None
             refined.setdefault(q, list(hypotheses))[h] = replace(hypotheses[h], p_right=p_right)
             if h == 0:
@@ -333,52 +337,80 @@ class Matcher:
             results[q] = replace(results[q], hypotheses=tuple(hypotheses))
         return results
 
-    def _peak(self, query: EdgeQuery, best: Hypothesis, near: np.ndarray, surface: np.ndarray, rival: float,
-              corrected: float, *, refine_xy: bool, span: int, temperature: float, narrowed: bool):
-        """One hypothesis's pose, covariance, ambiguity and confidence features from ``surface``
-        ((len(near), 2 span + 1): the scores of its lattice neighbours ``near`` around its shift)
-        and its ``corrected`` score (:meth:`_corrected`)."""
-        grid = self.db.grid_m
-        step = 2 * math.pi / self.width
-        dxy = self.positions[near] - self.positions[best.template]
-        centre = int(np.flatnonzero(near == best.template)[0])
+    def _peaks(self, queries: list[EdgeQuery], best: list[Hypothesis], near: list[np.ndarray],
+               surfaces: list[np.ndarray], rival: np.ndarray, corrected: np.ndarray, *, refine_xy: bool, span: int,
+               temperature: float, narrowed: np.ndarray) -> list[tuple]:
+        """Per hypothesis ``best[j]``: its pose, covariance, ambiguity and confidence features, from
+        ``surfaces[j]`` ((len(near[j]), 2 span + 1): the scores of its lattice neighbours ``near[j]``
+        around its shift) and its ``corrected`` score (:meth:`_corrected`). All at once: the
+        neighbours are padded to the most any hypothesis has (padding weighs nothing)."""
+        jobs, shifts = len(best), 2 * span + 1
+        if not jobs:
+            return []
+        grid, step = self.db.grid_m, 2 * math.pi / self.width
+        most = max(len(n) for n in near)
+        present = np.zeros((jobs, most), bool)
+        surface = np.full((jobs, most, shifts), -np.inf)
+        index = np.zeros((jobs, most), np.int64)
+        for j, (n, values) in enumerate(zip(near, surfaces)):
+            present[j, : len(n)] = True
+            surface[j, : len(n)] = values
+            index[j, : len(n)] = n
+        template = np.array([b.template for b in best])
+        score = np.array([b.score for b in best])
+        dxy = np.where(present[..., None], self.positions[index] - self.positions[template][:, None], 0.0)  # (J, M, 2)
+        centre = np.argmax(present & (index == template[:, None]), axis=1)
         # Sub-shift: the parabola through the best shift and its two neighbours.
-        left, mid, right = surface[centre, span - 1 : span + 2]
+        left, mid, right = surface[np.arange(jobs), centre, span - 1 : span + 2].T
         curvature = left - 2.0 * mid + right
-        delta = float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
-        # Sub-grid: a quadratic through the neighbours' best scores, when it has a maximum nearby.
-        peak = surface.max(axis=1)
-        shift_xy = np.zeros(2)
-        if refine_xy and len(near) >= 6:
-            u, v = dxy[:, 0] / grid, dxy[:, 1] / grid
-            design = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
-            a = np.linalg.lstsq(design, peak, rcond=None)[0]
-            hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
-            if np.all(np.linalg.eigvalsh(hessian) < 0):
-                shift_xy = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
-        x, y = self.positions[best.template] + shift_xy
-        yaw = wrap_angle(best.yaw - delta * step)  # columns grow clockwise
+        delta = np.where(curvature < 0, np.clip(0.5 * (left - right) / np.where(curvature < 0, curvature, -1.0),
+                                                -0.5, 0.5), 0.0)
+        peak = surface.max(axis=2)  # (J, M), -inf where padded
+        shift_xy = np.zeros((jobs, 2))
+        if refine_xy:  # sub-grid: a quadratic through the neighbours' best scores, when it has a maximum nearby
+            for j in np.flatnonzero(present.sum(axis=1) >= 6):
+                u, v = dxy[j, present[j], 0] / grid, dxy[j, present[j], 1] / grid
+                design = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+                a = np.linalg.lstsq(design, peak[j, present[j]], rcond=None)[0]
+                hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
+                if np.all(np.linalg.eigvalsh(hessian) < 0):
+                    shift_xy[j] = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
+        xy = self.positions[template] + shift_xy
         # Covariance: a softmax over the surface, plus the lattice's and the shifts' quantization.
-        weight = np.exp((surface - surface.max()) / temperature)
-        weight /= weight.sum()
-        shifts = (np.arange(2 * span + 1) - span) * -step
-        samples = np.column_stack([np.repeat(dxy, 2 * span + 1, axis=0), np.tile(shifts, len(near))])
-        w = weight.ravel()
-        mean = w @ samples
-        covariance = (samples - mean).T @ ((samples - mean) * w[:, None])
-        covariance += np.diag([grid**2 / 12, grid**2 / 12, step**2 / 12])
-        ambiguity = rival / best.score if best.score > 0 else 0.0
-        neighbours = np.delete(peak, centre)
-        features = {
-            "score": best.score,
-            "corrected": corrected,
-            "ambiguity": float(ambiguity),
-            "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
-            "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
-            "log_edges": math.log(max(query.size, 1)),
-            "global": float(not narrowed),
-        }
-        return (float(x), float(y), yaw), covariance, float(ambiguity), features
+        top = surface.max(axis=(1, 2))
+        weight = np.exp((surface - top[:, None, None]) / temperature)  # padding: exp(-inf) = 0
+        weight /= weight.sum(axis=(1, 2), keepdims=True)
+        samples = np.concatenate([np.repeat(dxy[:, :, None, :], shifts, axis=2),
+                                  np.broadcast_to(((np.arange(shifts) - span) * -step)[None, None, :, None],
+                                                  (jobs, most, shifts, 1))], axis=3).reshape(jobs, -1, 3)
+        w = weight.reshape(jobs, -1)
+        mean = np.einsum("js,jsk->jk", w, samples)
+        centred = samples - mean[:, None, :]
+        covariance = np.einsum("js,jsk,jsl->jkl", w, centred, centred) + np.diag([grid**2 / 12, grid**2 / 12,
+                                                                                    step**2 / 12])
+        ambiguity = np.where(score > 0, rival / np.where(score > 0, score, 1.0), 0.0)
+        neighbours = present.copy()
+        neighbours[np.arange(jobs), centre] = False
+        count = neighbours.sum(axis=1)
+        peak_top = np.where(present, peak, -np.inf).max(axis=1)
+        neighbour_mean = np.where(neighbours, peak, 0.0).sum(axis=1) / np.maximum(count, 1)
+        sharpness = np.where((count > 0) & (peak_top > 0), 1.0 - neighbour_mean / np.where(peak_top > 0, peak_top, 1.0),
+                             0.0)
+        rise = np.where(score > 0, np.maximum(top / np.where(score > 0, score, 1.0) - 1.0, 0.0), 0.0)
+        out = []
+        for j in range(jobs):
+            features = {
+                "score": best[j].score,
+                "corrected": float(corrected[j]),
+                "ambiguity": float(ambiguity[j]),
+                "sharpness": float(sharpness[j]),
+                "rise": float(rise[j]),
+                "log_edges": math.log(max(queries[j].size, 1)),
+                "global": float(not narrowed[j]),
+            }
+            yaw = wrap_angle(best[j].yaw - float(delta[j]) * step)  # columns grow clockwise
+            out.append(((float(xy[j, 0]), float(xy[j, 1]), yaw), covariance[j], float(ambiguity[j]), features))
+        return out
 
     def _corrected(self, queries: list[EdgeQuery], hypotheses: list[Hypothesis]) -> np.ndarray:
         """(len(queries),) each hypothesis's score less what its query's edges would score at random

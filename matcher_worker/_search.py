@@ -8,8 +8,8 @@ reads. Branch and bound gets the same maximum from far fewer:
    level of :mod:`._store`: the query's edges merged into (row, B-column cell)
    counts, scored on the level's pooled maxima. Cost about
    N / group * W / B * cells, a fraction of a percent of brute force.
-2. **a lower bound**: the few highest-bounded blocks of each level, followed down
-   to exact scores.
+2. **a lower bound**: the few highest-bounded blocks of each level (per query, by a
+   histogram of its bounds), followed down to exact scores.
 3. **finer bounds**, level by level, for the children of each block whose bound
    reaches ``keep_ratio`` times the lower bound, and at last **exact scores**
    of the finest surviving blocks.
@@ -17,7 +17,8 @@ reads. Branch and bound gets the same maximum from far fewer:
 A block whose upper bound is below the best exact score found cannot hold the
 maximum, so the best pose equals brute force's (ties aside); every hypothesis
 scoring at least ``keep_ratio`` times the best is scored exactly, too, and so are
-the ``top_k`` best distinct places when asked for.
+the ``top_k`` best distinct places when asked for. All of it stays on the device:
+per level only a count (and for the seeds a small histogram) comes back.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import warp as wp
 
 from fleet import parallel
 
-from ._kernels import best_shift, count_children, score_pairs, write_children
+from ._kernels import best_shift, count_children, query_histogram, query_maximum, score_pairs, write_children
 from ._store import TemplateStore
 
 
@@ -42,25 +43,40 @@ class EdgeSet:
     weights: wp.array
     orientation: wp.array
     start: wp.array
+    longest: int  # edges of the longest query
 
     @classmethod
     def build(cls, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], device) -> "EdgeSet":
         def cat(i):
             return np.concatenate([np.asarray(p[i], np.int32) for p in parts]) if parts else np.zeros(0, np.int32)
 
-        start = np.cumsum([0] + [len(p[0]) for p in parts]).astype(np.int32)
-        return cls(*(wp.array(a, dtype=wp.int32, device=device) for a in (cat(0), cat(1), cat(2), cat(3), start)))
+        sizes = [len(p[0]) for p in parts]
+        return cls.of_arrays(cat(0), cat(1), cat(2), cat(3), np.asarray(sizes, np.int64), device)
+
+    @classmethod
+    def of_arrays(cls, rows, offsets, weights, orientation, sizes, device) -> "EdgeSet":
+        """From the queries' edges already concatenated, ``sizes`` (Q,) of them per query."""
+        start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+        arrays = (wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)
+                  for a in (rows, offsets, weights, orientation, start))
+        return cls(*arrays, longest=int(np.max(sizes)) if len(sizes) else 0)
 
 
-def query_cells(rows: np.ndarray, offsets: np.ndarray, orientation: np.ndarray, block: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Edges merged per (row, ``block``-column cell of their offset, orientation):
-    ``(rows, cells, counts, orientation)``."""
-    cells = np.floor_divide(np.asarray(offsets, np.int64), block)
-    keys = (np.asarray(rows, np.int64) * 1_000_000 + (cells + 500_000)) * 4 + np.asarray(orientation, np.int64)
+def cell_edges(queries: list[tuple[np.ndarray, np.ndarray, np.ndarray]], block: int, device) -> EdgeSet:
+    """Each ``(rows, offsets, orientation)`` query's edges merged per (row, ``block``-column cell of
+    their offset, orientation), weighted by how many they are: a bound level's edges, for a whole
+    batch in one sort."""
+    sizes = [len(r) for r, _, _ in queries]
+    query = np.repeat(np.arange(len(queries), dtype=np.int64), sizes)
+    rows, offsets, orientation = (np.concatenate([np.asarray(q[i], np.int64) for q in queries]) if queries
+                                  else np.zeros(0, np.int64) for i in range(3))
+    # One int64 key, (query, row, cell, orientation): rows < 10^6, cells in (-5 10^5, 5 10^5), a batch < 2 10^6.
+    keys = ((query * 1_000_000 + rows) * 1_000_000 + np.floor_divide(offsets, block) + 500_000) * 4 + orientation
     keys, counts = np.unique(keys, return_counts=True)
-    cell_keys, orientation = keys // 4, keys % 4
-    return cell_keys // 1_000_000, cell_keys % 1_000_000 - 500_000, counts, orientation
+    orientation, keys = keys % 4, keys // 4
+    cells, keys = keys % 1_000_000 - 500_000, keys // 1_000_000
+    return EdgeSet.of_arrays(keys % 1_000_000, cells, counts, orientation,
+                             np.bincount(keys // 1_000_000, minlength=len(queries)), device)
 
 
 # A CPU launch is split only into parts of at least this many edge reads (about a millisecond):
@@ -70,23 +86,29 @@ MIN_READS_PER_THREAD = 250_000
 
 def launch_scores(source: wp.array, *, bits: int, levels: wp.array, channels: int, width: int, edges: EdgeSet,
                   pair_query: wp.array, pair_template: wp.array, pair_first: wp.array, pair_count: wp.array,
-                  span: int, threads: int = 1) -> wp.array:
+                  span: int, threads: int = 1, edge_chunk: int = 0) -> wp.array:
     """(pairs, span) int32 scores on the device, for pair arrays already there.
 
     On a CPU with ``threads`` > 1 the pairs are split into parts launched from as many threads.
+    ``edge_chunk`` > 0: each (pair, shift)'s edges are summed in chunks of that many, in
+    parallel (:attr:`TemplateStore.edge_chunk`; a GPU's way); 0: by one thread.
     """
     pairs = pair_query.shape[0]
-    scores = wp.empty((pairs, span), dtype=wp.int32, device=source.device)
+    cpu = source.device.is_cpu
+    chunk = edge_chunk or max(1, edges.longest)
+    chunks = max(1, -(-edges.longest // chunk))
+    scores = (wp.empty if chunks == 1 else wp.zeros)((pairs, span), dtype=wp.int32, device=source.device)
     if not pairs:
         return scores
     reads = pairs * span * max(1, edges.rows.shape[0] // max(1, edges.start.shape[0] - 1))
-    parts = min(threads, max(1, reads // MIN_READS_PER_THREAD)) if source.device.is_cpu else 1
+    parts = min(threads, max(1, reads // MIN_READS_PER_THREAD)) if cpu else 1
 
     def launch(part: slice) -> None:
-        wp.launch(score_pairs, dim=(part.stop - part.start, span), device=source.device, outputs=[scores[part]],
+        wp.launch(score_pairs, dim=(part.stop - part.start, chunks, span), device=source.device,
+                  outputs=[scores[part]],
                   inputs=[source, bits, levels, channels, width, edges.rows, edges.offsets, edges.weights,
                           edges.orientation, edges.start, pair_query[part], pair_template[part], pair_first[part],
-                          pair_count[part]])
+                          pair_count[part], chunk])
 
     parallel.run_split(launch, pairs, threads=parts)
     return scores
@@ -106,6 +128,7 @@ def score(
     pair_count: np.ndarray,
     full: bool = False,
     threads: int = 1,
+    edge_chunk: int = 0,
 ):
     """One launch over all pairs (split over ``threads`` on a CPU): per pair its best score and
     shift index, or (``full``) all its scores."""
@@ -113,7 +136,7 @@ def score(
     pairs = len(pair_query)
     span = int(np.max(pair_count)) if pairs else 1
     scores = launch_scores(source, bits=bits, levels=levels, channels=channels, width=width, edges=edges, span=span,
-                           threads=threads,
+                           threads=threads, edge_chunk=edge_chunk,
                            **{name: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device) for name, a in
                               (("pair_query", pair_query), ("pair_template", pair_template),
                                ("pair_first", pair_first), ("pair_count", pair_count))})
@@ -160,68 +183,97 @@ def _best_per_template(query, template, best, column) -> tuple[np.ndarray, ...]:
     return query[keep], template[keep], best[keep], np.asarray(column)[keep]
 
 
-def _top_per_query(query: np.ndarray, value: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the ``k`` highest ``value`` of each query; rows come grouped by query."""
-    bounds = np.flatnonzero(np.diff(query, prepend=-1, append=-1))
-    picks = []
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        if hi - lo <= k:
-            picks.append(np.arange(lo, hi))
-        else:
-            picks.append(lo + np.argpartition(-value[lo:hi], k - 1)[:k])
-    return np.concatenate(picks) if picks else np.zeros(0, np.int64)
+def _seed_thresholds(histogram: np.ndarray, maxima: np.ndarray, k: int) -> np.ndarray:
+    """(Q,) per query the lowest value of the highest bin of ``histogram`` (Q, bins) over [0,
+    maxima[q]] with at least ``k`` values in it and above (0 if fewer than ``k`` in all)."""
+    bins = histogram.shape[1]
+    at_or_above = np.cumsum(histogram[:, ::-1], axis=1)[:, ::-1]
+    top_bin = np.maximum((at_or_above >= k).sum(axis=1) - 1, 0)
+    return -(-top_bin * (maxima.astype(np.int64) + 1) // bins)
 
 
-def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For rows with ``counts`` children each: (parent row, child rank) of every child."""
-    parent = np.repeat(np.arange(len(counts)), counts)
-    return parent, np.arange(len(parent)) - np.repeat(np.cumsum(counts) - counts, counts)
+class _Levels:
+    """One batch's walk down the bound levels, on the device: rows are (query, group, first
+    block) pairs with their blocks' bounds (or, past the last level, templates and exact scores)."""
 
-
-class _Search:
-    """The levels of one batch's branch and bound; candidates are (query, group, block) rows."""
+    HISTOGRAM_BINS = 512
 
     def __init__(self, store: TemplateStore, queries):
         self.store = store
-        device = store.values.device
-        self.edges = [EdgeSet.build([query_cells(r, o, a, level.block) for r, o, a in queries], device)
-                      for level in store.bounds]
-        self.cell_counts = [np.diff(e.start.numpy()) for e in self.edges]
-        self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r)), a) for r, o, a in queries], device)
-        self.edge_counts = np.array([len(r) for r, _, _ in queries])
+        self.device = store.values.device
+        self.queries = len(queries)
+        self.edges = [cell_edges(queries, level.block, self.device) for level in store.bounds]
+        self.mean_cells = [e.rows.shape[0] / max(1, len(queries)) for e in self.edges]
+        self.exact_edges = EdgeSet.build([(r, o, np.ones(len(r)), a) for r, o, a in queries], self.device)
+        self.mean_edges = self.exact_edges.rows.shape[0] / max(1, len(queries))
         self.bound_reads = self.exact_reads = 0
 
-    def bounds(self, l: int, query, group, first, count):
-        """Level ``l`` bounds of each row's blocks ``first .. first + count``, flattened to rows."""
-        level = self.store.bounds[l]
-        scores = score(level.pooled, bits=8, levels=self.store.levels, channels=self.store.channels,
-                       width=self.store.width // level.block,
-                       edges=self.edges[l], pair_query=query, pair_template=group, pair_first=first,
-                       pair_count=count, full=True, threads=self.store.threads)
-        self.bound_reads += int(np.sum(self.cell_counts[l][query] * count))
-        row, rank = _expand(count)
-        return query[row], group[row], first[row] + rank, scores[row, rank].astype(np.int64)
+    def coarse(self) -> tuple[wp.array, list[wp.array]]:
+        """Bounds of every (group, block) of the coarsest level for each query."""
+        store, level = self.store, self.store.bounds[0]
+        groups, blocks = len(level.member_start) - 1, store.width // level.block
+        query = np.repeat(np.arange(self.queries), groups).astype(np.int32)
+        group = np.tile(np.arange(groups), self.queries).astype(np.int32)
+        pairs = [wp.array(a, dtype=wp.int32, device=self.device) for a in (query, group, np.zeros_like(query))]
+        count = wp.full(len(query), blocks, dtype=wp.int32, device=self.device)
+        scores = launch_scores(level.pooled, bits=8, levels=store.levels, channels=store.channels, width=blocks,
+                               edges=self.edges[0], pair_query=pairs[0], pair_template=pairs[1], pair_first=pairs[2],
+                               pair_count=count, span=blocks, threads=store.threads,
+                               edge_chunk=store.edge_chunk)
+        self.bound_reads += int(len(query) * blocks * self.mean_cells[0])
+        return scores, pairs
 
-    def refine(self, l: int, query, group, block):
-        """Rows of level ``l`` -> their children's rows at level ``l + 1`` (bounds, or exact scores past the last)."""
-        start, children = self.store.bounds[l].children
-        counts = start[group + 1] - start[group]
-        row, rank = _expand(counts)
-        child = children[start[group[row]] + rank]
-        ratio = self.store.bounds[l].block // (self.store.bounds[l + 1].block if l + 1 < len(self.store.bounds) else 1)
-        first, count = block[row] * ratio, np.full(len(row), ratio)
-        if l + 1 < len(self.store.bounds):
-            return self.bounds(l + 1, query[row], child, first, count)
-        return self.exact(query[row], child, first, count)
+    def top_thresholds(self, scores: wp.array, pairs: list[wp.array], k: int) -> wp.array:
+        """(Q,) on the device: per query a bound that about its ``k`` highest rows reach
+        (a histogram's bin edge: at least ``k``, and all rows of that bin)."""
+        maxima = wp.full(self.queries, -1, dtype=wp.int32, device=self.device)
+        wp.launch(query_maximum, dim=scores.shape, device=self.device, inputs=[scores, pairs[0]], outputs=[maxima])
+        histogram = wp.zeros((self.queries, self.HISTOGRAM_BINS), dtype=wp.int32, device=self.device)
+        wp.launch(query_histogram, dim=scores.shape, device=self.device, inputs=[scores, pairs[0], maxima],
+                  outputs=[histogram])
+        threshold = _seed_thresholds(histogram.numpy(), maxima.numpy(), k)
+        return wp.array(threshold.astype(np.int32), dtype=wp.int32, device=self.device)
 
-    def exact(self, query, template, first, count):
-        store = self.store
-        best, where = score(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
-                            width=store.width,
-                            edges=self.exact_edges, pair_query=query, pair_template=template, pair_first=first,
-                            pair_count=count, threads=store.threads)
-        self.exact_reads += int(np.sum(self.edge_counts[query] * count))
-        return query, template, (first + where) % store.width, best.astype(np.int64)
+    def descend(self, l: int, scores: wp.array, pairs: list[wp.array], threshold: wp.array):
+        """Level ``l`` rows -> the children of the blocks whose bound reaches their query's
+        ``threshold``, scored at level ``l + 1`` (exactly, past the last); None if there are none."""
+        store, device = self.store, self.device
+        level = store.bounds[l]
+        finer = store.bounds[l + 1] if l + 1 < len(store.bounds) else None
+        child_start, children = level.children_on_device
+        ratio = level.block // (finer.block if finer is not None else 1)
+        cells = scores.shape[0] * scores.shape[1]
+        if not cells:
+            return None
+        counts = wp.empty(cells, dtype=wp.int32, device=device)
+        wp.launch(count_children, dim=scores.shape, device=device, outputs=[counts],
+                  inputs=[scores, pairs[0], pairs[1], threshold, child_start])
+        offsets = wp.empty(cells, dtype=wp.int32, device=device)
+        wp.utils.array_scan(counts, offsets, inclusive=True)
+        total = int(offsets[cells - 1 : cells].numpy()[0])
+        if total == 0:
+            return None
+        child_pairs = [wp.empty(total, dtype=wp.int32, device=device) for _ in range(3)]
+        wp.launch(write_children, dim=cells, device=device, outputs=child_pairs,
+                  inputs=[counts, offsets, scores.shape[1], *pairs, child_start, children, ratio])
+        count = wp.full(total, ratio, dtype=wp.int32, device=device)
+        if finer is not None:
+            source, bits, width, edges = finer.pooled, 8, store.width // finer.block, self.edges[l + 1]
+            self.bound_reads += int(total * ratio * self.mean_cells[l + 1])
+        else:
+            source, bits, width, edges = store.values, store.bits, store.width, self.exact_edges
+            self.exact_reads += int(total * ratio * self.mean_edges)
+        scores = launch_scores(source, bits=bits, levels=store.levels, channels=store.channels, width=width,
+                               edges=edges, pair_query=child_pairs[0], pair_template=child_pairs[1],
+                               pair_first=child_pairs[2], pair_count=count, span=ratio, threads=store.threads,
+                               edge_chunk=store.edge_chunk)
+        return scores, child_pairs
+
+    def exact_rows(self, scores: wp.array, pairs: list[wp.array]) -> tuple[np.ndarray, ...]:
+        """Exact scores' rows on the host: (query, template, optical-axis column, score)."""
+        best, where = _best(scores)
+        q, t, first = (a.numpy().astype(np.int64) for a in pairs)
+        return q, t, (first + where) % self.store.width, best.astype(np.int64)
 
 
 def distinct_kth(query: np.ndarray, template: np.ndarray, score: np.ndarray, positions: np.ndarray,
@@ -273,29 +325,18 @@ def global_search(
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
     if top_k < 1:
         raise ValueError(f"top_k must be at least 1, got {top_k}")
-    search = _Search(store, queries)
-    device = store.values.device
+    walk = _Levels(store, queries)
     nq, levels = len(queries), len(store.bounds)
-    groups = len(store.bounds[0].member_start) - 1
-    blocks = store.width // store.bounds[0].block
-    query = np.repeat(np.arange(nq), groups).astype(np.int32)
-    group = np.tile(np.arange(groups), nq).astype(np.int32)
-    pairs = [wp.array(a, dtype=wp.int32, device=device) for a in (query, group, np.zeros_like(query))]
-    top_scores = launch_scores(store.bounds[0].pooled, bits=8, levels=store.levels, channels=store.channels,
-                               width=blocks,
-                               edges=search.edges[0], pair_query=pairs[0], pair_template=pairs[1],
-                               pair_first=pairs[2], pair_count=wp.full(len(query), blocks, dtype=wp.int32,
-                                                                        device=device), span=blocks,
-                               threads=store.threads)
-    search.bound_reads += int(np.sum(search.cell_counts[0][query]) * blocks)
+    coarse = walk.coarse()
 
-    # A first lower bound: follow each level's best few blocks down to exact scores (on the host: few rows).
-    flat = top_scores.numpy().ravel().astype(np.int64)
-    rows = (np.repeat(query, blocks), np.repeat(group, blocks), np.tile(np.arange(blocks), len(query)), flat)
+    # A first lower bound: each level's best few blocks (per query about ``seeds`` times 4 per
+    # level above the last) followed down to exact scores.
+    rows = coarse
     for l in range(levels):
-        keep = _top_per_query(rows[0], rows[3], seeds * 4 ** (levels - 1 - l))
-        rows = search.refine(l, rows[0][keep], rows[1][keep], rows[2][keep])
-    seeded = rows
+        rows = walk.descend(l, *rows, walk.top_thresholds(*rows, seeds * 4 ** (levels - 1 - l)))
+        if rows is None:
+            break
+    seeded = walk.exact_rows(*rows) if rows is not None else (np.zeros(0, np.int64),) * 4
     lower = np.zeros(nq, np.int64)
     np.maximum.at(lower, seeded[0], seeded[3])
     threshold = np.floor(keep_ratio * lower).astype(np.int64)
@@ -304,46 +345,16 @@ def global_search(
         kth = distinct_kth(q, t, s, positions, min_separation_m, top_k, nq)
         threshold = np.minimum(threshold, np.maximum(kth, np.floor(top_k_ratio * lower).astype(np.int64)))
 
-    # Branch and bound on the device: each level keeps the blocks whose bound reaches the
-    # threshold and writes out their children; only a count comes back per level.
-    threshold_d = wp.array(threshold.astype(np.int32), dtype=wp.int32, device=device)
-    scores = top_scores
-    mean_edges = float(np.mean(search.edge_counts))
-    found = (np.zeros(0, np.int64),) * 4
+    # Branch and bound: each level keeps the blocks whose bound reaches the threshold and scores
+    # their children; only a count comes back per level.
+    threshold_d = wp.array(threshold.astype(np.int32), dtype=wp.int32, device=store.values.device)
+    rows = coarse
     for l in range(levels):
-        child_start, children = store.bounds[l].children_on_device
-        finer = store.bounds[l + 1] if l + 1 < levels else None
-        ratio = store.bounds[l].block // (finer.block if finer is not None else 1)
-        cells = scores.shape[0] * scores.shape[1]
-        counts = wp.empty(cells, dtype=wp.int32, device=device)
-        wp.launch(count_children, dim=scores.shape, device=device, outputs=[counts],
-                  inputs=[scores, pairs[0], pairs[1], threshold_d, child_start])
-        offsets = wp.empty(cells, dtype=wp.int32, device=device)
-        wp.utils.array_scan(counts, offsets, inclusive=False)
-        total = int(offsets[cells - 1 : cells].numpy()[0] + counts[cells - 1 : cells].numpy()[0]) if cells else 0
-        if total == 0:
+        rows = walk.descend(l, *rows, threshold_d)
+        if rows is None:
             break
-        children_pairs = [wp.empty(total, dtype=wp.int32, device=device) for _ in range(3)]
-        wp.launch(write_children, dim=cells, device=device, outputs=children_pairs,
-                  inputs=[counts, offsets, scores.shape[1], *pairs, child_start, children, ratio])
-        pairs = children_pairs
-        count = wp.full(total, ratio, dtype=wp.int32, device=device)
-        if finer is not None:
-            scores = launch_scores(finer.pooled, bits=8, levels=store.levels, channels=store.channels,
-                                   width=store.width // finer.block,
-                                   edges=search.edges[l + 1], pair_query=pairs[0], pair_template=pairs[1],
-                                   pair_first=pairs[2], pair_count=count, span=ratio, threads=store.threads)
-            search.bound_reads += int(total * ratio * np.mean(search.cell_counts[l + 1]))
-        else:
-            scores = launch_scores(store.values, bits=store.bits, levels=store.levels, channels=store.channels,
-                                   width=store.width,
-                                   edges=search.exact_edges, pair_query=pairs[0], pair_template=pairs[1],
-                                   pair_first=pairs[2], pair_count=count, span=ratio, threads=store.threads)
-            search.exact_reads += int(total * ratio * mean_edges)
-            best, where = _best(scores)
-            q, t, first = (a.numpy().astype(np.int64) for a in pairs)
-            found = (q, t, (first + where) % store.width, best.astype(np.int64))
+    found = walk.exact_rows(*rows) if rows is not None else (np.zeros(0, np.int64),) * 4
     q, t, c, s = (np.concatenate([a, b]) for a, b in zip(found, seeded))
     q, t, s, c = _best_per_template(q, t, s, c)
     keep = s >= threshold[q]
-    return Candidates(q[keep], t[keep], s[keep], c[keep], search.bound_reads, search.exact_reads)
+    return Candidates(q[keep], t[keep], s[keep], c[keep], walk.bound_reads, walk.exact_reads)

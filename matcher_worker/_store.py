@@ -30,6 +30,9 @@ from ._kernels import group_max, pack_codes, pool_shifts
 log = logging.getLogger(__name__)
 
 UPLOAD_CHUNK = 512  # templates per host -> device copy while building the levels
+# On a GPU, one thread per (pair, shift) walking thousands of edges in turn waits on each read;
+# chunks of this many edges run in parallel and add up (a GPU's default TemplateStore.edge_chunk).
+EDGE_CHUNK = 64
 
 
 def two_bit_levels(histogram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,6 +203,8 @@ class TemplateStore:
             nest in the previous level's.
         threads: the CPU threads each scoring launch is split over (1 on a GPU): Warp runs a
             CPU kernel on one thread (:mod:`fleet.parallel`).
+        edge_chunk: on a GPU, how many of a query's edges one thread sums for a (pair, shift), the
+            chunks adding up (:data:`EDGE_CHUNK`); 0 on a CPU, where one thread sums them all.
     """
 
     values: wp.array
@@ -211,6 +216,7 @@ class TemplateStore:
     channels: int = 1
     row_means: np.ndarray | None = None
     threads: int = 1
+    edge_chunk: int = 0
 
     @property
     def device_bytes(self) -> int:
@@ -327,4 +333,4 @@ def upload(
                                          for a in level.children)
     return TemplateStore(values, bits, wp.array(levels_of_code, dtype=wp.int32, device=device), width, bounds,
                          full_value=int(value_of[255]), channels=channels, row_means=row_means,
-                         threads=threads if device.is_cpu else 1)
+                         threads=threads if device.is_cpu else 1, edge_chunk=0 if device.is_cpu else EDGE_CHUNK)

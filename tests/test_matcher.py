@@ -36,17 +36,21 @@ def _random_query(rng, height, width, n):
 
 
 def _launch_scores(device, templates, queries, pair_query, pair_template, firsts, counts, *, bits=8, levels=(0, 1, 2, 3),
-                   width=None, weights=None, channels=1):
+                   width=None, weights=None, channels=1, edge_chunk=None):
+    """score_pairs over the pairs; ``edge_chunk`` edges per thread (default: a query's all, in one)."""
     arr = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
     width = width or templates.shape[2] // channels
     weights = weights if weights is not None else [np.ones(q.size) for q in queries]
     edge_start = np.cumsum([0] + [q.size for q in queries])
-    scores = wp.empty((len(pair_query), int(max(counts))), dtype=wp.int32, device=device)
-    wp.launch(score_pairs, dim=scores.shape, device=device, outputs=[scores], inputs=[
+    longest = max(q.size for q in queries)
+    edge_chunk = edge_chunk or longest
+    scores = wp.zeros((len(pair_query), int(max(counts))), dtype=wp.int32, device=device)
+    wp.launch(score_pairs, dim=(len(pair_query), -(-longest // edge_chunk), scores.shape[1]), device=device,
+              outputs=[scores], inputs=[
         wp.array(np.ascontiguousarray(templates), dtype=wp.uint8, device=device), bits, arr(levels), channels, width,
         arr(np.concatenate([q.rows for q in queries])), arr(np.concatenate([q.offsets for q in queries])),
         arr(np.concatenate(weights)), arr(np.concatenate([q.orientations() for q in queries])), arr(edge_start),
-        arr(pair_query), arr(pair_template), arr(firsts), arr(counts)])
+        arr(pair_query), arr(pair_template), arr(firsts), arr(counts), edge_chunk])
     return scores
 
 
@@ -56,8 +60,11 @@ def _oriented(rng, query):
                      orientation=rng.integers(0, 3, query.size).astype(np.uint8))
 
 
+@pytest.mark.parametrize("edge_chunk", [None, 7], ids=["one-chunk", "chunks-of-7"])
 @pytest.mark.parametrize("channels", [1, 2])
-def test_kernel_scores_equal_numpy_reference(tmp_path, device, channels):
+def test_kernel_scores_equal_numpy_reference(tmp_path, device, channels, edge_chunk):
+    """Each pair's scores at its shifts, whether a thread sums all of a query's edges or (as on a
+    GPU) chunks of them add up: queries of 1 edge (one chunk), 40 and 300 (many chunks)."""
     rng = np.random.default_rng(11)
     db = _random_db(tmp_path, rng)
     h, w = db.cylinder.height, db.cylinder.width
@@ -72,7 +79,7 @@ def test_kernel_scores_equal_numpy_reference(tmp_path, device, channels):
     firsts = rng.choice([0, 60, 5], len(pair_query))
     counts = np.select([firsts == 0, firsts == 60], [w, 13], 1)
     scores = _launch_scores(device, templates, queries, pair_query, pair_template, firsts, counts, weights=weights,
-                            channels=channels)
+                            channels=channels, edge_chunk=edge_chunk)
     got = scores.numpy()
     for p, (q, t) in enumerate(zip(pair_query, pair_template)):
         columns = (firsts[p] + np.arange(counts[p])) % w
@@ -364,19 +371,35 @@ def test_orientation_channels_split_over_threads_equal_one_template_at_a_time(bo
     np.testing.assert_array_equal(together, alone)
 
 
+def _views_and_windows(box_map, *, seed: int, count: int):
+    """``count`` 70° views of random templates at random yaws, and a window around each."""
+    db, edges = box_map
+    rng = np.random.default_rng(seed)
+    queries, windows = [], []
+    for template in rng.choice(db.template_count, count, replace=False):
+        queries.append(_view_query(edges[template], int(rng.integers(db.cylinder.width)), 35))
+        x, y = db.positions[template]
+        windows.append(SearchWindow(float(x) + 0.05, float(y), 0.0, 0.5, 3.0))
+    return queries, windows
+
+
+def _assert_same_answers(expected, got):
+    assert len(expected) == len(got)
+    for a, b in zip(expected, got):
+        assert a.status == b.status == "ok"
+        assert a.hypotheses == b.hypotheses
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+
+
 def test_a_matcher_split_over_threads_answers_exactly_as_one_thread(box_map, monkeypatch):
     """Global and narrowed search with every launch split (none too small to split) give the same
     hypotheses, scores and poses as one thread."""
     import matcher_worker._search as search
     from fleet import parallel
 
-    db, edges = box_map
-    rng = np.random.default_rng(5)
-    queries, windows = [], []
-    for template in rng.choice(db.template_count, 5, replace=False):
-        queries.append(_view_query(edges[template], int(rng.integers(db.cylinder.width)), 35))
-        x, y = db.positions[template]
-        windows.append(SearchWindow(float(x) + 0.05, float(y), 0.0, 0.5, 3.0))
+    db, _ = box_map
+    queries, windows = _views_and_windows(box_map, seed=5, count=5)
     one = Matcher(db, threads=1)
     several = Matcher(db, threads=3)
     parts = []
@@ -385,13 +408,21 @@ def test_a_matcher_split_over_threads_answers_exactly_as_one_thread(box_map, mon
     monkeypatch.setattr(parallel, "run_split", lambda fn, count, *, threads: parts.append(threads) or
                         real(fn, count, threads=threads))
     for these in (None, windows):
-        expected, got = one.match(queries, these), several.match(queries, these)
-        for a, b in zip(expected, got):
-            assert a.status == b.status == "ok"
-            assert a.hypotheses == b.hypotheses
-            np.testing.assert_array_equal(a.pose, b.pose)
-            np.testing.assert_array_equal(a.covariance, b.covariance)
+        _assert_same_answers(one.match(queries, these), several.match(queries, these))
     assert max(parts) == 3 and min(parts) == 1  # the split ran, and one thread did not split
+
+
+def test_edges_summed_in_chunks_answer_exactly_as_one_thread_per_shift(box_map):
+    """The GPU's way of scoring (each shift's edges in chunks added up) run on this device: global
+    and narrowed search give the same hypotheses and poses as the CPU's way."""
+    db, _ = box_map
+    queries, windows = _views_and_windows(box_map, seed=8, count=4)
+    matcher = Matcher(db, threads=1)
+    expected = [matcher.match(queries, these) for these in (None, windows)]
+    assert matcher.store.edge_chunk == 0  # a CPU's way: one thread sums a shift's edges
+    matcher.store.edge_chunk = 5
+    got = [matcher.match(queries, these) for these in (None, windows)]
+    _assert_same_answers(sum(expected, []), sum(got, []))
 
 
 def test_threads_must_be_a_positive_whole_number(box_map):
@@ -443,3 +474,104 @@ def test_best_per_template_keeps_each_pairs_highest_score_and_the_first_column_o
         got = _best_per_template(query, template, best, column)
         assert [(q, t) for q, t in zip(got[0], got[1])] == sorted(expected)
         assert [(b, c) for b, c in zip(got[2], got[3])] == [expected[k] for k in sorted(expected)]
+
+
+def test_seed_thresholds_let_at_least_k_of_each_querys_highest_bounds_through(device):
+    """The seeds' cut per query, from the device's maxima and histogram, against numpy: at least
+    ``k`` rows reach it (all, if fewer), and it is the lowest value of the highest bin that holds them."""
+    from matcher_worker._search import _Levels
+
+    rng = np.random.default_rng(4)
+    queries, span = 3, 11
+    pair_query = np.repeat(np.arange(queries), [40, 1, 25]).astype(np.int32)
+    scores = rng.integers(0, 5000, (len(pair_query), span)).astype(np.int32)
+    scores[rng.random(scores.shape) < 0.1] = -1  # past a pair's count
+    scores[pair_query == 2] //= 50  # many ties
+    levels = _Levels.__new__(_Levels)
+    levels.device, levels.queries = wp.get_device(device), queries
+    on = lambda a: wp.array(a, dtype=wp.int32, device=device)  # noqa: E731
+    for k in (1, 16, 300):
+        threshold = levels.top_thresholds(on(scores), [on(pair_query)], k).numpy()
+        for q in range(queries):
+            values = scores[pair_query == q].ravel()
+            values = values[values >= 0]
+            top = values.max()
+            bins = np.minimum(values.astype(np.int64) * _Levels.HISTOGRAM_BINS // (top + 1), _Levels.HISTOGRAM_BINS - 1)
+            reach = values >= threshold[q]
+            assert reach.sum() >= min(k, len(values))
+            # The cut is a bin's lower edge: every value of a bin is in, or out, with its bin.
+            assert set(bins[reach]).isdisjoint(bins[~reach])
+            if reach.sum() > k:  # no higher bin edge would have done
+                assert (bins >= bins[reach].min() + 1).sum() < k
+
+
+def _peak_reference(matcher, query, best, near, surface, rival, corrected, *, refine_xy, span, temperature, narrowed):
+    """One hypothesis's pose, covariance, ambiguity and features, one at a time (what Matcher._peaks does for all)."""
+    grid, step = matcher.db.grid_m, 2 * math.pi / matcher.width
+    dxy = matcher.positions[near] - matcher.positions[best.template]
+    centre = int(np.flatnonzero(near == best.template)[0])
+    left, mid, right = surface[centre, span - 1 : span + 2]
+    curvature = left - 2.0 * mid + right
+    delta = float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+    peak = surface.max(axis=1)
+    shift_xy = np.zeros(2)
+    if refine_xy and len(near) >= 6:
+        u, v = dxy[:, 0] / grid, dxy[:, 1] / grid
+        a = np.linalg.lstsq(np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v]), peak, rcond=None)[0]
+        hessian = np.array([[2 * a[3], a[5]], [a[5], 2 * a[4]]])
+        if np.all(np.linalg.eigvalsh(hessian) < 0):
+            shift_xy = np.clip(np.linalg.solve(hessian, -a[1:3]), -0.5, 0.5) * grid
+    x, y = matcher.positions[best.template] + shift_xy
+    weight = np.exp((surface - surface.max()) / temperature)
+    weight /= weight.sum()
+    shifts = (np.arange(2 * span + 1) - span) * -step
+    samples = np.column_stack([np.repeat(dxy, 2 * span + 1, axis=0), np.tile(shifts, len(near))])
+    w = weight.ravel()
+    mean = w @ samples
+    covariance = (samples - mean).T @ ((samples - mean) * w[:, None]) + np.diag([grid**2 / 12, grid**2 / 12,
+                                                                                 step**2 / 12])
+    neighbours = np.delete(peak, centre)
+    features = {"score": best.score, "corrected": corrected, "ambiguity": rival / best.score if best.score > 0 else 0.0,
+                "sharpness": float(1.0 - neighbours.mean() / peak.max()) if len(neighbours) and peak.max() > 0 else 0.0,
+                "rise": float(max(surface.max() / best.score - 1.0, 0.0)) if best.score > 0 else 0.0,
+                "log_edges": math.log(max(query.size, 1)), "global": float(not narrowed)}
+    yaw = (best.yaw - delta * step + math.pi) % (2 * math.pi) - math.pi
+    return (float(x), float(y), yaw), covariance, features["ambiguity"], features
+
+
+@pytest.mark.parametrize("refine_xy", [False, True])
+def test_all_peaks_at_once_equal_each_one_alone(box_map, refine_xy):
+    """Matcher._peaks over hypotheses of 1 to 9 lattice neighbours (a lone template, a map's edge,
+    its inside), flat and sharp surfaces, equals the one-at-a-time reference."""
+    from matcher_worker._matcher import Hypothesis
+
+    db, _ = box_map
+    matcher = Matcher(db, threads=1)
+    rng = np.random.default_rng(9)
+    span, best, near, surfaces, queries = 2, [], [], [], []
+    for j, template in enumerate(rng.choice(db.template_count, 12, replace=False)):
+        neighbours = matcher.lattice.neighbours(int(template))
+        if j % 4 == 0:
+            neighbours = np.array([template])
+        surface = rng.uniform(0.2, 0.6, (len(neighbours), 2 * span + 1))
+        centre = int(np.flatnonzero(neighbours == template)[0])
+        surface[centre, span] = 0.8 if j % 3 else surface[centre].max()
+        best.append(Hypothesis(*db.positions[template], float(rng.uniform(-3, 3)), float(surface[centre, span]),
+                               int(template), int(rng.integers(db.cylinder.width))))
+        near.append(neighbours)
+        surfaces.append(surface)
+        queries.append(_random_query(rng, db.cylinder.height, db.cylinder.width, int(rng.integers(5, 300))))
+    rival, corrected = rng.uniform(0, 0.8, len(best)), rng.uniform(0, 1, len(best))
+    narrowed = np.arange(len(best)) % 2 == 0
+    got = matcher._peaks(queries, best, near, surfaces, rival, corrected, refine_xy=refine_xy, span=span,
+                         temperature=0.01, narrowed=narrowed)
+    assert len(got) == len(best)
+    for j, (pose, covariance, ambiguity, features) in enumerate(got):
+        expected = _peak_reference(matcher, queries[j], best[j], near[j], surfaces[j], rival[j], corrected[j],
+                                   refine_xy=refine_xy, span=span, temperature=0.01, narrowed=narrowed[j])
+        np.testing.assert_allclose(pose, expected[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(covariance, expected[1], rtol=1e-9, atol=1e-15)
+        assert ambiguity == pytest.approx(expected[2], abs=1e-12)
+        assert features.keys() == expected[3].keys()
+        for key in features:
+            assert features[key] == pytest.approx(expected[3][key], abs=1e-12), key
