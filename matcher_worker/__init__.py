@@ -22,7 +22,8 @@ from ._confidence import FEATURES, ConfidenceModel, fit_confidence, load_confide
 from ._kernels import score_reference
 from ._matcher import SCORES, Hypothesis, Matcher, MatchResult
 from ._store import orientation_channels
-from ._worker import Worker, WorkerConfig
+from ._worker import Worker, WorkerConfig, result_reply
 
 __all__ = ["FEATURES", "SCORES", "ConfidenceModel", "Hypothesis", "MatchResult", "Matcher", "Worker", "WorkerConfig",
-           "fit_confidence", "load_confidence", "orientation_channels", "right_radius_m", "roc_auc", "score_reference"]
+           "fit_confidence", "load_confidence", "orientation_channels", "result_reply", "right_radius_m", "roc_auc",
+           "score_reference"]

@@ -54,7 +54,7 @@ from fleet import net, service_time, wire
 from fleet.mapdb import open_map
 from fleet.query import EdgeQuery
 
-from ._matcher import Matcher
+from ._matcher import Matcher, MatchResult
 
 log = logging.getLogger(__name__)
 
@@ -489,28 +489,12 @@ class Worker:
             match_s = time.perf_counter() - started
             for job, result in zip(jobs, results):
                 total_ms = (time.perf_counter() - job.received) * 1e3
-                self._reply(job.query, self._result_reply(job.request, result, match_ms=match_s * 1e3,
-                                                          total_ms=total_ms, batch=len(jobs)))
+                self._reply(job.query, result_reply(job.request, result, worker_id=self.config.worker_id,
+                                                    match_ms=match_s * 1e3, total_ms=total_ms, batch=len(jobs)))
                 self.latencies_ms.append(total_ms)
                 self.counts["served"] += 1
             # The replies too: their encoding and sending is the batcher's time as well.
             self.service_times.observe(kind, seconds=time.perf_counter() - started, edges=edges)
-
-    def _result_reply(self, request, result, *, match_ms, total_ms, batch) -> wire.LocalizeReply:
-        timings = {"queue": total_ms - match_ms, "match": match_ms, "total": total_ms, "batch": float(batch)}
-        if result.status != "ok":
-            reason = {"empty_window": "no template inside the search window",
-                      "empty_query": "the request holds no edge pixels"}.get(result.status, result.status)
-            return wire.error_reply(result.status, reason, request, worker_id=self.config.worker_id,
-                                    timings_ms=timings)
-        hypotheses = tuple({"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score,
-                            **({} if h.p_right is None else {"p_right": h.p_right})}
-                           for h in result.hypotheses[: request.top_k])
-        return wire.LocalizeReply(
-            status="ok", robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
-            capture_time_ns=request.capture_time_ns, pose=result.pose, score=result.best.score,
-            covariance=result.covariance, ambiguity=result.ambiguity, p_right=result.p_right, hypotheses=hypotheses,
-            worker_id=self.config.worker_id, timings_ms=timings)
 
     # --- stats and stopping ----------------------------------------------------------------------
 
@@ -562,6 +546,24 @@ class Worker:
 # A global request of no edges: what expected_wait_s needs to tell a global one's wait.
 _GLOBAL_PROBE = wire.LocalizeRequest("probe", "probe", 0, 0,
                                      EdgeQuery(np.zeros(0, np.int16), np.zeros(0, np.int16), 0.0))
+
+
+def result_reply(request: wire.LocalizeRequest, result: MatchResult, *, worker_id: str, match_ms: float,
+                 total_ms: float, batch: int) -> wire.LocalizeReply:
+    """The reply to ``request`` of a worker that matched it as ``result`` in a batch of ``batch``."""
+    timings = {"queue": total_ms - match_ms, "match": match_ms, "total": total_ms, "batch": float(batch)}
+    if result.status != "ok":
+        reason = {"empty_window": "no template inside the search window",
+                  "empty_query": "the request holds no edge pixels"}.get(result.status, result.status)
+        return wire.error_reply(result.status, reason, request, worker_id=worker_id, timings_ms=timings)
+    hypotheses = tuple({"x": h.x, "y": h.y, "yaw": h.yaw, "score": h.score,
+                        **({} if h.p_right is None else {"p_right": h.p_right})}
+                       for h in result.hypotheses[: request.top_k])
+    return wire.LocalizeReply(
+        status="ok", robot_id=request.robot_id, map_id=request.map_id, seq=request.seq,
+        capture_time_ns=request.capture_time_ns, pose=result.pose, score=result.best.score,
+        covariance=result.covariance, ambiguity=result.ambiguity, p_right=result.p_right, hypotheses=hypotheses,
+        worker_id=worker_id, timings_ms=timings)
 
 
 def _give_up_ns(query) -> int:
