@@ -61,6 +61,12 @@ def _nesting_depth(text: bytes) -> int:
     text that passes this scan cannot make the parser nest deeper than it says. UTF-8 keeps
     every byte below 0x80 for its ASCII character, so the bytes can be read as they are.
     """
+    if len(text) <= 4096 and b"\\" not in text:  # a request's header: a loop beats numpy's calls
+        depth = deepest = 0
+        for char in _brackets_outside_plain_strings(text):
+            depth += 1 if char in b"[{" else -1
+            deepest = max(deepest, depth)
+        return deepest
     chars = np.frombuffer(text, np.uint8)
     size = chars.size
     if not size:
@@ -79,7 +85,21 @@ def _nesting_depth(text: bytes) -> int:
     steps[(chars == ord("]")) | (chars == ord("}"))] = -1
     steps[in_string.astype(bool)] = 0
     del in_string
-    return int(np.cumsum(steps, dtype=np.int32).max())
+    return max(0, int(np.cumsum(steps, dtype=np.int32).max()))
+
+
+_PLAIN_STRING = re.compile(rb'"[^"]*"')
+_NOT_A_BRACKET = bytes(c for c in range(256) if c not in b"[]{}")
+
+
+def _brackets_outside_plain_strings(text: bytes) -> bytes:
+    """The brackets of ``text`` (which has no backslash) outside its strings, in order.
+
+    Without escapes a string runs from a quote to the next one. Blanking them is linear: ``[^"]*``
+    stops at the next quote, and only a last, unterminated quote scans on to the end (once: no
+    quote follows it). All after that quote is inside its string.
+    """
+    return _PLAIN_STRING.sub(b"", text).split(b'"', 1)[0].translate(None, _NOT_A_BRACKET)
 
 
 def _reject_constant(name: str):

@@ -200,3 +200,19 @@ def test_the_header_depth_scan_reads_strings_and_escapes_as_json_does(text):
     except ValueError:
         return
     assert deep == (depth_of_json(parsed) > wire.MAX_JSON_DEPTH), text
+
+
+@settings(FAST, max_examples=400)
+@given(text=st.text(st.sampled_from('[[{{]}"\\a:,1 '), max_size=80).map(str.encode))
+@example(text=b'"' + b"[" * 12)
+@example(text=b'"a"[' + b'"' + b"[" * 5)  # the last string unterminated
+@example(text=b"]]" + b"[" * 3)
+@example(text=b"[" * 5000)  # longer than a header: numpy's scan
+def test_the_nesting_scan_equals_the_one_character_reference(text):
+    """Both ways of the scan (texts without a backslash: strings blanked by a regex; with one:
+    numpy's running sums) give the reference's depth wherever no backslash stands outside a string."""
+    from fleet._checked import _nesting_depth
+
+    depth, stray_backslash = reference_depth(text)
+    if not stray_backslash:
+        assert _nesting_depth(text) == depth, text
