@@ -60,6 +60,8 @@ def _nesting_depth(text: bytes) -> int:
     at that first invalid character, and up to it both read the same strings and brackets, so a
     text that passes this scan cannot make the parser nest deeper than it says. UTF-8 keeps
     every byte below 0x80 for its ASCII character, so the bytes can be read as they are.
+    A header under 4 KB without a backslash (no quote escaped, so the regex cannot restart)
+    takes a shorter way: :func:`_brackets_outside_plain_strings`.
     """
     if len(text) <= 4096 and b"\\" not in text:  # a request's header: a loop beats numpy's calls
         depth = deepest = 0
