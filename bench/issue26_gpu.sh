@@ -18,6 +18,7 @@
 #                                               # (bench/profile_search.py, EDGE_CHUNKS), match at SMALL_COUNTS
 #                                               # (oriented, with brute force) and 50,722 templates, then
 #                                               # vgm loadtest at ROBOTS, each step within its *_TIMEOUT_S
+#                                               # (BIG_COUNTS=none: no 50,722)
 set -euo pipefail
 part=$1 out=$2
 mkdir -p "$out"
@@ -31,10 +32,12 @@ if [ "$part" = after ]; then
   timeout "${SMALL_TIMEOUT_S:-170}" python bench/match.py --device cuda:0 --counts ${SMALL_COUNTS:-5109} --batches 1,16,256 \
     --bits 8 --scores oriented --turn 6 --queries ${QUERIES:-16} --json "$out/match-small.json" > "$out/match-small.txt" 2>&1 \
     || echo "match-small: exit $?"
-  timeout "${BIG_TIMEOUT_S:-200}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-50722} --bits 8 \
-    --scores oriented --brute-max 0 --queries 16 --repeat 2 --batches ${BIG_BATCHES:-16,256} --json "$out/match-big.json" \
-    > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
-  grep -v '^|' "$out/match-big.txt" | tail -4
+  if [ "${BIG_COUNTS:-50722}" != none ]; then
+    timeout "${BIG_TIMEOUT_S:-200}" python bench/match.py --device cuda:0 --counts ${BIG_COUNTS:-50722} --bits 8 \
+      --scores oriented --brute-max 0 --queries 16 --repeat 2 --batches ${BIG_BATCHES:-16,256} \
+      --json "$out/match-big.json" > "$out/match-big.txt" 2>&1 || echo "match-big: exit $?"
+    grep -v '^|' "$out/match-big.txt" | tail -4
+  fi
   map=/tmp/issue26-maps/floor-g0.4
   for robots in ${ROBOTS:-}; do
     [ -f "$map/meta.json" ] || vgm map build --device cuda:0 --no-progress --grid 0.4 --out "$map"
@@ -44,7 +47,7 @@ if [ "$part" = after ]; then
       > "$out/loadtest-$robots.txt" 2>&1 || echo "loadtest $robots: exit $?"
     tail -6 "$out/loadtest-$robots.txt"
   done
-  grep '^|' "$out/match-small.txt" "$out/match-big.txt" || true
+  grep -h '^|' "$out/match-small.txt" "$out/match-big.txt" 2>/dev/null || true
 fi
 if [ "$part" = match ] || [ "$part" = all ]; then
   timeout "${SMALL_TIMEOUT_S:-240}" python bench/match.py --device cuda:0 --counts ${SMALL_COUNTS:-1379,5109} --batches 1,16,256 --bits 8 \
