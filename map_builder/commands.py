@@ -105,6 +105,18 @@ def cmd_map_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_map_export(args: argparse.Namespace) -> int:
+    from fleet.mapdb import open_map
+    from fleet.nav2_map import write_nav2_map
+
+    db = open_map(args.map)
+    yaml_path = write_nav2_map(db.occupancy, args.nav2, name=args.name)
+    rows, cols = db.occupancy.codes.shape
+    print(f"Nav2 map of {db.map_id}: {yaml_path} and {yaml_path.with_suffix('.pgm').name} ({cols} x {rows} cells of "
+          f"{db.occupancy.resolution_m:g} m, frame map); map_server: yaml_filename:={yaml_path}")
+    return 0
+
+
 def add_commands(commands: argparse._SubParsersAction) -> None:
     map_parser = add_command(commands, "map", None,
                              help="build and inspect template databases")
@@ -133,6 +145,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     info.add_argument("map", type=Path, help="map folder")
     info.add_argument("--json", action="store_true", help="machine-readable output")
     info.add_argument("--verify", action="store_true", help="also check the templates' checksum")
+
+    export = add_command(map_commands, "export", cmd_map_export,
+                         help="write a map's occupancy for Nav2's map_server",
+                         description="Write the map's occupancy as map_server's image and YAML (trinary: obstacles "
+                                     "and no-floor occupied, all floor free), in the fleet map's frame.")
+    export.add_argument("map", type=Path, help="map folder")
+    export.add_argument("--nav2", type=Path, required=True, metavar="DIR", help="folder for <name>.pgm and <name>.yaml")
+    export.add_argument("--name", default="map", help="file names (default map)")
 
     show = add_command(map_commands, "show", cmd_map_show,
                        help="draw occupancy, template positions and a panorama",
