@@ -34,9 +34,10 @@ infinite durations, automatic liveliness), the numbers those of rmw's enums: rel
 effort 2; transient local 1, volatile 2; keep last 1, keep all 2. Ours (:data:`DEFAULT_QOS`) is
 ``::,10:,:,:,,``: reliable, volatile, keep the last 10 (rclcpp's ``create_publisher(topic, 10)``).
 
-What rmw_zenoh does that this does not: a publisher's GID there is the XXH3-128 hash of its
-token; here it is a BLAKE2b-128 of it (no dependency on xxhash: a GID is an opaque identifier).
-No transient-local publishing (no publication cache), no services.
+A publisher's GID is rmw_zenoh's: the XXH3-128 hash of its liveliness token's key expression,
+its low 64 bits then its high 64 bits, each little-endian (``Entity``'s constructor in
+rmw_zenoh's ``liveliness_utils.cpp``). What rmw_zenoh does that this does not: no
+transient-local publishing (no publication cache), no services.
 
 Logs: :meth:`fleet.logs.LogWriter.write_ros2` adds ROS 2 channels to a robot's MCAP log;
 :func:`read_ros2_log` reads them back and :func:`export_ros2_bag` copies them to a file that
@@ -49,7 +50,6 @@ yaw in radians about z, REP-103 frames.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import logging
 import re
@@ -306,8 +306,11 @@ def parse_token(key: str) -> dict:
             "type_hash": hash_text, "qos": parts[12], "qos_profile": _qos_profile(parts[12])}
 
 
-def _gid(token: str) -> bytes:
-    return hashlib.blake2b(token.encode(), digest_size=GID_BYTES).digest()
+def gid_of(token: str) -> bytes:
+    """The 16-byte GID rmw_zenoh gives the entity of liveliness token ``token``."""
+    import xxhash  # only the ROS 2 side needs it
+
+    return xxhash.xxh3_128_intdigest(token.encode()).to_bytes(GID_BYTES, "little")  # low64, then high64
 
 
 # --- a node on a Zenoh session -------------------------------------------------------------------------
@@ -331,7 +334,7 @@ class Ros2Publisher:
         self.token_key = endpoint_token(kind="MP", domain=node.domain, zid=node.zid, node_id=node.node_id,
                                         entity_id=_next_entity_id(node.zid), namespace=node.namespace,
                                         node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave)
-        self.gid = _gid(self.token_key)
+        self.gid = gid_of(self.token_key)
         self._lock = threading.Lock()
         self._sequence = 0
         self._publisher = node.session.declare_publisher(self.key)

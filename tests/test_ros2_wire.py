@@ -76,6 +76,21 @@ def test_names_are_qualified_in_the_namespace():
             ros2.qualify(namespace, name)
 
 
+def test_a_gid_is_rmw_zenohs_xxh3_128_of_the_token_low_half_first():
+    """rmw_zenoh's Entity: XXH3-128 of the liveliness key expression, memcpy of low64 then high64
+    (little-endian machines). XXH3-128 itself against xxHash's published value for empty input."""
+    import xxhash
+
+    assert xxhash.xxh3_128(b"").hexdigest() == "99aa06d3014798d86001c324468d497f"  # high64 then low64
+    token = "@ros2_lv/0/aac3178e146ba6f1fc6e6a4085e77f21/0/11/MP/%/%/robot_7/%amcl_pose/" \
+            "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/RIHS01_" + "0" * 64 + "/::,1:,:,:,,"
+    value = xxhash.xxh3_128(token.encode()).hexdigest()
+    low64, high64 = int(value[16:], 16), int(value[:16], 16)
+    assert ros2.gid_of(token) == struct.pack("<QQ", low64, high64)
+    assert ros2.gid_of(token) != ros2.gid_of(token.replace("robot_7", "robot_8"))
+    assert ros2.gid_of("") == struct.pack("<QQ", 0x6001C324468D497F, 0x99AA06D3014798D8)
+
+
 def test_an_attachment_is_33_bytes_as_design_md_lays_it_out():
     gid = bytes(range(16))
     attachment = ros2.Attachment(sequence_number=7, source_timestamp_ns=1_700_000_000_123_456_789, source_gid=gid)
