@@ -4,7 +4,7 @@ rmw_zenoh carries ROS 2 over Zenoh natively, so the agent's own Zenoh session jo
 robot's ROS graph as a node (:class:`fleet.ros2.Ros2Node`, default ``vgm_localization``) in
 the robot's namespace. :class:`Ros2Link` is that node for one robot:
 
-* in: ``<ns>/odom`` (nav_msgs/Odometry: its twist feeds the EKF at its stamp, its pose is
+* in: ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF at its stamp, its pose is
   ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
   ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
   and distortion; frames before the first one are dropped and counted) and ``<ns>/initialpose``
@@ -40,6 +40,7 @@ from ._ranges import covariance_refusal, pose_refusal, twist_refusal
 
 NODE_NAME = "vgm_localization"
 IMAGE_TOPIC = "camera/image_raw"  # relative: in the robot's namespace
+ODOM_TOPIC = "odom"
 TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/CameraInfo",
              "image": "sensor_msgs/msg/Image", "compressed": "sensor_msgs/msg/CompressedImage",
              "initial_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
@@ -115,6 +116,8 @@ class Ros2Link:
         node_name: this node's name in the graph.
         image_topic: the raw image topic (relative names are in ``namespace``); ``/compressed`` is
             added for the compressed one, ``camera_info`` is its sibling.
+        odom_topic: the robot's odometry (``odom``; ``odometry/filtered`` where robot_localization
+            fuses wheels and IMU first).
         tf_topic: ``/tf`` by default; relative (``tf``) in a namespaced Nav2, whose bringup remaps
             ``/tf`` to ``<ns>/tf``.
         initial_pose_topic: ``initialpose`` (relative: ``<ns>/initialpose``) by default; ``/initialpose``
@@ -129,7 +132,8 @@ class Ros2Link:
     """
 
     def __init__(self, session, *, namespace: str, domain: int = ros2.DEFAULT_DOMAIN, on_bad,
-                 node_name: str = NODE_NAME, image_topic: str = IMAGE_TOPIC, tf_topic: str = TF_TOPIC,
+                 node_name: str = NODE_NAME, image_topic: str = IMAGE_TOPIC, odom_topic: str = ODOM_TOPIC,
+                 tf_topic: str = TF_TOPIC,
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
                  transform_tolerance_s: float = 0.1):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
@@ -147,7 +151,7 @@ class Ros2Link:
         self.published = collections.Counter()
         self._bad_seen = 0
         self._queues = {what: collections.deque(maxlen=n) for what, n in KEEP.items()}
-        topics = {"odom": "odom", "image": image_topic, "compressed": f"{image_topic}/compressed",
+        topics = {"odom": odom_topic, "image": image_topic, "compressed": f"{image_topic}/compressed",
                   "camera_info": relative_sibling(image_topic, "camera_info"), "initial_pose": initial_pose_topic}
         self.node = ros2.Ros2Node(session, node_name, namespace=namespace, domain=domain)
         try:

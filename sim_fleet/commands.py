@@ -180,7 +180,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
             if args.namespace and len(robot_ids) > 1:
                 raise ValueError("--namespace names one robot's namespace: without it each is /<robot-id>")
             ros2 = [{"namespace": args.namespace or ros2_namespace_of(r), "domain": args.domain,
-                     "image_topic": args.image_topic, "tf_topic": args.tf_topic,
+                     "image_topic": args.image_topic, "odom_topic": args.odom_topic, "tf_topic": args.tf_topic,
                      "initial_pose_topic": args.initialpose_topic, "map_frame": args.map_frame,
                      "odom_frame": args.odom_frame} for r in robot_ids]
         elif args.ros2_log:
@@ -390,6 +390,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ros2.add_argument("--image-topic", default="camera/image_raw",
                       help="raw image topic, relative to the namespace (default camera/image_raw; also /compressed, "
                            "and camera_info beside it)")
+    ros2.add_argument("--odom-topic", default="odom",
+                      help="the robot's nav_msgs/Odometry, relative to the namespace (default odom; e.g. "
+                           "odometry/filtered after robot_localization)")
     ros2.add_argument("--tf-topic", default="/tf", help="map -> odom goes here (default /tf; tf in a namespaced Nav2)")
     ros2.add_argument("--initialpose-topic", default="initialpose",
                       help="pose hints (default initialpose: the robot's own, <ns>/initialpose; /initialpose, "

@@ -64,7 +64,8 @@ def service(small_floor):
 class Robot:
     """A ROS 2 robot's publishers as rmw_zenoh keys them: raw Zenoh, rmw_zenoh's attachment on each sample."""
 
-    TYPES = {"odom": "nav_msgs/msg/Odometry", "camera/image_raw": "sensor_msgs/msg/Image",
+    TYPES = {"odom": "nav_msgs/msg/Odometry", "odometry/filtered": "nav_msgs/msg/Odometry",
+             "camera/image_raw": "sensor_msgs/msg/Image",
              "camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
              "camera/camera_info": "sensor_msgs/msg/CameraInfo",
              "initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped"}  # the robot's own: <ns>/initialpose
@@ -225,6 +226,37 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
     assert len(origins) >= len(walked) - 3, (len(origins), len(walked))
     drift = np.linalg.norm(np.array(origins)[:, :2] - START[:2], axis=1)
     assert np.median(drift) < 0.45, np.median(drift)
+
+
+def test_odometry_comes_from_the_topic_it_is_remapped_to():
+    """``odom_topic="odometry/filtered"`` (robot_localization's output): that topic's Odometry comes
+    in, the raw ``odom`` beside it does not, and the node's graph says so."""
+    from robot_agent import Ros2Source
+    from zenoh_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE, odom_topic="odometry/filtered")
+    robot = Robot(here)
+    try:
+        time.sleep(0.5)
+        robot.put("odom", ros2.odometry(1, x=9.0, y=9.0, yaw=0.0, vx=0.5, vy=0.0, omega=0.0))
+        robot.put("odometry/filtered", ros2.odometry(2, x=1.0, y=2.0, yaw=0.3, vx=0.1, vy=0.0, omega=0.0))
+        events, deadline = [], time.monotonic() + 5
+        while not events and time.monotonic() < deadline:
+            events += source.poll()
+            time.sleep(0.05)
+        time.sleep(0.2)
+        events += source.poll()
+        assert [(e.kind, e.time_ns) for e in events] == [("odom", 2)], events
+        np.testing.assert_allclose(source.link.odom_pose, (1.0, 2.0, 0.3), atol=1e-12)
+        subscribed = {t["topic"] for t in agent_tokens(here) if t["kind"] == "MS"}
+        assert f"{NAMESPACE}/odometry/filtered" in subscribed and f"{NAMESPACE}/odom" not in subscribed
+    finally:
+        source.close()
+        robot.close()
+        there.close()
+        here.close()
 
 
 def test_bad_ros2_inputs_are_dropped_and_counted(small_floor):
