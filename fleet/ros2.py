@@ -36,8 +36,11 @@ effort 2; transient local 1, volatile 2; keep last 1, keep all 2. Ours (:data:`D
 
 A publisher's GID is rmw_zenoh's: the XXH3-128 hash of its liveliness token's key expression,
 its low 64 bits then its high 64 bits, each little-endian (``Entity``'s constructor in
-rmw_zenoh's ``liveliness_utils.cpp``). What rmw_zenoh does that this does not: no
-transient-local publishing (no publication cache), no services.
+rmw_zenoh's ``liveliness_utils.cpp``). Transient local, both ways, as rmw_zenoh's
+``PublisherData`` and ``SubscriptionData`` declare it (Zenoh's advanced publisher with a cache of
+``depth`` samples, publisher detection and a sporadic 0.5 s heartbeat; the advanced subscriber
+with history from late publishers and heartbeat recovery). What rmw_zenoh does that this does
+not: no services.
 
 Logs: :meth:`fleet.logs.LogWriter.write_ros2` adds ROS 2 channels to a robot's MCAP log;
 :func:`read_ros2_log` reads them back and :func:`export_ros2_bag` copies them to a file that
@@ -325,19 +328,39 @@ def _next_entity_id(zid: str) -> int:
         return next(_next_ids.setdefault(zid, itertools.count()))
 
 
-class Ros2Publisher:
-    """Publishes ``type_name`` messages on one topic; made by :meth:`Ros2Node.publisher`."""
+# A reliable transient-local publisher's heartbeat, for its late subscribers to detect a missed last
+# sample (rmw_zenoh's SAMPLE_MISS_DETECTION_HEARTBEAT_PERIOD, sporadic: only when it changed).
+TRANSIENT_LOCAL_HEARTBEAT_S = 0.5
 
-    def __init__(self, node: "Ros2Node", topic: str, type_name: str):
-        self.topic, self.type_name = topic, type_name
+
+class Ros2Publisher:
+    """Publishes ``type_name`` messages on one topic; made by :meth:`Ros2Node.publisher`.
+
+    Transient local (a latched topic: ``amcl_pose``, ``/map``) is rmw_zenoh's: a Zenoh advanced
+    publisher that keeps its last ``depth`` samples for subscribers that join later, can be
+    detected by them, and sends a sporadic heartbeat so that they notice a missed last sample.
+    """
+
+    def __init__(self, node: "Ros2Node", topic: str, type_name: str, *, depth: int = 10,
+                 transient_local: bool = False):
+        self.topic, self.type_name, self.transient_local = topic, type_name, transient_local
         self.key = topic_key(topic, type_name, domain=node.domain)
         self.token_key = endpoint_token(kind="MP", domain=node.domain, zid=node.zid, node_id=node.node_id,
                                         entity_id=_next_entity_id(node.zid), namespace=node.namespace,
-                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave)
+                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave,
+                                        qos=qos_key(depth=depth, transient_local=transient_local))
         self.gid = gid_of(self.token_key)
         self._lock = threading.Lock()
         self._sequence = 0
-        self._publisher = node.session.declare_publisher(self.key)
+        if transient_local:
+            import zenoh.ext
+
+            self._publisher = zenoh.ext.declare_advanced_publisher(
+                node.session, self.key, cache=zenoh.ext.CacheConfig(max_samples=max(1, depth)), publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=TRANSIENT_LOCAL_HEARTBEAT_S))
+        else:
+            self._publisher = node.session.declare_publisher(self.key)
         self._token = node.session.liveliness().declare_token(self.token_key)
 
     def publish(self, message, *, time_ns: int | None = None) -> Attachment:
@@ -356,16 +379,31 @@ class Ros2Publisher:
 
 
 class Ros2Subscription:
-    """Receives ``type_name`` messages of one topic; made by :meth:`Ros2Node.subscribe`."""
+    """Receives ``type_name`` messages of one topic; made by :meth:`Ros2Node.subscribe`.
 
-    def __init__(self, node: "Ros2Node", topic: str, type_name: str, callback: Callable):
-        self.topic, self.type_name = topic, type_name
+    Transient local is rmw_zenoh's: a Zenoh advanced subscriber that asks the topic's
+    transient-local publishers, also those that appear later, for their last ``depth`` samples,
+    and recovers a missed last sample from their heartbeats.
+    """
+
+    def __init__(self, node: "Ros2Node", topic: str, type_name: str, callback: Callable, *, depth: int = 10,
+                 transient_local: bool = False):
+        self.topic, self.type_name, self.transient_local = topic, type_name, transient_local
         self.key = topic_key(topic, type_name, domain=node.domain)
         self.token_key = endpoint_token(kind="MS", domain=node.domain, zid=node.zid, node_id=node.node_id,
                                         entity_id=_next_entity_id(node.zid), namespace=node.namespace,
-                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave)
+                                        node_name=node.name, topic=topic, type_name=type_name, enclave=node.enclave,
+                                        qos=qos_key(depth=depth, transient_local=transient_local))
         self._node, self._callback = node, callback
-        self._subscriber = node.session.declare_subscriber(self.key, self._on_sample)
+        if transient_local:
+            import zenoh.ext
+
+            self._subscriber = zenoh.ext.declare_advanced_subscriber(
+                node.session, self.key, self._on_sample, subscriber_detection=True,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=max(1, depth)),
+                recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True))
+        else:
+            self._subscriber = node.session.declare_subscriber(self.key, self._on_sample)
         self._token = node.session.liveliness().declare_token(self.token_key)
 
     def _on_sample(self, sample) -> None:
@@ -428,15 +466,21 @@ class Ros2Node:
             self._entities.append(entity)
         return entity
 
-    def publisher(self, topic: str, type_name: str) -> Ros2Publisher:
-        """A publisher of ``type_name`` on ``topic`` (relative names in the node's namespace)."""
-        return self._add(Ros2Publisher(self, qualify(self.namespace, topic), type_name))
+    def publisher(self, topic: str, type_name: str, *, depth: int = 10, transient_local: bool = False) -> Ros2Publisher:
+        """A reliable, keep-last ``depth`` publisher of ``type_name`` on ``topic`` (relative names
+        in the node's namespace); ``transient_local``: its last ``depth`` messages reach
+        subscriptions that join later (a latched topic)."""
+        return self._add(Ros2Publisher(self, qualify(self.namespace, topic), type_name, depth=depth,
+                                       transient_local=transient_local))
 
-    def subscribe(self, topic: str, type_name: str, callback: Callable) -> Ros2Subscription:
+    def subscribe(self, topic: str, type_name: str, callback: Callable, *, depth: int = 10,
+                  transient_local: bool = False) -> Ros2Subscription:
         """Calls ``callback(message, attachment)`` on Zenoh's thread for each ``type_name`` message on
         ``topic``; ``attachment`` is None when the sender attached none. Samples that do not decode
-        are counted in :attr:`bad_samples` and dropped."""
-        return self._add(Ros2Subscription(self, qualify(self.namespace, topic), type_name, callback))
+        are counted in :attr:`bad_samples` and dropped. ``transient_local``: also the last
+        ``depth`` messages that transient-local publishers sent before (``/tf_static``, ``/map``)."""
+        return self._add(Ros2Subscription(self, qualify(self.namespace, topic), type_name, callback, depth=depth,
+                                          transient_local=transient_local))
 
     def close(self) -> None:
         """Undeclares every publisher, subscription and token of the node (again: nothing)."""

@@ -13,7 +13,7 @@ the robot's namespace. :class:`Ros2Link` is that node for one robot:
   ``/initialpose`` only where ``initial_pose_topic`` says so);
 * out, each time the runner publishes the fused pose (its control rate, 10 Hz):
   ``<ns>/amcl_pose`` (PoseWithCovarianceStamped in ``map``, the EKF's x/y/yaw covariance in
-  the 6 x 6) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
+  the 6 x 6; transient local, depth 1, as nav2_amcl's) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
   inverse(odom -> base_link)``, with the latest Odometry's pose). Topics and frames are options.
 
 It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
@@ -159,7 +159,9 @@ class Ros2Link:
                 # Zenoh's threads only queue (deque appends are atomic); the runner's thread reads them.
                 self.node.subscribe(topic, TOPICS_IN[what],
                                     lambda message, attachment, queue=self._queues[what]: queue.append(message))
-            self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE)
+            # Latched, as nav2_amcl's (keep last 1, transient local): RViz or a commander that joins
+            # later gets the last pose at once.
+            self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE, depth=1, transient_local=True)
             self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
         except Exception:
             self.node.close()

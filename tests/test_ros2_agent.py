@@ -171,6 +171,21 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
             robot.put("odom", ros2.odometry(now, x=x, y=y, yaw=yaw_odom, vx=twist[0], vy=twist[1], omega=twist[2]))
             ticks += 1
             time.sleep(max(0.0, t0 / 1e9 + ticks / ODOM_HZ - time.time_ns() / 1e9))
+        # amcl_pose is latched (transient local, depth 1, as nav2_amcl's): a subscription that joins now,
+        # as RViz would, gets the last pose at once, and the token says so.
+        if agent.poll() is None:
+            latched = []
+            late = ros2.Ros2Node(session, "late_listener")
+            late.subscribe(f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                           lambda message, attachment: latched.append(message), depth=1, transient_local=True)
+            deadline = time.monotonic() + 5
+            while not latched and time.monotonic() < deadline:
+                time.sleep(0.05)
+            late.close()
+            assert latched, "a late transient-local subscription got no amcl_pose"
+            (pose_token,) = [t for t in agent_tokens(session) if t.get("topic") == f"{NAMESPACE}/amcl_pose"]
+            assert pose_token["qos_profile"]["durability"] == "transient_local"
+            assert pose_token["qos_profile"]["depth"] == 1
         out, err = agent.communicate(timeout=AGENT_S + 30)
     finally:
         if agent.poll() is None:

@@ -372,6 +372,47 @@ def test_nodes_talk_over_zenoh_as_rmw_zenoh_does(two_sessions):
     listener.close()  # again: nothing
 
 
+POSE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+
+
+def test_a_transient_local_topic_reaches_subscriptions_that_join_later(two_sessions):
+    """A latched topic, as rmw_zenoh has it: a transient-local subscription that joins after the
+    publication gets the last ``depth`` messages (with their attachments), one made before a
+    late transient-local publisher gets its cache too, a volatile one joining late gets nothing;
+    the tokens say transient local and the depth."""
+    a, b = two_sessions
+    talker = ros2.Ros2Node(a, "vgm_agent", namespace="/robot_7")
+    early_got = []
+    early = ros2.Ros2Node(b, "early")
+    early.subscribe("/robot_7/amcl_pose", POSE, lambda m, att: early_got.append(att), depth=1, transient_local=True)
+    time.sleep(0.5)
+    latched = talker.publisher("amcl_pose", POSE, depth=1, transient_local=True)  # after the early subscription
+    plain = talker.publisher("odom", "nav_msgs/msg/Odometry")
+    sent = [latched.publish(ros2.pose_with_covariance(T + i, x=float(i), y=0.0, yaw=0.0, covariance_xy_yaw=np.eye(3)))
+            for i in range(3)]
+    plain.publish(ros2.odometry(T, x=0, y=0, yaw=0, vx=0, vy=0, omega=0))
+    assert wait_for(lambda: early_got and early_got[-1] == sent[-1])
+    time.sleep(0.3)
+
+    late_got, volatile_got = [], []
+    late = ros2.Ros2Node(b, "late")
+    late.subscribe("/robot_7/amcl_pose", POSE, lambda m, att: late_got.append((ros2.pose_of(m), att)), depth=1,
+                   transient_local=True)
+    late.subscribe("/robot_7/odom", "nav_msgs/msg/Odometry", lambda m, att: volatile_got.append(att))
+    assert wait_for(lambda: late_got)
+    time.sleep(0.5)
+    assert [att for _, att in late_got] == [sent[-1]]  # depth 1: the last one only
+    assert late_got[0][0][1][0] == 2.0  # (stamp, (x, y, yaw), covariance) of the third
+    assert volatile_got == []  # a volatile topic keeps nothing for late subscriptions
+    profiles = {(t["kind"], t["node_name"], t.get("topic")): t["qos_profile"]
+                for t in map(ros2.parse_token, live_tokens(b)) if t["kind"] != "NN"}
+    for key in (("MP", "vgm_agent", "/robot_7/amcl_pose"), ("MS", "late", "/robot_7/amcl_pose")):
+        assert profiles[key]["durability"] == "transient_local" and profiles[key]["depth"] == 1, key
+    assert profiles[("MP", "vgm_agent", "/robot_7/odom")]["durability"] == "volatile"
+    for node in (late, early, talker):
+        node.close()
+
+
 def test_a_bad_sample_is_counted_not_raised(two_sessions):
     a, b = two_sessions
     got = []
