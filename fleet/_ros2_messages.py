@@ -28,6 +28,7 @@ USED_TYPES = (
     "sensor_msgs/msg/CameraInfo",
     "geometry_msgs/msg/PoseWithCovarianceStamped",
     "tf2_msgs/msg/TFMessage",
+    "nav_msgs/msg/OccupancyGrid",
 )
 
 MAX_TIME_NS = (2**31 - 1) * 10**9  # builtin_interfaces/msg/Time holds int32 seconds
@@ -229,6 +230,26 @@ def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: floa
     return _new("tf2_msgs/msg/TFMessage", transforms=[stamped])
 
 
+def occupancy_grid(time_ns: int, *, frame_id: str = "map", grid: np.ndarray, resolution_m: float,
+                   origin_xy: tuple[float, float]):
+    """A ``nav_msgs/msg/OccupancyGrid`` of ``grid`` (rows, cols) int8 values (-1 unknown, 0 free to
+    100 occupied), row 0 at the origin's y (``data`` row by row from the origin, as map_server
+    fills it); ``origin_xy`` is the lower-left corner of cell (0, 0), yaw 0."""
+    grid = np.asarray(grid)
+    if grid.ndim != 2 or not grid.size:
+        raise ValueError(f"an occupancy grid is a non-empty 2-D array, got shape {grid.shape}")
+    if grid.min() < -1 or grid.max() > 100:
+        raise ValueError("occupancy values are -1 (unknown) or 0-100")
+    resolution_m, x0, y0 = _finite(resolution_m, *origin_xy, what="a map's resolution and origin")
+    if resolution_m <= 0:
+        raise ValueError(f"a map's resolution must be positive, got {resolution_m}")
+    rows, cols = grid.shape
+    info = _new("nav_msgs/msg/MapMetaData", map_load_time=stamp(time_ns), resolution=float(resolution_m),
+                width=cols, height=rows, origin=_pose(x0, y0, 0.0))
+    return _new("nav_msgs/msg/OccupancyGrid", header=_header(time_ns, frame_id), info=info,
+                data=np.ascontiguousarray(grid, np.int8).ravel())
+
+
 # --- reading messages --------------------------------------------------------------------------------
 # What comes in from any node on the domain is bounded as the wire's messages are (fleet.wire): the
 # same physical ranges, the same covariance check. Each reader raises ValueError (the shared
@@ -414,6 +435,30 @@ def pose_of(message) -> tuple[int, tuple[float, float, float], np.ndarray]:
                             max_abs=MAX_COVARIANCE)
     pose = message.pose.pose
     return time_ns, _planar(pose.position, pose.orientation, "pose.position"), covariance
+
+
+MAX_GRID_CELLS = 1 << 26  # 64 M cells: a 400 m x 400 m floor at 5 cm
+
+
+def occupancy_grid_of(message) -> tuple[int, str, np.ndarray, float, tuple[float, float]]:
+    """``(time_ns, frame_id, grid (height, width) int8, resolution_m, origin_xy)`` of a
+    ``nav_msgs/msg/OccupancyGrid`` (row 0 at the origin); its size within ``MAX_GRID_CELLS``,
+    its data as long as width x height, its origin unrotated and within ``MAX_COORDINATE_M``."""
+    _expect(message, "nav_msgs/msg/OccupancyGrid")
+    time_ns = _stamp_of(message.header)
+    frame_id = _frame_id(message.header.frame_id, "header.frame_id")
+    width = _integer(message.info.width, "info.width", 1, MAX_GRID_CELLS)
+    height = _integer(message.info.height, "info.height", 1, MAX_GRID_CELLS // width)
+    data = np.asarray(message.data, np.int8)
+    if data.shape != (width * height,):
+        raise ValueError(f"field 'data' must hold width x height = {width * height} cells, got {data.size}")
+    resolution = float(message.info.resolution)
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"field 'info.resolution' must be positive, got {resolution}")
+    x0, y0, yaw = _planar(message.info.origin.position, message.info.origin.orientation, "info.origin.position")
+    if abs(yaw) > 1e-9:
+        raise ValueError(f"a rotated map origin (yaw {yaw:.3g} rad) is not supported")
+    return time_ns, frame_id, data.reshape(height, width), resolution, (x0, y0)
 
 
 def transform_of(message) -> list[tuple[str, str, float, float, float]]:

@@ -251,6 +251,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
             elif source == "ros2":  # the camera comes from CameraInfo; `camera` stands in until it does
                 options = dict(ros2[i]) if ros2 else {}
                 options["namespace"] = options.get("namespace") or namespace_of(robot_id)
+                options.setdefault("occupancy", db.occupancy)  # /map, for Nav2
                 src = Ros2Source(client.session, robot_id, **options)
             elif len(videos) == 1:
                 src = VideoSource(videos[0], camera, robot_id=robot_id, fleet=fleet,

@@ -14,7 +14,9 @@ the robot's namespace. :class:`Ros2Link` is that node for one robot:
 * out, each time the runner publishes the fused pose (its control rate, 10 Hz):
   ``<ns>/amcl_pose`` (PoseWithCovarianceStamped in ``map``, the EKF's x/y/yaw covariance in
   the 6 x 6; transient local, depth 1, as nav2_amcl's) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
-  inverse(odom -> base_link)``, with the latest Odometry's pose). Topics and frames are options.
+  inverse(odom -> base_link)``, with the latest Odometry's pose); and once, latched, ``/map``
+  (the fleet map's occupancy as nav_msgs/OccupancyGrid, for Nav2's costmaps). Topics and frames
+  are options.
 
 It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
 made gray at the calibration's size there). Stamps are Unix ns, as every source's; a hint stamped
@@ -33,6 +35,7 @@ import time
 import numpy as np
 
 from fleet import ros2
+from fleet.nav2_map import occupancy2grid
 from fleet.panorama import compose_pose, invert_pose
 
 from ._query import Camera
@@ -46,6 +49,7 @@ TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/Ca
              "initial_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # AMCL's name: Nav2 knows it
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
+MAP_TOPIC, MAP_TYPE = "/map", "nav_msgs/msg/OccupancyGrid"
 # Relative: <ns>/initialpose, where a namespaced RViz (nav2_bringup's multi-robot launch) publishes its
 # "2D Pose Estimate". The global /initialpose (a single robot's RViz) only where configured: any node on
 # the domain may publish on it, and it would restart every robot's filter at once.
@@ -126,6 +130,11 @@ class Ros2Link:
         odom_frame: the transform's child; default each Odometry's ``header.frame_id``.
         transform_tolerance_s: the transform is stamped this far ahead, as AMCL's is, so that tf
             lookups at the newest sensor time need no extrapolation.
+        occupancy, map_topic: the fleet map's occupancy (:class:`fleet.mapdb.Occupancy`) is
+            published once on ``map_topic`` (``/map``; ``map`` in a namespaced Nav2) as
+            nav_msgs/OccupancyGrid in ``map_frame``, latched as map_server's (transient local,
+            depth 1; :mod:`fleet.nav2_map` says which cells are free): Nav2 needs no map_server.
+            None for either: no map.
 
     Raises:
         ValueError: a bad namespace, domain, topic or frame name (:class:`fleet.ros2.Ros2Node` checks the names).
@@ -135,7 +144,7 @@ class Ros2Link:
                  node_name: str = NODE_NAME, image_topic: str = IMAGE_TOPIC, odom_topic: str = ODOM_TOPIC,
                  tf_topic: str = TF_TOPIC,
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
-                 transform_tolerance_s: float = 0.1):
+                 transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
             if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
                 raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
@@ -163,6 +172,13 @@ class Ros2Link:
             # later gets the last pose at once.
             self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE, depth=1, transient_local=True)
             self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
+            self.map_out = None
+            if occupancy is not None and map_topic is not None:
+                self.map_out = self.node.publisher(map_topic, MAP_TYPE, depth=1, transient_local=True)
+                self.map_out.publish(ros2.occupancy_grid(
+                    time.time_ns(), frame_id=map_frame, grid=occupancy2grid(occupancy),
+                    resolution_m=occupancy.resolution_m, origin_xy=occupancy.origin_xy))
+                self.published["map"] += 1
         except Exception:
             self.node.close()
             raise

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from fleet import net, ros2
+from fleet.nav2_map import occupancy2grid
 from zenoh_procs import REPO, VGM, one_worker_service
 
 NAMESPACE, DOMAIN = "/robot_7", 0
@@ -116,9 +117,9 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
     try:
         # The agent joins the ROS graph: its node, publishers and subscriptions as rmw_zenoh's tokens.
         deadline = time.monotonic() + 60
-        while len(tokens := agent_tokens(session)) < 8 and agent.poll() is None and time.monotonic() < deadline:
+        while len(tokens := agent_tokens(session)) < 9 and agent.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert len(tokens) == 8, (tokens, agent.poll())
+        assert len(tokens) == 9, (tokens, agent.poll())
         (node,) = [t for t in tokens if t["kind"] == "NN"]
         assert node["domain"] == DOMAIN and all(t["zid"] == node["zid"] and t["node_id"] == node["node_id"]
                                                 for t in tokens)
@@ -130,7 +131,22 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
             ("MS", f"{NAMESPACE}/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
             ("MS", f"{NAMESPACE}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
-            ("MP", "/tf", "tf2_msgs/msg/TFMessage")}, endpoints
+            ("MP", "/tf", "tf2_msgs/msg/TFMessage"),
+            ("MP", "/map", "nav_msgs/msg/OccupancyGrid")}, endpoints
+        # /map: the fleet map's occupancy, latched (as map_server's), to a subscription that joins later.
+        maps = []
+        map_listener = ros2.Ros2Node(session, "costmap")
+        map_listener.subscribe("/map", "nav_msgs/msg/OccupancyGrid", lambda message, attachment: maps.append(message),
+                               depth=1, transient_local=True)
+        deadline = time.monotonic() + 5
+        while not maps and time.monotonic() < deadline:
+            time.sleep(0.05)
+        map_listener.close()
+        assert len(maps) == 1, "no latched /map"
+        _, frame, grid, resolution, origin = ros2.occupancy_grid_of(maps[0])
+        assert frame == "map" and np.allclose(origin, small_floor.occupancy.origin_xy)
+        assert abs(resolution - small_floor.occupancy.resolution_m) < 1e-6
+        np.testing.assert_array_equal(grid, occupancy2grid(small_floor.occupancy))
 
         # A rough initialpose (as a namespaced RViz sends it, again until the agent answers: discovery takes
         # a moment).

@@ -14,8 +14,9 @@ from fleet import ros2
 
 # RIHS01 hashes of ROS 2 Jazzy, found outside this project: std_msgs/msg/String in rmw_zenoh's
 # docs/design.md (its key expression examples); nav_msgs/msg/Odometry and tf2_msgs/msg/TFMessage in
-# `ros2 topic info -v` output captured on a Jazzy system (ROS_DISTRO=jazzy); the rest in several
-# independent Jazzy type tables (golden-hash tests of CDR libraries, generated bindings).
+# `ros2 topic info -v` output captured on a Jazzy system (ROS_DISTRO=jazzy), nav_msgs/msg/OccupancyGrid
+# in such output of RViz's /map subscription; the rest in several independent Jazzy type tables
+# (golden-hash tests of CDR libraries, generated bindings), OccupancyGrid in these too.
 JAZZY_HASHES = {
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
     "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
@@ -25,6 +26,7 @@ JAZZY_HASHES = {
     "sensor_msgs/msg/CameraInfo": "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
     "geometry_msgs/msg/PoseWithCovarianceStamped":
         "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
+    "nav_msgs/msg/OccupancyGrid": "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7",
 }
 
 # rmw_zenoh docs/design.md, "Graph Cache", "Examples using the demo_nodes_cpp package", literally.
@@ -264,6 +266,30 @@ def test_a_pose_with_covariance_fills_x_y_and_yaw_of_the_6_by_6():
     assert time_ns == T and message.header.frame_id == "map"
     np.testing.assert_allclose(pose, (4.0, 5.0, -1.0), atol=1e-12)
     assert np.array_equal(back, covariance)
+
+
+def test_an_occupancy_grid_round_trips_row_0_at_the_origin():
+    grid = np.full((3, 4), 0, np.int8)
+    grid[0, 3], grid[2, 0] = 100, -1
+    message = roundtrip(ros2.occupancy_grid(T, grid=grid, resolution_m=0.05, origin_xy=(-1.25, 3.5)),
+                        "nav_msgs/msg/OccupancyGrid")
+    assert (message.info.width, message.info.height) == (4, 3)
+    assert list(message.data[:4]) == [0, 0, 0, 100]  # data row by row from the origin
+    time_ns, frame, back, resolution, origin = ros2.occupancy_grid_of(message)
+    assert (time_ns, frame, origin) == (T, "map", (-1.25, 3.5))
+    assert abs(resolution - 0.05) < 1e-7  # float32 on the wire
+    np.testing.assert_array_equal(back, grid)
+    for bad in (np.zeros((0, 3), np.int8), np.full((2, 2), 101), np.zeros(4, np.int8)):
+        with pytest.raises(ValueError):
+            ros2.occupancy_grid(T, grid=bad, resolution_m=0.05, origin_xy=(0.0, 0.0))
+    short = ros2.occupancy_grid(T, grid=grid, resolution_m=0.05, origin_xy=(0.0, 0.0))
+    short.data = short.data[:-1]
+    with pytest.raises(ValueError, match="width x height"):
+        ros2.occupancy_grid_of(short)
+    huge = ros2.occupancy_grid(T, grid=grid, resolution_m=0.05, origin_xy=(0.0, 0.0))
+    huge.info.width = huge.info.height = 1 << 20
+    with pytest.raises(ValueError, match="info"):
+        ros2.occupancy_grid_of(huge)
 
 
 def test_a_transform_round_trips_and_yaw_comes_from_any_quaternion():
