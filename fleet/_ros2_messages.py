@@ -29,6 +29,7 @@ USED_TYPES = (
     "geometry_msgs/msg/PoseWithCovarianceStamped",
     "tf2_msgs/msg/TFMessage",
     "nav_msgs/msg/OccupancyGrid",
+    "rosgraph_msgs/msg/Clock",
 )
 
 MAX_TIME_NS = (2**31 - 1) * 10**9  # builtin_interfaces/msg/Time holds int32 seconds
@@ -228,6 +229,11 @@ def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: floa
                    transform=_new("geometry_msgs/msg/Transform", translation=_vector3(x, y, 0.0),
                                   rotation=_quaternion(yaw)))
     return _new("tf2_msgs/msg/TFMessage", transforms=[stamped])
+
+
+def clock(time_ns: int):
+    """A ``rosgraph_msgs/msg/Clock`` (``/clock``: a simulator's time)."""
+    return _new("rosgraph_msgs/msg/Clock", clock=stamp(time_ns))
 
 
 def occupancy_grid(time_ns: int, *, frame_id: str = "map", grid: np.ndarray, resolution_m: float,

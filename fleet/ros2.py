@@ -63,15 +63,15 @@ from dataclasses import dataclass
 from typing import Callable
 
 from fleet._ros2_log import export_ros2_bag, read_ros2_log
-from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, USED_TYPES, camera_info, camera_of, compressed_image,
-                                  dds_type_name, deserialize, image_mono8, image_of, message_definition,
-                                  occupancy_grid, occupancy_grid_of, odometry, odometry_of, pose_of,
+from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, USED_TYPES, camera_info, camera_of, clock,
+                                  compressed_image, dds_type_name, deserialize, image_mono8, image_of,
+                                  message_definition, occupancy_grid, occupancy_grid_of, odometry, odometry_of, pose_of,
                                   pose_with_covariance, ros_type_name, serialize, stamp, time_ns_of, transform,
                                   transform_of, type_hash, yaw_of_quaternion)
 
 __all__ = [
     "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "USED_TYPES", "Attachment", "Ros2Node",
-    "Ros2Publisher", "Ros2Subscription", "camera_info", "camera_of", "compressed_image", "dds_type_name",
+    "Ros2Publisher", "Ros2Subscription", "camera_info", "camera_of", "clock", "compressed_image", "dds_type_name",
     "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
     "image_of", "read_ros2_log",
     "message_definition", "namespace_of", "node_token", "occupancy_grid", "occupancy_grid_of", "odometry",

@@ -50,6 +50,7 @@ TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/Ca
 POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # AMCL's name: Nav2 knows it
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
 MAP_TOPIC, MAP_TYPE = "/map", "nav_msgs/msg/OccupancyGrid"
+CLOCK_TOPIC, CLOCK_TYPE = "/clock", "rosgraph_msgs/msg/Clock"
 # Relative: <ns>/initialpose, where a namespaced RViz (nav2_bringup's multi-robot launch) publishes its
 # "2D Pose Estimate". The global /initialpose (a single robot's RViz) only where configured: any node on
 # the domain may publish on it, and it would restart every robot's filter at once.
@@ -135,6 +136,10 @@ class Ros2Link:
             nav_msgs/OccupancyGrid in ``map_frame``, latched as map_server's (transient local,
             depth 1; :mod:`fleet.nav2_map` says which cells are free): Nav2 needs no map_server.
             None for either: no map.
+        use_sim_time: stamps are a simulator's (``/clock``, as ``use_sim_time`` in ROS 2): what comes
+            in is moved to this machine's clock by the newest ``/clock`` (its time less the moment
+            it came), what goes out back to the simulator's; until the first ``/clock``, messages
+            are dropped and counted (``no /clock yet``) and ``/map`` waits.
 
     Raises:
         ValueError: a bad namespace, domain, topic or frame name (:class:`fleet.ros2.Ros2Node` checks the names).
@@ -144,7 +149,8 @@ class Ros2Link:
                  node_name: str = NODE_NAME, image_topic: str = IMAGE_TOPIC, odom_topic: str = ODOM_TOPIC,
                  tf_topic: str = TF_TOPIC,
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
-                 transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC):
+                 transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC,
+                 use_sim_time: bool = False):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
             if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
                 raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
@@ -160,6 +166,9 @@ class Ros2Link:
         self.published = collections.Counter()
         self._bad_seen = 0
         self._queues = {what: collections.deque(maxlen=n) for what, n in KEEP.items()}
+        self.use_sim_time = bool(use_sim_time)
+        self.sim_offset_ns: int | None = None  # the simulator's time less this machine's, by the newest /clock
+        self._clock = collections.deque(maxlen=1)  # (this machine's ns when it came, the /clock message)
         topics = {"odom": odom_topic, "image": image_topic, "compressed": f"{image_topic}/compressed",
                   "camera_info": relative_sibling(image_topic, "camera_info"), "initial_pose": initial_pose_topic}
         self.node = ros2.Ros2Node(session, node_name, namespace=namespace, domain=domain)
@@ -172,17 +181,53 @@ class Ros2Link:
             # later gets the last pose at once.
             self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE, depth=1, transient_local=True)
             self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
-            self.map_out = None
+            if self.use_sim_time:
+                self.node.subscribe(CLOCK_TOPIC, CLOCK_TYPE,
+                                    lambda message, attachment: self._clock.append((time.time_ns(), message)))
+            self.map_out, self._map_pending = None, None
             if occupancy is not None and map_topic is not None:
                 self.map_out = self.node.publisher(map_topic, MAP_TYPE, depth=1, transient_local=True)
-                self.map_out.publish(ros2.occupancy_grid(
-                    time.time_ns(), frame_id=map_frame, grid=occupancy2grid(occupancy),
-                    resolution_m=occupancy.resolution_m, origin_xy=occupancy.origin_xy))
-                self.published["map"] += 1
+                self._map_pending = occupancy
+                if not self.use_sim_time:
+                    self._publish_map(time.time_ns())
         except Exception:
             self.node.close()
             raise
         self.topics = topics
+
+    def _publish_map(self, time_ns: int) -> None:
+        occupancy, self._map_pending = self._map_pending, None
+        self.map_out.publish(ros2.occupancy_grid(
+            self._stamp_out(time_ns), frame_id=self.map_frame, grid=occupancy2grid(occupancy),
+            resolution_m=occupancy.resolution_m, origin_xy=occupancy.origin_xy))
+        self.published["map"] += 1
+
+    def _stamp_in(self, time_ns: int) -> int:
+        """A message's stamp on this machine's clock."""
+        return time_ns - self.sim_offset_ns if self.use_sim_time else time_ns
+
+    def _stamp_out(self, time_ns: int) -> int:
+        """A moment on this machine's clock as the stamp of what goes out."""
+        return time_ns + self.sim_offset_ns if self.use_sim_time else time_ns
+
+    def _follow_clock(self) -> bool:
+        """With sim time: the offset from the newest ``/clock``; False while there has been none
+        (what came meanwhile is dropped and counted)."""
+        if not self.use_sim_time:
+            return True
+        if self._clock:
+            arrived_ns, message = self._clock.pop()
+            simulated = self._read(lambda m: ros2.time_ns_of(m.clock), message, "clock")
+            if simulated is not None:
+                self.sim_offset_ns = simulated - arrived_ns
+        if self.sim_offset_ns is None:
+            for what in ("image", "compressed", "camera_info", "odom", "initial_pose"):
+                for _ in self._take(what):
+                    self.on_bad("no /clock yet")
+            return False
+        if self._map_pending is not None:
+            self._publish_map(time.time_ns())
+        return True
 
     def _take(self, what: str) -> list:
         queue, got = self._queues[what], []
@@ -194,13 +239,15 @@ class Ros2Link:
         """What came since the last call, as ``(kind, time_ns, value)``: ``odom`` (the (3,) body twist),
         ``frame`` (an image array, BGR or gray), ``initial_pose`` (``(pose, covariance 3 x 3)``, stamped
         when it came: a hint applies now), oldest first. The camera (:attr:`camera`) is updated first."""
+        if not self._follow_clock():
+            return []
         # Images first, then CameraInfo: one sent just before its image is then always read with it.
         images = [*self._take("image"), *self._take("compressed")]
         for message in self._take("camera_info"):
             camera = self._read(ros2.camera_of, message, "camera_info")  # checked as a real camera's
             if camera is None:
                 continue
-            stamp = ros2.time_ns_of(message.header.stamp)
+            stamp = self._stamp_in(ros2.time_ns_of(message.header.stamp))
             self.camera_since_ns = stamp if self.camera_since_ns is None else min(self.camera_since_ns, stamp)
             if not same_camera(self.camera, Camera(*camera)):
                 self.camera = Camera(*camera)
@@ -210,9 +257,10 @@ class Ros2Link:
             if odometry is not None:
                 time_ns, pose, twist = odometry
                 self.odom_pose, self.odom_frame_seen = pose, message.header.frame_id or "odom"
-                events.append(("odom", time_ns, np.array(twist, np.float64)))
+                events.append(("odom", self._stamp_in(time_ns), np.array(twist, np.float64)))
         for message in images:
-            frame = self._read(lambda m: (ros2.time_ns_of(m.header.stamp), ros2.image_of(m)), message, "image")
+            frame = self._read(lambda m: (self._stamp_in(ros2.time_ns_of(m.header.stamp)), ros2.image_of(m)),
+                               message, "image")
             if frame is not None:
                 events.append(("frame", *frame))
         for message in self._take("initial_pose"):
@@ -220,7 +268,7 @@ class Ros2Link:
             if hint is not None and message.header.frame_id not in (self.map_frame, ""):
                 self.on_bad(f"initial pose in frame {message.header.frame_id!r}, not {self.map_frame!r}")
             elif hint is not None:  # a stamp of 0 is "now" in ROS 2 (ros2 topic pub sends it)
-                events.append(("initial_pose", hint[0] or time.time_ns(), hint[1:]))
+                events.append(("initial_pose", self._stamp_in(hint[0]) if hint[0] else time.time_ns(), hint[1:]))
         for _ in range(self.node.bad_samples - self._bad_seen):  # samples that were not their topic's message
             self.on_bad(f"malformed ros2 sample: {self.node.last_bad_reason}")
         self._bad_seen = self.node.bad_samples
@@ -240,7 +288,10 @@ class Ros2Link:
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         """The fused ``map -> base_link`` at ``time_ns``: ``amcl_pose``, and ``map -> odom`` on ``/tf`` once an
         Odometry has given ``odom -> base_link``."""
+        if self.use_sim_time and self.sim_offset_ns is None:
+            return  # no simulator time to stamp it with yet
         pose = tuple(float(v) for v in pose)
+        time_ns = self._stamp_out(time_ns)
         self.pose_out.publish(ros2.pose_with_covariance(time_ns, frame_id=self.map_frame, x=pose[0], y=pose[1],
                                                         yaw=pose[2], covariance_xy_yaw=np.asarray(covariance)))
         self.published["pose"] += 1

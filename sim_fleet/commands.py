@@ -183,7 +183,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
                      "image_topic": args.image_topic, "odom_topic": args.odom_topic, "tf_topic": args.tf_topic,
                      "initial_pose_topic": args.initialpose_topic, "map_frame": args.map_frame,
                      "odom_frame": args.odom_frame,
-                     "map_topic": None if args.map_topic == "none" else args.map_topic} for r in robot_ids]
+                     "map_topic": None if args.map_topic == "none" else args.map_topic,
+                     "use_sim_time": args.use_sim_time} for r in robot_ids]
         elif args.ros2_log:
             ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
@@ -401,6 +402,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ros2.add_argument("--map-topic", default="/map",
                       help="the fleet map's occupancy goes here, latched, for Nav2 (default /map; map in a "
                            "namespaced Nav2; none: no map, where a map_server serves it)")
+    ros2.add_argument("--use-sim-time", action="store_true",
+                      help="stamps are a simulator's /clock (Gazebo), as ROS 2's use_sim_time: followed in and out")
     ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")
     ros2.add_argument("--odom-frame", default=None, help="the tf's child (default: the Odometry's frame_id)")
     agent.add_argument("--goal", type=cli.point, action="append", default=None, metavar="X,Y",

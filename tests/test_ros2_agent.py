@@ -66,6 +66,7 @@ class Robot:
     """A ROS 2 robot's publishers as rmw_zenoh keys them: raw Zenoh, rmw_zenoh's attachment on each sample."""
 
     TYPES = {"odom": "nav_msgs/msg/Odometry", "odometry/filtered": "nav_msgs/msg/Odometry",
+             "/clock": "rosgraph_msgs/msg/Clock",
              "camera/image_raw": "sensor_msgs/msg/Image",
              "camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
              "camera/camera_info": "sensor_msgs/msg/CameraInfo",
@@ -288,6 +289,60 @@ def test_odometry_comes_from_the_topic_it_is_remapped_to():
         robot.close()
         there.close()
         here.close()
+
+
+def test_with_sim_time_stamps_follow_the_simulators_clock_in_and_out(small_floor):
+    """``use_sim_time``: before any ``/clock`` the robot's messages are dropped and counted and
+    ``/map`` waits; after it, a stamp of simulator time comes in on this machine's clock and the
+    pose goes out stamped in simulator time, and so does the latched map."""
+    from robot_agent import Ros2Source
+    from zenoh_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE, use_sim_time=True, occupancy=small_floor.occupancy)
+    robot = Robot(here)
+    poses, maps = [], []
+    listener = ros2.Ros2Node(here, "listener")
+    listener.subscribe(f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                       lambda message, attachment: poses.append(message))
+    listener.subscribe("/map", "nav_msgs/msg/OccupancyGrid", lambda message, attachment: maps.append(message),
+                       depth=1, transient_local=True)
+    sim_s = 100.0
+    try:
+        time.sleep(0.5)
+        robot.put("odom", ros2.odometry(int(99.5e9), x=0, y=0, yaw=0, vx=0.1, vy=0, omega=0))
+        time.sleep(0.2)
+        assert source.poll() == [] and source.stats.reasons == {"no /clock yet": 1}, source.stats
+        assert maps == []  # the map waits for the simulator's time
+        robot.put("/clock", ros2.clock(int(sim_s * 1e9)))
+        wall_at_clock = time.time_ns()
+        time.sleep(0.2)
+        robot.put("odom", ros2.odometry(int((sim_s + 0.1) * 1e9), x=1.0, y=0, yaw=0, vx=0.1, vy=0, omega=0))
+        events, deadline = [], time.monotonic() + 5
+        while not events and time.monotonic() < deadline:
+            events += source.poll()
+            time.sleep(0.05)
+        (odom,) = events
+        assert abs(odom.time_ns - (wall_at_clock + 0.1e9)) < 0.3e9  # on this machine's clock
+        source.link.publish_pose(time.time_ns(), (1.0, 2.0, 0.0), np.eye(3) * 0.01)
+        assert wait_until(lambda: poses and maps)
+        stamp = ros2.pose_of(poses[0])[0] / 1e9
+        assert sim_s < stamp < sim_s + 2.0, stamp  # back in simulator time
+        assert sim_s - 1.0 < ros2.occupancy_grid_of(maps[0])[0] / 1e9 < sim_s + 2.0
+    finally:
+        listener.close()
+        source.close()
+        robot.close()
+        there.close()
+        here.close()
+
+
+def wait_until(condition, seconds: float = 5.0) -> bool:
+    deadline = time.monotonic() + seconds
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return bool(condition())
 
 
 def test_bad_ros2_inputs_are_dropped_and_counted(small_floor):
