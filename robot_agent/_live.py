@@ -196,7 +196,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
                connect, fleet: str = net.DEFAULT_FLEET, zenoh_config: str | None = None,
                log_paths=None, camera_file=None, video=None, zenoh_odometry: bool = False,
                stop: threading.Event | None = None, ros2: list[dict] | None = None,
-               rig_yaws_deg: list[float] | None = None) -> list[dict]:
+               rig_yaws_deg: list[float] | None = None, ros2_connect=(), ros2_mode: str = "client") -> list[dict]:
     """``vgm agent --source zenoh|camera|ros2``: agents for ``robot_ids`` in this process, one Zenoh session.
 
     Args:
@@ -214,6 +214,10 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
         ros2: per robot, a dict: with ``source="ros2"`` its :class:`._ros2.Ros2Link` options (default
             namespace ``/<robot id>``); with the other sources, ``{"namespace": ...}`` writes the log's
             ROS 2 channels in that namespace (``vgm agent --ros2-log``).
+        ros2_connect, ros2_mode: ``ros2``: the robot's rmw_zenoh router; its topics then go through a
+            session of their own in ``ros2_mode`` (``client`` by default: a peer would dial the
+            addresses rmw_zenoh's nodes gossip, which listen on their host's localhost only), the
+            fleet's through the fleet's. Empty: both through the fleet's session (one router).
     """
     from fleet import logs
     from fleet.client import LocalizationClient
@@ -240,11 +244,17 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
         raise ValueError("--source ros2 has one camera (its CameraInfo): one --camera at most")
     if starts is not None and len(starts) != len(robot_ids):
         raise ValueError(f"{len(starts)} start poses for {len(robot_ids)} robots")
+    if ros2_mode not in ("client", "peer"):
+        raise ValueError(f"the ROS 2 session's mode is client or peer, got {ros2_mode!r}")
+    if ros2_connect and source != "ros2":
+        raise ValueError("--ros2-connect is for --source ros2")
     db = open_map(map_dir)
     camera = rig_of(db, files, rig_yaws_deg=rig_yaws_deg)
     client = LocalizationClient(robot_ids[0], fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
-    pairs, writers = [], []
+    pairs, writers, ros_session = [], [], None
     try:
+        if ros2_connect:
+            ros_session = net.open_session(mode=ros2_mode, connect=tuple(ros2_connect))
         for i, robot_id in enumerate(robot_ids):
             if source == "zenoh":
                 src = ZenohSource(client.session, fleet, robot_id, camera)
@@ -252,7 +262,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
                 options = dict(ros2[i]) if ros2 else {}
                 options["namespace"] = options.get("namespace") or namespace_of(robot_id)
                 options.setdefault("occupancy", db.occupancy)  # /map, for Nav2
-                src = Ros2Source(client.session, robot_id, **options)
+                src = Ros2Source(ros_session or client.session, robot_id, **options)
             elif len(videos) == 1:
                 src = VideoSource(videos[0], camera, robot_id=robot_id, fleet=fleet,
                                   session=client.session if zenoh_odometry else None)
@@ -277,6 +287,8 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
         for _, src in pairs:
             src.close()
         time.sleep(0.1)  # replies still on Zenoh's threads land in queues nobody reads: harmless
+        if ros_session is not None:
+            ros_session.close()
         client.close()
         for writer in writers:
             if writer:

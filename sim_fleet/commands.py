@@ -190,7 +190,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
                              goals=args.goal or [], seconds=args.seconds, connect=connect, fleet=args.fleet,
                              zenoh_config=args.zenoh, log_paths=log_paths, camera_file=args.camera, video=args.video,
-                             zenoh_odometry=args.zenoh_odometry, ros2=ros2, rig_yaws_deg=args.cameras)
+                             zenoh_odometry=args.zenoh_odometry, ros2=ros2, rig_yaws_deg=args.cameras,
+                             ros2_connect=args.ros2_connect or (), ros2_mode=args.ros2_mode)
         for result in results:
             result.pop("trajectory")
     rrd = recording(args, [r["log"] for r in results if r.get("log")], default=args.log.with_suffix(".rrd"),
@@ -402,6 +403,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ros2.add_argument("--map-topic", default="/map",
                       help="the fleet map's occupancy goes here, latched, for Nav2 (default /map; map in a "
                            "namespaced Nav2; none: no map, where a map_server serves it)")
+    ros2.add_argument("--ros2-connect", action="append", default=None, metavar="ENDPOINT",
+                      help="the robot's rmw_zenoh router (e.g. tcp/localhost:7447): its ROS 2 topics go through a "
+                           "session of their own there, the fleet's through --connect (default: both through the "
+                           "fleet's session, one router)")
+    ros2.add_argument("--ros2-mode", choices=("client", "peer"), default="client",
+                      help="that session's Zenoh mode (default client: rmw_zenoh's nodes listen on localhost only)")
     ros2.add_argument("--use-sim-time", action="store_true",
                       help="stamps are a simulator's /clock (Gazebo), as ROS 2's use_sim_time: followed in and out")
     ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")

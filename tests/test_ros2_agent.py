@@ -96,19 +96,32 @@ def agent_tokens(session):
     return [t for t in tokens if t["node_name"] == "vgm_localization" and t["namespace"] == NAMESPACE]
 
 
-def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
+@pytest.mark.parametrize("routers", ["one", "the-robots"])
+def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, routers):
+    """``one``: the robot's nodes on the fleet's router. ``the-robots``: as rmw_zenoh runs by default,
+    the robot's own router and its nodes as peers listening on localhost only; the agent reaches
+    them through that router in client mode (``--ros2-connect``), the fleet through its own."""
     from sim_fleet import map_camera
+    from zenoh_procs import free_port
 
     endpoint, fleet = service
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    robot_router, ros2_args = None, []
+    if routers == "the-robots":
+        ros2_endpoint = f"tcp/127.0.0.1:{free_port()}"
+        robot_router = net.open_session(mode="router", listen=(ros2_endpoint,))
+        ros2_args = ["--ros2-connect", ros2_endpoint, "--ros2-mode", "client"]
     agent = subprocess.Popen(VGM + ["-c", "test-small", "agent", "--source", "ros2", "--namespace", NAMESPACE,
                                     "--domain", str(DOMAIN), "--map", str(small_floor.path), "--seconds", str(AGENT_S),
                                     "--connect", endpoint, "--fleet", fleet, "--log", str(tmp_path / "robot_7.mcap"),
-                                    "--json"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True)
+                                    "--json", *ros2_args], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
     camera, sim = map_camera(small_floor)  # while the agent starts
     frames = sim.render(walk(np.arange(int(WALK_S * FPS)) / FPS), seed=5)
-    session = net.open_session(connect=(endpoint,))
+    if robot_router is None:
+        session = net.open_session(connect=(endpoint,))
+    else:  # a node of the robot: a peer that listens on localhost only and knows its router
+        session = net.open_session(mode="peer", listen=("tcp/127.0.0.1:0",), connect=(ros2_endpoint,))
     poses, transforms = [], []
     listener = ros2.Ros2Node(session, "test_listener")
     listener.subscribe(f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
@@ -211,6 +224,8 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path):
         robot.close()
         listener.close()
         session.close()
+        if robot_router is not None:
+            robot_router.close()
     assert agent.returncode == 0, err
     (summary,) = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
