@@ -30,6 +30,7 @@ USED_TYPES = (
     "tf2_msgs/msg/TFMessage",
     "nav_msgs/msg/OccupancyGrid",
     "rosgraph_msgs/msg/Clock",
+    "geometry_msgs/msg/Twist",
 )
 
 MAX_TIME_NS = (2**31 - 1) * 10**9  # builtin_interfaces/msg/Time holds int32 seconds
@@ -229,6 +230,12 @@ def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: floa
                    transform=_new("geometry_msgs/msg/Transform", translation=_vector3(x, y, 0.0),
                                   rotation=_quaternion(yaw)))
     return _new("tf2_msgs/msg/TFMessage", transforms=[stamped])
+
+
+def twist(*, vx: float = 0.0, vy: float = 0.0, omega: float = 0.0):
+    """A ``geometry_msgs/msg/Twist`` of a planar body velocity (``cmd_vel``: m/s, m/s, rad/s)."""
+    vx, vy, omega = _finite(vx, vy, omega, what="a twist")
+    return _new("geometry_msgs/msg/Twist", linear=_vector3(vx, vy, 0.0), angular=_vector3(0.0, 0.0, omega))
 
 
 def clock(time_ns: int):

@@ -67,7 +67,7 @@ from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, USED_TYPES, camera_
                                   compressed_image, dds_type_name, deserialize, image_mono8, image_of,
                                   message_definition, occupancy_grid, occupancy_grid_of, odometry, odometry_of, pose_of,
                                   pose_with_covariance, ros_type_name, serialize, stamp, time_ns_of, transform,
-                                  transform_of, type_hash, yaw_of_quaternion)
+                                  transform_of, twist, type_hash, yaw_of_quaternion)
 
 __all__ = [
     "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "USED_TYPES", "Attachment", "Ros2Node",
@@ -77,7 +77,7 @@ __all__ = [
     "message_definition", "namespace_of", "node_token", "occupancy_grid", "occupancy_grid_of", "odometry",
     "odometry_of", "parse_token", "pose_of",
     "pose_with_covariance", "qos_key", "qualify", "ros_type_name", "serialize", "stamp", "time_ns_of",
-    "topic_key", "transform", "transform_of", "type_hash", "yaw_of_quaternion",
+    "topic_key", "transform", "transform_of", "twist", "type_hash", "yaw_of_quaternion",
 ]
 
 log = logging.getLogger(__name__)

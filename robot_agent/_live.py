@@ -271,7 +271,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
 
                 src = RigSource(videos, camera, robot_id=robot_id, fleet=fleet,
                                 session=client.session if zenoh_odometry else None)
-            if goals and not src.has_base:
+            if goals and (not src.has_base or source == "ros2"):
                 log.warning("%s: a camera without odometry has no base to drive: goals ignored", robot_id)
             writer = logs.LogWriter(log_paths[i]) if log_paths else None
             writers.append(writer)
@@ -280,7 +280,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
             agent = RobotAgent(config, db, camera, robot_client.localize_async, robot_id=robot_id, log_writer=writer,
                                initial_pose=None if starts is None else starts[i],
                                ros2_namespace=ros2[i].get("namespace") if ros2 else None)
-            agent.set_goals(list(goals) if src.has_base else [])
+            agent.set_goals(list(goals) if src.has_base and source != "ros2" else [])  # ros2: Nav2 drives
             pairs.append((agent, src))
         summaries = run_live(pairs, seconds=seconds, stop=stop)
     finally:

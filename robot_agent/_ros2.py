@@ -4,8 +4,8 @@ rmw_zenoh carries ROS 2 over Zenoh natively, so the agent's own Zenoh session jo
 robot's ROS graph as a node (:class:`fleet.ros2.Ros2Node`, default ``vgm_localization``) in
 the robot's namespace. :class:`Ros2Link` is that node for one robot:
 
-* in: ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF at its stamp, its pose is
-  ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
+* in: ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF
+  at its stamp, its pose is ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
   ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
   and distortion; frames before the first one are dropped and counted) and ``<ns>/initialpose``
   (a pose hint: the filter restarts there, :func:`restart_at`; in the robot's namespace, as a
@@ -13,10 +13,11 @@ the robot's namespace. :class:`Ros2Link` is that node for one robot:
   ``/initialpose`` only where ``initial_pose_topic`` says so);
 * out, each time the runner publishes the fused pose (its control rate, 10 Hz):
   ``<ns>/amcl_pose`` (PoseWithCovarianceStamped in ``map``, the EKF's x/y/yaw covariance in
-  the 6 x 6; transient local, depth 1, as nav2_amcl's) and ``/tf`` (``map -> odom``, REP-105: ``map -> odom = map -> base_link *
-  inverse(odom -> base_link)``, with the latest Odometry's pose); and once, latched, ``/map``
-  (the fleet map's occupancy as nav_msgs/OccupancyGrid, for Nav2's costmaps). Topics and frames
-  are options.
+  the 6 x 6; transient local, depth 1, as nav2_amcl's) and ``/tf`` (``map -> odom``, REP-105:
+  ``map -> odom = map -> base_link * inverse(odom -> base_link)``, with the latest Odometry's
+  pose); once, latched, ``/map`` (the fleet map's occupancy as nav_msgs/OccupancyGrid, for Nav2's
+  costmaps); with ``search_turn``, turns in place on ``<ns>/cmd_vel`` while the agent searches.
+  Topics and frames are options; ``use_sim_time`` follows ``/clock``.
 
 It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
 made gray at the calibration's size there). Stamps are Unix ns, as every source's; a hint stamped
@@ -29,6 +30,7 @@ bounds (``map -> odom`` is composed with its pose).
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import time
 
@@ -41,6 +43,8 @@ from fleet.panorama import compose_pose, invert_pose
 from ._query import Camera
 from ._ranges import covariance_refusal, pose_refusal, twist_refusal
 
+log = logging.getLogger(__name__)
+
 NODE_NAME = "vgm_localization"
 IMAGE_TOPIC = "camera/image_raw"  # relative: in the robot's namespace
 ODOM_TOPIC = "odom"
@@ -51,6 +55,8 @@ POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStampe
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
 MAP_TOPIC, MAP_TYPE = "/map", "nav_msgs/msg/OccupancyGrid"
 CLOCK_TOPIC, CLOCK_TYPE = "/clock", "rosgraph_msgs/msg/Clock"
+CMD_VEL_TOPIC, CMD_VEL_TYPE = "cmd_vel", "geometry_msgs/msg/Twist"  # relative: the robot's own
+SEARCH_TURN_MAX_RAD_S = 0.5  # the fastest turn a search may command: a camera's frames stay sharp
 # Relative: <ns>/initialpose, where a namespaced RViz (nav2_bringup's multi-robot launch) publishes its
 # "2D Pose Estimate". The global /initialpose (a single robot's RViz) only where configured: any node on
 # the domain may publish on it, and it would restart every robot's filter at once.
@@ -140,6 +146,10 @@ class Ros2Link:
             in is moved to this machine's clock by the newest ``/clock`` (its time less the moment
             it came), what goes out back to the simulator's; until the first ``/clock``, messages
             are dropped and counted (``no /clock yet``) and ``/map`` waits.
+        search_turn: while the agent searches without a pose, it may turn the robot in place:
+            :meth:`command` publishes pure turns on ``<ns>/cmd_vel`` (at most
+            :data:`SEARCH_TURN_MAX_RAD_S`) and a stop when the turning ends; it yields for good,
+            with a stop, as soon as anything else publishes on ``cmd_vel`` (Nav2, a teleop).
 
     Raises:
         ValueError: a bad namespace, domain, topic or frame name (:class:`fleet.ros2.Ros2Node` checks the names).
@@ -150,7 +160,7 @@ class Ros2Link:
                  tf_topic: str = TF_TOPIC,
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
                  transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC,
-                 use_sim_time: bool = False):
+                 use_sim_time: bool = False, search_turn: bool = False):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
             if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
                 raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
@@ -181,6 +191,11 @@ class Ros2Link:
             # later gets the last pose at once.
             self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE, depth=1, transient_local=True)
             self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
+            self.search_turn, self.turning, self.yielded = bool(search_turn), False, False
+            self._others_on_cmd_vel = 0  # cmd_vel samples not ours: counted on Zenoh's thread
+            if self.search_turn:
+                self.cmd_vel_out = self.node.publisher(CMD_VEL_TOPIC, CMD_VEL_TYPE)
+                self.node.subscribe(CMD_VEL_TOPIC, CMD_VEL_TYPE, self._on_cmd_vel)
             if self.use_sim_time:
                 self.node.subscribe(CLOCK_TOPIC, CLOCK_TYPE,
                                     lambda message, attachment: self._clock.append((time.time_ns(), message)))
@@ -194,6 +209,34 @@ class Ros2Link:
             self.node.close()
             raise
         self.topics = topics
+
+    def _on_cmd_vel(self, message, attachment) -> None:
+        if attachment is None or attachment.source_gid != self.cmd_vel_out.gid:
+            self._others_on_cmd_vel += 1
+
+    def command(self, twist) -> None:
+        """The agent's body velocity ``twist`` (vx, vy, omega): with ``search_turn``, a pure turn goes
+        out on ``cmd_vel`` (bounded), and one stop when turning ends; anything else (driving is
+        Nav2's) is not sent. Once another node has published on ``cmd_vel``: a stop, then nothing."""
+        if not self.search_turn or self.yielded:
+            return
+        if self._others_on_cmd_vel:
+            self.yielded = True
+            self.cmd_vel_out.publish(ros2.twist())
+            self.published["cmd_vel"] += 1
+            log.info("%s: another node drives the robot (cmd_vel): the search turns it no more", self.namespace)
+            return
+        vx, vy, omega = (float(v) for v in twist)
+        if abs(vx) < 1e-9 and abs(vy) < 1e-9 and abs(omega) > 1e-9 and math.isfinite(omega):
+            limit = SEARCH_TURN_MAX_RAD_S
+            self.cmd_vel_out.publish(ros2.twist(omega=max(-limit, min(limit, omega))))
+            self.turning = True
+        elif self.turning:
+            self.cmd_vel_out.publish(ros2.twist())
+            self.turning = False
+        else:
+            return
+        self.published["cmd_vel"] += 1
 
     def _publish_map(self, time_ns: int) -> None:
         occupancy, self._map_pending = self._map_pending, None

@@ -467,6 +467,7 @@ class Ros2Source(Source):
     def __init__(self, session, robot_id: str, **options):
         super().__init__(robot_id)
         self.link = Ros2Link(session, on_bad=self.bad, **options)
+        self.has_base = self.link.search_turn  # the search may turn it (cmd_vel); Nav2 drives it
         self.camera: Camera | None = None  # the one the agent was told of
         self.held: collections.deque = collections.deque()  # (stamp ns, frame, when it came): no CameraInfo yet
 
@@ -506,6 +507,9 @@ class Ros2Source(Source):
 
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         self.link.publish_pose(time_ns, pose, covariance)
+
+    def command(self, time_ns: int, twist) -> None:
+        self.link.command(twist)
 
     def close(self) -> None:
         self.link.close()

@@ -184,7 +184,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                      "initial_pose_topic": args.initialpose_topic, "map_frame": args.map_frame,
                      "odom_frame": args.odom_frame,
                      "map_topic": None if args.map_topic == "none" else args.map_topic,
-                     "use_sim_time": args.use_sim_time} for r in robot_ids]
+                     "use_sim_time": args.use_sim_time, "search_turn": args.search_turn} for r in robot_ids]
         elif args.ros2_log:
             ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
@@ -409,6 +409,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                            "fleet's session, one router)")
     ros2.add_argument("--ros2-mode", choices=("client", "peer"), default="client",
                       help="that session's Zenoh mode (default client: rmw_zenoh's nodes listen on localhost only)")
+    ros2.add_argument("--search-turn", action="store_true",
+                      help="while it has no pose the agent may turn the robot in place (<ns>/cmd_vel, at most "
+                           "0.5 rad/s) for its search; it stops, and yields for good, when another node publishes "
+                           "on cmd_vel")
     ros2.add_argument("--use-sim-time", action="store_true",
                       help="stamps are a simulator's /clock (Gazebo), as ROS 2's use_sim_time: followed in and out")
     ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")

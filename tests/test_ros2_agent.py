@@ -353,6 +353,48 @@ def test_with_sim_time_stamps_follow_the_simulators_clock_in_and_out(small_floor
         here.close()
 
 
+def test_the_search_turns_the_robot_in_place_and_yields_to_another_driver():
+    """``search_turn``: a pure turn goes out on ``<ns>/cmd_vel`` bounded to 0.5 rad/s, one stop when it
+    ends, nothing for a command that drives (Nav2's job); once another node publishes on cmd_vel, a
+    stop and then nothing more. Without ``search_turn`` the source has no base."""
+    from robot_agent import Ros2Source
+    from zenoh_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE, search_turn=True)
+    driven_by_nav2 = Ros2Source(there, "robot_8", namespace="/robot_8")
+    assert source.has_base and not driven_by_nav2.has_base
+    driven_by_nav2.close()
+    heard = []
+    base = ros2.Ros2Node(here, "base")
+    base.subscribe(f"{NAMESPACE}/cmd_vel", "geometry_msgs/msg/Twist",
+                   lambda message, attachment: heard.append((message.linear.x, message.angular.z)))
+    teleop_node = ros2.Ros2Node(here, "teleop", namespace=NAMESPACE)
+    teleop = teleop_node.publisher("cmd_vel", "geometry_msgs/msg/Twist")
+    try:
+        time.sleep(0.5)
+        for twist in ((0.0, 0.0, 2.0), (0.0, 0.0, -0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.4, 0.0, 0.1)):
+            source.command(0, np.array(twist))
+        assert wait_until(lambda: len(heard) == 3)
+        time.sleep(0.2)
+        assert heard == [(0.0, 0.5), (0.0, -0.3), (0.0, 0.0)]  # bounded, then one stop; driving not sent
+        teleop.publish(ros2.twist(vx=0.2))
+        assert wait_until(lambda: len(heard) == 4)
+        time.sleep(0.2)
+        source.command(0, np.array([0.0, 0.0, 0.4]))  # the search would turn: it yields with a stop
+        source.command(0, np.array([0.0, 0.0, 0.4]))
+        assert wait_until(lambda: len(heard) == 5)
+        time.sleep(0.3)
+        assert heard[3:] == [(0.2, 0.0), (0.0, 0.0)] and source.link.yielded
+    finally:
+        teleop_node.close()
+        base.close()
+        source.close()
+        there.close()
+        here.close()
+
+
 def wait_until(condition, seconds: float = 5.0) -> bool:
     deadline = time.monotonic() + seconds
     while not condition() and time.monotonic() < deadline:

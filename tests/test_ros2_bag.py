@@ -102,9 +102,10 @@ def test_read_ros2_log_decodes_what_was_written(tmp_path):
     assert [(topic, t) for topic, _, t, _ in read] == written
     for topic, _, _, message in read:
         check_values(topic, message)
-    # Every type the log carries (not /map's grid nor /clock: the agent logs neither).
+    # Every type the log carries (not /map's grid, /clock or cmd_vel's twist: the agent logs none of them).
     assert {type_name for _, type_name, _, _ in read} == set(ros2.USED_TYPES) - {
-        "sensor_msgs/msg/CompressedImage", "nav_msgs/msg/OccupancyGrid", "rosgraph_msgs/msg/Clock"}
+        "sensor_msgs/msg/CompressedImage", "nav_msgs/msg/OccupancyGrid", "rosgraph_msgs/msg/Clock",
+        "geometry_msgs/msg/Twist"}
     assert len(list(ros2.read_ros2_log(path, topics=["/robot_7/tf"]))) == 1
 
 

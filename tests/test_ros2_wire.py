@@ -16,7 +16,7 @@ from fleet import ros2
 # docs/design.md (its key expression examples); nav_msgs/msg/Odometry and tf2_msgs/msg/TFMessage in
 # `ros2 topic info -v` output captured on a Jazzy system (ROS_DISTRO=jazzy), nav_msgs/msg/OccupancyGrid
 # in such output of RViz's /map subscription; the rest in several independent Jazzy type tables
-# (golden-hash tests of CDR libraries, generated bindings), OccupancyGrid and Clock in these too.
+# (golden-hash tests of CDR libraries, generated bindings), OccupancyGrid, Clock and Twist in these too.
 JAZZY_HASHES = {
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
     "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
@@ -28,6 +28,7 @@ JAZZY_HASHES = {
         "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
     "nav_msgs/msg/OccupancyGrid": "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7",
     "rosgraph_msgs/msg/Clock": "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564",
+    "geometry_msgs/msg/Twist": "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a",
 }
 
 # rmw_zenoh docs/design.md, "Graph Cache", "Examples using the demo_nodes_cpp package", literally.
