@@ -154,16 +154,21 @@ def _vector3(x: float, y: float, z: float):
     return _new("geometry_msgs/msg/Vector3", x=x, y=y, z=z)
 
 
+def twist(*, vx: float = 0.0, vy: float = 0.0, omega: float = 0.0):
+    """A ``geometry_msgs/msg/Twist`` of a planar body velocity (``cmd_vel``: m/s, m/s, rad/s)."""
+    vx, vy, omega = _finite(vx, vy, omega, what="a twist")
+    return _new("geometry_msgs/msg/Twist", linear=_vector3(vx, vy, 0.0), angular=_vector3(0.0, 0.0, omega))
+
+
 def odometry(time_ns: int, *, frame_id: str = "odom", child_frame_id: str = "base_link", x: float, y: float,
              yaw: float, vx: float, vy: float, omega: float):
     """A ``nav_msgs/msg/Odometry``: the pose in ``frame_id``, the twist in ``child_frame_id`` (the body);
     both covariances zero (unknown)."""
-    vx, vy, omega = _finite(vx, vy, omega, what="a twist")
-    twist = _new("geometry_msgs/msg/Twist", linear=_vector3(vx, vy, 0.0), angular=_vector3(0.0, 0.0, omega))
     return _new("nav_msgs/msg/Odometry", header=_header(time_ns, frame_id), child_frame_id=child_frame_id,
                 pose=_new("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw),
                           covariance=np.zeros(36)),
-                twist=_new("geometry_msgs/msg/TwistWithCovariance", twist=twist, covariance=np.zeros(36)))
+                twist=_new("geometry_msgs/msg/TwistWithCovariance", twist=twist(vx=vx, vy=vy, omega=omega),
+                           covariance=np.zeros(36)))
 
 
 def image_mono8(time_ns: int, frame_id: str, array: np.ndarray):
@@ -230,12 +235,6 @@ def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: floa
                    transform=_new("geometry_msgs/msg/Transform", translation=_vector3(x, y, 0.0),
                                   rotation=_quaternion(yaw)))
     return _new("tf2_msgs/msg/TFMessage", transforms=[stamped])
-
-
-def twist(*, vx: float = 0.0, vy: float = 0.0, omega: float = 0.0):
-    """A ``geometry_msgs/msg/Twist`` of a planar body velocity (``cmd_vel``: m/s, m/s, rad/s)."""
-    vx, vy, omega = _finite(vx, vy, omega, what="a twist")
-    return _new("geometry_msgs/msg/Twist", linear=_vector3(vx, vy, 0.0), angular=_vector3(0.0, 0.0, omega))
 
 
 def clock(time_ns: int):

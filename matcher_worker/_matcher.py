@@ -313,18 +313,16 @@ class Matcher:
         first = np.concatenate([np.full(len(near), (results[q].hypotheses[h].column - span) % self.width)
                                 for q, h, near in jobs])
         scores = self._exact(edges, pair_query, pair_template, first, np.full(len(first), 2 * span + 1), full=True)
-        corrected = self._corrected([queries[q] for q, _, _ in jobs], [results[q].hypotheses[h] for q, h, _ in jobs])
+        job_queries = [queries[q] for q, _, _ in jobs]
+        job_best = [results[q].hypotheses[h] for q, h, _ in jobs]
         surfaces = np.split(scores.astype(np.float64), np.cumsum([len(near) for _, _, near in jobs])[:-1])
-        rivals = []
-        for q, h, _ in jobs:
-            hypotheses = results[q].hypotheses
-            rivals.append(max([o.score for i, o in enumerate(hypotheses) if i != h] + [turned.get((q, h), 0.0)]))
-        peaks = self._peaks([queries[q] for q, _, _ in jobs], [results[q].hypotheses[h] for q, h, _ in jobs],
-                            [near for _, _, near in jobs],
-                            [surface / (self.store.full_value * queries[q].size) for (q, _, _), surface
-                             in zip(jobs, surfaces)],
-                            np.array(rivals), corrected, refine_xy=refine_xy, span=span, temperature=temperature,
-                            narrowed=np.array([windows[q] is not None for q, _, _ in jobs]))
+        rivals = [max([o.score for i, o in enumerate(results[q].hypotheses) if i != h] + [turned.get((q, h), 0.0)])
+                  for q, h, _ in jobs]
+        peaks = self._peaks(job_queries, job_best, [near for _, _, near in jobs],
+                            [surface / (self.store.full_value * query.size)
+                             for query, surface in zip(job_queries, surfaces)],
+                            np.array(rivals), self._corrected(job_queries, job_best), refine_xy=refine_xy, span=span,
+                            temperature=temperature, narrowed=np.array([windows[q] is not None for q, _, _ in jobs]))
         refined: dict[int, list[Hypothesis]] = {}
         for (q, h, _), (pose, covariance, ambiguity, features) in zip(jobs, peaks):
             hypotheses = results[q].hypotheses
@@ -392,10 +390,9 @@ class Matcher:
         neighbours = present.copy()
         neighbours[np.arange(jobs), centre] = False
         count = neighbours.sum(axis=1)
-        peak_top = np.where(present, peak, -np.inf).max(axis=1)
         neighbour_mean = np.where(neighbours, peak, 0.0).sum(axis=1) / np.maximum(count, 1)
-        sharpness = np.where((count > 0) & (peak_top > 0), 1.0 - neighbour_mean / np.where(peak_top > 0, peak_top, 1.0),
-                             0.0)
+        # ``top`` is also the highest of the neighbours' peaks.
+        sharpness = np.where((count > 0) & (top > 0), 1.0 - neighbour_mean / np.where(top > 0, top, 1.0), 0.0)
         rise = np.where(score > 0, np.maximum(top / np.where(score > 0, score, 1.0) - 1.0, 0.0), 0.0)
         out = []
         for j in range(jobs):

@@ -269,8 +269,15 @@ class _Levels:
                                edge_chunk=store.edge_chunk)
         return scores, child_pairs
 
-    def exact_rows(self, scores: wp.array, pairs: list[wp.array]) -> tuple[np.ndarray, ...]:
-        """Exact scores' rows on the host: (query, template, optical-axis column, score)."""
+    def to_exact(self, rows: tuple[wp.array, list[wp.array]], threshold_at) -> tuple[np.ndarray, ...]:
+        """``rows`` of the coarsest level followed down every level, keeping at level ``l`` the
+        blocks that reach ``threshold_at(l, rows)`` (a (Q,) device array), to the exact scores'
+        rows on the host: (query, template, optical-axis column, score); none if nothing survives."""
+        for l in range(len(self.store.bounds)):
+            rows = self.descend(l, *rows, threshold_at(l, rows))
+            if rows is None:
+                return (np.zeros(0, np.int64),) * 4
+        scores, pairs = rows
         best, where = _best(scores)
         q, t, first = (a.numpy().astype(np.int64) for a in pairs)
         return q, t, (first + where) % self.store.width, best.astype(np.int64)
@@ -331,12 +338,7 @@ def global_search(
 
     # A first lower bound: each level's best few blocks (per query about ``seeds`` times 4 per
     # level above the last) followed down to exact scores.
-    rows = coarse
-    for l in range(levels):
-        rows = walk.descend(l, *rows, walk.top_thresholds(*rows, seeds * 4 ** (levels - 1 - l)))
-        if rows is None:
-            break
-    seeded = walk.exact_rows(*rows) if rows is not None else (np.zeros(0, np.int64),) * 4
+    seeded = walk.to_exact(coarse, lambda l, rows: walk.top_thresholds(*rows, seeds * 4 ** (levels - 1 - l)))
     lower = np.zeros(nq, np.int64)
     np.maximum.at(lower, seeded[0], seeded[3])
     threshold = np.floor(keep_ratio * lower).astype(np.int64)
@@ -348,12 +350,7 @@ def global_search(
     # Branch and bound: each level keeps the blocks whose bound reaches the threshold and scores
     # their children; only a count comes back per level.
     threshold_d = wp.array(threshold.astype(np.int32), dtype=wp.int32, device=store.values.device)
-    rows = coarse
-    for l in range(levels):
-        rows = walk.descend(l, *rows, threshold_d)
-        if rows is None:
-            break
-    found = walk.exact_rows(*rows) if rows is not None else (np.zeros(0, np.int64),) * 4
+    found = walk.to_exact(coarse, lambda l, rows: threshold_d)
     q, t, c, s = (np.concatenate([a, b]) for a, b in zip(found, seeded))
     q, t, s, c = _best_per_template(q, t, s, c)
     keep = s >= threshold[q]
