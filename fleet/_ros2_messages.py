@@ -31,7 +31,31 @@ USED_TYPES = (
     "nav_msgs/msg/OccupancyGrid",
     "rosgraph_msgs/msg/Clock",
     "geometry_msgs/msg/Twist",
+    "geometry_msgs/msg/PoseArray",
+    "lifecycle_msgs/msg/TransitionEvent",
 )
+
+# The services the agent serves (a Nav2 localizer's: lifecycle, parameters, AMCL's own), each as its
+# request and its response definition (Jazzy's .srv files; constants left out: REP-2011 hashes fields
+# only). rosbags' store holds messages alone, so each is added to it as REP-2011 describes a service:
+# ``<srv>_Request``, ``<srv>_Response``, ``<srv>_Event`` and ``<srv>`` itself with the fields
+# ``request_message``, ``response_message`` and ``event_message``, whose RIHS01 is the service's hash.
+SERVICE_DEFINITIONS: dict[str, tuple[str, str]] = {
+    "lifecycle_msgs/srv/GetState": ("", "lifecycle_msgs/State current_state"),
+    "lifecycle_msgs/srv/ChangeState": ("lifecycle_msgs/Transition transition", "bool success"),
+    "lifecycle_msgs/srv/GetAvailableStates": ("", "lifecycle_msgs/State[] available_states"),
+    "lifecycle_msgs/srv/GetAvailableTransitions": ("", "lifecycle_msgs/TransitionDescription[] available_transitions"),
+    "rcl_interfaces/srv/ListParameters": ("string[] prefixes\nuint64 depth",
+                                          "rcl_interfaces/ListParametersResult result"),
+    "rcl_interfaces/srv/GetParameters": ("string[] names", "rcl_interfaces/ParameterValue[] values"),
+    "rcl_interfaces/srv/SetParameters": ("rcl_interfaces/Parameter[] parameters",
+                                         "rcl_interfaces/SetParametersResult[] results"),
+    "rcl_interfaces/srv/SetParametersAtomically": ("rcl_interfaces/Parameter[] parameters",
+                                                   "rcl_interfaces/SetParametersResult result"),
+    "rcl_interfaces/srv/DescribeParameters": ("string[] names", "rcl_interfaces/ParameterDescriptor[] descriptors"),
+    "rcl_interfaces/srv/GetParameterTypes": ("string[] names", "uint8[] types"),
+    "std_srvs/srv/Empty": ("", ""),
+}
 
 MAX_TIME_NS = (2**31 - 1) * 10**9  # builtin_interfaces/msg/Time holds int32 seconds
 IMAGE_ENCODINGS = {"mono8": 1, "bgr8": 3, "rgb8": 3}  # the raw encodings image_of reads: channels
@@ -43,23 +67,75 @@ def typestore():
     """rosbags' type store of ROS 2 Jazzy (built once: about 0.2 s)."""
     from rosbags.typesys import Stores, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    _char_as_uint8(store)
+    for name, (request, response) in SERVICE_DEFINITIONS.items():
+        store.register(_service_types(name, request, response))
+    return store
+
+
+def _char_as_uint8(store) -> None:
+    """A ``.msg`` file's ``char`` is ``uint8`` to rosidl (its IDL has no other), so type descriptions
+    and their hashes say uint8; rosbags keeps ``char`` (its own type id), which gave every service a
+    wrong hash through ``service_msgs/ServiceEventInfo``'s ``char[16] client_gid``. Same bytes on the wire."""
+    from rosbags.typesys.base import Nodetype
+
+    def field(kind_rest):
+        kind, rest = kind_rest
+        if kind == Nodetype.BASE and rest[0] == "char":
+            return kind, ("uint8", rest[1])
+        if kind in (Nodetype.SEQUENCE, Nodetype.ARRAY):
+            return kind, (field(rest[0]), rest[1])
+        return kind_rest
+
+    for name, (constants, fields) in list(store.fielddefs.items()):
+        store.fielddefs[name] = (constants, [(n, field(d)) for n, d in fields])
+
+
+def _service_types(name: str, request: str, response: str) -> dict:
+    """rosbags field definitions of service ``name`` (REP-2011's four types, see
+    :data:`SERVICE_DEFINITIONS`). rosbags' parser files every type under ``msg``
+    (``pkg/srv/msg/X``): the names are put back where ROS 2 has them (``pkg/srv/X``)."""
+    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys.base import Nodetype
+
+    def renamed(text: str) -> str:
+        return text.replace("/srv/msg/", "/srv/")
+
+    def field(kind_rest):
+        kind, rest = kind_rest
+        if kind == Nodetype.NAME:
+            return kind, renamed(rest)
+        if kind in (Nodetype.SEQUENCE, Nodetype.ARRAY):
+            return kind, (field(rest[0]), rest[1])
+        return kind_rest
+
+    texts = {f"{name}_Request": request, f"{name}_Response": response,
+             f"{name}_Event": (f"service_msgs/ServiceEventInfo info\n{name}_Request[<=1] request\n"
+                               f"{name}_Response[<=1] response"),
+             name: f"{name}_Request request_message\n{name}_Response response_message\n{name}_Event event_message"}
+    types = {}
+    for type_name, text in texts.items():
+        types.update(get_types_from_msg(text + "\n", type_name))
+    return {renamed(type_name): (constants, [(n, field(d)) for n, d in fields])
+            for type_name, (constants, fields) in types.items()}
 
 
 def _known(type_name: str) -> str:
     if not isinstance(type_name, str) or type_name not in typestore().fielddefs:
-        raise ValueError(f"unknown ROS 2 message type {type_name!r} (not in ROS 2 {ROS_DISTRO}); "
-                         f"the agent uses {', '.join(USED_TYPES)}")
+        raise ValueError(f"unknown ROS 2 message or service type {type_name!r} (not in ROS 2 {ROS_DISTRO}); "
+                         f"the agent uses {', '.join(USED_TYPES)} and the services {', '.join(SERVICE_DEFINITIONS)}")
     return type_name
 
 
 @lru_cache(maxsize=None)
 def type_hash(type_name: str) -> str:
-    """The RIHS01 type hash of a Jazzy message type (REP-2011: SHA-256 of its type description)."""
+    """The RIHS01 type hash of a Jazzy message or service type (REP-2011: SHA-256 of its type description)."""
     return typestore().hash_rihs01(_known(type_name))
 
 
 MESSAGE_TYPES: dict[str, str] = {name: type_hash(name) for name in USED_TYPES}
+SERVICE_TYPES: dict[str, str] = {name: type_hash(name) for name in SERVICE_DEFINITIONS}
 
 
 def dds_type_name(type_name: str) -> str:
@@ -100,10 +176,17 @@ def serialize(message, type_name: str) -> bytes:
         raise ValueError(f"cannot serialize this {type_name}: {error}") from None
 
 
+def _is_empty(type_name: str) -> bool:
+    """A type without fields but the one that rosidl gives every empty structure."""
+    return [name for name, _ in typestore().fielddefs[type_name][1]] in ([], ["structure_needs_at_least_one_member"])
+
+
 def deserialize(data: bytes | bytearray | memoryview, type_name: str):
     """The ``type_name`` message in the CDR bytes ``data``; ValueError when they are not one."""
     _known(type_name)
     data = bytes(data)
+    if len(data) == 4 and _is_empty(type_name):  # an empty request (std_srvs/Empty) sent as its header alone
+        return new_message(type_name)
     try:
         return typestore().deserialize_cdr(data, type_name)
     # rosbags' generated readers raise SerdeError for most bad input but can raise others (an index
@@ -115,8 +198,13 @@ def deserialize(data: bytes | bytearray | memoryview, type_name: str):
 # --- building messages -------------------------------------------------------------------------------
 
 
-def _new(type_name: str, **fields):
-    return typestore().types[type_name](**fields)
+def new_message(type_name: str, **fields):
+    """A ``type_name`` message (or service request or response: ``pkg/srv/Name_Request``) of ``fields``,
+    rosbags' class; fields left out take rosbags' defaults where it has them."""
+    return typestore().types[_known(type_name)](**fields)
+
+
+_new = new_message
 
 
 def _finite(*values: float, what: str) -> list[float]:

@@ -63,21 +63,21 @@ from dataclasses import dataclass
 from typing import Callable
 
 from fleet._ros2_log import export_ros2_bag, read_ros2_log
-from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, USED_TYPES, camera_info, camera_of, clock,
-                                  compressed_image, dds_type_name, deserialize, image_mono8, image_of,
-                                  message_definition, occupancy_grid, occupancy_grid_of, odometry, odometry_of, pose_of,
-                                  pose_with_covariance, ros_type_name, serialize, stamp, time_ns_of, transform,
-                                  transform_of, twist, type_hash, yaw_of_quaternion)
+from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, SERVICE_TYPES, USED_TYPES, camera_info, camera_of,
+                                  clock, compressed_image, dds_type_name, deserialize, image_mono8, image_of,
+                                  message_definition, new_message, occupancy_grid, occupancy_grid_of, odometry,
+                                  odometry_of, pose_of, pose_with_covariance, ros_type_name, serialize, stamp,
+                                  time_ns_of, transform, transform_of, twist, type_hash, yaw_of_quaternion)
 
 __all__ = [
-    "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "USED_TYPES", "Attachment", "Ros2Node",
-    "Ros2Publisher", "Ros2Subscription", "camera_info", "camera_of", "clock", "compressed_image", "dds_type_name",
-    "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
-    "image_of", "read_ros2_log",
-    "message_definition", "namespace_of", "node_token", "occupancy_grid", "occupancy_grid_of", "odometry",
-    "odometry_of", "parse_token", "pose_of",
-    "pose_with_covariance", "qos_key", "qualify", "ros_type_name", "serialize", "stamp", "time_ns_of",
-    "topic_key", "transform", "transform_of", "twist", "type_hash", "yaw_of_quaternion",
+    "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "SERVICE_QOS", "SERVICE_TYPES", "USED_TYPES",
+    "Attachment", "Ros2Client", "Ros2Node", "Ros2Publisher", "Ros2Service", "Ros2Subscription", "camera_info",
+    "camera_of", "clock", "compressed_image", "dds_type_name", "decode_attachment", "deserialize",
+    "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8", "image_of", "message_definition",
+    "namespace_of", "new_message", "node_token", "occupancy_grid", "occupancy_grid_of", "odometry", "odometry_of",
+    "parse_token", "pose_of", "pose_with_covariance", "qos_key", "qualify", "read_ros2_log", "ros_type_name",
+    "serialize", "stamp", "time_ns_of", "topic_key", "transform", "transform_of", "twist", "type_hash",
+    "yaw_of_quaternion",
 ]
 
 log = logging.getLogger(__name__)
@@ -269,10 +269,11 @@ def node_token(*, domain: int, zid: str, node_id: int, namespace: str, name: str
 
 def endpoint_token(*, kind: str, domain: int, zid: str, node_id: int, entity_id: int, namespace: str,
                    node_name: str, topic: str, type_name: str, qos: str = DEFAULT_QOS, enclave: str = "") -> str:
-    """The liveliness token of a publisher (``kind`` ``MP``) or subscription (``MS``) of ``topic``
-    (fully qualified)."""
-    if kind not in ("MP", "MS"):
-        raise ValueError(f"an endpoint is 'MP' (publisher) or 'MS' (subscription), got {kind!r}")
+    """The liveliness token of a publisher (``kind`` ``MP``) or subscription (``MS``) of ``topic``, or of a
+    service server (``SS``) or client (``SC``) of the service ``topic`` (fully qualified)."""
+    if kind not in ("MP", "MS", "SS", "SC"):
+        raise ValueError(f"an endpoint is 'MP' (publisher), 'MS' (subscription), 'SS' (service) or 'SC' (client), "
+                         f"got {kind!r}")
     _qos_profile(qos)
     return "/".join([_node_part(kind, domain, zid, node_id, entity_id, enclave, namespace, node_name),
                      _mangle(_fully_qualified(topic)), dds_type_name(type_name), type_hash(type_name), qos])
@@ -427,6 +428,123 @@ class Ros2Subscription:
             entity.undeclare()
 
 
+# rmw_qos_profile_services_default: reliable, volatile, keep the last 10.
+SERVICE_QOS = qos_key(depth=10)
+
+
+class Ros2Service:
+    """Serves ``type_name`` (``pkg/srv/Name``) on one service name; made by :meth:`Ros2Node.service`.
+
+    rmw_zenoh's service server: a queryable on the service's key (as a topic's, with the service's
+    type name and hash) that takes complete queries, and an ``SS`` token. A request's attachment
+    is the client's (its sequence number, time and GID); the reply's carries the same sequence
+    number and client GID with the server's time, which is how the client pairs them.
+    ``handler(request)`` returns the response; it runs on Zenoh's thread. A request that does not
+    decode, or whose handler raises, gets an error reply saying why (counted on the node).
+    """
+
+    def __init__(self, node: "Ros2Node", name: str, type_name: str, handler: Callable):
+        self.name, self.type_name = name, type_name
+        self.request_type, self.response_type = f"{type_name}_Request", f"{type_name}_Response"
+        self.key = topic_key(name, type_name, domain=node.domain)
+        self.token_key = endpoint_token(kind="SS", domain=node.domain, zid=node.zid, node_id=node.node_id,
+                                        entity_id=_next_entity_id(node.zid), namespace=node.namespace,
+                                        node_name=node.name, topic=name, type_name=type_name, enclave=node.enclave,
+                                        qos=SERVICE_QOS)
+        self.requests = 0
+        self._node, self._handler = node, handler
+        self._queryable = node.session.declare_queryable(self.key, self._on_query, complete=True)
+        self._token = node.session.liveliness().declare_token(self.token_key)
+
+    def _on_query(self, query) -> None:
+        # Zenoh's thread: nothing may be raised into it.
+        try:
+            if query.attachment is None:
+                raise ValueError("a service request carries an attachment (sequence number, time, client GID)")
+            attachment = decode_attachment(query.attachment.to_bytes())
+            request = deserialize(b"" if query.payload is None else query.payload.to_bytes(), self.request_type)
+        except ValueError as error:
+            self._node._bad_sample(f"{self.name}: {error}")
+            query.reply_err(f"{self.name}: bad request: {error}")
+            return
+        self.requests += 1
+        try:
+            payload = serialize(self._handler(request), self.response_type)
+        except Exception as error:  # noqa: BLE001 (the handler's bug must not end the service)
+            self._node.callback_errors += 1
+            log.exception("%s: the handler of %s failed", self._node.name, self.name)
+            query.reply_err(f"{self.name} failed: {error}")
+            return
+        reply = Attachment(attachment.sequence_number, time.time_ns(), attachment.source_gid)
+        query.reply(self.key, payload, attachment=encode_attachment(reply))
+
+    def close(self) -> None:
+        for entity in (self._token, self._queryable):
+            entity.undeclare()
+
+
+class Ros2Client:
+    """Calls ``type_name`` (``pkg/srv/Name``) on one service name; made by :meth:`Ros2Node.client`.
+
+    rmw_zenoh's service client: an ``SC`` token, and each call a query of the service's key
+    (all complete queryables, no consolidation) carrying the request and an attachment with the
+    call's sequence number (from 1), its time and the client's GID (:func:`gid_of` of its token).
+    """
+
+    def __init__(self, node: "Ros2Node", name: str, type_name: str):
+        import zenoh
+
+        self.name, self.type_name = name, type_name
+        self.request_type, self.response_type = f"{type_name}_Request", f"{type_name}_Response"
+        self.key = topic_key(name, type_name, domain=node.domain)
+        self.token_key = endpoint_token(kind="SC", domain=node.domain, zid=node.zid, node_id=node.node_id,
+                                        entity_id=_next_entity_id(node.zid), namespace=node.namespace,
+                                        node_name=node.name, topic=name, type_name=type_name, enclave=node.enclave,
+                                        qos=SERVICE_QOS)
+        self.gid = gid_of(self.token_key)
+        self._zenoh, self._session = zenoh, node.session
+        self._lock = threading.Lock()
+        self._sequence = 0
+        self._token = node.session.liveliness().declare_token(self.token_key)
+
+    def call(self, request, *, timeout_s: float = 5.0):
+        """The service's response to ``request``.
+
+        Raises:
+            TimeoutError: no server answered within ``timeout_s``.
+            ValueError: the request is not the service's, or the server answered with an error or
+                with what is not the response (its reply's attachment checked too).
+        """
+        payload = serialize(request, self.request_type)
+        with self._lock:
+            self._sequence += 1
+            sequence = self._sequence
+        attachment = encode_attachment(Attachment(sequence, time.time_ns(), self.gid))
+        errors = []
+        replies = self._session.get(self.key, payload=payload, attachment=attachment, timeout=timeout_s,
+                                    target=self._zenoh.QueryTarget.ALL_COMPLETE,
+                                    consolidation=self._zenoh.ConsolidationMode.NONE)
+        for reply in replies:
+            if reply.ok is None:
+                errors.append(reply.err.payload.to_string())
+                continue
+            sample = reply.ok
+            if sample.attachment is None:
+                errors.append("a reply without an attachment")
+                continue
+            answer = decode_attachment(sample.attachment.to_bytes())
+            if (answer.sequence_number, answer.source_gid) != (sequence, self.gid):
+                errors.append(f"a reply to call {answer.sequence_number} of another client, not to call {sequence}")
+                continue
+            return deserialize(sample.payload.to_bytes(), self.response_type)
+        if errors:
+            raise ValueError(f"{self.name}: {'; '.join(errors)}")
+        raise TimeoutError(f"{self.name}: no {self.type_name} server answered within {timeout_s:g} s")
+
+    def close(self) -> None:
+        self._token.undeclare()
+
+
 class Ros2Node:
     """A ROS 2 node on an open Zenoh session (:func:`fleet.net.open_session`), no ROS 2 installed.
 
@@ -450,7 +568,7 @@ class Ros2Node:
                                     name=name, enclave=self.enclave)
         self.bad_samples, self.last_bad_reason, self.callback_errors = 0, "", 0
         self._lock = threading.Lock()
-        self._entities: list[Ros2Publisher | Ros2Subscription] = []
+        self._entities: list[Ros2Publisher | Ros2Subscription | Ros2Service | Ros2Client] = []
         self._token = session.liveliness().declare_token(self.token_key)
         self._closed = False
 
@@ -468,11 +586,18 @@ class Ros2Node:
             self._entities.append(entity)
         return entity
 
+    def qualify(self, name: str) -> str:
+        """The fully qualified name of ``name``: relative names are in the node's namespace, private ones
+        (``~/get_state``) under the node (``<namespace>/<node>/get_state``)."""
+        if isinstance(name, str) and name.startswith("~/"):
+            return qualify(self.namespace, f"{self.name}/{name[2:]}")
+        return qualify(self.namespace, name)
+
     def publisher(self, topic: str, type_name: str, *, depth: int = 10, transient_local: bool = False) -> Ros2Publisher:
         """A reliable, keep-last ``depth`` publisher of ``type_name`` on ``topic`` (relative names
         in the node's namespace); ``transient_local``: its last ``depth`` messages reach
         subscriptions that join later (a latched topic)."""
-        return self._add(Ros2Publisher(self, qualify(self.namespace, topic), type_name, depth=depth,
+        return self._add(Ros2Publisher(self, self.qualify(topic), type_name, depth=depth,
                                        transient_local=transient_local))
 
     def subscribe(self, topic: str, type_name: str, callback: Callable, *, depth: int = 10,
@@ -481,8 +606,17 @@ class Ros2Node:
         ``topic``; ``attachment`` is None when the sender attached none. Samples that do not decode
         are counted in :attr:`bad_samples` and dropped. ``transient_local``: also the last
         ``depth`` messages that transient-local publishers sent before (``/tf_static``, ``/map``)."""
-        return self._add(Ros2Subscription(self, qualify(self.namespace, topic), type_name, callback, depth=depth,
+        return self._add(Ros2Subscription(self, self.qualify(topic), type_name, callback, depth=depth,
                                           transient_local=transient_local))
+
+    def service(self, name: str, type_name: str, handler: Callable) -> Ros2Service:
+        """Serves ``type_name`` (``pkg/srv/Name``) on ``name`` (relative or private names as
+        :meth:`qualify`): ``handler(request)`` returns the response, on Zenoh's thread."""
+        return self._add(Ros2Service(self, self.qualify(name), type_name, handler))
+
+    def client(self, name: str, type_name: str) -> Ros2Client:
+        """A client of service ``name`` of type ``type_name``: :meth:`Ros2Client.call`."""
+        return self._add(Ros2Client(self, self.qualify(name), type_name))
 
     def close(self) -> None:
         """Undeclares every publisher, subscription and token of the node (again: nothing)."""

@@ -102,10 +102,11 @@ def test_read_ros2_log_decodes_what_was_written(tmp_path):
     assert [(topic, t) for topic, _, t, _ in read] == written
     for topic, _, _, message in read:
         check_values(topic, message)
-    # Every type the log carries (not /map's grid, /clock or cmd_vel's twist: the agent logs none of them).
+    # Every type the log carries (not /map's grid, /clock, cmd_vel's twist, the hypotheses or the
+    # lifecycle's events: the agent logs none of them).
     assert {type_name for _, type_name, _, _ in read} == set(ros2.USED_TYPES) - {
         "sensor_msgs/msg/CompressedImage", "nav_msgs/msg/OccupancyGrid", "rosgraph_msgs/msg/Clock",
-        "geometry_msgs/msg/Twist"}
+        "geometry_msgs/msg/Twist", "geometry_msgs/msg/PoseArray", "lifecycle_msgs/msg/TransitionEvent"}
     assert len(list(ros2.read_ros2_log(path, topics=["/robot_7/tf"]))) == 1
 
 
@@ -145,7 +146,7 @@ def test_write_ros2_refuses_what_would_confuse_readers(tmp_path):
             writer.write_ros2("/tf", "tf2_msgs/msg/TFMessage", T0, message)  # the JSON /tf is foxglove's
         with pytest.raises(ValueError, match="fully qualified"):
             writer.write_ros2("tf", "tf2_msgs/msg/TFMessage", T0, message)
-        with pytest.raises(ValueError, match="unknown ROS 2 message type"):
+        with pytest.raises(ValueError, match="unknown ROS 2 message or service type"):
             writer.write_ros2("/robot_7/tf", "tf2_msgs/msg/TF", T0, message)
         writer.write_ros2("/robot_7/tf", "tf2_msgs/msg/TFMessage", T0, message)
         with pytest.raises(ValueError, match="carries tf2_msgs/msg/TFMessage"):

@@ -29,6 +29,26 @@ JAZZY_HASHES = {
     "nav_msgs/msg/OccupancyGrid": "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7",
     "rosgraph_msgs/msg/Clock": "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564",
     "geometry_msgs/msg/Twist": "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a",
+    "geometry_msgs/msg/PoseArray": "RIHS01_af0cc36d190e104d546d168d6b39df04fa4b4ccecf59cb4c9ed328d3d5004aa0",
+    "lifecycle_msgs/msg/TransitionEvent": "RIHS01_d5f8873a2f0146498f812d7885c7327ce27e463d36811d8792f35ee38c0d6c38",
+}
+
+# Jazzy's service hashes, as hiroz 0.2.1 (ZettaScale's Rust ROS 2, its own REP-2011 code) generates
+# them; ``ros2 service info -v`` prints the same for std_srvs/Empty (turtlesim's reset).
+JAZZY_SERVICE_HASHES = {
+    "lifecycle_msgs/srv/GetState": "RIHS01_800a0a5aae599782b02932de0caf563f6dc4e7e94b794eadde075ba2cbef9795",
+    "lifecycle_msgs/srv/ChangeState": "RIHS01_356fe34f0475a43acf54542013af4167b0e729f77ea22ffb045c6ad8e20668e5",
+    "lifecycle_msgs/srv/GetAvailableStates": "RIHS01_00a07d79d2207d71e81a8cbc1880e5d924cc16d4688ea8e8e06e443dc8f8aa1d",
+    "lifecycle_msgs/srv/GetAvailableTransitions":
+        "RIHS01_59b7ecefce0982a8a844b9f2c4f14764c1c4543cc55e72924e2aa4adad83e9bc",
+    "rcl_interfaces/srv/ListParameters": "RIHS01_3e6062bfbb27bfb8730d4cef2558221f51a11646d78e7bb30a1e83afac3aad9d",
+    "rcl_interfaces/srv/GetParameters": "RIHS01_bf9803d5c74cf989a5de3e0c2e99444599a627c7ff75f97b8c05b01003675cbc",
+    "rcl_interfaces/srv/SetParameters": "RIHS01_56eed9a67e169f9cb6c1f987bc88f868c14a8fc9f743a263bc734c154015d7e0",
+    "rcl_interfaces/srv/SetParametersAtomically":
+        "RIHS01_0e192ef259c07fc3c07a13191d27002222e65e00ccec653ca05e856f79285fcd",
+    "rcl_interfaces/srv/DescribeParameters": "RIHS01_845b484d71eb0673dae682f2e3ba3c4851a65a3dcfb97bddd82c5b57e91e4cff",
+    "rcl_interfaces/srv/GetParameterTypes": "RIHS01_da199c878688b3e530bdfe3ca8f74cb9fa0c303101e980a9e8f260e25e1c80ca",
+    "std_srvs/srv/Empty": "RIHS01_5888399dedec5ccc85ea6451949fd2c9f97bfdf963f9a588821639fcd31b5d19",
 }
 
 # rmw_zenoh docs/design.md, "Graph Cache", "Examples using the demo_nodes_cpp package", literally.
@@ -49,8 +69,19 @@ def test_the_type_hashes_are_jazzys():
         assert ros2.type_hash(name) == expected, name
     assert set(ros2.MESSAGE_TYPES) == set(ros2.USED_TYPES)
     assert all(ros2.MESSAGE_TYPES[name] == JAZZY_HASHES[name] for name in ros2.USED_TYPES)
-    with pytest.raises(ValueError, match="unknown ROS 2 message type"):
+    with pytest.raises(ValueError, match="unknown ROS 2 message or service type"):
         ros2.type_hash("vgm_msgs/msg/Nothing")
+
+
+def test_the_service_hashes_are_jazzys():
+    assert ros2.SERVICE_TYPES == JAZZY_SERVICE_HASHES
+    # One that rmw_zenoh's design doc prints, made the same way from its .srv text: REP-2011's four
+    # types (Request, Response, Event with service_msgs/ServiceEventInfo, the service).
+    from fleet._ros2_messages import _service_types, typestore
+
+    store = typestore()
+    store.register(_service_types("example_interfaces/srv/AddTwoInts", "int64 a\nint64 b", "int64 sum"))
+    assert store.hash_rihs01("example_interfaces/srv/AddTwoInts") == DESIGN_SERVICE.split("/")[11]
 
 
 def test_topic_keys_follow_the_design_docs_examples():
@@ -313,7 +344,7 @@ def test_malformed_cdr_is_a_value_error():
                 b"\x07\x07" + good[2:]):
         with pytest.raises(ValueError, match="malformed"):
             ros2.deserialize(bad, "nav_msgs/msg/Odometry")
-    with pytest.raises(ValueError, match="unknown ROS 2 message type"):
+    with pytest.raises(ValueError, match="unknown ROS 2 message or service type"):
         ros2.deserialize(good, "nav_msgs/msg/Odometry2")
     with pytest.raises(ValueError, match="is not a"):
         ros2.serialize(ros2.transform(T, x=0, y=0, yaw=0), "nav_msgs/msg/Odometry")
