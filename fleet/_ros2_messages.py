@@ -200,8 +200,32 @@ def deserialize(data: bytes | bytearray | memoryview, type_name: str):
 
 def new_message(type_name: str, **fields):
     """A ``type_name`` message (or service request or response: ``pkg/srv/Name_Request``) of ``fields``,
-    rosbags' class; fields left out take rosbags' defaults where it has them."""
-    return typestore().types[_known(type_name)](**fields)
+    rosbags' class; each field left out is ROS 2's default (zero, false, empty, nested defaults)."""
+    store = typestore()
+    for name, desc in store.fielddefs[_known(type_name)][1]:
+        if name not in fields:
+            fields[name] = _default(desc)
+    return store.types[type_name](**fields)
+
+
+_NUMPY_TYPES = {"bool": np.bool_, "byte": np.uint8, "char": np.uint8, "float32": np.float32, "float64": np.float64,
+                **{f"{s}int{b}": getattr(np, f"{s}int{b}") for s in ("", "u") for b in (8, 16, 32, 64)}}
+
+
+def _default(desc):
+    """ROS 2's default of a field of rosbags' description ``desc``."""
+    from rosbags.typesys.base import Nodetype
+
+    kind, rest = desc
+    if kind == Nodetype.NAME:
+        return new_message(rest)
+    if kind == Nodetype.BASE:
+        return "" if rest[0] == "string" else False if rest[0] == "bool" else 0.0 if "float" in rest[0] else 0
+    (inner_kind, inner), length = rest
+    count = length if kind == Nodetype.ARRAY else 0
+    if inner_kind == Nodetype.BASE and inner[0] in _NUMPY_TYPES:
+        return np.zeros(count, _NUMPY_TYPES[inner[0]])
+    return [_default((inner_kind, inner)) for _ in range(count)]
 
 
 _new = new_message
@@ -314,6 +338,12 @@ def pose_with_covariance(time_ns: int, *, frame_id: str = "map", x: float, y: fl
     full[np.ix_(_PLANAR, _PLANAR)] = covariance
     return _new("geometry_msgs/msg/PoseWithCovarianceStamped", header=_header(time_ns, frame_id),
                 pose=_new("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw), covariance=full.ravel()))
+
+
+def pose_array(time_ns: int, *, frame_id: str = "map", poses):
+    """A ``geometry_msgs/msg/PoseArray`` of planar ``(x, y, yaw)`` poses (a search's hypotheses)."""
+    return _new("geometry_msgs/msg/PoseArray", header=_header(time_ns, frame_id),
+                poses=[_pose(*(float(v) for v in pose)) for pose in poses])
 
 
 def transform(time_ns: int, *, parent: str = "map", child: str = "odom", x: float, y: float, yaw: float):

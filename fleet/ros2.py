@@ -39,8 +39,16 @@ its low 64 bits then its high 64 bits, each little-endian (``Entity``'s construc
 rmw_zenoh's ``liveliness_utils.cpp``). Transient local, both ways, as rmw_zenoh's
 ``PublisherData`` and ``SubscriptionData`` declare it (Zenoh's advanced publisher with a cache of
 ``depth`` samples, publisher detection and a sporadic 0.5 s heartbeat; the advanced subscriber
-with history from late publishers and heartbeat recovery). What rmw_zenoh does that this does
-not: no services.
+with history from late publishers and heartbeat recovery).
+
+Services ("Services" in the design doc): a server is a queryable of the service's key (a topic's
+form, with the service's type, ``pkg::srv::dds_::Name_``, and its hash) taking complete queries,
+and an ``SS`` token; a client an ``SC`` token, each call a query with the request and an
+attachment as a publication's (the call's sequence number, time, the client's GID); the reply
+carries the same sequence number and client GID (:class:`Ros2Service`, :class:`Ros2Client`).
+:class:`Lifecycle` and :class:`Parameters` are a managed node's services on top
+(``lifecycle``: the states and transitions). What rmw_zenoh does that this does not: actions,
+the type description service, ``/parameter_events``.
 
 Logs: :meth:`fleet.logs.LogWriter.write_ros2` adds ROS 2 channels to a robot's MCAP log;
 :func:`read_ros2_log` reads them back and :func:`export_ros2_bag` copies them to a file that
@@ -62,22 +70,24 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+from fleet import _ros2_lifecycle as lifecycle
+from fleet._ros2_lifecycle import Lifecycle, Parameters
 from fleet._ros2_log import export_ros2_bag, read_ros2_log
 from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, SERVICE_TYPES, USED_TYPES, camera_info, camera_of,
                                   clock, compressed_image, dds_type_name, deserialize, image_mono8, image_of,
                                   message_definition, new_message, occupancy_grid, occupancy_grid_of, odometry,
-                                  odometry_of, pose_of, pose_with_covariance, ros_type_name, serialize, stamp,
-                                  time_ns_of, transform, transform_of, twist, type_hash, yaw_of_quaternion)
+                                  odometry_of, pose_array, pose_of, pose_with_covariance, ros_type_name, serialize,
+                                  stamp, time_ns_of, transform, transform_of, twist, type_hash, yaw_of_quaternion)
 
 __all__ = [
     "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "SERVICE_QOS", "SERVICE_TYPES", "USED_TYPES",
-    "Attachment", "Ros2Client", "Ros2Node", "Ros2Publisher", "Ros2Service", "Ros2Subscription", "camera_info",
-    "camera_of", "clock", "compressed_image", "dds_type_name", "decode_attachment", "deserialize",
-    "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8", "image_of", "message_definition",
-    "namespace_of", "new_message", "node_token", "occupancy_grid", "occupancy_grid_of", "odometry", "odometry_of",
-    "parse_token", "pose_of", "pose_with_covariance", "qos_key", "qualify", "read_ros2_log", "ros_type_name",
-    "serialize", "stamp", "time_ns_of", "topic_key", "transform", "transform_of", "twist", "type_hash",
-    "yaw_of_quaternion",
+    "Attachment", "Lifecycle", "Parameters", "Ros2Client", "Ros2Node", "Ros2Publisher", "Ros2Service",
+    "Ros2Subscription", "camera_info", "camera_of", "clock", "compressed_image", "dds_type_name",
+    "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
+    "image_of", "lifecycle", "message_definition", "namespace_of", "new_message", "node_token", "occupancy_grid",
+    "occupancy_grid_of", "odometry", "odometry_of", "parse_token", "pose_array", "pose_of", "pose_with_covariance",
+    "qos_key", "qualify", "read_ros2_log", "ros_type_name", "serialize", "stamp", "time_ns_of", "topic_key",
+    "transform", "transform_of", "twist", "type_hash", "yaw_of_quaternion",
 ]
 
 log = logging.getLogger(__name__)

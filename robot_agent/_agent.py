@@ -182,6 +182,20 @@ class RobotAgent:
         self.driver.route = None
         return True
 
+    def reinitialize(self, time_s: float) -> None:
+        """The pose is forgotten and the robot searches the whole map again (AMCL's
+        ``reinitialize_global_localization``): for a robot that was carried, or an operator who
+        doubts its pose. Logged as the filter dropped, so ``vgm play`` drops it too."""
+        if self.ekf is not None:
+            self.recorder.filter_event("dropped", time_s, reason="reinitialize")
+        self.ekf, self.search = None, None
+        self.driver.route = None
+
+    def request_fix(self) -> None:
+        """The next frame is looked at whatever the request rate (AMCL's ``request_nomotion_update``:
+        an update without waiting for motion)."""
+        self.last_frame_s = -math.inf
+
     def _off_the_map(self, pose) -> str | None:
         grid = self.db.occupancy
         rows, cols = grid.codes.shape

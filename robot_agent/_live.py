@@ -120,6 +120,12 @@ def _deliver(agent, source: Source, event, t: float, epoch_ns: int) -> bool:
     if event.kind == "initial_pose":  # a pose hint (ROS 2 initialpose) holds from now
         restart_at(agent, t, *event.value)
         return False
+    if event.kind == "reinitialize":  # ROS 2 reinitialize_global_localization: search from now
+        agent.reinitialize(t)
+        return False
+    if event.kind == "request_fix":  # ROS 2 request_nomotion_update: the next frame, whatever the rate
+        agent.request_fix()
+        return False
     if event.time_ns < epoch_ns:
         return False  # queued before the run began: not on the agent's time line
     at = (event.time_ns - epoch_ns) / 1e9
@@ -138,6 +144,8 @@ def _control(agent, source: Source, t: float, now_ns: int, *, odometry_late: boo
     velocity = agent.control(t)  # also applies the replies that came in
     if source.has_base:
         source.command(now_ns, velocity)  # zeros while the robot has no pose
+    if agent.places is not None:  # searching: the hypotheses, for a view of them (ROS 2: a PoseArray)
+        source.publish_hypotheses(now_ns, [place.pose for place in agent.places.places])
     if agent.ekf is None:
         return None
     agent.ekf.name = agent.robot_id

@@ -217,6 +217,8 @@ class _Replay:
                 self.ekf.advance_to(float(message["t_s"]))
             elif self.ekf is not None and event == "saw_nothing":
                 self.ekf.saw_nothing()
+            elif event == "dropped":  # reinitialize_global_localization: the run searched again
+                self.ekf = None
         elif topic == "/vgm/commit":
             self.commits.append({k: message[k] for k in ("t_s", "x", "y", "yaw", "share", "frames", "searched_s")})
             if not exact:  # an older log: the filter started again where the search settled

@@ -97,7 +97,7 @@ class Recorder:
     # --- what changes the filter -----------------------------------------------------------------
 
     def filter_event(self, event: str, time_s: float, **fields) -> None:
-        """A ``/vgm/filter`` event (``start``, ``advance``, ``saw_nothing``) at ``time_s``."""
+        """A ``/vgm/filter`` event (``start``, ``advance``, ``saw_nothing``, ``failed``, ``dropped``) at ``time_s``."""
         if not self.writer:
             return
         if not self._logging:  # made before its owner's run began: logged once the epoch is known

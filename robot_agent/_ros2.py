@@ -16,8 +16,14 @@ the robot's namespace. :class:`Ros2Link` is that node for one robot:
   the 6 x 6; transient local, depth 1, as nav2_amcl's) and ``/tf`` (``map -> odom``, REP-105:
   ``map -> odom = map -> base_link * inverse(odom -> base_link)``, with the latest Odometry's
   pose); once, latched, ``/map`` (the fleet map's occupancy as nav_msgs/OccupancyGrid, for Nav2's
-  costmaps); with ``search_turn``, turns in place on ``<ns>/cmd_vel`` while the agent searches.
-  Topics and frames are options; ``use_sim_time`` follows ``/clock``.
+  costmaps); while searching, the hypotheses on ``<ns>/particlecloud`` (geometry_msgs/PoseArray);
+  with ``search_turn``, turns in place on ``<ns>/cmd_vel`` while the agent searches. Topics and
+  frames are options; ``use_sim_time`` follows ``/clock``;
+* services, as a Nav2 localizer's: the node's lifecycle (``~/get_state``, ``~/change_state``, ...;
+  it brings itself up unless ``autostart`` is off, and takes and publishes nothing unless active),
+  its parameters (``~/get_parameters``, ``~/set_parameters``, ...: AMCL's names where AMCL has the
+  setting), and AMCL's ``<ns>/reinitialize_global_localization`` (the agent searches the whole map
+  again) and ``<ns>/request_nomotion_update`` (the next frame is looked at at once).
 
 It hands decoded values to :class:`robot_agent._sources.Ros2Source` (frames as arrays, to be
 made gray at the calibration's size there). Stamps are Unix ns, as every source's; a hint stamped
@@ -52,6 +58,13 @@ TOPICS_IN = {"odom": "nav_msgs/msg/Odometry", "camera_info": "sensor_msgs/msg/Ca
              "image": "sensor_msgs/msg/Image", "compressed": "sensor_msgs/msg/CompressedImage",
              "initial_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 POSE_TOPIC, POSE_TYPE = "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"  # AMCL's name: Nav2 knows it
+# The hypotheses while searching, as the PoseArray that AMCL published before Nav2's ParticleCloud (RViz's
+# PoseArray display shows it); relative: <ns>/particlecloud.
+HYPOTHESES_TOPIC, HYPOTHESES_TYPE = "particlecloud", "geometry_msgs/msg/PoseArray"
+HYPOTHESES_PERIOD_S = 0.5  # at most twice a second: a search's places change at the frames' rate
+# AMCL's services (relative, as nav2_amcl declares them): a fresh global search, an update without motion.
+REINITIALIZE_SERVICE, NOMOTION_SERVICE, EMPTY_SERVICE = (
+    "reinitialize_global_localization", "request_nomotion_update", "std_srvs/srv/Empty")
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
 MAP_TOPIC, MAP_TYPE = "/map", "nav_msgs/msg/OccupancyGrid"
 CLOCK_TOPIC, CLOCK_TYPE = "/clock", "rosgraph_msgs/msg/Clock"
@@ -61,7 +74,8 @@ SEARCH_TURN_MAX_RAD_S = 0.5  # the fastest turn a search may command: a camera's
 # "2D Pose Estimate". The global /initialpose (a single robot's RViz) only where configured: any node on
 # the domain may publish on it, and it would restart every robot's filter at once.
 INITIAL_POSE_TOPIC = "initialpose"
-KEEP = {"odom": 512, "image": 4, "compressed": 4, "camera_info": 1, "initial_pose": 4}  # kept between two polls
+KEEP = {"odom": 512, "image": 4, "compressed": 4, "camera_info": 1, "initial_pose": 4,  # kept between two polls
+        "service": 8}
 HINT_STD_MIN = (0.05, 0.05, 0.02)  # m, m, rad: a hint is never taken as exact
 HINT_STD_DEFAULT = (0.5, 0.5, 0.26)  # RViz's 2D Pose Estimate spread, for a hint without a covariance
 
@@ -146,6 +160,12 @@ class Ros2Link:
             in is moved to this machine's clock by the newest ``/clock`` (its time less the moment
             it came), what goes out back to the simulator's; until the first ``/clock``, messages
             are dropped and counted (``no /clock yet``) and ``/map`` waits.
+        pose_topic: the fused pose (``amcl_pose``).
+        hypotheses_topic: while searching, the hypotheses as geometry_msgs/PoseArray
+            (``particlecloud``); None: none.
+        autostart: the node brings itself up (configure, activate) and localizes at once; False:
+            it waits unconfigured for a lifecycle manager (Nav2's, with this node in its
+            ``node_names``) and, as AMCL, takes and publishes nothing unless active.
         search_turn: while the agent searches without a pose, it may turn the robot in place:
             :meth:`command` publishes pure turns on ``<ns>/cmd_vel`` (at most
             :data:`SEARCH_TURN_MAX_RAD_S`) and a stop when the turning ends; it yields for good,
@@ -160,7 +180,8 @@ class Ros2Link:
                  tf_topic: str = TF_TOPIC,
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
                  transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC,
-                 use_sim_time: bool = False, search_turn: bool = False):
+                 use_sim_time: bool = False, search_turn: bool = False, pose_topic: str = POSE_TOPIC,
+                 hypotheses_topic: str | None = HYPOTHESES_TOPIC, autostart: bool = True):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
             if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
                 raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
@@ -181,6 +202,9 @@ class Ros2Link:
         self._clock = collections.deque(maxlen=1)  # (this machine's ns when it came, the /clock message)
         topics = {"odom": odom_topic, "image": image_topic, "compressed": f"{image_topic}/compressed",
                   "camera_info": relative_sibling(image_topic, "camera_info"), "initial_pose": initial_pose_topic}
+        self.tf_broadcast = True
+        self.max_turn_rad_s = SEARCH_TURN_MAX_RAD_S
+        self._hypotheses_sent_ns = 0
         self.node = ros2.Ros2Node(session, node_name, namespace=namespace, domain=domain)
         try:
             for what, topic in topics.items():
@@ -189,7 +213,9 @@ class Ros2Link:
                                     lambda message, attachment, queue=self._queues[what]: queue.append(message))
             # Latched, as nav2_amcl's (keep last 1, transient local): RViz or a commander that joins
             # later gets the last pose at once.
-            self.pose_out = self.node.publisher(POSE_TOPIC, POSE_TYPE, depth=1, transient_local=True)
+            self.pose_out = self.node.publisher(pose_topic, POSE_TYPE, depth=1, transient_local=True)
+            self.hypotheses_out = (None if hypotheses_topic is None else
+                                   self.node.publisher(hypotheses_topic, HYPOTHESES_TYPE, depth=1))
             self.tf_out = self.node.publisher(tf_topic, TF_TYPE)
             self.search_turn, self.turning, self.yielded = bool(search_turn), False, False
             self._others_on_cmd_vel = 0  # cmd_vel samples not ours: counted on Zenoh's thread
@@ -203,12 +229,69 @@ class Ros2Link:
             if occupancy is not None and map_topic is not None:
                 self.map_out = self.node.publisher(map_topic, MAP_TYPE, depth=1, transient_local=True)
                 self._map_pending = occupancy
-                if not self.use_sim_time:
-                    self._publish_map(time.time_ns())
+            for service, kind in ((REINITIALIZE_SERVICE, "reinitialize"), (NOMOTION_SERVICE, "request_fix")):
+                self.node.service(service, EMPTY_SERVICE, lambda request, kind=kind: self._asked(kind))
+            self.parameters = ros2.Parameters(self.node, self._parameters(map_frame, odom_frame, transform_tolerance_s))
+            self.lifecycle = ros2.Lifecycle(self.node, on_transition=self._on_transition)
+            if autostart:
+                self.lifecycle.trigger(ros2.lifecycle.CONFIGURE)
+                self.lifecycle.trigger(ros2.lifecycle.ACTIVATE)
         except Exception:
             self.node.close()
             raise
         self.topics = topics
+
+    # --- a Nav2 localizer's node: lifecycle, parameters, AMCL's services ---------------------------
+
+    @property
+    def active(self) -> bool:
+        """Takes messages and publishes (the lifecycle's active state)."""
+        return self.lifecycle.active
+
+    def _on_transition(self, transition: int, goal: int) -> bool:
+        """AMCL's transitions: activating publishes the map (if not yet: it is latched) and lets
+        messages in; deactivating, cleaning up and shutting down stop a turn first."""
+        if goal == ros2.lifecycle.ACTIVE and self._map_pending is not None and not self.use_sim_time:
+            self._publish_map(time.time_ns())
+        if goal != ros2.lifecycle.ACTIVE and self.search_turn and self.turning:
+            self.cmd_vel_out.publish(ros2.twist())
+            self.published["cmd_vel"] += 1
+            self.turning = False
+        log.info("%s: %s", self.namespace, ros2.lifecycle.STATE_LABELS[goal])
+        return True
+
+    def _asked(self, kind: str):
+        """A service call for the agent (reinitialize, request_fix): queued for the runner's thread."""
+        self._queues["service"].append((kind, time.time_ns()))
+        return ros2.new_message(f"{EMPTY_SERVICE}_Response")
+
+    def _parameters(self, map_frame: str, odom_frame: str | None, tolerance_s: float) -> list:
+        """The agent's ROS 2 parameters, by AMCL's names where AMCL has the same setting."""
+        Parameter = ros2.lifecycle.Parameter
+
+        def tolerance(value: float) -> None:
+            self.tolerance_ns = int(round(value * 1e9))
+
+        def broadcast(value: bool) -> None:
+            self.tf_broadcast = value
+
+        def turn_speed(value: float) -> None:
+            self.max_turn_rad_s = value
+
+        return [
+            Parameter("use_sim_time", self.use_sim_time, "stamps follow /clock (set at start: --use-sim-time)",
+                      read_only=True),
+            Parameter("global_frame_id", map_frame, "the fused pose's frame, the transform's parent", read_only=True),
+            Parameter("odom_frame_id", odom_frame or "", "the transform's child ('': each Odometry's frame)",
+                      read_only=True),
+            Parameter("transform_tolerance", tolerance_s, "s the map -> odom transform is stamped ahead",
+                      low=0.0, high=10.0, apply=tolerance),
+            Parameter("tf_broadcast", True, "publish map -> odom on tf", apply=broadcast),
+            Parameter("search_turn", self.search_turn, "the search may turn the robot on cmd_vel (set at start)",
+                      read_only=True),
+            Parameter("max_search_turn_speed", SEARCH_TURN_MAX_RAD_S, "rad/s: the search's turns at most",
+                      low=0.05, high=SEARCH_TURN_MAX_RAD_S, apply=turn_speed),
+        ]
 
     def _on_cmd_vel(self, message, attachment) -> None:
         if attachment is None or attachment.source_gid != self.cmd_vel_out.gid:
@@ -218,7 +301,7 @@ class Ros2Link:
         """The agent's body velocity ``twist`` (vx, vy, omega): with ``search_turn``, a pure turn goes
         out on ``cmd_vel`` (bounded), and one stop when turning ends; anything else (driving is
         Nav2's) is not sent. Once another node has published on ``cmd_vel``: a stop, then nothing."""
-        if not self.search_turn or self.yielded:
+        if not self.search_turn or self.yielded or not self.active:
             return
         if self._others_on_cmd_vel:
             self.yielded = True
@@ -228,7 +311,7 @@ class Ros2Link:
             return
         vx, vy, omega = (float(v) for v in twist)
         if abs(vx) < 1e-9 and abs(vy) < 1e-9 and abs(omega) > 1e-9 and math.isfinite(omega):
-            limit = SEARCH_TURN_MAX_RAD_S
+            limit = self.max_turn_rad_s
             self.cmd_vel_out.publish(ros2.twist(omega=max(-limit, min(limit, omega))))
             self.turning = True
         elif self.turning:
@@ -268,7 +351,7 @@ class Ros2Link:
                 for _ in self._take(what):
                     self.on_bad("no /clock yet")
             return False
-        if self._map_pending is not None:
+        if self._map_pending is not None and self.active:
             self._publish_map(time.time_ns())
         return True
 
@@ -283,6 +366,10 @@ class Ros2Link:
         ``frame`` (an image array, BGR or gray), ``initial_pose`` (``(pose, covariance 3 x 3)``, stamped
         when it came: a hint applies now), oldest first. The camera (:attr:`camera`) is updated first."""
         if not self._follow_clock():
+            return []
+        if not self.active:  # as AMCL's: an inactive node takes nothing (nothing is bad about it)
+            for what in self._queues:
+                self._take(what)
             return []
         # Images first, then CameraInfo: one sent just before its image is then always read with it.
         images = [*self._take("image"), *self._take("compressed")]
@@ -312,6 +399,8 @@ class Ros2Link:
                 self.on_bad(f"initial pose in frame {message.header.frame_id!r}, not {self.map_frame!r}")
             elif hint is not None:  # a stamp of 0 is "now" in ROS 2 (ros2 topic pub sends it)
                 events.append(("initial_pose", self._stamp_in(hint[0]) if hint[0] else time.time_ns(), hint[1:]))
+        for kind, asked_ns in self._take("service"):
+            events.append((kind, asked_ns, None))
         for _ in range(self.node.bad_samples - self._bad_seen):  # samples that were not their topic's message
             self.on_bad(f"malformed ros2 sample: {self.node.last_bad_reason}")
         self._bad_seen = self.node.bad_samples
@@ -331,19 +420,29 @@ class Ros2Link:
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         """The fused ``map -> base_link`` at ``time_ns``: ``amcl_pose``, and ``map -> odom`` on ``/tf`` once an
         Odometry has given ``odom -> base_link``."""
-        if self.use_sim_time and self.sim_offset_ns is None:
-            return  # no simulator time to stamp it with yet
+        if self.use_sim_time and self.sim_offset_ns is None or not self.active:
+            return  # no simulator time to stamp it with yet, or not active
         pose = tuple(float(v) for v in pose)
         time_ns = self._stamp_out(time_ns)
         self.pose_out.publish(ros2.pose_with_covariance(time_ns, frame_id=self.map_frame, x=pose[0], y=pose[1],
                                                         yaw=pose[2], covariance_xy_yaw=np.asarray(covariance)))
         self.published["pose"] += 1
-        if self.odom_pose is None:
-            return  # no odom frame yet: REP-105's map -> odom needs the odometry's pose
+        if self.odom_pose is None or not self.tf_broadcast:
+            return  # no odom frame yet (REP-105's map -> odom needs the odometry's pose), or not wanted
         x, y, yaw = map_to_odom(pose, self.odom_pose)
         self.tf_out.publish(ros2.transform(time_ns + self.tolerance_ns, parent=self.map_frame,
                                            child=self.odom_frame or self.odom_frame_seen, x=x, y=y, yaw=yaw))
         self.published["tf"] += 1
+
+    def publish_hypotheses(self, time_ns: int, poses) -> None:
+        """While searching: the hypotheses' (3,) poses as a PoseArray in the map frame, at most every
+        :data:`HYPOTHESES_PERIOD_S`."""
+        if (self.hypotheses_out is None or not self.active or self.use_sim_time and self.sim_offset_ns is None
+                or time_ns - self._hypotheses_sent_ns < HYPOTHESES_PERIOD_S * 1e9):
+            return
+        self._hypotheses_sent_ns = time_ns
+        self.hypotheses_out.publish(ros2.pose_array(self._stamp_out(time_ns), frame_id=self.map_frame, poses=poses))
+        self.published["hypotheses"] += 1
 
     def close(self) -> None:
         self.node.close()

@@ -57,7 +57,7 @@ RIG_PENDING = 8  # a rig's moments waiting for their last cameras
 @dataclass(frozen=True)
 class Event:
     kind: str  # "odom" ((3,) twist), "frame" ((h, w) uint8 gray; a rig: a list, one per camera), "camera" (a Camera),
-    # "initial_pose" ((pose, cov))
+    # "initial_pose" ((pose, cov)), "reinitialize" and "request_fix" (None: ROS 2 services asked for them)
     time_ns: int  # Unix ns
     value: object
 
@@ -103,6 +103,9 @@ class Source:
 
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         """The agent's fused pose, for whoever listens."""
+
+    def publish_hypotheses(self, time_ns: int, poses) -> None:
+        """While the agent searches: the (3,) poses of its hypotheses, for whoever looks."""
 
     def close(self) -> None:
         pass
@@ -507,6 +510,9 @@ class Ros2Source(Source):
 
     def publish_pose(self, time_ns: int, pose, covariance) -> None:
         self.link.publish_pose(time_ns, pose, covariance)
+
+    def publish_hypotheses(self, time_ns: int, poses) -> None:
+        self.link.publish_hypotheses(time_ns, poses)
 
     def command(self, time_ns: int, twist) -> None:
         self.link.command(twist)

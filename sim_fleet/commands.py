@@ -184,7 +184,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
                      "initial_pose_topic": args.initialpose_topic, "map_frame": args.map_frame,
                      "odom_frame": args.odom_frame,
                      "map_topic": None if args.map_topic == "none" else args.map_topic,
-                     "use_sim_time": args.use_sim_time, "search_turn": args.search_turn} for r in robot_ids]
+                     "use_sim_time": args.use_sim_time, "search_turn": args.search_turn,
+                     "pose_topic": args.pose_topic,
+                     "hypotheses_topic": None if args.hypotheses_topic == "none" else args.hypotheses_topic,
+                     "autostart": not args.managed} for r in robot_ids]
         elif args.ros2_log:
             ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
@@ -415,6 +418,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                            "on cmd_vel")
     ros2.add_argument("--use-sim-time", action="store_true",
                       help="stamps are a simulator's /clock (Gazebo), as ROS 2's use_sim_time: followed in and out")
+    ros2.add_argument("--pose-topic", default="amcl_pose",
+                      help="the fused pose, latched (default amcl_pose: relative, <ns>/amcl_pose, AMCL's)")
+    ros2.add_argument("--hypotheses-topic", default="particlecloud",
+                      help="while searching, the hypotheses as geometry_msgs/PoseArray (default particlecloud, "
+                           "relative; none: none)")
+    ros2.add_argument("--managed", action="store_true",
+                      help="start unconfigured and wait for a lifecycle manager (Nav2's, with vgm_localization in "
+                           "its node_names), as AMCL does; default: configure and activate at once")
     ros2.add_argument("--map-frame", default="map", help="the fused pose's frame, parent of the tf (default map)")
     ros2.add_argument("--odom-frame", default=None, help="the tf's child (default: the Odometry's frame_id)")
     agent.add_argument("--goal", type=cli.point, action="append", default=None, metavar="X,Y",

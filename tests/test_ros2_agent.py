@@ -131,9 +131,9 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, r
     try:
         # The agent joins the ROS graph: its node, publishers and subscriptions as rmw_zenoh's tokens.
         deadline = time.monotonic() + 60
-        while len(tokens := agent_tokens(session)) < 9 and agent.poll() is None and time.monotonic() < deadline:
+        while len(tokens := agent_tokens(session)) < 24 and agent.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert len(tokens) == 9, (tokens, agent.poll())
+        assert len(tokens) == 24, (tokens, agent.poll())
         (node,) = [t for t in tokens if t["kind"] == "NN"]
         assert node["domain"] == DOMAIN and all(t["zid"] == node["zid"] and t["node_id"] == node["node_id"]
                                                 for t in tokens)
@@ -146,7 +146,21 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, r
             ("MS", f"{NAMESPACE}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", "/tf", "tf2_msgs/msg/TFMessage"),
-            ("MP", "/map", "nav_msgs/msg/OccupancyGrid")}, endpoints
+            ("MP", "/map", "nav_msgs/msg/OccupancyGrid"),
+            ("MP", f"{NAMESPACE}/particlecloud", "geometry_msgs/msg/PoseArray"),
+            ("MP", f"{NAMESPACE}/vgm_localization/transition_event", "lifecycle_msgs/msg/TransitionEvent"),
+            # AMCL's services, and a managed node's: its lifecycle and its parameters.
+            ("SS", f"{NAMESPACE}/reinitialize_global_localization", "std_srvs/srv/Empty"),
+            ("SS", f"{NAMESPACE}/request_nomotion_update", "std_srvs/srv/Empty"),
+            *(("SS", f"{NAMESPACE}/vgm_localization/{name}", f"lifecycle_msgs/srv/{kind}") for name, kind in (
+                ("get_state", "GetState"), ("change_state", "ChangeState"),
+                ("get_available_states", "GetAvailableStates"),
+                ("get_available_transitions", "GetAvailableTransitions"),
+                ("get_transition_graph", "GetAvailableTransitions"))),
+            *(("SS", f"{NAMESPACE}/vgm_localization/{name}", f"rcl_interfaces/srv/{kind}") for name, kind in (
+                ("list_parameters", "ListParameters"), ("get_parameters", "GetParameters"),
+                ("set_parameters", "SetParameters"), ("set_parameters_atomically", "SetParametersAtomically"),
+                ("describe_parameters", "DescribeParameters"), ("get_parameter_types", "GetParameterTypes")))}, endpoints
         # /map: the fleet map's occupancy, latched (as map_server's), to a subscription that joins later.
         maps = []
         map_listener = ros2.Ros2Node(session, "costmap")
@@ -463,3 +477,127 @@ def test_bad_ros2_inputs_are_dropped_and_counted(small_floor):
                                     f"tcp/127.0.0.1:{free_port()}", *args],
                              capture_output=True, text=True, timeout=60, cwd=REPO)
         assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr, run.stderr
+
+
+def test_a_managed_node_waits_for_its_lifecycle_manager_and_serves_amcls_services(small_floor):
+    """``autostart=False`` (under Nav2's lifecycle manager): unconfigured, it takes nothing and
+    publishes nothing, ``/map`` included; activated through ``change_state`` it does; AMCL's
+    ``reinitialize_global_localization`` and ``request_nomotion_update`` become the agent's events;
+    the hypotheses go out as a PoseArray; ``tf_broadcast`` set false stops ``map -> odom``;
+    deactivated, it is silent again."""
+    from robot_agent import Ros2Source
+    from zenoh_procs import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE, occupancy=small_floor.occupancy, autostart=False)
+    robot = Robot(here)
+    heard = {"pose": [], "tf": [], "map": [], "cloud": []}
+    manager = ros2.Ros2Node(here, "lifecycle_manager")
+    for topic, type_name, what in ((f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", "pose"),
+                                   ("/tf", "tf2_msgs/msg/TFMessage", "tf"),
+                                   (f"{NAMESPACE}/particlecloud", "geometry_msgs/msg/PoseArray", "cloud")):
+        manager.subscribe(topic, type_name, lambda message, attachment, what=what: heard[what].append(message))
+    manager.subscribe("/map", "nav_msgs/msg/OccupancyGrid", lambda message, attachment: heard["map"].append(message),
+                      depth=1, transient_local=True)
+    node = f"{NAMESPACE}/vgm_localization/"
+    change_state = manager.client(node + "change_state", "lifecycle_msgs/srv/ChangeState")
+    get_state = manager.client(node + "get_state", "lifecycle_msgs/srv/GetState")
+    set_parameters = manager.client(node + "set_parameters", "rcl_interfaces/srv/SetParameters")
+    services = {name: manager.client(f"{NAMESPACE}/{name}", "std_srvs/srv/Empty")
+                for name in ("reinitialize_global_localization", "request_nomotion_update")}
+    empty = ros2.new_message("std_srvs/srv/Empty_Request")
+
+    def state():
+        return get_state.call(ros2.new_message("lifecycle_msgs/srv/GetState_Request")).current_state.label
+
+    def change(transition_id):
+        transition = ros2.new_message("lifecycle_msgs/msg/Transition", id=transition_id)
+        return change_state.call(ros2.new_message("lifecycle_msgs/srv/ChangeState_Request", transition=transition))
+
+    def polled(seconds=0.5):
+        events, deadline = [], time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            events += source.poll()
+            time.sleep(0.05)
+        return events
+
+    def publish_all():
+        robot.put("odom", ros2.odometry(time.time_ns(), x=1.0, y=0.0, yaw=0.0, vx=0.1, vy=0.0, omega=0.0))
+        source.publish_pose(time.time_ns(), (1.0, 2.0, 0.0), np.eye(3) * 0.01)
+        source.publish_hypotheses(time.time_ns(), [(1.0, 2.0, 0.0), (5.0, 6.0, 1.0)])
+
+    try:
+        time.sleep(0.5)
+        assert state() == "unconfigured"
+        publish_all()
+        for name in services:
+            services[name].call(empty)
+        assert polled() == [] and source.stats.bad_messages == 0  # inactive: nothing taken, nothing is bad
+        source.publish_pose(time.time_ns(), (1.0, 2.0, 0.0), np.eye(3) * 0.01)
+        time.sleep(0.3)
+        assert heard == {"pose": [], "tf": [], "map": [], "cloud": []}
+        assert change(1).success and change(3).success and state() == "active"
+        assert wait_until(lambda: heard["map"])  # map_server's way: published on activation
+        robot.put("odom", ros2.odometry(time.time_ns(), x=1.0, y=0.0, yaw=0.0, vx=0.1, vy=0.0, omega=0.0))
+        assert [e.kind for e in polled()] == ["odom"]
+        publish_all()
+        assert wait_until(lambda: heard["pose"] and heard["tf"] and heard["cloud"])
+        (cloud,) = heard["cloud"]
+        assert cloud.header.frame_id == "map" and [(p.position.x, p.position.y) for p in cloud.poses] == [
+            (1.0, 2.0), (5.0, 6.0)]
+        services["reinitialize_global_localization"].call(empty)
+        services["request_nomotion_update"].call(empty)
+        assert [e.kind for e in polled() if e.kind != "odom"] == ["reinitialize", "request_fix"]
+        parameter = ros2.new_message("rcl_interfaces/msg/Parameter", name="tf_broadcast", value=ros2.new_message(
+            "rcl_interfaces/msg/ParameterValue", type=1, bool_value=False))
+        (result,) = set_parameters.call(ros2.new_message("rcl_interfaces/srv/SetParameters_Request",
+                                                         parameters=[parameter])).results
+        assert result.successful
+        before = {what: len(messages) for what, messages in heard.items()}
+        source.publish_pose(time.time_ns(), (1.0, 2.0, 0.0), np.eye(3) * 0.01)
+        assert wait_until(lambda: len(heard["pose"]) > before["pose"])
+        time.sleep(0.3)
+        assert len(heard["tf"]) == before["tf"]  # no map -> odom any more
+        assert change(4).success and state() == "inactive"
+        before = {what: len(messages) for what, messages in heard.items()}
+        publish_all()
+        time.sleep(0.5)
+        assert {what: len(messages) for what, messages in heard.items()} == before and polled() == []
+    finally:
+        manager.close()
+        source.close()
+        robot.close()
+        there.close()
+        here.close()
+
+
+def test_reinitialize_forgets_the_pose_and_logs_it(small_floor, tmp_path):
+    """``reinitialize_global_localization`` reaches :meth:`RobotAgent.reinitialize`: the filter is
+    dropped and the robot searches; the log says so and ``vgm play`` replays it. ``request_nomotion_update``:
+    the next frame is looked at whatever the rate."""
+    from fleet import logs
+    from fleet.config import load_config
+    from robot_agent import RobotAgent
+    from robot_agent._live import map_reference_camera
+    from robot_agent._play import replay
+
+    path = tmp_path / "robot_7.mcap"
+    writer = logs.LogWriter(path)
+    config = load_config("test-small")
+    agent = RobotAgent(config, small_floor, map_reference_camera(small_floor), lambda *a, **k: None,
+                       robot_id="robot_7", initial_pose=START, log_writer=writer)
+    agent.set_epoch(time.time_ns())
+    agent.on_odometry(0.5, np.array([0.2, 0.0, 0.0]))
+    assert not agent.searching
+    agent.reinitialize(1.0)
+    assert agent.searching and agent.ekf is None
+    agent.last_frame_s = 0.9
+    agent.request_fix()
+    assert agent.last_frame_s == -math.inf
+    agent.on_odometry(1.5, np.array([0.2, 0.0, 0.0]))
+    writer.close()
+    events = [message["event"] for topic, _, _, message in logs.read_log(path, topics=["/vgm/filter"])]
+    assert events == ["start", "dropped"]
+    result = replay(config, path)
+    assert result["departure"] is None and not result["refused"], result
