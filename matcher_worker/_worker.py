@@ -82,6 +82,8 @@ class WorkerConfig:
 MAP_CHANGED_EXIT = 3
 BATCH_MARGIN_NS = int(service_time.BATCH_MARGIN_S * 1e9)  # a batch ends this long before a member's give-up
 SERVICE_TIME_SMOOTHING = 0.3  # weight of the newest batch in the running service-time estimates
+WARM_UP_GLOBAL_EDGES = 1000  # about a 320 x 240 frame's query after the edge rule
+PROBE_AFTER_S = 15.0  # a kind its estimate refuses, untimed this long, is tried once to be timed again
 
 
 @dataclass
@@ -106,11 +108,13 @@ class ServiceTimes:
     def __init__(self, narrowed_s_per_edge: float = 2e-5, global_s_per_edge: float = 2e-3):
         self.mean: dict[str, float] = {}
         self.deviation: dict[str, float] = {}
+        self.observed_at: dict[str, float] = {}  # time.monotonic() of each kind's last timing (or reset)
         self.reset("narrowed", narrowed_s_per_edge)
         self.reset("global", global_s_per_edge)
 
     def reset(self, kind: str, per_edge_s: float) -> None:
         self.mean[kind], self.deviation[kind] = per_edge_s, per_edge_s / 2
+        self.observed_at[kind] = time.monotonic()
 
     @classmethod
     def edges(cls, request: wire.LocalizeRequest) -> int:
@@ -120,6 +124,7 @@ class ServiceTimes:
         a, per_edge = SERVICE_TIME_SMOOTHING, seconds / max(edges, 1)
         self.deviation[kind] = (1 - a) * self.deviation[kind] + a * abs(per_edge - self.mean[kind])
         self.mean[kind] = (1 - a) * self.mean[kind] + a * per_edge
+        self.observed_at[kind] = time.monotonic()
 
     def missed(self, kind: str) -> None:
         """A request admitted on these estimates could not be answered in time: plan more
@@ -156,7 +161,7 @@ class Worker:
         self.done = threading.Event()
         self.latencies_ms: deque[float] = deque(maxlen=2000)
         self.counts = {"served": 0, "rejected": 0, "batches": 0, "bad_request": 0, "dropped": 0,
-                       "internal_error": 0}
+                       "internal_error": 0, "probes": 0}
         self.in_flight = 0
         self.service_times = ServiceTimes()
         # Admitted and not yet matched or dropped, by kind: [requests, edges].
@@ -201,11 +206,17 @@ class Worker:
             matcher.match([query] * 2, [SearchWindow(float(x), float(y), 0.0, 0.5, 0.3), None])
             log.info("worker %s: map %s warmed up in %.1f s", self.config.worker_id, map_id,
                      time.perf_counter() - started)
-            # The slowest map's cost per edge: the running estimates start from it.
-            for kind, window in (("narrowed", SearchWindow(float(x), float(y), 0.0, 0.5, 0.3)), ("global", None)):
+            # The slowest map's cost per edge: the running estimates start from it. A global search is
+            # timed at the size of a real frame's query: at 64 edges its launch overhead made the cost per
+            # edge half as much again, enough to refuse a 320 x 240 frame's global search on a CPU, and a
+            # refused kind is never timed again to mend it.
+            for kind, window, size in (("narrowed", SearchWindow(float(x), float(y), 0.0, 0.5, 0.3), 64),
+                                       ("global", None, WARM_UP_GLOBAL_EDGES)):
+                timed = EdgeQuery(np.arange(size, dtype=np.int16) % h,
+                                  (np.arange(size, dtype=np.int16) % (w // 8)).astype(np.int16), 0.05, 0.0)
                 started = time.perf_counter()
-                matcher.match([query], [window])
-                per_edge = (time.perf_counter() - started) / query.size
+                matcher.match([timed], [window])
+                per_edge = (time.perf_counter() - started) / timed.size
                 if map_id == next(iter(self.matchers)) or per_edge > self.service_times.mean[kind]:
                     self.service_times.reset(kind, per_edge)
 
@@ -274,7 +285,7 @@ class Worker:
         if give_up_ns and by_wait:
             left_s = (give_up_ns - time.time_ns()) / 1e9
             wait_s, own_s = self.expected_wait_s(request)
-            if not service_time.admits(wait_s + own_s, left_s):
+            if not service_time.admits(wait_s + own_s, left_s) and not self._probe(request, wait_s, left_s):
                 self.counts["rejected"] += 1
                 self._reply(query, wire.error_reply(
                     "overloaded", f"worker {self.config.worker_id} expects {wait_s * 1e3:.0f} ms of queue and "
@@ -282,6 +293,21 @@ class Worker:
                     worker_id=self.config.worker_id))
                 return None
         return job
+
+    def _probe(self, request: wire.LocalizeRequest, wait_s: float, left_s: float) -> bool:
+        """Whether to take a request that its estimate refuses, to time it: only a refusal ever ends an
+        estimate that came out too high (a slow warm-up, a busy moment) when every request of its kind
+        is refused and none is timed. With nothing queued, its kind untimed for :data:`PROBE_AFTER_S`,
+        and the estimate's mean alone within the requester's wait, one goes through (``probes``)."""
+        kind = "global" if request.window is None else "narrowed"
+        times = self.service_times
+        if wait_s > 0 or time.monotonic() - times.observed_at[kind] < PROBE_AFTER_S:
+            return False
+        if not service_time.admits(times.mean[kind] * ServiceTimes.edges(request), left_s):
+            return False
+        times.observed_at[kind] = time.monotonic()  # one probe per PROBE_AFTER_S
+        self.counts["probes"] += 1
+        return True
 
     def _count_queued(self, job: _Job, sign: int) -> None:
         counts = self.queued["global" if job.request.window is None else "narrowed"]

@@ -144,7 +144,7 @@ def _control(agent, source: Source, t: float, now_ns: int, *, odometry_late: boo
     velocity = agent.control(t)  # also applies the replies that came in
     if source.has_base:
         source.command(now_ns, velocity)  # zeros while the robot has no pose
-    if agent.places is not None:  # searching: the hypotheses, for a view of them (ROS 2: a PoseArray)
+    if agent.places is not None and agent.places.places:  # searching: its hypotheses, for a view (ROS 2: a PoseArray)
         source.publish_hypotheses(now_ns, [place.pose for place in agent.places.places])
     if agent.ekf is None:
         return None

@@ -187,7 +187,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                      "use_sim_time": args.use_sim_time, "search_turn": args.search_turn,
                      "pose_topic": args.pose_topic,
                      "hypotheses_topic": None if args.hypotheses_topic == "none" else args.hypotheses_topic,
-                     "autostart": not args.managed} for r in robot_ids]
+                     "autostart": not args.managed, "node_name": args.node_name} for r in robot_ids]
         elif args.ros2_log:
             ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
@@ -423,6 +423,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     ros2.add_argument("--hypotheses-topic", default="particlecloud",
                       help="while searching, the hypotheses as geometry_msgs/PoseArray (default particlecloud, "
                            "relative; none: none)")
+    ros2.add_argument("--node-name", default="vgm_localization",
+                      help="the agent's ROS 2 node (default vgm_localization; amcl for nav2_simple_commander's "
+                           "waitUntilNav2Active(localizer='amcl'))")
     ros2.add_argument("--managed", action="store_true",
                       help="start unconfigured and wait for a lifecycle manager (Nav2's, with vgm_localization in "
                            "its node_names), as AMCL does; default: configure and activate at once")

@@ -205,6 +205,32 @@ def test_a_worker_that_cannot_keep_up_says_overloaded_at_once(small_map):
     assert max(t for s, t in results if s == "overloaded") < deadline_s / 3
 
 
+def test_an_estimate_too_high_is_timed_again_by_one_probe_not_refused_for_ever(small_map):
+    """A worker whose global estimate came out too high refuses every global search, and a refused
+    search is never timed: the estimate would stay for good. With nothing queued and its kind
+    untimed for ``PROBE_AFTER_S``, one request whose estimate's mean alone fits goes through and is
+    timed; the next waits for the next probe; one whose mean cannot fit never goes."""
+    from matcher_worker import _worker
+    from matcher_worker._worker import Worker, WorkerConfig
+    from sim_fleet._accelerated import _LocalQuery
+
+    worker = Worker(WorkerConfig(worker_id="w", maps=[small_map.path], verify=False))
+    times = worker.service_times
+    times.mean["global"], times.deviation["global"] = 1e-3, 0.05  # planned 0.101 s per edge; the mean 1 ms
+
+    def admitted(deadline_s: float) -> bool:
+        query = _LocalQuery(wire.encode_request(_request(small_map, 1, window=False, deadline_s=deadline_s)))
+        return worker._admit(query, time.perf_counter(), 0) is not None  # 200 edges: planned 20 s, mean 0.2 s
+
+    assert not admitted(5.0) and worker.counts["probes"] == 0  # timed just now: no probe yet
+    times.observed_at["global"] -= _worker.PROBE_AFTER_S
+    assert not admitted(0.2)  # even the mean (0.2 s) does not fit 0.8 x 0.2 s: no probe
+    assert admitted(5.0) and worker.counts["probes"] == 1
+    assert not admitted(5.0) and worker.counts["probes"] == 1  # one per PROBE_AFTER_S
+    times.observe("global", seconds=0.2, edges=200)  # what the probe measured: the estimate comes down
+    assert times.seconds("global", 200) < 0.75 * 20.2
+
+
 def test_a_request_the_matcher_fails_on_takes_no_batch_mate_with_it(small_map, monkeypatch):
     """Should matching a batch still fail (a bug no check caught), its requests are matched one
     by one: only the one that fails is answered ``internal_error``."""

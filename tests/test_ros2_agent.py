@@ -160,7 +160,8 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, r
             *(("SS", f"{NAMESPACE}/vgm_localization/{name}", f"rcl_interfaces/srv/{kind}") for name, kind in (
                 ("list_parameters", "ListParameters"), ("get_parameters", "GetParameters"),
                 ("set_parameters", "SetParameters"), ("set_parameters_atomically", "SetParametersAtomically"),
-                ("describe_parameters", "DescribeParameters"), ("get_parameter_types", "GetParameterTypes")))}, endpoints
+                ("describe_parameters", "DescribeParameters"),
+                ("get_parameter_types", "GetParameterTypes")))}, endpoints
         # /map: the fleet map's occupancy, latched (as map_server's), to a subscription that joins later.
         maps = []
         map_listener = ros2.Ros2Node(session, "costmap")

@@ -212,7 +212,8 @@ def test_parameters_answer_as_rclcpps_and_refuse_what_their_descriptors_forbid(n
     values = clients["get_parameters"].call(request("rcl_interfaces/srv/GetParameters",
                                                     names=["transform_tolerance", "tf_broadcast", "frame", "nothing"]))
     assert [(v.type, v.double_value, v.bool_value, v.string_value) for v in values.values] == [
-        (lc.DOUBLE, 0.1, False, ""), (lc.BOOL, 0.0, True, ""), (lc.STRING, 0.0, False, "map"), (lc.NOT_SET, 0.0, False, "")]
+        (lc.DOUBLE, 0.1, False, ""), (lc.BOOL, 0.0, True, ""), (lc.STRING, 0.0, False, "map"),
+        (lc.NOT_SET, 0.0, False, "")]
 
     def set_one(name, **value):
         (result,) = clients["set_parameters"].call(request("rcl_interfaces/srv/SetParameters",
