@@ -604,6 +604,26 @@ def transform_of(message) -> list[tuple[str, str, float, float, float]]:
     return out
 
 
+def rigid_transforms_of(message) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(parent, child, translation (3,), rotation (4,) x y z w, unit)`` of each transform of a
+    ``tf2_msgs/msg/TFMessage`` in 3D (``/tf_static``: a camera's mount); translations within
+    ``MAX_COORDINATE_M``, rotations of a norm a quaternion may have (normalized here)."""
+    _expect(message, "tf2_msgs/msg/TFMessage")
+    out = []
+    for stamped in message.transforms:
+        t, r = stamped.transform.translation, stamped.transform.rotation
+        translation = np.array(_finite(t.x, t.y, t.z, what="a translation"))
+        if np.abs(translation).max() > MAX_COORDINATE_M:
+            raise ValueError(f"transform.translation beyond {MAX_COORDINATE_M:g} m")
+        rotation = np.array(_finite(r.x, r.y, r.z, r.w, what="a rotation"))
+        norm = float(np.linalg.norm(rotation))
+        if not MIN_QUATERNION_NORM <= norm <= MAX_QUATERNION_NORM:
+            raise ValueError(f"transform.rotation is not a rotation (norm {norm:.3g})")
+        out.append((_frame_id(stamped.header.frame_id, "header.frame_id"),
+                    _frame_id(stamped.child_frame_id, "child_frame_id"), translation, rotation / norm))
+    return out
+
+
 # What rosbag2 (Jazzy, metadata version 9) records as a topic's offered_qos_profiles: one publisher,
 # reliable, volatile, keep last 10, infinite durations (rmw's RMW_DURATION_INFINITE as sec, nsec).
 _INFINITE = "\n    sec: 9223372036\n    nsec: 854775807"

@@ -76,8 +76,9 @@ from fleet._ros2_log import export_ros2_bag, read_ros2_log
 from fleet._ros2_messages import (MESSAGE_TYPES, ROS_DISTRO, SERVICE_TYPES, USED_TYPES, camera_info, camera_of,
                                   clock, compressed_image, dds_type_name, deserialize, image_mono8, image_of,
                                   message_definition, new_message, occupancy_grid, occupancy_grid_of, odometry,
-                                  odometry_of, pose_array, pose_of, pose_with_covariance, ros_type_name, serialize,
-                                  stamp, time_ns_of, transform, transform_of, twist, type_hash, yaw_of_quaternion)
+                                  odometry_of, pose_array, pose_of, pose_with_covariance, rigid_transforms_of,
+                                  ros_type_name, serialize, stamp, time_ns_of, transform, transform_of, twist,
+                                  type_hash, yaw_of_quaternion)
 
 __all__ = [
     "DEFAULT_DOMAIN", "DEFAULT_QOS", "MESSAGE_TYPES", "ROS_DISTRO", "SERVICE_QOS", "SERVICE_TYPES", "USED_TYPES",
@@ -86,8 +87,8 @@ __all__ = [
     "decode_attachment", "deserialize", "encode_attachment", "endpoint_token", "export_ros2_bag", "image_mono8",
     "image_of", "lifecycle", "message_definition", "namespace_of", "new_message", "node_token", "occupancy_grid",
     "occupancy_grid_of", "odometry", "odometry_of", "parse_token", "pose_array", "pose_of", "pose_with_covariance",
-    "qos_key", "qualify", "read_ros2_log", "ros_type_name", "serialize", "stamp", "time_ns_of", "topic_key",
-    "transform", "transform_of", "twist", "type_hash", "yaw_of_quaternion",
+    "qos_key", "qualify", "read_ros2_log", "rigid_transforms_of", "ros_type_name", "serialize", "stamp",
+    "time_ns_of", "topic_key", "transform", "transform_of", "twist", "type_hash", "yaw_of_quaternion",
 ]
 
 log = logging.getLogger(__name__)

@@ -182,6 +182,14 @@ class RobotAgent:
         self.driver.route = None
         return True
 
+    def set_camera(self, camera: Camera) -> None:
+        """A single camera's calibration and mount as its robot reports them (ROS 2's CameraInfo and
+        ``/tf_static``): its frames' edges and its requests use it from the next frame on."""
+        if len(self.cameras) != 1:
+            raise ValueError(f"{self.robot_id}: a rig of {len(self.cameras)} cameras takes no single camera")
+        self.cameras[:] = [camera]  # in place: a search in progress holds this list
+        self.camera = camera
+
     def reinitialize(self, time_s: float) -> None:
         """The pose is forgotten and the robot searches the whole map again (AMCL's
         ``reinitialize_global_localization``): for a robot that was carried, or an operator who

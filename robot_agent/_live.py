@@ -111,8 +111,8 @@ def _polled(source: Source) -> list:
 
 def _deliver(agent, source: Source, event, t: float, epoch_ns: int) -> bool:
     """Hands one ``event`` of ``source`` to ``agent`` at loop time ``t``; True if it was odometry taken."""
-    if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo)
-        agent.camera = event.value
+    if event.kind == "camera":  # a calibration that came with the frames (ROS 2 CameraInfo, /tf_static)
+        agent.set_camera(event.value)
         return False
     if (reason := stamp_refusal(event.kind, event.time_ns, time.time_ns())) is not None:
         source.bad(reason)
@@ -270,6 +270,7 @@ def run_agents(config, map_dir, *, source: str, robot_ids: list[str], starts=Non
                 options = dict(ros2[i]) if ros2 else {}
                 options["namespace"] = options.get("namespace") or namespace_of(robot_id)
                 options.setdefault("occupancy", db.occupancy)  # /map, for Nav2
+                options.setdefault("mount_height_m", float(db.meta["camera"]["mount_height_m"]))  # /tf_static's check
                 src = Ros2Source(ros_session or client.session, robot_id, **options)
             elif len(videos) == 1:
                 src = VideoSource(videos[0], camera, robot_id=robot_id, fleet=fleet,

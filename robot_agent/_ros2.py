@@ -4,7 +4,7 @@ rmw_zenoh carries ROS 2 over Zenoh natively, so the agent's own Zenoh session jo
 robot's ROS graph as a node (:class:`fleet.ros2.Ros2Node`, default ``vgm_localization``) in
 the robot's namespace. :class:`Ros2Link` is that node for one robot:
 
-* in: ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF
+* in: ``/tf_static`` (the camera's yaw and pitch on the base, :func:`camera_mount`), ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF
   at its stamp, its pose is ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
   ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
   and distortion; frames before the first one are dropped and counted) and ``<ns>/initialpose``
@@ -46,7 +46,7 @@ from fleet import ros2
 from fleet.nav2_map import occupancy2grid
 from fleet.panorama import compose_pose, invert_pose
 
-from ._query import Camera
+from ._query import MOUNT_HEIGHT_TOLERANCE_M, Camera
 from ._ranges import covariance_refusal, pose_refusal, twist_refusal
 
 log = logging.getLogger(__name__)
@@ -66,6 +66,10 @@ HYPOTHESES_PERIOD_S = 0.5  # at most twice a second: a search's places change at
 REINITIALIZE_SERVICE, NOMOTION_SERVICE, EMPTY_SERVICE = (
     "reinitialize_global_localization", "request_nomotion_update", "std_srvs/srv/Empty")
 TF_TOPIC, TF_TYPE = "/tf", "tf2_msgs/msg/TFMessage"
+# The robot's fixed frames (robot_state_publisher's, latched): the camera's mount on the base, read from
+# the chain base -> ... -> the image's frame_id (an optical frame: z forward, x right, y down).
+TF_STATIC_TOPIC = "/tf_static"
+BASE_FRAMES = ("base_footprint", "base_link")  # REP-120: base_footprint on the floor, base_link on the body
 MAP_TOPIC, MAP_TYPE = "/map", "nav_msgs/msg/OccupancyGrid"
 CLOCK_TOPIC, CLOCK_TYPE = "/clock", "rosgraph_msgs/msg/Clock"
 CMD_VEL_TOPIC, CMD_VEL_TYPE = "cmd_vel", "geometry_msgs/msg/Twist"  # relative: the robot's own
@@ -127,7 +131,49 @@ def restart_at(agent, time_s: float, pose, covariance) -> bool:
 
 def same_camera(a: Camera | None, b: Camera) -> bool:
     return (a is not None and (a.width, a.height) == (b.width, b.height) and np.allclose(a.matrix, b.matrix)
-            and np.allclose(a.distortion, b.distortion))
+            and np.allclose(a.distortion, b.distortion) and np.isclose(a.pitch_rad, b.pitch_rad)
+            and np.isclose(a.yaw_offset_rad, b.yaw_offset_rad))
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vector ``v`` (3,) rotated by the unit quaternion ``q`` (x, y, z, w)."""
+    u, w = q[:3], q[3]
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def _multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation ``a`` after ``b`` (Hamilton product, x y z w)."""
+    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+MAX_TF_DEPTH = 32  # frames between the base and the camera at most (a loop in the tree ends here)
+
+
+def camera_mount(transforms: dict, frame: str, bases=BASE_FRAMES) -> tuple[str, float, float, float] | None:
+    """The mount of the camera whose optical frame is ``frame``, from static transforms
+    (``{child: (parent, translation (3,), rotation (4,) x y z w)}``, each ``parent -> child``):
+    ``(base, yaw_rad, pitch_rad, height_m)`` of its viewing direction (+z) and origin in the first
+    of ``bases`` the chain from ``frame`` reaches (yaw left positive, pitch up positive, the
+    height above that base's origin), or None when the chain reaches none."""
+    translation, rotation, at = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), frame
+    chain = {}
+    for _ in range(MAX_TF_DEPTH):
+        chain[at] = (translation, rotation)
+        if at not in transforms:
+            break
+        parent, t, q = transforms[at]
+        translation, rotation, at = t + _rotate(q, translation), _multiply(q, rotation), parent
+    chain[at] = (translation, rotation)
+    for base in bases:
+        if base in chain:
+            translation, rotation = chain[base]
+            direction = _rotate(rotation, np.array([0.0, 0.0, 1.0]))
+            yaw = math.atan2(direction[1], direction[0])
+            pitch = math.atan2(direction[2], math.hypot(direction[0], direction[1]))
+            return base, yaw, pitch, float(translation[2])
+    return None
 
 
 class Ros2Link:
@@ -160,6 +206,11 @@ class Ros2Link:
             in is moved to this machine's clock by the newest ``/clock`` (its time less the moment
             it came), what goes out back to the simulator's; until the first ``/clock``, messages
             are dropped and counted (``no /clock yet``) and ``/map`` waits.
+        tf_static_topic: the robot's fixed frames (``/tf_static``): the camera's yaw and pitch on the
+            base and its height come from the chain ``base_footprint`` (or ``base_link``) -> ... ->
+            the image's ``frame_id``; without one, a level camera looking ahead. None: not read.
+        mount_height_m: the map's camera height: a mount from ``/tf_static`` (on ``base_footprint``)
+            off by more than 2 cm is reported once (``camera mount``), as a ``camera.toml`` would be refused.
         pose_topic: the fused pose (``amcl_pose``).
         hypotheses_topic: while searching, the hypotheses as geometry_msgs/PoseArray
             (``particlecloud``); None: none.
@@ -181,7 +232,8 @@ class Ros2Link:
                  initial_pose_topic: str = INITIAL_POSE_TOPIC, map_frame: str = "map", odom_frame: str | None = None,
                  transform_tolerance_s: float = 0.1, occupancy=None, map_topic: str | None = MAP_TOPIC,
                  use_sim_time: bool = False, search_turn: bool = False, pose_topic: str = POSE_TOPIC,
-                 hypotheses_topic: str | None = HYPOTHESES_TOPIC, autostart: bool = True):
+                 hypotheses_topic: str | None = HYPOTHESES_TOPIC, autostart: bool = True,
+                 tf_static_topic: str | None = TF_STATIC_TOPIC, mount_height_m: float | None = None):
         for what, frame in (("map frame", map_frame), ("odom frame", odom_frame)):
             if frame is not None and not (isinstance(frame, str) and frame and frame.strip() == frame):
                 raise ValueError(f"{what} must be a non-empty name without spaces, got {frame!r}")
@@ -202,6 +254,9 @@ class Ros2Link:
         self._clock = collections.deque(maxlen=1)  # (this machine's ns when it came, the /clock message)
         topics = {"odom": odom_topic, "image": image_topic, "compressed": f"{image_topic}/compressed",
                   "camera_info": relative_sibling(image_topic, "camera_info"), "initial_pose": initial_pose_topic}
+        self.static_transforms: dict = {}  # child -> (parent, translation, rotation): /tf_static's
+        self._static = collections.deque(maxlen=64)  # TFMessages that came, for the runner's thread
+        self.mount_height_m, self.mount = mount_height_m, None  # the map's camera height; the mount found
         self.tf_broadcast = True
         self.max_turn_rad_s = SEARCH_TURN_MAX_RAD_S
         self._hypotheses_sent_ns = 0
@@ -211,6 +266,9 @@ class Ros2Link:
                 # Zenoh's threads only queue (deque appends are atomic); the runner's thread reads them.
                 self.node.subscribe(topic, TOPICS_IN[what],
                                     lambda message, attachment, queue=self._queues[what]: queue.append(message))
+            if tf_static_topic is not None:  # latched: robot_state_publisher sent it long ago
+                self.node.subscribe(tf_static_topic, TF_TYPE, lambda message, attachment: self._static.append(message),
+                                    depth=100, transient_local=True)
             # Latched, as nav2_amcl's (keep last 1, transient local): RViz or a commander that joins
             # later gets the last pose at once.
             self.pose_out = self.node.publisher(pose_topic, POSE_TYPE, depth=1, transient_local=True)
@@ -373,14 +431,19 @@ class Ros2Link:
             return []
         # Images first, then CameraInfo: one sent just before its image is then always read with it.
         images = [*self._take("image"), *self._take("compressed")]
+        while self._static:
+            for parent, child, translation, rotation in self._read(ros2.rigid_transforms_of, self._static.popleft(),
+                                                                   "tf_static") or []:
+                self.static_transforms[child] = (parent, translation, rotation)
         for message in self._take("camera_info"):
             camera = self._read(ros2.camera_of, message, "camera_info")  # checked as a real camera's
             if camera is None:
                 continue
             stamp = self._stamp_in(ros2.time_ns_of(message.header.stamp))
             self.camera_since_ns = stamp if self.camera_since_ns is None else min(self.camera_since_ns, stamp)
-            if not same_camera(self.camera, Camera(*camera)):
-                self.camera = Camera(*camera)
+            camera = Camera(*camera, **self._mounted(message.header.frame_id))
+            if not same_camera(self.camera, camera):
+                self.camera = camera
         events = []
         for message in self._take("odom"):
             odometry = self._read(_checked_odometry, message, "odometry")
@@ -406,6 +469,24 @@ class Ros2Link:
         self._bad_seen = self.node.bad_samples
         events.sort(key=lambda event: event[1])
         return events
+
+    def _mounted(self, frame: str) -> dict:
+        """The camera's pitch and yaw on the base from ``/tf_static`` (none yet: level, ahead); a
+        height off the map's is reported once, when the mount is first found or changes."""
+        mount = camera_mount(self.static_transforms, frame)
+        if mount is None:
+            return {}
+        base, yaw, pitch, height = mount
+        if mount != self.mount:
+            self.mount = mount
+            log.info("%s: camera %s on %s: yaw %.1f deg, pitch %.1f deg, %.3f m up (/tf_static)", self.namespace,
+                     frame, base, math.degrees(yaw), math.degrees(pitch), height)
+            if (base == "base_footprint" and self.mount_height_m is not None
+                    and abs(height - self.mount_height_m) > MOUNT_HEIGHT_TOLERANCE_M):
+                self.on_bad(f"camera mount: {frame} is {height:.3f} m above base_footprint by /tf_static, the map's "
+                            f"camera {self.mount_height_m:.3f} m: its edges miss the templates' (build the map "
+                            "at the robot's camera height)")
+        return {"pitch_rad": pitch, "yaw_offset_rad": yaw}
 
     def _read(self, reader, message, what: str):
         """``reader(message)``, or None (reported) when the message holds no usable value."""

@@ -187,7 +187,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
                      "use_sim_time": args.use_sim_time, "search_turn": args.search_turn,
                      "pose_topic": args.pose_topic,
                      "hypotheses_topic": None if args.hypotheses_topic == "none" else args.hypotheses_topic,
-                     "autostart": not args.managed, "node_name": args.node_name} for r in robot_ids]
+                     "autostart": not args.managed, "node_name": args.node_name,
+                     "tf_static_topic": None if args.tf_static_topic == "none" else args.tf_static_topic}
+                    for r in robot_ids]
         elif args.ros2_log:
             ros2 = [{"namespace": ros2_namespace_of(r)} for r in robot_ids]
         results = run_agents(config, map_dir(args), source=args.source, robot_ids=robot_ids, starts=args.start,
@@ -400,6 +402,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                       help="the robot's nav_msgs/Odometry, relative to the namespace (default odom; e.g. "
                            "odometry/filtered after robot_localization)")
     ros2.add_argument("--tf-topic", default="/tf", help="map -> odom goes here (default /tf; tf in a namespaced Nav2)")
+    ros2.add_argument("--tf-static-topic", default="/tf_static",
+                      help="the camera's mount on base_footprint/base_link, from the chain to the image's frame_id "
+                           "(default /tf_static; tf_static in a namespaced Nav2; none: a level camera ahead)")
     ros2.add_argument("--initialpose-topic", default="initialpose",
                       help="pose hints (default initialpose: the robot's own, <ns>/initialpose; /initialpose, "
                            "which any node may publish on, only for a robot alone on its domain)")

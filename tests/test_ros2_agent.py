@@ -131,9 +131,9 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, r
     try:
         # The agent joins the ROS graph: its node, publishers and subscriptions as rmw_zenoh's tokens.
         deadline = time.monotonic() + 60
-        while len(tokens := agent_tokens(session)) < 24 and agent.poll() is None and time.monotonic() < deadline:
+        while len(tokens := agent_tokens(session)) < 25 and agent.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert len(tokens) == 24, (tokens, agent.poll())
+        assert len(tokens) == 25, (tokens, agent.poll())
         (node,) = [t for t in tokens if t["kind"] == "NN"]
         assert node["domain"] == DOMAIN and all(t["zid"] == node["zid"] and t["node_id"] == node["node_id"]
                                                 for t in tokens)
@@ -144,6 +144,7 @@ def test_a_ros2_robot_localizes_over_rmw_zenoh(small_floor, service, tmp_path, r
             ("MS", f"{NAMESPACE}/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
             ("MS", f"{NAMESPACE}/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
             ("MS", f"{NAMESPACE}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+            ("MS", "/tf_static", "tf2_msgs/msg/TFMessage"),
             ("MP", f"{NAMESPACE}/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
             ("MP", "/tf", "tf2_msgs/msg/TFMessage"),
             ("MP", "/map", "nav_msgs/msg/OccupancyGrid"),
@@ -602,3 +603,104 @@ def test_reinitialize_forgets_the_pose_and_logs_it(small_floor, tmp_path):
     assert events == ["start", "dropped"]
     result = replay(config, path)
     assert result["departure"] is None and not result["refused"], result
+
+
+def quaternion_rpy(roll, pitch, yaw):
+    cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
+def static_tf(parent, child, xyz, rpy):
+    message = ros2.transform(T, parent=parent, child=child, x=0.0, y=0.0, yaw=0.0)
+    stamped = message.transforms[0]
+    stamped.transform.translation.x, stamped.transform.translation.y, stamped.transform.translation.z = xyz
+    q = stamped.transform.rotation
+    q.x, q.y, q.z, q.w = quaternion_rpy(*rpy)
+    return message
+
+
+T = 1_700_000_000_000_000_000
+
+
+def test_the_cameras_mount_comes_from_tf_static_and_a_height_off_the_maps_is_reported():
+    """robot_state_publisher's latched ``/tf_static``, sent before the agent starts: the chain
+    base_footprint -> base_link -> camera_link (turned 90 deg left, pitched 10 deg down) ->
+    camera_optical_frame (REP-103's optical rotation) gives the camera its yaw and pitch on the
+    base; its height (1.0 m) off the map's (0.5 m) is reported once. Without the chain: level, ahead."""
+    from robot_agent import Ros2Source
+    from robot_agent._ros2 import camera_mount
+    from zenoh_procs import free_port
+
+    optical = (-math.pi / 2, 0.0, -math.pi / 2)
+    chain = [("base_footprint", "base_link", (0.0, 0.0, 0.1), (0.0, 0.0, 0.0)),
+             ("base_link", "camera_link", (0.2, 0.0, 0.9), (0.0, math.radians(10), math.pi / 2)),
+             ("camera_link", "camera_optical_frame", (0.0, 0.0, 0.0), optical)]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    here, there = net.open_session(listen=(endpoint,)), net.open_session(connect=(endpoint,))
+    robot_state_publisher = ros2.Ros2Node(here, "robot_state_publisher", namespace=NAMESPACE)
+    latched = robot_state_publisher.publisher("/tf_static", "tf2_msgs/msg/TFMessage", depth=1, transient_local=True)
+    everything = ros2.transform(T, x=0.0, y=0.0, yaw=0.0)
+    everything.transforms = [static_tf(*link).transforms[0] for link in chain]
+    latched.publish(everything)
+    time.sleep(0.3)
+    source = Ros2Source(there, "robot_7", namespace=NAMESPACE, mount_height_m=0.5)
+    robot = Robot(here)
+    matrix = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    try:
+        time.sleep(0.5)
+        for frame_id in ("camera_optical_frame", "camera_optical_frame", "elsewhere"):
+            before = source.link.camera
+            robot.put("camera/camera_info", ros2.camera_info(time.time_ns(), frame_id, 64, 48, matrix, np.zeros(5)))
+            # The same camera again keeps its Camera; another mount makes a new one.
+            changed = wait_until(lambda: source.poll() == [] and source.link.camera is not before, 2.0)
+            assert changed == (frame_id != "camera_optical_frame" or before is None)
+            camera = source.link.camera
+            if frame_id == "elsewhere":
+                assert (camera.yaw_offset_rad, camera.pitch_rad) == (0.0, 0.0)
+            else:
+                assert camera.yaw_offset_rad == pytest.approx(math.pi / 2, abs=1e-9)
+                assert camera.pitch_rad == pytest.approx(math.radians(-10), abs=1e-9)
+        assert source.stats.reasons == {"camera mount": 1}, source.stats.reasons  # once, the numbers logged
+    finally:
+        source.close()
+        robot.close()
+        robot_state_publisher.close()
+        there.close()
+        here.close()
+    transforms = {child: (parent, np.array(xyz), np.array(quaternion_rpy(*rpy))) for parent, child, xyz, rpy in chain}
+    base, yaw, pitch, height = camera_mount(transforms, "camera_optical_frame")
+    assert (base, round(math.degrees(yaw), 9), round(math.degrees(pitch), 9)) == ("base_footprint", 90.0, -10.0)
+    assert height == pytest.approx(1.0)
+    del transforms["base_link"]  # the chain ends at base_link: its height above the floor is not known
+    assert camera_mount(transforms, "camera_optical_frame")[0] == "base_link"
+    transforms["camera_link"] = ("camera_optical_frame", *transforms["camera_link"][1:])  # a loop
+    assert camera_mount(transforms, "camera_optical_frame") is None
+
+
+def test_the_camera_a_robot_reports_is_the_one_its_edges_and_requests_use(small_floor):
+    """CameraInfo and ``/tf_static`` come as a ``camera`` event: from the next frame on the agent's
+    edges are projected with that camera and its requests carry its mount (before, only the
+    requests' calibration changed and the edges kept the map's camera)."""
+    from dataclasses import replace
+
+    from fleet.config import load_config
+    from robot_agent import RobotAgent
+    from robot_agent._live import _deliver, map_reference_camera
+    from robot_agent._sources import Event, Source
+    from sim_fleet import map_camera
+
+    sent = []
+    agent = RobotAgent(load_config("test-small"), small_floor, map_reference_camera(small_floor),
+                       lambda request, on_reply: sent.append(request), robot_id="robot_7", initial_pose=START)
+    _, sim = map_camera(small_floor)
+    frame = sim.render(START[None], seed=1)[0]
+    reported = replace(agent.camera, yaw_offset_rad=0.5, pitch_rad=-0.1)
+    _deliver(agent, Source("robot_7"), Event("camera", time.time_ns(), reported), 0.0, time.time_ns())
+    assert agent.cameras == [reported] and agent.camera is reported
+    agent.on_frame(1.0, frame)
+    (request,) = sent
+    assert request.query.yaw_offset_rad == 0.5
+    rig = RobotAgent(load_config("test-small"), small_floor, [reported, reported], lambda *a: None, robot_id="rig")
+    with pytest.raises(ValueError, match="a rig of 2 cameras"):
+        rig.set_camera(reported)

@@ -3,8 +3,9 @@ over Zenoh in Rust, its own rmw_zenoh code), through a robot's router as rmw_zen
 
 The robot is ``vgm-ros2-peer`` (``tests/ros2_peer/src/main.rs``): a peer that listens on localhost only
 and knows its router, publishing a walk on the built-in floor rendered by the map's simulated camera
-(the default 320 x 240 camera, ``realistic``) with its CameraInfo and Odometry, and doing to the
-agent what a Nav2 bring-up does (graph, lifecycle, parameters, ``/map``, a hint, AMCL's services).
+(the default 320 x 240 camera, ``realistic``) with its CameraInfo and Odometry, the camera mounted
+looking out of the robot's left side by a latched ``/tf_static``, and doing to the agent what a Nav2
+bring-up does (graph, lifecycle, parameters, ``/map``, a hint, AMCL's services).
 The fleet (a scheduler and a worker) is on a router of its own; the agent reaches the robot's with
 ``--ros2-connect`` in client mode. Two runs: ``managed`` (the peer brings the node up as Nav2's
 lifecycle manager does, on this machine's clock) and ``sim-time`` (the node brings itself up;
@@ -39,6 +40,10 @@ VELOCITY = np.array([0.25, 0.0, 0.04])  # world x, y (m/s) and yaw rate (rad/s):
 HINT_OFFSET = np.array([0.3, -0.2, 0.1])  # initialpose is a rough hint: the fixes correct it
 WALK_S, FPS, ODOM_HZ, HOLD_S = 14.0, 2.0, 50.0, 1.5
 SIM_START_S = 1000.0  # the peer's /clock starts there
+# The camera looks out of the robot's left side (robot_state_publisher's /tf_static says so): the body
+# drives along the corridor sideways to where the camera looks, and the agent must take the mount from
+# tf to get the body's yaw and its odometry right.
+MOUNT_YAW = math.pi / 2
 PARAMETERS = {"use_sim_time", "global_frame_id", "odom_frame_id", "transform_tolerance", "tf_broadcast",
               "search_turn", "max_search_turn_speed"}
 SERVICES = {f"{NAMESPACE}/reinitialize_global_localization std_srvs/srv/Empty",
@@ -57,15 +62,21 @@ TOPICS = {f"{NAMESPACE}/amcl_pose geometry_msgs/msg/PoseWithCovarianceStamped", 
 
 
 def walk(t):
-    """The robot's true pose (x, y, yaw) at t s of the walk: a gentle left arc down the corridor."""
+    """The camera's true pose (x, y, yaw) at t s of the walk: a gentle left arc down the corridor."""
     t = np.asarray(t, float)
     return np.stack([START[0] + VELOCITY[0] * t, START[1] + VELOCITY[1] * t, START[2] + VELOCITY[2] * t], -1)
 
 
+def body(t):
+    """The robot's true pose: the camera's, turned back by its mount."""
+    return walk(t) - np.array([0.0, 0.0, MOUNT_YAW])
+
+
 def odom_pose(t):
-    """Its odometry's pose: the walk in the frame where it began (no drift: the EKF's is its fixes' job)."""
-    x, y, yaw = walk(t) - START
-    c, s = math.cos(-START[2]), math.sin(-START[2])
+    """Its odometry's pose: the body in the frame where it began (no drift: the EKF's is its fixes' job)."""
+    start = body(0.0)
+    x, y, yaw = body(t) - start
+    c, s = math.cos(-start[2]), math.sin(-start[2])
     return c * x - s * y, s * x + c * y, yaw
 
 
@@ -92,7 +103,7 @@ def write_sequence(db, folder: Path) -> dict:
         files.append({"t": float(times[i]), "file": f"frame-{i:03d}.raw"})
     rng, odometry = np.random.default_rng(0), []
     for t in np.arange(int(WALK_S * ODOM_HZ)) / ODOM_HZ:
-        yaw = float(walk(t)[2])
+        yaw = float(body(t)[2])
         c, s = math.cos(yaw), math.sin(yaw)
         twist = np.array([c * VELOCITY[0] + s * VELOCITY[1], -s * VELOCITY[0] + c * VELOCITY[1], VELOCITY[2]])
         twist = twist + rng.normal(0, 0.02, 3)
@@ -101,8 +112,10 @@ def write_sequence(db, folder: Path) -> dict:
                          "omega": twist[2]})
     manifest = {"camera": {"width": camera.width, "height": camera.height,
                            "k": [float(v) for v in np.asarray(camera.matrix).ravel()],
-                           "d": [float(v) for v in np.asarray(camera.distortion).ravel()], "frame_id": "camera"},
-                "hint": [float(v) for v in START + HINT_OFFSET], "frames": files, "odometry": odometry,
+                           "d": [float(v) for v in np.asarray(camera.distortion).ravel()],
+                           "frame_id": "camera_optical_frame"},
+                "mount": {"height": float(db.meta["camera"]["mount_height_m"]), "yaw": MOUNT_YAW},
+                "hint": [float(v) for v in body(0.0) + HINT_OFFSET], "frames": files, "odometry": odometry,
                 "hold_s": HOLD_S}
     (folder / "sequence.json").write_text(json.dumps(manifest))
     return manifest
@@ -193,7 +206,9 @@ def judge(name: str, report: dict, db, *, managed: bool, sim_time: bool) -> tupl
     poses = np.array(report["poses"], float).reshape(-1, 5)
     t = (poses[:, 0] - t0) / 1e9
     during = (t >= 0) & (t <= WALK_S)
-    errors = np.hypot(*(poses[during, 1:3] - walk(t[during])[:, :2]).T)
+    truth = body(t[during])
+    errors = np.hypot(*(poses[during, 1:3] - truth[:, :2]).T)
+    yaw_errors = np.degrees(np.abs(np.angle(np.exp(1j * (poses[during, 3] - truth[:, 2])))))
     if sim_time:  # every stamp out is the simulator's: within the peer's clock since it started
         stamps_ok = bool(len(poses)) and (poses[:, 0] / 1e9 >= SIM_START_S).all() and (
             poses[:, 0] / 1e9 < SIM_START_S + 300).all()
@@ -202,9 +217,12 @@ def judge(name: str, report: dict, db, *, managed: bool, sim_time: bool) -> tupl
     check("amcl_pose stamped on " + ("the simulator's /clock" if sim_time else "this machine's clock"), stamps_ok,
           f"{poses[:1, 0] / 1e9}")
     summary = (f"{during.sum()} poses in {WALK_S:g} s; x-y error median {np.median(errors):.3f} m, "
-               f"p90 {np.percentile(errors, 90):.3f} m, max {errors.max():.3f} m" if len(errors) else "no poses")
+               f"p90 {np.percentile(errors, 90):.3f} m, max {errors.max():.3f} m; yaw error median "
+               f"{np.median(yaw_errors):.2f} deg, max {yaw_errors.max():.2f} deg" if len(errors) else "no poses")
     check("the agent localizes the robot (amcl_pose against the truth)", len(errors) >= 6 * WALK_S
           and np.median(errors) < 0.5 and np.percentile(errors, 90) < 1.0, summary)
+    check("the body's yaw: the camera's mount taken from /tf_static", len(errors) and np.median(yaw_errors) < 3.0,
+          summary)
     transforms = report["transforms"]
     check("/tf: map -> odom", len(transforms) >= 3 * WALK_S and all(
         (tf["parent"], tf["child"]) == ("map", "odom") for tf in transforms), f"{len(transforms)} transforms")

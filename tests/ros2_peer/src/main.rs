@@ -3,7 +3,7 @@
 //! peer listening on localhost only, connected to the robot's router).
 //!
 //! It does what a robot and a Nav2 bring-up do to a localizer, and writes what it saw as JSON:
-//! finds the agent's node and endpoints in the ROS graph; brings it up through its lifecycle
+//! publishes its camera's mount on a latched `/tf_static`; finds the agent's node and endpoints in the ROS graph; brings it up through its lifecycle
 //! services (`--managed`) and reads its state; lists, gets and sets its parameters (also refused
 //! sets); reads the latched `/map`; sends an `initialpose` hint; plays a rendered sequence
 //! (CameraInfo, Image, Odometry, and `/clock` with `--sim-time`) in real time while it records
@@ -37,8 +37,8 @@ use hiroz_msgs::{
         srv::{ChangeState, GetState},
     },
     geometry_msgs::{
-        Point, Pose, PoseArray, PoseWithCovariance, PoseWithCovarianceStamped, Quaternion, Twist,
-        TwistWithCovariance, Vector3,
+        Point, Pose, PoseArray, PoseWithCovariance, PoseWithCovarianceStamped, Quaternion, Transform,
+        TransformStamped, Twist, TwistWithCovariance, Vector3,
     },
     nav_msgs::{OccupancyGrid, Odometry},
     rosgraph_msgs::Clock,
@@ -82,8 +82,15 @@ struct OdomSpec {
 }
 
 #[derive(Deserialize)]
+struct MountSpec {
+    height: f64,
+    yaw: f64,
+}
+
+#[derive(Deserialize)]
 struct Sequence {
     camera: CameraSpec,
+    mount: MountSpec,
     hint: [f64; 3],
     frames: Vec<FrameSpec>,
     odometry: Vec<OdomSpec>,
@@ -161,6 +168,19 @@ fn planar_pose(x: f64, y: f64, yaw: f64) -> Pose {
     Pose {
         position: Point { x, y, z: 0.0 },
         orientation: Quaternion { x: 0.0, y: 0.0, z: (yaw / 2.0).sin(), w: (yaw / 2.0).cos() },
+    }
+}
+
+/// The quaternion of roll, pitch, yaw (ROS's fixed-axis RPY, as URDF writes them).
+fn rpy(roll: f64, pitch: f64, yaw: f64) -> Quaternion {
+    let (sr, cr) = (roll / 2.0).sin_cos();
+    let (sp, cp) = (pitch / 2.0).sin_cos();
+    let (sy, cy) = (yaw / 2.0).sin_cos();
+    Quaternion {
+        x: sr * cp * cy - cr * sp * sy,
+        y: cr * sp * cy + sr * cp * sy,
+        z: cr * cp * sy - sr * sp * cy,
+        w: cr * cp * cy + sr * sp * sy,
     }
 }
 
@@ -274,6 +294,19 @@ fn main() -> hiroz::Result<()> {
     let image_pub = node.create_pub::<Image>("camera/image_raw").with_qos(keep_last(5)).build()?;
     let info_pub = node.create_pub::<CameraInfo>("camera/camera_info").with_qos(keep_last(5)).build()?;
     let hint_pub = node.create_pub::<PoseWithCovarianceStamped>("initialpose").build()?;
+
+    // robot_state_publisher's fixed frames, latched, sent before anyone listens: base_footprint ->
+    // camera_link (the mount) -> camera_optical_frame (REP-103's optical rotation).
+    let static_pub = node.create_pub::<TFMessage>("/tf_static").with_qos(latched(1)).build()?;
+    let link = |parent: &str, child: &str, z: f64, rotation: Quaternion| TransformStamped {
+        header: header(clocks.now_ns(), parent), child_frame_id: child.into(),
+        transform: Transform { translation: Vector3 { x: 0.0, y: 0.0, z }, rotation },
+    };
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    static_pub.publish(&TFMessage { transforms: vec![
+        link("base_footprint", "camera_link", sequence.mount.height, rpy(0.0, 0.0, sequence.mount.yaw)),
+        link("camera_link", &sequence.camera.frame_id, 0.0, rpy(-half_pi, 0.0, -half_pi)),
+    ] })?;
 
     // /clock, as a simulator runs it: 100 Hz from the start.
     let clock_thread = args.sim_time.then(|| {
