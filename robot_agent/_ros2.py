@@ -4,8 +4,9 @@ rmw_zenoh carries ROS 2 over Zenoh natively, so the agent's own Zenoh session jo
 robot's ROS graph as a node (:class:`fleet.ros2.Ros2Node`, default ``vgm_localization``) in
 the robot's namespace. :class:`Ros2Link` is that node for one robot:
 
-* in: ``/tf_static`` (the camera's yaw and pitch on the base, :func:`camera_mount`), ``<ns>/odom`` (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF
-  at its stamp, its pose is ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
+* in: ``/tf_static`` (the camera's yaw and pitch on the base, :func:`camera_mount`), ``<ns>/odom``
+  (nav_msgs/Odometry, or another topic: ``odom_topic``; its twist feeds the EKF at its stamp, its
+  pose is ``odom -> base_link``), ``<ns>/camera/image_raw`` (sensor_msgs/Image) and
   ``.../image_raw/compressed`` (CompressedImage), ``<ns>/camera/camera_info`` (the intrinsics
   and distortion; frames before the first one are dropped and counted) and ``<ns>/initialpose``
   (a pose hint: the filter restarts there, :func:`restart_at`; in the robot's namespace, as a
