@@ -14,6 +14,11 @@ log = logging.getLogger(__name__)
 
 
 REPLY_MARGIN_S = service_time.REPLY_MARGIN_S  # how long past its deadline an answer is still waited for
+# A get that ends without a reply while time is left found no one to answer it now (its scheduler went
+# away, or its router: the session is moving to another): it is sent again at once, then after this
+# long, doubling, while time is left.
+RETRY_BACKOFF_S = 0.05
+MAX_ATTEMPTS = 8
 _RETRIES = None
 _RETRIES_LOCK = threading.Lock()
 
@@ -126,8 +131,9 @@ class LocalizationClient:
         A request without a deadline gets ``timeout_s`` as its deadline (one with a deadline is
         waited for until then instead), and the answer is waited for :data:`REPLY_MARGIN_S`
         longer, so that the service's own ``deadline_exceeded`` arrives.
-        A get that ends without a reply while time is left (its scheduler went away) is sent
-        once more to the scheduler that serves the robot now. A reply that cannot be read, or
+        A get that ends without a reply while time is left (its scheduler went away, or its router
+        while the session moves to another) is sent again to the scheduler that serves the robot
+        now: at once, then after :data:`RETRY_BACKOFF_S`, doubling, while time is left. A reply that cannot be read, or
         that answers another request (its echoed robot or seq differ), is handed on as
         ``bad_reply`` with the reason, and logged; ``on_reply`` raising is logged, never passed
         into Zenoh.
@@ -156,11 +162,24 @@ class LocalizationClient:
 
             def on_done() -> None:
                 left = ends - time.perf_counter()
-                if not got and attempt == 0 and left > 0.05 and self.session is not None:
+                delay = 0.0 if attempt == 0 else RETRY_BACKOFF_S * 2 ** (attempt - 1)
+                if not got and attempt + 1 < MAX_ATTEMPTS and left > delay + 0.05 and self.session is not None:
                     # Its token may not be gone yet: leave the silent scheduler out explicitly.
                     silent = net.scheduler_of(key) if "/scheduler/" in key else None
+
+                    log.debug("robot %s: a get of %s ended without a reply %.3f s early: attempt %d in %.3f s",
+                              self.robot_id, key, left, attempt + 2, delay)
+
+                    def again() -> None:  # the key of the scheduler that serves the robot then
+                        send(self.directory.key_for(self.robot_id, exclude=(silent,)), attempt + 1)
+
                     # Not from here: a get issued on Zenoh's own callback thread deadlocks.
-                    _later(send, self.directory.key_for(self.robot_id, exclude=(silent,)), 1)
+                    if delay:
+                        timer = threading.Timer(delay, _later, (again,))
+                        timer.daemon = True
+                        timer.start()
+                    else:
+                        _later(again)
                     return
                 answer = got[0] if got else wire.error_reply("no_reply", f"no reply within {timeout_s:g} s", echo)
                 answer.timings_ms["client"] = (time.perf_counter() - started) * 1e3

@@ -18,8 +18,9 @@ def cmd_router(args: argparse.Namespace) -> int:
     from fleet import net
 
     listen = args.listen or ([] if args.zenoh else ["tcp/0.0.0.0:7447"])
-    session = net.open_session(mode="router", listen=listen, config_file=args.zenoh)
-    log.info("router %s listening on %s", session.zid(), ", ".join(listen) or args.zenoh)
+    session = net.open_session(mode="router", listen=listen, connect=args.connect or (), config_file=args.zenoh)
+    log.info("router %s listening on %s%s", session.zid(), ", ".join(listen) or args.zenoh,
+             f", meshed with {', '.join(args.connect)}" if args.connect else "")
     net.wait_for_stop_signal()
     session.close()
     return 0
@@ -125,6 +126,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                          description="Run a Zenoh router (the wheel has no zenohd).")
     router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    router.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="another router to mesh with (repeatable): routers connected so route between "
+                             "their clients, and a client that knows several moves to a live one when its router "
+                             "goes (configs/zenoh/router-mesh.json5)")
     router.add_argument("--zenoh", default=None, metavar="JSON5", help="Zenoh configuration file")
 
     secure = add_command(

@@ -31,11 +31,14 @@ log = logging.getLogger(__name__)
 
 def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds: float, connect, fleet: str,
              device: str = "cpu", odometry_noise: float = 0.02, seed: int = 0, progress=None,
-             stop: threading.Event | None = None, rig_yaws_deg=None) -> list[dict]:
+             stop: threading.Event | None = None, rig_yaws_deg=None, zenoh_config=None) -> list[dict]:
     """Drives ``robots`` for ``seconds``; returns one summary per robot (error against the truth, counts).
 
     ``rig_yaws_deg``: every robot has a rig of cameras at these mount yaws (degrees,
     :mod:`sim_fleet._rig`); None: the map's one camera.
+
+    ``zenoh_config``: the robots' session's JSON5 file (``configs/zenoh/client.json5``: a client of
+    every router in ``connect``, moving to a live one when its router goes); None: a peer.
 
     ``progress(t, agents, truths)``, if given, is called about once a second. ``stop``, once set
     (by SIGINT, say: :func:`sim_fleet._stopping.stop_on_signals`), ends the drive at the next
@@ -51,7 +54,7 @@ def simulate(config: Config, map_dir: Path, robots: list[RobotSpec], *, seconds:
     camera, sim = map_camera(db, device=device)
     camera = rig_cameras(camera, rig_yaws_deg)
     rng = np.random.default_rng(seed)
-    client = LocalizationClient("sim", fleet=fleet, connect=tuple(connect))
+    client = LocalizationClient("sim", fleet=fleet, connect=tuple(connect), zenoh_config=zenoh_config)
     writers = [logs.LogWriter(r.log_path) if r.log_path else None for r in robots]
     agents = []
     for spec, writer in zip(robots, writers):

@@ -44,6 +44,7 @@ class Chaos:
     kill_worker_every_s: float | None = 120.0
     restart_scheduler_at_s: float | None = None
     restart_delay_s: float = 1.0
+    kill_router_every_s: float | None = None  # with several routers: one killed in turn, restarted as the others
 
 
 @dataclass
@@ -53,11 +54,15 @@ class Processes:
     endpoint: str
     fleet: str
     commands: dict[str, list[str]]
+    routers: list[str] = field(default_factory=lambda: ["router"])  # their names, stopped last
+    endpoints: list[str] = field(default_factory=list)  # every router's: the robots connect to them all
+    zenoh_config: Path | None = None  # the processes' and robots' session file (several routers: client)
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     killed: list[tuple[float, str]] = field(default_factory=list)
     crashes: list[tuple[str, int]] = field(default_factory=list)
     down: set[str] = field(default_factory=set)  # killed on purpose, not started again yet
     cpu_s: dict[str, float] = field(default_factory=dict)  # CPU seconds by name, over all its lives
+    killed_wall: list[float] = field(default_factory=list)  # time.monotonic() of each kill
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def _count_cpu(self, name: str) -> None:
@@ -78,6 +83,7 @@ class Processes:
             self.procs[name].send_signal(signal.SIGKILL)
             self.procs[name].wait(timeout=30)
             self.killed.append((now_s, name))
+            self.killed_wall.append(time.monotonic())
 
     def check(self) -> None:
         """Records every process that ended by itself (and restarts it, as a supervisor would)."""
@@ -93,20 +99,40 @@ class Processes:
         for name, proc in self.procs.items():
             if proc.poll() is None:
                 self._count_cpu(name)
-        stop_processes(p for n, p in self.procs.items() if n != "router")
-        stop_processes(p for n, p in self.procs.items() if n == "router")
+        stop_processes(p for n, p in self.procs.items() if n not in self.routers)
+        stop_processes(p for n, p in self.procs.items() if n in self.routers)
 
 
-def service_processes(map_dir: Path, *, device: str, fleet: str = "soak") -> Processes:
-    """Commands of a router, schedulers s0 and s1 and workers w0 and w1, all through the router."""
-    endpoint = free_endpoint()
-    via = ("--connect", endpoint, "--fleet", fleet)
-    commands = {"router": vgm_command("router", "--listen", endpoint)}
-    for sid in ("s0", "s1"):
-        commands[sid] = vgm_command("scheduler", "--id", sid, *via)
-    for wid in ("w0", "w1"):
-        commands[wid] = vgm_command("worker", "--id", wid, "--map", map_dir, "--device", device, *via)
-    return Processes(endpoint, fleet, commands)
+CLIENT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "zenoh" / "client.json5"
+
+
+def service_processes(map_dir: Path, *, device: str, fleet: str = "soak", routers: int = 1) -> Processes:
+    """Commands of the routers, schedulers s0 and s1 and workers w0 and w1, all through the routers.
+
+    One router: ``router``, every process a peer connected to it. Several: ``r0``, ``r1``, ...,
+    each connected to the others (a mesh), and every process a client of them all
+    (``configs/zenoh/client.json5``), its list starting at a different one (s0 and w0 on r0, s1
+    and w1 on r1, ...) so that a router's kill moves some of each kind."""
+    if routers < 1:
+        raise ValueError(f"a soak needs a router, got {routers}")
+    endpoints = [free_endpoint() for _ in range(routers)]
+    names = ["router"] if routers == 1 else [f"r{i}" for i in range(routers)]
+    commands = {}
+    for i, name in enumerate(names):
+        meshed = [arg for other in endpoints if other != endpoints[i] for arg in ("--connect", other)]
+        commands[name] = vgm_command("router", "--listen", endpoints[i], *meshed)
+    zenoh_config = CLIENT_CONFIG if routers > 1 else None
+
+    def via(k: int) -> tuple:
+        ordered = endpoints[k % routers:] + endpoints[:k % routers]
+        session = ("--zenoh", zenoh_config) if zenoh_config else ()
+        return (*session, *(arg for endpoint in ordered for arg in ("--connect", endpoint)), "--fleet", fleet)
+
+    for k, sid in enumerate(("s0", "s1")):
+        commands[sid] = vgm_command("scheduler", "--id", sid, *via(k))
+    for k, wid in enumerate(("w0", "w1")):
+        commands[wid] = vgm_command("worker", "--id", wid, "--map", map_dir, "--device", device, *via(k))
+    return Processes(endpoints[0], fleet, commands, routers=names, endpoints=endpoints, zenoh_config=zenoh_config)
 
 
 def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int = 2, timeout_s: float = 120,
@@ -114,7 +140,49 @@ def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int
     """Until every scheduler's stats list every worker with its maps (or until ``stop`` is set),
     restarting any process that ended meanwhile; TimeoutError after ``timeout_s``."""
     wait_until_serving(processes.endpoint, processes.fleet, workers=workers, schedulers=schedulers,
-                       timeout_s=timeout_s, every=processes.check, stop=stop)
+                       timeout_s=timeout_s, every=processes.check, stop=stop, zenoh_config=processes.zenoh_config)
+
+
+class Reachability:
+    """When each scheduler and worker dropped out of the fleet's sight and came back: a peer of every
+    router watches their liveliness tokens, so a process whose router was killed is seen gone until it
+    is back on another (its time to reconnect)."""
+
+    def __init__(self, processes: Processes):
+        from fleet import net
+
+        self.session = net.open_session(connect=processes.endpoints)
+        self.gone: dict[str, float] = {}
+        self.gaps: list[tuple[str, float, float]] = []  # (process, monotonic when it went, seconds away)
+        self.lock = threading.Lock()
+        self.subscribers = [self.session.liveliness().declare_subscriber(key, self._on_token) for key in
+                            (net.alive_key(processes.fleet), net.scheduler_alive_key(processes.fleet))]
+
+    def _on_token(self, sample) -> None:
+        name, now = str(sample.key_expr).rsplit("/", 1)[-1], time.monotonic()
+        with self.lock:
+            if str(sample.kind).endswith("DELETE"):
+                self.gone.setdefault(name, now)
+            elif name in self.gone:
+                went = self.gone.pop(name)
+                self.gaps.append((name, went, now - went))
+
+    def after_kills(self, processes: Processes, *, within_s: float = 2.0) -> list[dict]:
+        """Per router kill: each process that went out of sight within ``within_s`` of it, and how long."""
+        out = []
+        for (at_s, router), wall in zip(processes.killed, processes.killed_wall):
+            if router not in processes.routers:
+                continue
+            with self.lock:
+                back = {name: round(gap, 3) for name, went, gap in self.gaps if 0 <= went - wall <= within_s}
+                still = sorted(name for name, went in self.gone.items() if 0 <= went - wall <= within_s)
+            out.append({"at_s": round(at_s, 1), "router": router, "reconnect_s": back, "not_back": still})
+        return out
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
+        self.session.close()
 
 
 class ChaosSchedule:
@@ -129,6 +197,12 @@ class ChaosSchedule:
             events += [(k * chaos.kill_worker_every_s, ("w0", "w1")[(k - 1) % 2]) for k in range(1, count + 1)]
         if chaos.restart_scheduler_at_s is not None:
             events.append((chaos.restart_scheduler_at_s, "s1"))
+        if chaos.kill_router_every_s:
+            if len(processes.routers) < 2:
+                raise ValueError("killing a router needs at least 2 (--routers 2): one is the whole network")
+            count = int(duration_s // chaos.kill_router_every_s)
+            routers = processes.routers
+            events += [(k * chaos.kill_router_every_s, routers[(k - 1) % len(routers)]) for k in range(1, count + 1)]
         self.events = sorted(events)
         self.timers: list[threading.Timer] = []
 
@@ -147,7 +221,7 @@ class ChaosSchedule:
 
 
 def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos: Chaos, out: Path,
-         device: str = "cpu", seed: int = 0) -> int:
+         device: str = "cpu", seed: int = 0, routers: int = 1) -> int:
     """Runs the soak; writes ``report.json``; returns 1 if a request was lost or a process crashed.
 
     SIGINT or SIGTERM stops the robots, then the processes, and writes the report of the simulated
@@ -161,14 +235,17 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     out.mkdir(parents=True, exist_ok=True)
     # Enough goals to keep every robot driving for the whole soak.
     specs = routes(db, robots, goals=max(3, int(duration_s / 10)), seed=seed)
-    processes = service_processes(db.path, device=device)
+    processes = service_processes(db.path, device=device, routers=routers)
     with stop_on_signals() as stop:
         for name in processes.commands:
             processes.start(name)
         schedule = ChaosSchedule(processes, chaos, duration_s)
+        reachability, router_kills = None, []
         try:
-            print(f"soak: router, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
+            what = "a router" if routers == 1 else f"{routers} meshed routers"
+            print(f"soak: {what}, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
             wait_until_served(processes, stop=stop)
+            reachability = Reachability(processes) if len(processes.routers) > 1 else None
 
             # Cumulative counts every TIMELINE_EVERY_S simulated seconds, from the start.
             timeline: list[dict] = [{"t_s": 0.0, "wall_s": 0.0, "sent": 0, "answers": {}, "median_error_m": None}]
@@ -193,18 +270,23 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
 
             wall_start, cpu_start = time.monotonic(), os.times()
             # On a signal the simulation returns early with what it drove; only then do the processes stop.
-            summaries = simulate(config, db.path, specs, seconds=duration_s, connect=[processes.endpoint],
-                                 fleet=processes.fleet, device=device, seed=seed, progress=progress, stop=stop)
+            summaries = simulate(config, db.path, specs, seconds=duration_s, connect=processes.endpoints,
+                                 fleet=processes.fleet, device=device, seed=seed, progress=progress, stop=stop,
+                                 zenoh_config=processes.zenoh_config)
             wall_s, cpu = time.monotonic() - wall_start, os.times()
             print()
             processes.check()
+            router_kills = reachability.after_kills(processes) if reachability is not None else []
         finally:
             schedule.finish()
+            if reachability is not None:
+                reachability.close()
             processes.stop()
     interrupted = stop.is_set()
     simulated_s = summaries[0]["seconds"] if summaries else 0.0
     report = summarize(summaries, processes, robots=robots, duration_s=simulated_s, chaos=chaos)
-    report.update(requested_duration_s=duration_s, interrupted=interrupted)
+    report.update(requested_duration_s=duration_s, interrupted=interrupted, routers=len(processes.routers),
+                  router_kills=router_kills if not interrupted else [])
     if interrupted and simulated_s > timeline[-1]["t_s"]:  # the plot then runs to where the robots stopped
         lost = {"no_reply": report["lost"]} if report["lost"] else {}
         timeline.append({"t_s": round(simulated_s, 1), "wall_s": round(wall_s, 1), "sent": report["sent"],
@@ -218,6 +300,10 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     plot_timeline(report, out / "soak.png")
     if interrupted:
         print(f"interrupted after {simulated_s:.0f} of {duration_s:.0f} simulated s; the report covers those")
+    for kill in report["router_kills"]:
+        print(f"router {kill['router']} killed at {kill['at_s']:.0f} s: back on a live router "
+              + (", ".join(f"{name} {s:.2f} s" for name, s in sorted(kill["reconnect_s"].items())) or "(none moved)")
+              + (f"; not back: {', '.join(kill['not_back'])}" if kill["not_back"] else ""))
     print(f"{report['sent']} requests: {report['answered_by_status']}; lost {report['lost']}; "
           f"kills {len(report['kills'])}; crashes {report['crashes']}; collisions {report['collisions']}; "
           f"x-y error median {report['localization_error']['median_m']:.2f} m")

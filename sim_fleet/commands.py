@@ -284,9 +284,10 @@ def cmd_durability(args: argparse.Namespace) -> int:
 def cmd_soak(args: argparse.Namespace) -> int:
     from sim_fleet._soak import Chaos, main
 
-    chaos = Chaos(kill_worker_every_s=args.kill_worker_every or None, restart_scheduler_at_s=args.restart_scheduler_at)
+    chaos = Chaos(kill_worker_every_s=args.kill_worker_every or None, restart_scheduler_at_s=args.restart_scheduler_at,
+                  kill_router_every_s=args.kill_router_every or None)
     return main(cli.config(args), map_dir(args), robots=args.robots, duration_s=args.seconds, chaos=chaos,
-                out=args.out, device=args.device, seed=args.seed)
+                out=args.out, device=args.device, seed=args.seed, routers=args.routers)
 
 
 def cmd_fuzz(args: argparse.Namespace) -> int:
@@ -494,9 +495,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     load.set_defaults(fleet="loadtest")
 
     soak = add_command(commands, "soak", cmd_soak,
-                       help="the system under load while workers and schedulers are killed",
-                       description="Router, 2 schedulers, 2 workers and simulated robots; kill -9 a worker "
-                                   "every S seconds and a scheduler once; exits 1 if a request got no "
+                       help="the system under load while workers, schedulers and routers are killed",
+                       description="Router(s), 2 schedulers, 2 workers and simulated robots; kill -9 a worker "
+                                   "every S seconds, a scheduler once, a router every S seconds (with "
+                                   "--routers 2); exits 1 if a request got no "
                                    "answer or a process crashed. SIGINT/SIGTERM end it early with a "
                                    "report of the seconds simulated (exit 130/143).")
     map_option(soak, "map folder the workers load (its model renders)")
@@ -506,6 +508,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                       help="kill -9 a worker every S seconds, restarted 1 s later (default 120; 0: never)")
     soak.add_argument("--restart-scheduler-at", type=float, default=None, metavar="T",
                       help="kill -9 and restart a scheduler T seconds in (default: never)")
+    soak.add_argument("--routers", type=int, default=1, metavar="N",
+                      help="N routers, meshed, every process and robot a client of them all (default 1)")
+    soak.add_argument("--kill-router-every", type=float, default=0.0, metavar="S",
+                      help="with --routers 2 or more: kill -9 a router every S seconds (in turn), restarted 1 s "
+                           "later (default 0: never)")
     soak.add_argument("--device", default="cpu", help="the workers' and cameras' Warp device (default cpu)")
     soak.add_argument("--seed", type=int, default=0)
     soak.add_argument("--set", type=cli.setting, action="append", default=None, metavar="SECTION.KEY=VALUE",
