@@ -37,7 +37,8 @@ def test_a_router_killed_under_load_costs_only_the_requests_in_flight(small_floo
     robot and the scheduler are back on B within 3 s (the first ``ok`` to a request sent after the kill)."""
     fleet, a, b = "mesh", free_endpoint(), free_endpoint()
     client = ["--zenoh", str(CLIENT)]
-    routers = {"a": spawn(["router", "--listen", a, "--connect", b]), "b": spawn(["router", "--listen", b, "--connect", a])}
+    routers = {"a": spawn(["router", "--listen", a, "--connect", b]),
+               "b": spawn(["router", "--listen", b, "--connect", a])}
     procs = [spawn(["scheduler", "--id", "s0", "--fleet", fleet, *client, "--connect", a, "--connect", b]),
              spawn(["worker", "--id", "w0", "--map", str(small_floor.path), "--fleet", fleet, *client,
                     "--connect", b, "--connect", a])]
