@@ -43,6 +43,7 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
         workers=ids(args.workers), simulators=ids(args.simulators), monitors=ids(args.monitors),
         operators=ids(args.operators), listen=args.listen or ["tls/0.0.0.0:7447"],
         connect=args.connect or ["tls/localhost:7447"], hosts=ids(args.hosts), auth=args.auth,
+        mesh=args.mesh or (),
         dev_certs=args.dev_certs, certs=args.certs, ros2_domain=args.ros2_domain, ros2_namespaces=namespaces)
     for role, path in written.items():
         print(f"{role}: {path}")
@@ -152,6 +153,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                              "made _: robot-0 -> /robot_0, as vgm agent --source ros2 puts it)")
     secure.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="the router's endpoint (repeatable; default tls/0.0.0.0:7447)")
+    secure.add_argument("--mesh", action="append", default=None, metavar="ENDPOINT",
+                        help="another router of a mesh (repeatable): OUT/router-<n>.json5 listens there, every "
+                             "router connects to the others with the router certificate; give clients every router "
+                             "with --connect")
     secure.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                         help="where clients find the router (repeatable; default tls/localhost:7447)")
     secure.add_argument("--hosts", default="localhost,127.0.0.1", metavar="NAME,IP",

@@ -322,10 +322,16 @@ def _declarations(grants: dict[Identity, list]) -> dict[Identity, list]:
     return out
 
 
+MESH_SUBJECT = "router"  # the routers' certificate's common name: in a mesh each connects to the others
+
+
 def access_control(fleet: str, who: list[Identity], *, auth: str = "cert", ros2_domain: int = 0,
-                   ros2_namespaces=None) -> dict:
+                   ros2_namespaces=None, mesh: bool = False) -> dict:
     """The router's ``access_control`` section: deny by default, each identity its grants, the
-    ROS 2 ones on ``ros2_domain`` with each robot's namespace (:func:`ros2_space`)."""
+    ROS 2 ones on ``ros2_domain`` with each robot's namespace (:func:`ros2_space`). With ``mesh``,
+    the other routers (their certificate, :data:`MESH_SUBJECT`) carry everything: each router
+    holds every identity to its grants where it joins, so what crosses between routers was
+    already allowed at its edge."""
     if auth not in ("cert", "password"):
         raise ValueError(f"auth is 'cert' or 'password', got {auth!r}")
     by = "cert_common_names" if auth == "cert" else "usernames"
@@ -340,6 +346,13 @@ def access_control(fleet: str, who: list[Identity], *, auth: str = "cert", ros2_
                           "key_exprs": keys})
         subjects.append({"id": identity.name, by: [identity.name]})
         policies.append({"id": identity.name, "rules": ids, "subjects": [identity.name]})
+    if mesh:
+        rules += [{"id": f"mesh {flow}", "permission": "allow", "flows": [flow],
+                   "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                   "key_exprs": ["**"]} for flow in ("ingress", "egress")]
+        subjects.append({"id": "mesh", "cert_common_names": [MESH_SUBJECT]})
+        policies.append({"id": "mesh", "rules": ["mesh ingress", "mesh egress"], "subjects": ["mesh"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -352,20 +365,25 @@ def _tls(certs: Path, **files: str) -> dict:
 
 def router_config(fleet: str, who: list[Identity], certs: str | Path, *, listen=("tls/0.0.0.0:7447",),
                   auth: str = "cert", dictionary_file: str | Path | None = None, ros2_domain: int = 0,
-                  ros2_namespaces=None) -> dict:
+                  ros2_namespaces=None, connect=()) -> dict:
     """The router's Zenoh configuration: TLS only, client certificates (or passwords) required, the ACL
-    (:func:`access_control`)."""
+    (:func:`access_control`). ``connect``: the other routers of a mesh, reached with the routers'
+    certificate (which they accept as :data:`MESH_SUBJECT`); certificates only."""
     certs = Path(certs)
+    if connect and auth != "cert":
+        raise ValueError("routers of a mesh know each other by their certificate: a mesh needs auth='cert'")
+    tls = _tls(certs, listen_private_key="router-key.pem", listen_certificate="router.pem")
     config = {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"],
-                               "tls": _tls(certs, listen_private_key="router-key.pem",
-                                           listen_certificate="router.pem")}},
+        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
         "access_control": access_control(fleet, who, auth=auth, ros2_domain=ros2_domain,
-                                         ros2_namespaces=ros2_namespaces),
+                                         ros2_namespaces=ros2_namespaces, mesh=bool(connect)),
     }
+    if connect:  # keep trying a router that is down: it may be restarting
+        config["connect"] = {"endpoints": list(connect), "timeout_ms": -1, "exit_on_failure": False}
+        tls.update(connect_private_key=str(certs / "router-key.pem"), connect_certificate=str(certs / "router.pem"))
     if auth == "password":
         config["transport"]["link"]["tls"]["enable_mtls"] = False
         config["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(dictionary_file)}}
@@ -460,7 +478,7 @@ def write_dev_certs(certs: str | Path, who: list[Identity], *, hosts=("localhost
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (builder(name(stem), ca.subject, key.public_key())
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+                .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
                 .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
                                critical=False))
         if san:  # what clients check the router's name against (verify_name_on_connect)
@@ -473,9 +491,11 @@ def write_dev_certs(certs: str | Path, who: list[Identity], *, hosts=("localhost
         except ValueError:
             return x509.DNSName(h)
 
-    leaf("router", ExtendedKeyUsageOID.SERVER_AUTH, [host(h) for h in hosts], anew=True)
+    # A router serves its clients and, in a mesh, is the client of the other routers.
+    leaf("router", [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH], [host(h) for h in hosts],
+         anew=True)
     for identity in who:
-        leaf(identity.name, ExtendedKeyUsageOID.CLIENT_AUTH)
+        leaf(identity.name, [ExtendedKeyUsageOID.CLIENT_AUTH])
     return certs
 
 
@@ -502,10 +522,14 @@ def write_secure_configs(out: str | Path, *, fleet: str = net.DEFAULT_FLEET, rob
                          simulators=(), monitors=(), operators=(), listen=("tls/0.0.0.0:7447",),
                          connect=("tls/localhost:7447",), hosts=("localhost", "127.0.0.1"), auth: str = "cert",
                          dev_certs: bool = False, certs: str | Path | None = None, ros2_domain: int = 0,
-                         ros2_namespaces=None) -> dict[str, Path]:
+                         ros2_namespaces=None, mesh=()) -> dict[str, Path]:
     """Writes ``OUT/router.json5`` and ``OUT/clients/<role>-<id>.json5`` for every identity
     (and, with ``dev_certs``, the certificates in ``certs``, default ``OUT/certs/``); returns
     the written files by name (``router``, and each identity's ``<role>-<id>``).
+
+    ``mesh``: the endpoints of more routers, each as the first: ``OUT/router-<n>.json5`` (``router-1``
+    ...) listens on the n-th and connects to every other router; ``router.json5`` connects to them
+    all. Every router holds the same access control; list them all in ``connect`` for the clients.
 
     ``ros2_domain`` is the robots' ``ROS_DOMAIN_ID``; ``ros2_namespaces`` (robot id -> namespace)
     overrides a robot's default ROS 2 namespace (:func:`ros2_space`, checked before anything is written).
@@ -541,11 +565,15 @@ def write_secure_configs(out: str | Path, *, fleet: str = net.DEFAULT_FLEET, rob
         dictionary.chmod(0o600)
         dictionary.write_text("".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
     written = {"router": out / "router.json5"}
-    _json5(written["router"], f"vgm fleet '{fleet}': the router. TLS only, "
-           f"{'client certificates' if auth == 'cert' else 'user names and passwords'} required, deny by default.\n"
-           f"Written by `vgm secure-config`.\n  vgm router --zenoh {written['router']}",
-           router_config(fleet, who, certs, listen=listen, auth=auth, dictionary_file=dictionary,
-                         ros2_domain=ros2_domain, ros2_namespaces=ros2_namespaces))
+    routers = [(written["router"], list(listen))] + [(out / f"router-{n}.json5", [e]) for n, e in enumerate(mesh, 1)]
+    for path, listens in routers:
+        others = [e for other, endpoints in routers if other != path for e in endpoints[:1]]
+        written[path.stem] = path
+        _json5(path, f"vgm fleet '{fleet}': {'a router of a mesh' if mesh else 'the router'}. TLS only, "
+               f"{'client certificates' if auth == 'cert' else 'user names and passwords'} required, deny by "
+               f"default.\nWritten by `vgm secure-config`.\n  vgm router --zenoh {path}",
+               router_config(fleet, who, certs, listen=listens, auth=auth, dictionary_file=dictionary,
+                             ros2_domain=ros2_domain, ros2_namespaces=ros2_namespaces, connect=others))
     for identity in who:
         path = written[identity.name] = out / "clients" / f"{identity.name}.json5"
         if passwords:

@@ -62,7 +62,6 @@ class Processes:
     crashes: list[tuple[str, int]] = field(default_factory=list)
     down: set[str] = field(default_factory=set)  # killed on purpose, not started again yet
     cpu_s: dict[str, float] = field(default_factory=dict)  # CPU seconds by name, over all its lives
-    killed_wall: list[float] = field(default_factory=list)  # time.monotonic() of each kill
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def _count_cpu(self, name: str) -> None:
@@ -83,7 +82,6 @@ class Processes:
             self.procs[name].send_signal(signal.SIGKILL)
             self.procs[name].wait(timeout=30)
             self.killed.append((now_s, name))
-            self.killed_wall.append(time.monotonic())
 
     def check(self) -> None:
         """Records every process that ended by itself (and restarts it, as a supervisor would)."""
@@ -143,48 +141,6 @@ def wait_until_served(processes: Processes, *, workers: int = 2, schedulers: int
                        timeout_s=timeout_s, every=processes.check, stop=stop, zenoh_config=processes.zenoh_config)
 
 
-class Reachability:
-    """When each scheduler and worker dropped out of the fleet's sight and came back: a peer of every
-    router watches their liveliness tokens, so a process whose router was killed is seen gone until it
-    is back on another (its time to reconnect)."""
-
-    def __init__(self, processes: Processes):
-        from fleet import net
-
-        self.session = net.open_session(connect=processes.endpoints)
-        self.gone: dict[str, float] = {}
-        self.gaps: list[tuple[str, float, float]] = []  # (process, monotonic when it went, seconds away)
-        self.lock = threading.Lock()
-        self.subscribers = [self.session.liveliness().declare_subscriber(key, self._on_token) for key in
-                            (net.alive_key(processes.fleet), net.scheduler_alive_key(processes.fleet))]
-
-    def _on_token(self, sample) -> None:
-        name, now = str(sample.key_expr).rsplit("/", 1)[-1], time.monotonic()
-        with self.lock:
-            if str(sample.kind).endswith("DELETE"):
-                self.gone.setdefault(name, now)
-            elif name in self.gone:
-                went = self.gone.pop(name)
-                self.gaps.append((name, went, now - went))
-
-    def after_kills(self, processes: Processes, *, within_s: float = 2.0) -> list[dict]:
-        """Per router kill: each process that went out of sight within ``within_s`` of it, and how long."""
-        out = []
-        for (at_s, router), wall in zip(processes.killed, processes.killed_wall):
-            if router not in processes.routers:
-                continue
-            with self.lock:
-                back = {name: round(gap, 3) for name, went, gap in self.gaps if 0 <= went - wall <= within_s}
-                still = sorted(name for name, went in self.gone.items() if 0 <= went - wall <= within_s)
-            out.append({"at_s": round(at_s, 1), "router": router, "reconnect_s": back, "not_back": still})
-        return out
-
-    def close(self) -> None:
-        for subscriber in self.subscribers:
-            subscriber.undeclare()
-        self.session.close()
-
-
 class ChaosSchedule:
     """Kills and restarts processes on ``chaos``'s schedule, in simulated seconds (the robots' clock:
     on a loaded machine it runs slower than the wall clock, and the schedule keeps pace with it)."""
@@ -240,12 +196,10 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
         for name in processes.commands:
             processes.start(name)
         schedule = ChaosSchedule(processes, chaos, duration_s)
-        reachability, router_kills = None, []
         try:
             what = "a router" if routers == 1 else f"{routers} meshed routers"
             print(f"soak: {what}, 2 schedulers, 2 workers ({db.template_count} templates) starting ...", flush=True)
             wait_until_served(processes, stop=stop)
-            reachability = Reachability(processes) if len(processes.routers) > 1 else None
 
             # Cumulative counts every TIMELINE_EVERY_S simulated seconds, from the start.
             timeline: list[dict] = [{"t_s": 0.0, "wall_s": 0.0, "sent": 0, "answers": {}, "median_error_m": None}]
@@ -276,17 +230,13 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
             wall_s, cpu = time.monotonic() - wall_start, os.times()
             print()
             processes.check()
-            router_kills = reachability.after_kills(processes) if reachability is not None else []
         finally:
             schedule.finish()
-            if reachability is not None:
-                reachability.close()
             processes.stop()
     interrupted = stop.is_set()
     simulated_s = summaries[0]["seconds"] if summaries else 0.0
     report = summarize(summaries, processes, robots=robots, duration_s=simulated_s, chaos=chaos)
-    report.update(requested_duration_s=duration_s, interrupted=interrupted, routers=len(processes.routers),
-                  router_kills=router_kills if not interrupted else [])
+    report.update(requested_duration_s=duration_s, interrupted=interrupted, routers=len(processes.routers))
     if interrupted and simulated_s > timeline[-1]["t_s"]:  # the plot then runs to where the robots stopped
         lost = {"no_reply": report["lost"]} if report["lost"] else {}
         timeline.append({"t_s": round(simulated_s, 1), "wall_s": round(wall_s, 1), "sent": report["sent"],
@@ -300,10 +250,6 @@ def main(config: Config, map_dir: Path, *, robots: int, duration_s: float, chaos
     plot_timeline(report, out / "soak.png")
     if interrupted:
         print(f"interrupted after {simulated_s:.0f} of {duration_s:.0f} simulated s; the report covers those")
-    for kill in report["router_kills"]:
-        print(f"router {kill['router']} killed at {kill['at_s']:.0f} s: back on a live router "
-              + (", ".join(f"{name} {s:.2f} s" for name, s in sorted(kill["reconnect_s"].items())) or "(none moved)")
-              + (f"; not back: {', '.join(kill['not_back'])}" if kill["not_back"] else ""))
     print(f"{report['sent']} requests: {report['answered_by_status']}; lost {report['lost']}; "
           f"kills {len(report['kills'])}; crashes {report['crashes']}; collisions {report['collisions']}; "
           f"x-y error median {report['localization_error']['median_m']:.2f} m")
@@ -360,10 +306,12 @@ def plot_timeline(report: dict, path: Path) -> Path:
         error_ax.plot(t, [np.nan if r["median_error_m"] is None else r["median_error_m"] for r in rows], "C0")
     for kill in report["kills"]:
         for ax in (rate_ax, error_ax):
-            ax.axvline(kill["at_s"], color="C3" if kill["process"].startswith("w") else "C4", lw=0.6, alpha=0.6)
+            color = {"w": "C3", "s": "C4"}.get(kill["process"][0], "C2")  # workers, schedulers, routers
+            ax.axvline(kill["at_s"], color=color, lw=0.6, alpha=0.6)
     rate_ax.set_ylabel("per second (robots' clock)")
     rate_ax.set_title(f"{report['robots']} robots, {report['duration_s']:.0f} s: {report['sent']:,} sent, "
-                      f"{report['lost']} lost, {report['crashes']} crashes (lines: worker kills red, scheduler violet)")
+                      f"{report['lost']} lost, {report['crashes']} crashes\n(kills: workers red, schedulers violet, "
+                      "routers green)", fontsize=9)
     rate_ax.legend(loc="center right", fontsize=8)
     error_ax.set_ylabel("median x-y error [m]")
     error_ax.set_xlabel("simulated s")

@@ -627,3 +627,53 @@ def test_ros2_namespaces_that_would_share_keys_are_refused(tmp_path):
         with pytest.raises(ValueError, match=match):
             security.write_secure_configs(tmp_path, robots=robots, ros2_namespaces=namespaces, dev_certs=True)
     assert not (tmp_path / "router.json5").exists()
+
+
+def test_the_access_rules_hold_across_a_mesh_of_two_routers(tmp_path, small_floor):
+    """``vgm secure-config --mesh``: routers A and B, each the other's TLS client with the routers'
+    certificate, both with the fleet's access control. The robot on A, the scheduler and the worker
+    on B: the robot is localized through both routers, and still reaches only its own keys (asking
+    as another robot gets nothing, a pose forged for another robot reaches no one on B)."""
+    a, b = f"tls/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+    written = security.write_secure_configs(tmp_path, fleet=FLEET, robots=["r0", "r1"], schedulers=["s0"],
+                                            workers=["w0"], monitors=["ops"], listen=(a,), mesh=(b,),
+                                            connect=(a, b), dev_certs=True)
+    assert _load(written["router"])["connect"]["endpoints"] == [b]
+    assert _load(written["router-1"])["connect"]["endpoints"] == [a]
+    assert _load(written["router-1"])["listen"]["endpoints"] == [b]
+    procs = [spawn(["router", "--zenoh", str(written[name])]) for name in ("router", "router-1")]
+    sessions = {}
+    try:
+        procs.append(spawn(["scheduler", "--id", "s0", "--fleet", FLEET, "--zenoh", str(written["scheduler-s0"]),
+                            "--connect", b]))
+        procs.append(spawn(["worker", "--id", "w0", "--map", str(small_floor.path), "--fleet", FLEET,
+                            "--zenoh", str(written["worker-w0"]), "--connect", b]))
+        wait_for_workers(b, FLEET, 1, zenoh_config=written["monitor-ops"])
+        ops_config, r0_config = _load(written["monitor-ops"]), _load(written["robot-r0"])
+        ops_config["connect"]["endpoints"], r0_config["connect"]["endpoints"] = [b], [a]  # on B; the robot on A
+        sessions = {"ops": _open(ops_config, timeout_ms=10000), "r0": _open(r0_config, timeout_ms=10000)}
+        with LocalizationClient("r0", fleet=FLEET, session=sessions["r0"]) as client:
+            deadline = time.monotonic() + 10
+            while client.directory.schedulers != ["s0"] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert client.directory.schedulers == ["s0"]  # B's scheduler's token, seen through A
+            reply = client.localize(_request(small_floor, 1, robot="r0"), timeout_s=5.0)
+            assert reply.status == "ok" and reply.worker_id == "w0", reply
+        with LocalizationClient("r1", fleet=FLEET, session=sessions["r0"]) as client:
+            assert client.localize(_request(small_floor, 2, robot="r1"), timeout_s=1.5).status == "no_reply"
+        seen = []
+        sub = sessions["ops"].declare_subscriber(net.robot_key(FLEET, "*", "pose"),
+                                                 lambda sample: seen.append(sample.payload.to_bytes()))
+        time.sleep(0.5)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and b"r0 by r0" not in seen:
+            sessions["r0"].put(net.robot_key(FLEET, "r0", "pose"), b"r0 by r0")
+            sessions["r0"].put(net.robot_key(FLEET, "r1", "pose"), b"r1 by r0")
+            time.sleep(0.2)
+        time.sleep(0.3)
+        sub.undeclare()
+        assert b"r0 by r0" in seen and b"r1 by r0" not in seen, seen
+    finally:
+        for session in sessions.values():
+            session.close()
+        stop(procs[::-1])
