@@ -158,6 +158,16 @@ def fleet_options(parser: argparse.ArgumentParser, *,
                         help="Zenoh configuration file (configs/zenoh/); --connect and --listen add to it")
 
 
+def metrics_options(parser: argparse.ArgumentParser) -> None:
+    """``--metrics-port`` and ``--metrics-host``: Prometheus' ``/metrics`` (:mod:`fleet.metrics`), off by default."""
+    parser.add_argument("--metrics-port", type=int, default=None, metavar="PORT",
+                        help="serve Prometheus metrics (counters by outcome, a latency histogram) at "
+                             "http://HOST:PORT/metrics (default: none)")
+    parser.add_argument("--metrics-host", default="127.0.0.1", metavar="HOST",
+                        help="the address the metrics are served on (default 127.0.0.1; 0.0.0.0 for a scraper "
+                             "on another host)")
+
+
 def _floats(text: str, count: int, what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))

@@ -14,11 +14,19 @@ from fleet.cli import add_command, fleet_options
 log = logging.getLogger("vgm")
 
 
+ADMIN_SPACE = {"enabled": True, "permissions": {"read": True, "write": False}}
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from fleet import net
 
+    import zenoh
+
     listen = args.listen or ([] if args.zenoh else ["tcp/0.0.0.0:7447"])
-    session = net.open_session(mode="router", listen=listen, connect=args.connect or (), config_file=args.zenoh)
+    config = net.zenoh_config(mode="router", listen=listen, connect=args.connect or (), config_file=args.zenoh)
+    if not args.zenoh:  # its admin space, read-only: `vgm status` lists the routers of the mesh from it
+        config.insert_json5("adminspace", json.dumps(ADMIN_SPACE))
+    session = zenoh.open(config)
     log.info("router %s listening on %s%s", session.zid(), ", ".join(listen) or args.zenoh,
              f", meshed with {', '.join(args.connect)}" if args.connect else "")
     net.wait_for_stop_signal()
@@ -83,6 +91,24 @@ def _connected(session, wait_s: float = 0.5) -> bool:
         time.sleep(0.05)
 
 
+def _routers(session, timeout_s: float = 1.0) -> list[tuple[str, list[str], bool]]:
+    """The routers this session sees (their read-only admin space: ``vgm router``'s): ``(zid, locators,
+    whether this session is connected to it)``; none where admin spaces are closed (a secure mesh)."""
+    direct = {str(zid) for zid in session.info.routers_zid()}
+    found = {}
+    for reply in session.get("@/*/router", timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_string())
+            found[str(info["zid"])] = [str(locator) for locator in info.get("locators", [])]
+        except (ValueError, KeyError, TypeError):
+            continue
+    for zid in direct - set(found):  # connected, its admin space closed
+        found[zid] = []
+    return [(zid, locators, zid in direct) for zid, locators in sorted(found.items())]
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     from fleet import net
 
@@ -91,6 +117,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     try:
         reached = _connected(session)
         latest = _latest_stats(session, args.fleet, args.wait) if reached else {}
+        routers = _routers(session) if reached and not args.json else []
     finally:
         session.close()
     if not latest:
@@ -106,6 +133,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         # One scheduler: its stats; several: {scheduler id: stats}.
         print(json.dumps(latest if len(latest) > 1 else next(iter(latest.values())), indent=2))
         return 0
+    for zid, locators, connected in routers:
+        print(f"router {zid}: {', '.join(locators) or '(admin space closed)'}{' (this session)' if connected else ''}")
     for scheduler_id, stats in sorted(latest.items()):
         counts, lat, routing = stats["counts"], stats["latency_ms"], stats["routing_us"]
         print(f"scheduler {scheduler_id}: {counts['requests']} requests; " +

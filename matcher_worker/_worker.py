@@ -78,6 +78,8 @@ class WorkerConfig:
     verify: bool = True  # check the templates' SHA-256 on load (reads every byte once)
     watch_s: float = 2.0  # how often the map folders are checked for changes
     threads: int | None = None  # on a CPU, threads per scoring launch (default: every core this process may use)
+    metrics_port: int | None = None  # Prometheus' /metrics here (fleet.metrics; 0: a free port); None: none
+    metrics_host: str = "127.0.0.1"
 
 MAP_CHANGED_EXIT = 3
 BATCH_MARGIN_NS = int(service_time.BATCH_MARGIN_S * 1e9)  # a batch ends this long before a member's give-up
@@ -164,6 +166,7 @@ class Worker:
                        "internal_error": 0, "probes": 0}
         self.in_flight = 0
         self.service_times = ServiceTimes()
+        self.metrics = None  # fleet.metrics.Metrics, with metrics_port
         # Admitted and not yet matched or dropped, by kind: [requests, edges].
         self.queued = {"narrowed": [0, 0], "global": [0, 0]}
         self._queued_lock = threading.Lock()
@@ -185,6 +188,12 @@ class Worker:
         self._watch_thread = threading.Thread(target=self._watch_maps, name="map-watch", daemon=True)
         self._watch_thread.start()
         self._warm_up()
+        if c.metrics_port is not None:
+            from fleet.metrics import Metrics
+
+            self.metrics = Metrics("worker", c.worker_id, lambda: dict(self.counts))
+            port = self.metrics.serve(c.metrics_port, c.metrics_host)
+            log.info("worker %s: metrics on http://%s:%d/metrics", c.worker_id, c.metrics_host, port)
         # Announce last: the scheduler may route to us as soon as it sees the token.
         self._token = self.session.liveliness().declare_token(net.alive_key(c.fleet, c.worker_id))
         log.info("worker %s serving %s on %s", c.worker_id, ", ".join(self.matchers), c.device)
@@ -519,6 +528,8 @@ class Worker:
                                                     match_ms=match_s * 1e3, total_ms=total_ms, batch=len(jobs)))
                 self.latencies_ms.append(total_ms)
                 self.counts["served"] += 1
+                if self.metrics is not None:
+                    self.metrics.observe(total_ms / 1e3)
             # The replies too: their encoding and sending is the batcher's time as well.
             self.service_times.observe(kind, seconds=time.perf_counter() - started, edges=edges)
 
@@ -564,6 +575,8 @@ class Worker:
             thread.join(timeout=5.0)
         self._match.undeclare()
         self._info.undeclare()
+        if self.metrics is not None:
+            self.metrics.close()
         self.session.close()
         self.session = None
         log.info("worker %s stopped after %d requests", self.config.worker_id, self.counts["served"])

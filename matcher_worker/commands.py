@@ -18,7 +18,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
                              zenoh_config=args.zenoh,
                              shard=args.shard,
                              max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
-                             queue_bound=args.queue_bound, verify=not args.no_verify, threads=args.threads))
+                             queue_bound=args.queue_bound, verify=not args.no_verify, threads=args.threads,
+                             metrics_port=args.metrics_port, metrics_host=args.metrics_host))
 
 
 def cmd_pool(args: argparse.Namespace) -> int:
@@ -47,6 +48,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     worker.add_argument("--no-verify", action="store_true",
                         help="skip the templates' SHA-256 check on load (sizes and the small files are still checked)")
     worker.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="also listen here")
+    cli.metrics_options(worker)
     worker.add_argument("--shard", type=cli.box, default=None, metavar="X0,Y0,X1,Y1",
                         help="serve only the templates in this box (a map larger than one GPU)")
     cli.fleet_options(worker)

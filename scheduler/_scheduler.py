@@ -73,6 +73,8 @@ class SchedulerConfig:
     robot_in_flight: int = 32
     zenoh_config: str | None = None  # a JSON5 file (configs/zenoh/); endpoints above are added to it
     scheduler_id: str = field(default_factory=lambda: default_scheduler_id())
+    metrics_port: int | None = None  # Prometheus' /metrics here (fleet.metrics; 0: a free port); None: none
+    metrics_host: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
         for name in ("default_deadline_ms", "max_deadline_ms", "worker_queue_bound", "robot_rate_hz", "robot_burst",
@@ -179,6 +181,7 @@ class Scheduler:
         self.latencies_ms: deque[float] = deque(maxlen=5000)
         self.routing_us: deque[float] = deque(maxlen=5000)
         self.session = None
+        self.metrics = None  # fleet.metrics.Metrics, with metrics_port
         self.closed = threading.Event()
         # Work that a worker's answer sets off (a retry's get, the relay of the answer to the robot) runs
         # here, never on the Zenoh thread that delivered the answer: a get, or a reply that waits for a
@@ -197,6 +200,12 @@ class Scheduler:
         self._stats_pub = self.session.declare_publisher(net.scheduler_stats_key(c.fleet, c.scheduler_id))
         self._token = self.session.liveliness().declare_token(net.scheduler_alive_key(c.fleet, c.scheduler_id))
         threading.Thread(target=self._publish_stats, name="stats", daemon=True).start()
+        if c.metrics_port is not None:
+            from fleet.metrics import Metrics
+
+            self.metrics = Metrics("scheduler", c.scheduler_id, self._counts_now)
+            port = self.metrics.serve(c.metrics_port, c.metrics_host)
+            log.info("scheduler %s: metrics on http://%s:%d/metrics", c.scheduler_id, c.metrics_host, port)
         log.info("scheduler %s of fleet %r on %s", c.scheduler_id, c.fleet, ", ".join(c.listen or c.connect))
         return self
 
@@ -522,7 +531,10 @@ class Scheduler:
             return
         with self.lock:
             self.counts[status if status in self.counts else "other"] += 1
-            self.latencies_ms.append((time.perf_counter() - pending.received) * 1e3)
+            latency_s = time.perf_counter() - pending.received
+            self.latencies_ms.append(latency_s * 1e3)
+        if self.metrics is not None:
+            self.metrics.observe(latency_s)
         try:
             with pending.query as query:
                 query.reply(query.key_expr, payload)
@@ -570,9 +582,15 @@ class Scheduler:
             except Exception:
                 log.debug("stats publish failed", exc_info=True)
 
+    def _counts_now(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.counts)
+
     def close(self) -> None:
         self.closed.set()
         self._handoff.shutdown(wait=False, cancel_futures=True)
+        if self.metrics is not None:
+            self.metrics.close()
         if self.session is not None:
             try:
                 self.session.close()

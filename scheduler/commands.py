@@ -16,7 +16,8 @@ def cmd_scheduler(args: argparse.Namespace) -> int:
                                 default_deadline_ms=args.deadline_ms, attempt_timeout_ms=args.attempt_timeout_ms,
                                 worker_queue_bound=args.worker_queue_bound, zenoh_config=args.zenoh,
                                 robot_rate_hz=args.robot_rate, robot_burst=args.robot_burst,
-                                robot_in_flight=args.robot_in_flight,
+                                robot_in_flight=args.robot_in_flight, metrics_port=args.metrics_port,
+                                metrics_host=args.metrics_host,
                                 **({"scheduler_id": args.id} if args.id else {})))
 
 
@@ -28,6 +29,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447 unless --connect is given)")
     sched.add_argument("--id", default=None, type=cli.name,
                        help="scheduler id, unique in the fleet (default <host>-<pid>); run several to share the load")
+    cli.metrics_options(sched)
     sched.add_argument("--deadline-ms", type=float, default=2000.0,
                        help="deadline of requests that carry none (default 2000)")
     sched.add_argument("--attempt-timeout-ms", type=float, default=None,

@@ -4,6 +4,7 @@ small load and started again. All on 127.0.0.1."""
 
 import collections
 import signal
+import subprocess
 import threading
 import time
 
@@ -12,7 +13,7 @@ import numpy as np
 from fleet import wire
 from fleet.client import LocalizationClient
 from fleet.query import EdgeQuery, SearchWindow
-from zenoh_procs import REPO, free_endpoint, spawn, stop, wait_for_workers
+from zenoh_procs import REPO, VGM, free_endpoint, spawn, stop, wait_for_workers
 
 CLIENT = REPO / "configs" / "zenoh" / "client.json5"
 DEADLINE_S = 1.5
@@ -45,6 +46,11 @@ def test_a_router_killed_under_load_costs_only_the_requests_in_flight(small_floo
     sent, answers, lock = {}, {}, threading.Lock()
     try:
         wait_for_workers(b, fleet, 1, zenoh_config=CLIENT)
+        # vgm status sees both routers of the mesh (their admin spaces), connected to the first.
+        status = subprocess.run(VGM + ["status", "--fleet", fleet, "--zenoh", str(CLIENT), "--connect", a],
+                                cwd=REPO, capture_output=True, text=True, timeout=60)
+        seen = sorted(line.split(": ", 1)[1] for line in status.stdout.splitlines() if line.startswith("router "))
+        assert status.returncode == 0 and seen == sorted([f"{a} (this session)", b]), status.stdout + status.stderr
         with LocalizationClient("r1", fleet=fleet, connect=(a, b), zenoh_config=str(CLIENT)) as robot:
             deadline = time.monotonic() + 20
             while robot.directory.schedulers != ["s0"] and time.monotonic() < deadline:
