@@ -248,8 +248,10 @@ class Parameters:
             return f"parameter {name!r} is a {type(parameter.value).__name__}, not a {type(value).__name__}"
         if isinstance(value, float) and not math.isfinite(value):
             return f"parameter {name!r} must be finite"
-        if parameter.low is not None and value < parameter.low or parameter.high is not None and value > parameter.high:
-            return f"parameter {name!r} must be within {parameter.low:g} .. {parameter.high:g}"
+        low = -math.inf if parameter.low is None else parameter.low
+        high = math.inf if parameter.high is None else parameter.high
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and not low <= value <= high:
+            return f"parameter {name!r} must be within {low:g} .. {high:g}"
         return None
 
     def set(self, name: str, value) -> str | None:
