@@ -223,9 +223,12 @@ class Worker:
                                        ("global", None, WARM_UP_GLOBAL_EDGES)):
                 timed = EdgeQuery(np.arange(size, dtype=np.int16) % h,
                                   (np.arange(size, dtype=np.int16) % (w // 8)).astype(np.int16), 0.05, 0.0)
-                started = time.perf_counter()
-                matcher.match([timed], [window])
-                per_edge = (time.perf_counter() - started) / timed.size
+                seconds = []
+                for _ in range(2):  # the faster of two: a busy moment at start-up would be taken for the cost
+                    started = time.perf_counter()
+                    matcher.match([timed], [window])
+                    seconds.append(time.perf_counter() - started)
+                per_edge = min(seconds) / timed.size
                 if map_id == next(iter(self.matchers)) or per_edge > self.service_times.mean[kind]:
                     self.service_times.reset(kind, per_edge)
 
@@ -307,12 +310,13 @@ class Worker:
         """Whether to take a request that its estimate refuses, to time it: only a refusal ever ends an
         estimate that came out too high (a slow warm-up, a busy moment) when every request of its kind
         is refused and none is timed. With nothing queued, its kind untimed for :data:`PROBE_AFTER_S`,
-        and the estimate's mean alone within the requester's wait, one goes through (``probes``)."""
+        and the estimate's mean alone within the requester's whole wait (not the admission's share of
+        it), one goes through (``probes``)."""
         kind = "global" if request.window is None else "narrowed"
         times = self.service_times
         if wait_s > 0 or time.monotonic() - times.observed_at[kind] < PROBE_AFTER_S:
             return False
-        if not service_time.admits(times.mean[kind] * ServiceTimes.edges(request), left_s):
+        if times.mean[kind] * ServiceTimes.edges(request) > left_s:
             return False
         times.observed_at[kind] = time.monotonic()  # one probe per PROBE_AFTER_S
         self.counts["probes"] += 1

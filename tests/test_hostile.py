@@ -208,7 +208,8 @@ def test_a_worker_that_cannot_keep_up_says_overloaded_at_once(small_map):
 def test_an_estimate_too_high_is_timed_again_by_one_probe_not_refused_for_ever(small_map):
     """A worker whose global estimate came out too high refuses every global search, and a refused
     search is never timed: the estimate would stay for good. With nothing queued and its kind
-    untimed for ``PROBE_AFTER_S``, one request whose estimate's mean alone fits goes through and is
+    untimed for ``PROBE_AFTER_S``, one request whose estimate's mean alone fits its wait goes through and
+    is
     timed; the next waits for the next probe; one whose mean cannot fit never goes."""
     from matcher_worker import _worker
     from matcher_worker._worker import Worker, WorkerConfig
@@ -224,7 +225,7 @@ def test_an_estimate_too_high_is_timed_again_by_one_probe_not_refused_for_ever(s
 
     assert not admitted(5.0) and worker.counts["probes"] == 0  # timed just now: no probe yet
     times.observed_at["global"] -= _worker.PROBE_AFTER_S
-    assert not admitted(0.2)  # even the mean (0.2 s) does not fit 0.8 x 0.2 s: no probe
+    assert not admitted(0.15)  # even the mean (0.2 s) does not fit the requester's 0.15 s: no probe
     assert admitted(5.0) and worker.counts["probes"] == 1
     assert not admitted(5.0) and worker.counts["probes"] == 1  # one per PROBE_AFTER_S
     times.observe("global", seconds=0.2, edges=200)  # what the probe measured: the estimate comes down
