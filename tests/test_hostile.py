@@ -209,8 +209,7 @@ def test_an_estimate_too_high_is_timed_again_by_one_probe_not_refused_for_ever(s
     """A worker whose global estimate came out too high refuses every global search, and a refused
     search is never timed: the estimate would stay for good. With nothing queued and its kind
     untimed for ``PROBE_AFTER_S``, one request whose estimate's mean alone fits its wait goes through and
-    is
-    timed; the next waits for the next probe; one whose mean cannot fit never goes."""
+    is timed; the next waits for the next probe; one whose mean cannot fit never goes."""
     from matcher_worker import _worker
     from matcher_worker._worker import Worker, WorkerConfig
     from sim_fleet._accelerated import _LocalQuery
